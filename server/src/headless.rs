@@ -1,0 +1,188 @@
+//! `keel-server simulate`: run a scene without IPC and write its states as JSON lines or CSV.
+
+use std::io::{self, BufWriter, Write};
+use std::path::PathBuf;
+
+use serde_json::json;
+
+use crate::sim::{IntegratorKind, Scene, Simulation, StepReport};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Format {
+    Jsonl,
+    Csv,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct SimulateArgs {
+    /// The scene file (default: the embedded cloth scene).
+    #[arg(long)]
+    pub scene: Option<PathBuf>,
+    /// Integrator: explicit-euler, symplectic-euler, rk4, implicit-euler, implicit-newton, bdf2.
+    #[arg(long)]
+    pub integrator: Option<String>,
+    /// The step h in seconds (overrides integrator.dt).
+    #[arg(long)]
+    pub dt: Option<f64>,
+    /// Number of steps.
+    #[arg(long, conflicts_with = "duration")]
+    pub steps: Option<u64>,
+    /// Simulated seconds (rounded up to whole steps).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Write every K-th state (the initial state is always written).
+    #[arg(long, default_value_t = 1)]
+    pub every: u64,
+    /// Override a scene value by its dotted path, e.g. effects.penalty.k=1e9 (repeatable).
+    #[arg(long = "set", value_name = "PATH=VALUE")]
+    pub sets: Vec<String>,
+    #[arg(long, value_enum, default_value_t = Format::Jsonl)]
+    pub format: Format,
+    /// Output file (default: standard output).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// Loads the scene with every override the command line gives.
+pub fn load_scene(
+    scene: Option<&PathBuf>,
+    sets: &[String],
+    integrator: Option<&str>,
+    dt: Option<f64>,
+) -> Result<Scene, String> {
+    let base = match scene {
+        Some(p) => Scene::from_file(p).map_err(|e| e.to_string())?,
+        None => Scene::default_scene(),
+    };
+    let mut sets = sets.to_vec();
+    if let Some(name) = integrator {
+        if IntegratorKind::parse(name).is_none() {
+            let names: Vec<_> = IntegratorKind::ALL.iter().map(|k| k.name()).collect();
+            return Err(format!(
+                "--integrator: unknown integrator `{name}` (one of {})",
+                names.join(", ")
+            ));
+        }
+        sets.push(format!("integrator.method=\"{name}\""));
+    }
+    if let Some(h) = dt {
+        sets.push(format!("integrator.dt={h:e}"));
+    }
+    base.with_overrides(&sets).map_err(|e| e.to_string())
+}
+
+pub fn simulate(args: &SimulateArgs) -> Result<(), String> {
+    if args.every == 0 {
+        return Err("--every must be >= 1".into());
+    }
+    let scene = load_scene(
+        args.scene.as_ref(),
+        &args.sets,
+        args.integrator.as_deref(),
+        args.dt,
+    )?;
+    let mut sim = Simulation::new(scene).map_err(|e| e.to_string())?;
+    let steps = match (args.steps, args.duration) {
+        (Some(n), _) => n,
+        (None, Some(t)) if t >= 0.0 && t.is_finite() => (t / sim.dt() - 1e-9).ceil() as u64,
+        (None, Some(t)) => return Err(format!("--duration must be a finite number >= 0, got {t}")),
+        (None, None) => 100,
+    };
+    if let Some(limit) = sim.explicit_step_limit() {
+        if sim.dt() > limit {
+            eprintln!(
+                "warning: h = {} exceeds the estimated stable step {limit:.3e} of {} on this scene \
+                 (from its stiffest effect and lightest mass): expect a blow-up",
+                sim.dt(),
+                sim.integrator().name()
+            );
+        }
+    }
+    let sink: Box<dyn Write> = match &args.out {
+        Some(p) => Box::new(std::fs::File::create(p).map_err(|e| format!("{}: {e}", p.display()))?),
+        None => Box::new(io::stdout().lock()),
+    };
+    let mut out = BufWriter::new(sink);
+    let io_err = |e: io::Error| format!("writing output: {e}");
+    let initial = StepReport {
+        converged: true,
+        energy: sim.energy(),
+        ..Default::default()
+    };
+    if args.format == Format::Csv {
+        write_csv_header(&mut out, sim.state().len()).map_err(io_err)?;
+    }
+    write_record(&mut out, args.format, &sim, &initial).map_err(io_err)?;
+    for k in 1..=steps {
+        let report = sim.step();
+        if k % args.every == 0 || k == steps {
+            write_record(&mut out, args.format, &sim, &report).map_err(io_err)?;
+        }
+    }
+    out.flush().map_err(io_err)
+}
+
+fn write_csv_header(out: &mut impl Write, n: usize) -> io::Result<()> {
+    write!(out, "step,t,energy,iterations,residual,converged,rejected")?;
+    for i in 0..n {
+        write!(out, ",x{i},y{i},z{i}")?;
+    }
+    for i in 0..n {
+        write!(out, ",vx{i},vy{i},vz{i}")?;
+    }
+    writeln!(out)
+}
+
+fn write_record(
+    out: &mut impl Write,
+    format: Format,
+    sim: &Simulation,
+    r: &StepReport,
+) -> io::Result<()> {
+    let s = sim.state();
+    match format {
+        Format::Jsonl => {
+            let v = json!({
+                "step": sim.steps(),
+                "t": sim.time(),
+                "positions": s.x.iter().map(|p| [p.x, p.y, p.z]).collect::<Vec<_>>(),
+                "velocities": s.v.iter().map(|p| [p.x, p.y, p.z]).collect::<Vec<_>>(),
+                "energy": r.energy,
+                "solver": {
+                    "iterations": r.iterations,
+                    "newton_iterations": r.newton_iterations,
+                    "residual": r.residual,
+                    "converged": r.converged,
+                    "assemble_ms": r.assemble_seconds * 1e3,
+                    "solve_ms": r.solve_seconds * 1e3,
+                },
+                "guard": {
+                    "rejected": r.rejected,
+                    "retries": r.retries,
+                    "over_stability_limit": r.over_stability_limit,
+                },
+            });
+            writeln!(out, "{v}")
+        }
+        Format::Csv => {
+            write!(
+                out,
+                "{},{},{},{},{},{},{}",
+                sim.steps(),
+                sim.time(),
+                r.energy,
+                r.iterations,
+                r.residual,
+                r.converged,
+                r.rejected
+            )?;
+            for p in &s.x {
+                write!(out, ",{},{},{}", p.x, p.y, p.z)?;
+            }
+            for p in &s.v {
+                write!(out, ",{},{},{}", p.x, p.y, p.z)?;
+            }
+            writeln!(out)
+        }
+    }
+}

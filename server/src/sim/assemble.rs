@@ -1,0 +1,35 @@
+//! Assembly of the implicit step's linear system.
+//!
+//! For an implicit step with unknown v1 and x1 = x_hat + gamma v1 (backward Euler: gamma = h,
+//! x_hat = x0; BDF2: gamma = 2h/3), linearised about (x, v):
+//!   A = M - gamma df/dv - gamma^2 df/dx,
+//! and the effects also give f(x, v) and, when asked, (df/dx) w for the right-hand side.
+//! One pass over the effects fills all three (a fused assembly): no effect is visited twice.
+
+use super::effects::{EffectSet, Linearization};
+use super::matrix::BlockMatrix;
+use super::{State, Vec3};
+
+/// Fills `matrix` with A, `f` with the force and, if `w` is given, `dfdx_w` with (df/dx) w.
+pub fn assemble(
+    effects: &EffectSet,
+    s: &State,
+    gamma: f64,
+    w: Option<&[Vec3]>,
+    matrix: &mut BlockMatrix,
+    f: &mut [Vec3],
+    dfdx_w: &mut [Vec3],
+) {
+    matrix.reset_to_mass(&s.mass);
+    f.fill(Vec3::zeros());
+    dfdx_w.fill(Vec3::zeros());
+    let mut lin = Linearization {
+        f,
+        matrix,
+        cx: -gamma * gamma,
+        cv: -gamma,
+        w,
+        dfdx_w,
+    };
+    effects.linearize(s, &mut lin);
+}

@@ -1,0 +1,31 @@
+//! Gravity: f = m g, constant, so no Jacobian.
+
+use super::{Effect, Linearization};
+use crate::sim::{State, Vec3};
+
+pub struct Gravity {
+    pub g: Vec3,
+}
+
+impl Effect for Gravity {
+    fn name(&self) -> &'static str {
+        "gravity"
+    }
+
+    fn add_force(&self, s: &State, f: &mut [Vec3]) {
+        for (fi, m) in f.iter_mut().zip(&s.mass) {
+            *fi += self.g * *m;
+        }
+    }
+
+    fn linearize(&self, s: &State, lin: &mut Linearization) {
+        self.add_force(s, lin.f);
+    }
+
+    fn potential(&self, s: &State) -> f64 {
+        s.x.iter()
+            .zip(&s.mass)
+            .map(|(x, m)| -m * self.g.dot(x))
+            .sum()
+    }
+}

@@ -1,0 +1,192 @@
+//! Effects: the forces a scene calls for, one module each, all behind [`Effect`].
+//!
+//! An effect gives its force f(x, v), its Jacobians df/dx and df/dv as 3x3 blocks (added into
+//! the system matrix through [`Linearization`]), its potential energy, and the stiffness and
+//! damping rates that bound an explicit integrator's step.
+
+mod air_drag;
+mod anchor_spring;
+mod constant_force;
+mod gravity;
+mod ground_contact;
+mod line_penalty;
+mod mouse_spring;
+mod spring;
+
+pub use air_drag::AirDrag;
+pub use anchor_spring::{Anchor, AnchorSprings};
+pub use constant_force::{ConstantForce, ConstantForces};
+pub use gravity::Gravity;
+pub use ground_contact::GroundContact;
+pub use line_penalty::LinePenalty;
+pub use mouse_spring::{MouseSpring, MouseSprings};
+pub use spring::{Spring, Springs};
+
+use super::matrix::{BlockMatrix, PairSlots};
+use super::state::State;
+use super::{Mat3, Vec3};
+
+/// The fastest rates an effect imposes, for the explicit step limit.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Rates {
+    /// Largest stiffness over mass, k/m (1/s^2): the square of the fastest oscillation.
+    pub stiffness: f64,
+    /// Largest damping over mass, c/m (1/s): the fastest decay.
+    pub damping: f64,
+}
+
+impl Rates {
+    pub fn max(self, o: Rates) -> Rates {
+        Rates {
+            stiffness: self.stiffness.max(o.stiffness),
+            damping: self.damping.max(o.damping),
+        }
+    }
+}
+
+pub trait Effect: Send {
+    /// The effect's name in a scene file.
+    fn name(&self) -> &'static str;
+
+    /// Adds the force at (x, v) into `f`.
+    fn add_force(&self, s: &State, f: &mut [Vec3]);
+
+    /// Adds the force, and `cx df/dx + cv df/dv` into the matrix, and optionally df/dx w.
+    fn linearize(&self, s: &State, lin: &mut Linearization);
+
+    /// Potential energy at x (0 for dissipative or non-conservative effects).
+    fn potential(&self, _s: &State) -> f64 {
+        0.0
+    }
+
+    /// Off-diagonal couplings (i, j) this effect's Jacobians need. Diagonals always exist.
+    fn couplings(&self, _out: &mut Vec<(u32, u32)>) {}
+
+    /// Called once the matrix structure exists: look up and keep the slots of the blocks.
+    fn bind(&mut self, _m: &BlockMatrix) {}
+
+    fn rates(&self, _s: &State) -> Rates {
+        Rates::default()
+    }
+}
+
+/// What the effects write into while the system is assembled.
+pub struct Linearization<'a> {
+    pub f: &'a mut [Vec3],
+    pub matrix: &'a mut BlockMatrix,
+    /// Scale of df/dx in the matrix (the implicit step uses -h^2).
+    pub cx: f64,
+    /// Scale of df/dv in the matrix (the implicit step uses -h).
+    pub cv: f64,
+    /// When set, (df/dx) w is accumulated into `dfdx_w`.
+    pub w: Option<&'a [Vec3]>,
+    pub dfdx_w: &'a mut [Vec3],
+}
+
+impl Linearization<'_> {
+    /// df_i/dx_i = k (a block on particle i only).
+    pub fn diag_x(&mut self, i: usize, k: &Mat3) {
+        let s = self.matrix.diag_slot(i);
+        *self.matrix.block_mut(s) += k * self.cx;
+        if let Some(w) = self.w {
+            self.dfdx_w[i] += k * w[i];
+        }
+    }
+
+    /// df_i/dv_i = d.
+    pub fn diag_v(&mut self, i: usize, d: &Mat3) {
+        let s = self.matrix.diag_slot(i);
+        *self.matrix.block_mut(s) += d * self.cv;
+    }
+
+    /// A pair interaction with df_i/dx_i = k = df_j/dx_j and df_i/dx_j = -k = df_j/dx_i.
+    pub fn pair_x(&mut self, i: usize, j: usize, slots: &PairSlots, k: &Mat3) {
+        self.pair(slots, &(k * self.cx));
+        if let Some(w) = self.w {
+            let kw = k * (w[i] - w[j]);
+            self.dfdx_w[i] += kw;
+            self.dfdx_w[j] -= kw;
+        }
+    }
+
+    /// The same for df/dv.
+    pub fn pair_v(&mut self, slots: &PairSlots, d: &Mat3) {
+        self.pair(slots, &(d * self.cv));
+    }
+
+    fn pair(&mut self, slots: &PairSlots, b: &Mat3) {
+        *self.matrix.block_mut(slots.ii as usize) += b;
+        *self.matrix.block_mut(slots.jj as usize) += b;
+        *self.matrix.block_mut(slots.ij as usize) -= b;
+        *self.matrix.block_mut(slots.ji as usize) -= b;
+    }
+}
+
+/// u u^T for a unit vector u.
+pub(crate) fn outer(u: &Vec3) -> Mat3 {
+    u * u.transpose()
+}
+
+/// The effects of one scene, plus the drags clients apply at run time. Only what the scene
+/// lists is here: an absent effect costs nothing, and empty drag lists cost a branch.
+pub struct EffectSet {
+    pub scene: Vec<Box<dyn Effect>>,
+    pub drag_forces: ConstantForces,
+    pub drag_springs: MouseSprings,
+}
+
+impl EffectSet {
+    pub fn new(scene: Vec<Box<dyn Effect>>) -> Self {
+        EffectSet {
+            scene,
+            drag_forces: ConstantForces { forces: Vec::new() },
+            drag_springs: MouseSprings::default(),
+        }
+    }
+
+    fn each(&self) -> impl Iterator<Item = &dyn Effect> {
+        let drags: [&dyn Effect; 2] = [&self.drag_forces, &self.drag_springs];
+        self.scene.iter().map(|e| &**e).chain(drags)
+    }
+
+    pub fn add_force(&self, s: &State, f: &mut [Vec3]) {
+        for e in self.each() {
+            e.add_force(s, f);
+        }
+    }
+
+    pub fn linearize(&self, s: &State, lin: &mut Linearization) {
+        for e in self.each() {
+            e.linearize(s, lin);
+        }
+    }
+
+    pub fn potential(&self, s: &State) -> f64 {
+        self.each().map(|e| e.potential(s)).sum()
+    }
+
+    /// The fastest rates of the scene's own effects (drags are bounded separately).
+    pub fn rates(&self, s: &State) -> Rates {
+        self.scene
+            .iter()
+            .fold(Rates::default(), |r, e| r.max(e.rates(s)))
+    }
+
+    pub fn couplings(&self) -> Vec<(u32, u32)> {
+        let mut out = Vec::new();
+        for e in &self.scene {
+            e.couplings(&mut out);
+        }
+        out
+    }
+
+    pub fn bind(&mut self, m: &BlockMatrix) {
+        for e in &mut self.scene {
+            e.bind(m);
+        }
+    }
+
+    pub fn names(&self) -> Vec<&'static str> {
+        self.scene.iter().map(|e| e.name()).collect()
+    }
+}

@@ -1,0 +1,130 @@
+//! Springs between two particles, with damping along the spring.
+//!
+//! f_i = -k (l - L) u - c ((v_i - v_j) . u) u, f_j = -f_i, with d = x_i - x_j, l = |d|, u = d/l.
+//! df_i/dx_i = -k [u u^T + max(0, 1 - L/l) (I - u u^T)]: the transverse term is clamped under
+//! compression so the system matrix stays positive definite (the force itself stays exact).
+//! df_i/dv_i = -c u u^T. The damping force's dependence on x is left out of the Jacobian, as in
+//! Baraff & Witkin.
+
+use super::{outer, Effect, Linearization, Rates};
+use crate::sim::matrix::{BlockMatrix, PairSlots};
+use crate::sim::{Mat3, State, Vec3};
+
+#[derive(Clone, Debug)]
+pub struct Spring {
+    pub i: usize,
+    pub j: usize,
+    pub k: f64,
+    pub damping: f64,
+    pub rest: f64,
+}
+
+pub struct Springs {
+    pub springs: Vec<Spring>,
+    slots: Vec<PairSlots>,
+}
+
+/// Below this length (relative to the rest length) a spring has no direction.
+const DEGENERATE: f64 = 1e-12;
+
+/// Direction and length of a spring, or None when the particles coincide.
+fn direction(s: &Spring, x: &[Vec3]) -> (Vec3, f64, Option<Vec3>) {
+    let d = x[s.i] - x[s.j];
+    let l = d.norm();
+    let u = (l > DEGENERATE * s.rest.max(1e-6)).then(|| d / l);
+    (d, l, u)
+}
+
+impl Springs {
+    pub fn new(springs: Vec<Spring>) -> Self {
+        Springs {
+            springs,
+            slots: Vec::new(),
+        }
+    }
+
+    /// Force on particle i (f_j is its negative).
+    fn force(s: &Spring, st: &State) -> Vec3 {
+        let (d, l, u) = direction(s, &st.x);
+        if s.rest == 0.0 {
+            // A zero-length spring is linear: f = -k d, defined even when l = 0.
+            let dv = st.v[s.i] - st.v[s.j];
+            return -d * s.k - u.map_or(Vec3::zeros(), |u| u * (s.damping * dv.dot(&u)));
+        }
+        match u {
+            Some(u) => {
+                let dv = st.v[s.i] - st.v[s.j];
+                -u * (s.k * (l - s.rest) + s.damping * dv.dot(&u))
+            }
+            None => Vec3::zeros(),
+        }
+    }
+}
+
+impl Effect for Springs {
+    fn name(&self) -> &'static str {
+        "springs"
+    }
+
+    fn add_force(&self, st: &State, f: &mut [Vec3]) {
+        for s in &self.springs {
+            let fi = Self::force(s, st);
+            f[s.i] += fi;
+            f[s.j] -= fi;
+        }
+    }
+
+    fn linearize(&self, st: &State, lin: &mut Linearization) {
+        for (s, slots) in self.springs.iter().zip(&self.slots) {
+            let fi = Self::force(s, st);
+            lin.f[s.i] += fi;
+            lin.f[s.j] -= fi;
+            let (_, l, u) = direction(s, &st.x);
+            let (kx, uu) = match u {
+                Some(u) => {
+                    let uu = outer(&u);
+                    let transverse = (1.0 - s.rest / l).max(0.0);
+                    (-(uu + (Mat3::identity() - uu) * transverse) * s.k, Some(uu))
+                }
+                None if s.rest == 0.0 => (Mat3::from_diagonal_element(-s.k), None),
+                None => (Mat3::zeros(), None),
+            };
+            lin.pair_x(s.i, s.j, slots, &kx);
+            if let (Some(uu), true) = (uu, s.damping != 0.0) {
+                lin.pair_v(slots, &(uu * -s.damping));
+            }
+        }
+    }
+
+    fn potential(&self, st: &State) -> f64 {
+        self.springs
+            .iter()
+            .map(|s| {
+                let l = (st.x[s.i] - st.x[s.j]).norm();
+                0.5 * s.k * (l - s.rest).powi(2)
+            })
+            .sum()
+    }
+
+    fn couplings(&self, out: &mut Vec<(u32, u32)>) {
+        out.extend(self.springs.iter().map(|s| (s.i as u32, s.j as u32)));
+    }
+
+    fn bind(&mut self, m: &BlockMatrix) {
+        self.slots = self
+            .springs
+            .iter()
+            .map(|s| m.pair_slots(s.i as u32, s.j as u32))
+            .collect();
+    }
+
+    fn rates(&self, st: &State) -> Rates {
+        self.springs.iter().fold(Rates::default(), |r, s| {
+            let inv_m = 1.0 / st.mass[s.i] + 1.0 / st.mass[s.j];
+            r.max(Rates {
+                stiffness: s.k * inv_m,
+                damping: s.damping * inv_m,
+            })
+        })
+    }
+}

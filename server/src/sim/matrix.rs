@@ -1,0 +1,138 @@
+//! The symmetric block-sparse system matrix: 3x3 blocks in CSR, both triangles stored.
+//!
+//! The structure is built once per scene from the couplings the effects declare; each step
+//! only the values are refilled in place, through slots the effects looked up at bind time.
+
+use super::{Mat3, Vec3};
+
+#[derive(Clone, Debug)]
+pub struct BlockMatrix {
+    n: usize,
+    row_start: Vec<u32>,
+    cols: Vec<u32>,
+    blocks: Vec<Mat3>,
+    diag: Vec<u32>,
+}
+
+/// Where the four blocks of a coupled pair (i, j) live.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct PairSlots {
+    pub ii: u32,
+    pub jj: u32,
+    pub ij: u32,
+    pub ji: u32,
+}
+
+impl BlockMatrix {
+    /// The structure for `n` particles: every diagonal block, plus (i, j) and (j, i) for each
+    /// coupled pair. Pairs may repeat and come in any order.
+    pub fn from_couplings(n: usize, pairs: &[(u32, u32)]) -> Self {
+        let mut entries: Vec<(u32, u32)> = Vec::with_capacity(n + 2 * pairs.len());
+        entries.extend((0..n as u32).map(|i| (i, i)));
+        for &(i, j) in pairs {
+            if i != j {
+                entries.push((i, j));
+                entries.push((j, i));
+            }
+        }
+        entries.sort_unstable();
+        entries.dedup();
+        let mut row_start = vec![0u32; n + 1];
+        for &(i, _) in &entries {
+            row_start[i as usize + 1] += 1;
+        }
+        for i in 0..n {
+            row_start[i + 1] += row_start[i];
+        }
+        let cols: Vec<u32> = entries.iter().map(|&(_, j)| j).collect();
+        let mut m = BlockMatrix {
+            n,
+            row_start,
+            cols,
+            blocks: vec![Mat3::zeros(); entries.len()],
+            diag: Vec::new(),
+        };
+        m.diag = (0..n as u32)
+            .map(|i| m.slot(i, i).expect("diagonal present") as u32)
+            .collect();
+        m
+    }
+
+    pub fn dim(&self) -> usize {
+        self.n
+    }
+
+    pub fn block_count(&self) -> usize {
+        self.blocks.len()
+    }
+
+    pub fn row_start(&self) -> &[u32] {
+        &self.row_start
+    }
+
+    pub fn cols(&self) -> &[u32] {
+        &self.cols
+    }
+
+    pub fn blocks(&self) -> &[Mat3] {
+        &self.blocks
+    }
+
+    /// The slot of block (i, j), if the structure has it.
+    pub fn slot(&self, i: u32, j: u32) -> Option<usize> {
+        let (a, b) = (
+            self.row_start[i as usize] as usize,
+            self.row_start[i as usize + 1] as usize,
+        );
+        self.cols[a..b].binary_search(&j).ok().map(|k| a + k)
+    }
+
+    pub fn diag_slot(&self, i: usize) -> usize {
+        self.diag[i] as usize
+    }
+
+    pub fn pair_slots(&self, i: u32, j: u32) -> PairSlots {
+        let get = |a, b| self.slot(a, b).expect("coupling declared before bind") as u32;
+        PairSlots {
+            ii: get(i, i),
+            jj: get(j, j),
+            ij: get(i, j),
+            ji: get(j, i),
+        }
+    }
+
+    pub fn block(&self, slot: usize) -> &Mat3 {
+        &self.blocks[slot]
+    }
+
+    pub fn block_mut(&mut self, slot: usize) -> &mut Mat3 {
+        &mut self.blocks[slot]
+    }
+
+    /// Sets the diagonal to the mass matrix and every other block to zero.
+    pub fn reset_to_mass(&mut self, mass: &[f64]) {
+        self.blocks.fill(Mat3::zeros());
+        for (i, &m) in mass.iter().enumerate() {
+            self.blocks[self.diag[i] as usize] = Mat3::from_diagonal_element(m);
+        }
+    }
+
+    /// y = A x.
+    pub fn mul(&self, x: &[Vec3], y: &mut [Vec3]) {
+        for (i, yi) in y.iter_mut().enumerate() {
+            let (a, b) = (self.row_start[i] as usize, self.row_start[i + 1] as usize);
+            let mut acc = Vec3::zeros();
+            for k in a..b {
+                acc += self.blocks[k] * x[self.cols[k] as usize];
+            }
+            *yi = acc;
+        }
+    }
+
+    /// Bytes one `mul` reads from the matrix and the vectors, for bandwidth figures.
+    pub fn mul_bytes(&self) -> usize {
+        let nb = self.blocks.len();
+        nb * (std::mem::size_of::<Mat3>() + 4 + std::mem::size_of::<Vec3>())
+            + self.n * (4 + 2 * std::mem::size_of::<Vec3>())
+    }
+}

@@ -1,0 +1,41 @@
+//! What one step tells about itself: solver work, timings, energy and guard actions.
+
+use serde::Serialize;
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct StepReport {
+    /// Linear-solver iterations over the whole step (all Newton iterations and substeps).
+    pub iterations: u32,
+    /// Newton iterations (1 for the linearised step, 0 for explicit integrators).
+    pub newton_iterations: u32,
+    /// Relative residual of the last linear solve (the Newton residual for implicit-newton).
+    pub residual: f64,
+    /// Every solve (and Newton loop) of the step reached its tolerance.
+    pub converged: bool,
+    pub assemble_seconds: f64,
+    pub solve_seconds: f64,
+    /// Total energy after the step: kinetic plus the potentials of the effects.
+    pub energy: f64,
+    /// Guard actions: the step was refused and the last good state kept.
+    pub rejected: bool,
+    /// Guard actions: the step was retried with substeps or the direct solver.
+    pub retries: u32,
+    /// An explicit integrator ran with h above the scene's estimated stability limit.
+    pub over_stability_limit: bool,
+}
+
+impl StepReport {
+    /// Folds the report of a sub-step into this one.
+    pub fn absorb(&mut self, o: &StepReport) {
+        self.iterations += o.iterations;
+        self.newton_iterations += o.newton_iterations;
+        self.residual = o.residual;
+        self.converged &= o.converged;
+        self.assemble_seconds += o.assemble_seconds;
+        self.solve_seconds += o.solve_seconds;
+        self.energy = o.energy;
+        self.rejected |= o.rejected;
+        self.retries += o.retries;
+        self.over_stability_limit |= o.over_stability_limit;
+    }
+}

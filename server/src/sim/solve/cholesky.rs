@@ -1,0 +1,180 @@
+//! Direct solve through faer's sparse Cholesky (LL^T) of the filtered system.
+//!
+//! The constraint filter is honoured by factoring S A S + (I - S) against S b: SPD whenever A
+//! is, and its solution has no component in the constrained directions. The scalar CSC
+//! pattern (lower triangle) and the fill-reducing symbolic analysis are built once per scene;
+//! each step refills the values in place through a precomputed block -> value map and refactors.
+
+use super::SolveStats;
+use crate::sim::constraints::Constraints;
+use crate::sim::matrix::BlockMatrix;
+use crate::sim::{Mat3, Vec3};
+use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
+use faer::linalg::cholesky::llt::factor::LltRegularization;
+use faer::sparse::linalg::cholesky::{
+    factorize_symbolic_cholesky, CholeskySymbolicParams, SymbolicCholesky, SymmetricOrdering,
+};
+use faer::sparse::{SparseColMatRef, SymbolicSparseColMat};
+use faer::{Conj, MatMut, Par, Side};
+
+pub struct Cholesky {
+    /// A solve whose relative residual exceeds this is reported as not converged.
+    pub tolerance: f64,
+    pattern: SymbolicSparseColMat<usize>,
+    values: Vec<f64>,
+    /// For block slot k, entry 3a+b: index of scalar (3i+a, 3j+b) in `values`, or NONE.
+    map: Vec<u32>,
+    symbolic: SymbolicCholesky<usize>,
+    l_values: Vec<f64>,
+    scratch: MemBuffer,
+    rhs: Vec<f64>,
+    residual_scratch: Vec<Vec3>,
+}
+
+const NONE: u32 = u32::MAX;
+
+impl Cholesky {
+    pub fn new(a: &BlockMatrix, tolerance: f64) -> Result<Self, String> {
+        let n = 3 * a.dim();
+        // Lower-triangle scalar entries, by column.
+        let mut col_count = vec![0usize; n + 1];
+        let each_entry = |f: &mut dyn FnMut(usize, usize, usize, usize)| {
+            for i in 0..a.dim() {
+                let (s, e) = (a.row_start()[i] as usize, a.row_start()[i + 1] as usize);
+                for k in s..e {
+                    let j = a.cols()[k] as usize;
+                    for ra in 0..3 {
+                        for cb in 0..3 {
+                            let (row, col) = (3 * i + ra, 3 * j + cb);
+                            if row >= col {
+                                f(k, 3 * ra + cb, row, col);
+                            }
+                        }
+                    }
+                }
+            }
+        };
+        each_entry(&mut |_, _, _, col| col_count[col + 1] += 1);
+        for c in 0..n {
+            col_count[c + 1] += col_count[c];
+        }
+        let col_ptr = col_count.clone();
+        let nnz = col_ptr[n];
+        let mut fill = col_ptr.clone();
+        let mut row_idx = vec![0usize; nnz];
+        let mut map = vec![NONE; 9 * a.block_count()];
+        // Rows come in increasing order per column because block rows are visited in order.
+        each_entry(&mut |k, e, row, col| {
+            let at = fill[col];
+            fill[col] += 1;
+            row_idx[at] = row;
+            map[9 * k + e] = at as u32;
+        });
+        let pattern = SymbolicSparseColMat::new_checked(n, n, col_ptr, None, row_idx);
+        let symbolic = factorize_symbolic_cholesky(
+            pattern.as_ref(),
+            Side::Lower,
+            SymmetricOrdering::Amd,
+            CholeskySymbolicParams::default(),
+        )
+        .map_err(|e| format!("symbolic Cholesky failed: {e:?}"))?;
+        let req = StackReq::any_of(&[
+            symbolic.factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default()),
+            symbolic.solve_in_place_scratch::<f64>(1, Par::Seq),
+        ]);
+        Ok(Cholesky {
+            tolerance,
+            l_values: vec![0.0; symbolic.len_val()],
+            values: vec![0.0; nnz],
+            map,
+            symbolic,
+            pattern,
+            scratch: MemBuffer::new(req),
+            rhs: vec![0.0; n],
+            residual_scratch: vec![Vec3::zeros(); a.dim()],
+        })
+    }
+
+    /// Nonzeros of the factor L.
+    pub fn factor_nnz(&self) -> usize {
+        self.symbolic.len_val()
+    }
+
+    fn fill_values(&mut self, a: &BlockMatrix, c: &Constraints) {
+        for i in 0..a.dim() {
+            let si = c.filter_of(i);
+            let (s, e) = (a.row_start()[i] as usize, a.row_start()[i + 1] as usize);
+            for k in s..e {
+                let j = a.cols()[k] as usize;
+                let sj = c.filter_of(j);
+                let mut blk = *a.block(k);
+                if si.is_some() || sj.is_some() {
+                    let id = Mat3::identity();
+                    blk = si.unwrap_or(&id) * blk * sj.unwrap_or(&id);
+                    if i == j {
+                        blk += id - si.unwrap_or(&id);
+                    }
+                }
+                for ra in 0..3 {
+                    for cb in 0..3 {
+                        let at = self.map[9 * k + 3 * ra + cb];
+                        if at != NONE {
+                            self.values[at as usize] = blk[(ra, cb)];
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    pub fn solve(
+        &mut self,
+        a: &BlockMatrix,
+        b: &[Vec3],
+        c: &Constraints,
+        x: &mut [Vec3],
+    ) -> SolveStats {
+        self.fill_values(a, c);
+        let mat = SparseColMatRef::new(self.pattern.as_ref(), &self.values);
+        let mut stack = MemStack::new(&mut self.scratch);
+        let llt = match self.symbolic.factorize_numeric_llt(
+            &mut self.l_values,
+            mat,
+            Side::Lower,
+            LltRegularization::default(),
+            Par::Seq,
+            &mut stack,
+            Default::default(),
+        ) {
+            Ok(llt) => llt,
+            Err(_) => {
+                return SolveStats {
+                    iterations: 0,
+                    residual: f64::INFINITY,
+                    converged: false,
+                }
+            }
+        };
+        for (i, bi) in b.iter().enumerate() {
+            let v = c.filter_of(i).map_or(*bi, |s| s * bi);
+            self.rhs[3 * i..3 * i + 3].copy_from_slice(v.as_slice());
+        }
+        let n = self.rhs.len();
+        llt.solve_in_place_with_conj(
+            Conj::No,
+            MatMut::from_column_major_slice_mut(&mut self.rhs, n, 1),
+            Par::Seq,
+            &mut stack,
+        );
+        for (i, xi) in x.iter_mut().enumerate() {
+            *xi = Vec3::new(self.rhs[3 * i], self.rhs[3 * i + 1], self.rhs[3 * i + 2]);
+        }
+        c.filter(x);
+        let residual = super::relative_residual(a, b, c, x, &mut self.residual_scratch);
+        SolveStats {
+            iterations: 1,
+            residual,
+            converged: residual <= self.tolerance,
+        }
+    }
+}

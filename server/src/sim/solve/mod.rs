@@ -1,0 +1,75 @@
+//! Linear solvers for A dv = b within the constraint filter.
+//!
+//! [`pcg`]: Baraff & Witkin's filtered preconditioned conjugate gradient, warm-started.
+//! [`cholesky`]: faer's sparse Cholesky of the filtered system, symbolic analysis once.
+
+pub mod cholesky;
+pub mod pcg;
+
+use super::constraints::Constraints;
+use super::matrix::BlockMatrix;
+use super::Vec3;
+
+pub use cholesky::Cholesky;
+pub use pcg::{Pcg, Preconditioner};
+
+/// What one linear solve reports.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SolveStats {
+    pub iterations: u32,
+    /// Final filtered residual relative to the filtered right-hand side.
+    pub residual: f64,
+    pub converged: bool,
+}
+
+pub enum LinearSolver {
+    Pcg(Pcg),
+    Cholesky(Box<Cholesky>),
+}
+
+impl LinearSolver {
+    /// Solves A x = b with x filtered; `x` holds the initial guess on entry.
+    pub fn solve(
+        &mut self,
+        a: &BlockMatrix,
+        b: &[Vec3],
+        c: &Constraints,
+        x: &mut [Vec3],
+    ) -> SolveStats {
+        match self {
+            LinearSolver::Pcg(p) => p.solve(a, b, c, x),
+            LinearSolver::Cholesky(ch) => ch.solve(a, b, c, x),
+        }
+    }
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            LinearSolver::Pcg(_) => "pcg",
+            LinearSolver::Cholesky(_) => "cholesky",
+        }
+    }
+}
+
+/// || S (b - A x) || / || S b ||, using `scratch` for A x.
+pub fn relative_residual(
+    a: &BlockMatrix,
+    b: &[Vec3],
+    c: &Constraints,
+    x: &[Vec3],
+    scratch: &mut [Vec3],
+) -> f64 {
+    a.mul(x, scratch);
+    for (r, bi) in scratch.iter_mut().zip(b) {
+        *r = bi - *r;
+    }
+    c.filter(scratch);
+    let rn = super::state::norm(scratch);
+    scratch.copy_from_slice(b);
+    c.filter(scratch);
+    let bn = super::state::norm(scratch);
+    if bn == 0.0 {
+        rn
+    } else {
+        rn / bn
+    }
+}

@@ -1,0 +1,149 @@
+//! Filtered preconditioned conjugate gradient (Baraff & Witkin 1998, section 5.3).
+//!
+//! dv starts from the caller's guess (the previous step's dv: a warm start) filtered into the
+//! constraint subspace; every search direction and residual is filtered, so constrained
+//! components never move. Stops when ||S r|| <= tol ||S b|| or at the iteration cap.
+
+use super::SolveStats;
+use crate::sim::constraints::Constraints;
+use crate::sim::matrix::BlockMatrix;
+use crate::sim::state::dot;
+use crate::sim::{Mat3, Vec3};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Preconditioner {
+    None,
+    /// The scalar diagonal.
+    Jacobi,
+    /// The inverse of each particle's (filtered) 3x3 diagonal block.
+    BlockJacobi,
+}
+
+pub struct Pcg {
+    pub tolerance: f64,
+    pub max_iterations: u32,
+    pub preconditioner: Preconditioner,
+    inv_diag: Vec<Mat3>,
+    r: Vec<Vec3>,
+    z: Vec<Vec3>,
+    p: Vec<Vec3>,
+    q: Vec<Vec3>,
+}
+
+impl Pcg {
+    pub fn new(n: usize, tolerance: f64, max_iterations: u32, pc: Preconditioner) -> Self {
+        let zeros = vec![Vec3::zeros(); n];
+        Pcg {
+            tolerance,
+            max_iterations,
+            preconditioner: pc,
+            inv_diag: vec![Mat3::identity(); n],
+            r: zeros.clone(),
+            z: zeros.clone(),
+            p: zeros.clone(),
+            q: zeros,
+        }
+    }
+
+    fn build_preconditioner(&mut self, a: &BlockMatrix, c: &Constraints) {
+        for (i, inv) in self.inv_diag.iter_mut().enumerate() {
+            let d = a.block(a.diag_slot(i));
+            *inv = match self.preconditioner {
+                Preconditioner::None => Mat3::identity(),
+                Preconditioner::Jacobi => {
+                    Mat3::from_diagonal(&d.diagonal().map(|x| if x > 0.0 { 1.0 / x } else { 1.0 }))
+                }
+                Preconditioner::BlockJacobi => d.try_inverse().unwrap_or_else(Mat3::identity),
+            };
+        }
+        if self.preconditioner == Preconditioner::BlockJacobi {
+            // On a constrained particle invert S A_ii S + (I - S): the block as the filtered
+            // system sees it.
+            for (i, s) in c.constrained() {
+                let d = a.block(a.diag_slot(i));
+                let fd = s * d * s + (Mat3::identity() - s);
+                self.inv_diag[i] = fd.try_inverse().unwrap_or_else(Mat3::identity);
+            }
+        }
+    }
+
+    fn precondition(&mut self, c: &Constraints) {
+        for ((z, r), m) in self.z.iter_mut().zip(&self.r).zip(&self.inv_diag) {
+            *z = m * r;
+        }
+        c.filter(&mut self.z);
+    }
+
+    pub fn solve(
+        &mut self,
+        a: &BlockMatrix,
+        b: &[Vec3],
+        c: &Constraints,
+        x: &mut [Vec3],
+    ) -> SolveStats {
+        self.build_preconditioner(a, c);
+        c.filter(x);
+        // Filtered right-hand side norm, using r as scratch.
+        self.r.copy_from_slice(b);
+        c.filter(&mut self.r);
+        let b_norm = dot(&self.r, &self.r).sqrt();
+        if b_norm == 0.0 || !b_norm.is_finite() {
+            x.fill(Vec3::zeros());
+            return SolveStats {
+                iterations: 0,
+                residual: if b_norm == 0.0 { 0.0 } else { f64::NAN },
+                converged: b_norm == 0.0,
+            };
+        }
+        a.mul(x, &mut self.q);
+        for ((r, bi), q) in self.r.iter_mut().zip(b).zip(&self.q) {
+            *r = bi - q;
+        }
+        c.filter(&mut self.r);
+        let target = self.tolerance * b_norm;
+        let mut r_norm = dot(&self.r, &self.r).sqrt();
+        if r_norm > b_norm {
+            // A warm start worse than zero: start from zero instead.
+            x.fill(Vec3::zeros());
+            self.r.copy_from_slice(b);
+            c.filter(&mut self.r);
+            r_norm = b_norm;
+        }
+        self.precondition(c);
+        self.p.copy_from_slice(&self.z);
+        let mut rz = dot(&self.r, &self.z);
+        let mut iterations = 0;
+        while r_norm > target && iterations < self.max_iterations {
+            a.mul(&self.p, &mut self.q);
+            c.filter(&mut self.q);
+            let pq = dot(&self.p, &self.q);
+            if pq <= 0.0 || !pq.is_finite() {
+                break; // not positive definite along p: report non-convergence
+            }
+            let alpha = rz / pq;
+            for ((xi, ri), (pi, qi)) in x
+                .iter_mut()
+                .zip(self.r.iter_mut())
+                .zip(self.p.iter().zip(&self.q))
+            {
+                *xi += pi * alpha;
+                *ri -= qi * alpha;
+            }
+            iterations += 1;
+            r_norm = dot(&self.r, &self.r).sqrt();
+            self.precondition(c);
+            let rz_new = dot(&self.r, &self.z);
+            let beta = rz_new / rz;
+            rz = rz_new;
+            for (pi, zi) in self.p.iter_mut().zip(&self.z) {
+                *pi = zi + *pi * beta;
+            }
+        }
+        let residual = r_norm / b_norm;
+        SolveStats {
+            iterations,
+            residual,
+            converged: r_norm <= target && residual.is_finite(),
+        }
+    }
+}

@@ -1,0 +1,53 @@
+//! The particle state: what the integrators advance.
+
+use super::Vec3;
+
+/// Positions, velocities and masses of all particles, as parallel arrays.
+#[derive(Clone, Debug, PartialEq)]
+pub struct State {
+    pub x: Vec<Vec3>,
+    pub v: Vec<Vec3>,
+    pub mass: Vec<f64>,
+}
+
+impl State {
+    pub fn len(&self) -> usize {
+        self.x.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.x.is_empty()
+    }
+
+    pub fn kinetic_energy(&self) -> f64 {
+        self.v
+            .iter()
+            .zip(&self.mass)
+            .map(|(v, m)| 0.5 * m * v.norm_squared())
+            .sum()
+    }
+
+    /// True when every position and velocity is finite.
+    pub fn is_finite(&self) -> bool {
+        all_finite(&self.x) && all_finite(&self.v)
+    }
+
+    /// Copies positions and velocities from `other` (same size) without allocating.
+    pub fn copy_motion_from(&mut self, other: &State) {
+        self.x.copy_from_slice(&other.x);
+        self.v.copy_from_slice(&other.v);
+    }
+}
+
+pub fn all_finite(xs: &[Vec3]) -> bool {
+    xs.iter().all(|p| p.iter().all(|c| c.is_finite()))
+}
+
+/// Dot product of two stacked vectors.
+pub fn dot(a: &[Vec3], b: &[Vec3]) -> f64 {
+    a.iter().zip(b).map(|(p, q)| p.dot(q)).sum()
+}
+
+pub fn norm(a: &[Vec3]) -> f64 {
+    dot(a, a).sqrt()
+}
