@@ -370,9 +370,18 @@ impl Scene {
         })?;
         let spec: SceneSpec = serde_path_to_error::deserialize(toml::Value::Table(table.clone()))
             .map_err(|e| {
-            let path = e.path().to_string();
+            // serde_path_to_error writes `a[0].b`; --set paths are `a.0.b`.
+            let path = e.path().to_string().replace('[', ".").replace(']', "");
             let field = if path == "." { String::new() } else { path };
-            err(field, e.into_inner().to_string())
+            // toml appends its own "in `path`" line: the field already says where.
+            let message = e.into_inner().to_string();
+            let message = message
+                .split("\nin `")
+                .next()
+                .unwrap_or("")
+                .trim()
+                .to_string();
+            err(field, message)
         })?;
         let scene = Scene {
             origin: origin.to_string(),

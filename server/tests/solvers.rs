@@ -1,0 +1,193 @@
+//! The linear solvers and the implicit integrators on real scenes.
+
+mod common;
+use common::sim;
+use keel_server::sim::Vec3;
+
+/// A small cloth: 8 x 8 keeps debug-mode tests fast.
+const SMALL_CLOTH: [&str; 2] = ["cloth.nx=8", "cloth.ny=8"];
+
+fn cloth(extra: &[&str]) -> keel_server::sim::Simulation {
+    let mut sets: Vec<&str> = SMALL_CLOTH.to_vec();
+    sets.extend_from_slice(extra);
+    sim("cloth", &sets)
+}
+
+#[test]
+fn pcg_and_cholesky_agree_to_the_tolerance_on_the_same_step() {
+    let tol = 1e-10;
+    let t = format!("solver.tolerance={tol}");
+    let mut pcg = cloth(&[&t, "solver.kind=pcg", "solver.max_iterations=5000"]);
+    let mut chol = cloth(&[&t, "solver.kind=cholesky"]);
+    for step in 0..20 {
+        let (rp, rc) = (pcg.step(), chol.step());
+        assert!(rp.converged && rc.converged, "step {step}: {rp:?} {rc:?}");
+        assert!(rp.residual <= tol && rc.residual <= tol);
+        // Same state in, same step out: compare the velocities, then resynchronise.
+        let (vp, vc) = (&pcg.state().v, &chol.state().v);
+        let scale = vc.iter().map(|v| v.norm()).fold(0.0, f64::max);
+        for (a, b) in vp.iter().zip(vc) {
+            assert!(
+                (a - b).norm() <= 1e-6 * scale,
+                "step {step}: {a:?} vs {b:?}"
+            );
+        }
+        let c = chol.state().clone();
+        pcg.set_motion(&c).unwrap();
+    }
+}
+
+#[test]
+fn pinned_particles_stay_exactly_fixed() {
+    for kind in ["pcg", "cholesky"] {
+        for method in [
+            "implicit-euler",
+            "implicit-newton",
+            "bdf2",
+            "rk4",
+            "symplectic-euler",
+            "explicit-euler",
+        ] {
+            let dt = if method.contains("euler") && !method.starts_with("implicit") {
+                "integrator.dt=0.001"
+            } else {
+                "integrator.dt=0.0166"
+            };
+            let mut s = cloth(&[
+                &format!("solver.kind={kind}"),
+                &format!("integrator.method={method}"),
+                dt,
+            ]);
+            let pins: Vec<usize> = (0..s.state().len())
+                .filter(|&i| s.constraints().is_pinned(i))
+                .collect();
+            assert_eq!(pins.len(), 2);
+            let x0: Vec<Vec3> = pins.iter().map(|&i| s.state().x[i]).collect();
+            for _ in 0..30 {
+                s.step();
+            }
+            for (k, &i) in pins.iter().enumerate() {
+                assert_eq!(s.state().x[i], x0[k], "{kind}/{method}: pin {i} moved");
+                assert_eq!(s.state().v[i], Vec3::zeros());
+            }
+            // ... while the rest of the cloth fell.
+            assert!(s.centre_of_mass().y < -1e-3, "{kind}/{method}");
+        }
+    }
+}
+
+#[test]
+fn cloth_50_implicit_steps_stay_finite_with_bounded_energy() {
+    let mut s = cloth(&["integrator.dt=0.016666666666666666"]);
+    let e0 = s.energy();
+    for step in 0..50 {
+        let r = s.step();
+        assert!(!r.rejected && r.energy.is_finite(), "step {step}");
+        // Gravity, damping and backward Euler only take energy out.
+        assert!(
+            r.energy <= e0 + 1e-6,
+            "step {step}: energy {} above the initial {e0}",
+            r.energy
+        );
+    }
+    assert!(s.state().is_finite());
+}
+
+#[test]
+fn the_default_cloth_at_32_x_32_steps_in_debug_too() {
+    let mut s = sim("cloth", &[]);
+    for _ in 0..5 {
+        let r = s.step();
+        assert!(r.converged && !r.rejected, "{r:?}");
+    }
+}
+
+#[test]
+fn newton_converges_to_its_tolerance_and_reports_it() {
+    let mut s = sim(
+        "spring-chain",
+        &[
+            "integrator.method=implicit-newton",
+            "integrator.newton_tolerance=1e-10",
+            "integrator.dt=0.05",
+        ],
+    );
+    for _ in 0..40 {
+        let r = s.step();
+        assert!(r.converged, "{r:?}");
+        assert!(r.residual <= 1e-10);
+        assert!(r.newton_iterations >= 1);
+    }
+    // A Newton loop capped at one iteration cannot reach 1e-14 on this stiff chain, and says so.
+    let mut capped = sim(
+        "spring-chain",
+        &[
+            "integrator.method=implicit-newton",
+            "integrator.newton_tolerance=1e-14",
+            "integrator.newton_max_iterations=1",
+            "integrator.dt=0.05",
+        ],
+    );
+    let unconverged = (0..40).filter(|_| !capped.step().converged).count();
+    assert!(unconverged > 0);
+}
+
+#[test]
+fn a_starved_pcg_reports_not_converged() {
+    let mut s = cloth(&["solver.max_iterations=1", "solver.tolerance=1e-12"]);
+    // The first step from flat rest is solved exactly in one iteration (A = M in the vertical
+    // direction there); from then on one iteration cannot reach 1e-12.
+    s.step();
+    let reports: Vec<_> = (0..10).map(|_| s.step()).collect();
+    assert!(
+        reports.iter().all(|r| !r.converged && r.iterations <= 1),
+        "{reports:?}"
+    );
+    assert!(s.state().is_finite());
+}
+
+/// Error at t = 1 of the undamped spring chain's soft part against a fine reference.
+fn chain_error(method: &str, h: f64) -> f64 {
+    let sets = |m: &str, h: f64| {
+        vec![
+            format!("integrator.method={m}"),
+            format!("integrator.dt={h}"),
+            "effects.springs.2.k=10.0".to_string(),
+            "solver.tolerance=1e-13".to_string(),
+            "integrator.newton_tolerance=1e-12".to_string(),
+        ]
+    };
+    let run = |m: &str, h: f64| {
+        let s = sets(m, h);
+        let refs: Vec<&str> = s.iter().map(|x| x.as_str()).collect();
+        let mut sim = sim("spring-chain", &refs);
+        for _ in 0..(1.0 / h).round() as usize {
+            sim.step();
+        }
+        sim.state().x.clone()
+    };
+    let reference = run("rk4", 1e-4);
+    let got = run(method, h);
+    got.iter()
+        .zip(&reference)
+        .map(|(a, b)| (a - b).norm())
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn observed_orders_of_convergence() {
+    for (method, order, h) in [
+        ("implicit-euler", 1.0, 0.01),
+        ("implicit-newton", 1.0, 0.01),
+        ("bdf2", 2.0, 0.01),
+        ("rk4", 4.0, 0.05),
+        ("symplectic-euler", 1.0, 0.01),
+    ] {
+        let (e1, e2) = (chain_error(method, h), chain_error(method, h / 2.0));
+        let observed = (e1 / e2).log2();
+        assert!(
+            (observed - order).abs() < 0.3,
+            "{method}: observed order {observed:.2}, expected {order} ({e1:e} -> {e2:e})"
+        );
+    }
+}
