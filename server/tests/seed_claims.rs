@@ -12,6 +12,8 @@ fn decay_run(method: &str, h: f64, steps: usize) -> Vec<f64> {
         &[
             &format!("integrator.method={method}"),
             &format!("integrator.dt={h}"),
+            // The raw integrator: these tests are about what it does unguarded.
+            "guard.enabled=false",
         ],
     );
     let mut xs = vec![s.state().v[0].x];
@@ -128,7 +130,10 @@ fn particle_on_line_first_order_error_halves_with_h() {
 
 #[test]
 fn particle_on_line_explicit_euler_blows_up_at_a_frame_step() {
-    let mut s = sim("particle-on-line", &["integrator.method=explicit-euler"]);
+    let mut s = sim(
+        "particle-on-line",
+        &["integrator.method=explicit-euler", "guard.enabled=false"],
+    );
     let limit = s.explicit_step_limit().unwrap();
     assert!(limit < 1e-4, "stable step of k = 1e9 on 1 kg: {limit}");
     let mut blew_up = false;
@@ -162,6 +167,7 @@ fn hard_line_holds_to_1e9_at_any_force_and_step() {
                         &format!("integrator.dt={h}"),
                         &format!("effects.constant_forces.0.force={force}"),
                         &format!("integrator.method={method}"),
+                        "guard.enabled=false",
                     ],
                 );
                 for _ in 0..50 {
@@ -197,7 +203,11 @@ fn one_stiff_spring_limits_the_explicit_step_of_the_whole_chain() {
     // Above that limit the explicit chain blows up; the implicit chain at a frame step does not.
     let mut ex = sim(
         "spring-chain",
-        &["integrator.method=symplectic-euler", "integrator.dt=0.03"],
+        &[
+            "integrator.method=symplectic-euler",
+            "integrator.dt=0.03",
+            "guard.enabled=false",
+        ],
     );
     let mut im = sim(
         "spring-chain",

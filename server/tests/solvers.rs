@@ -134,16 +134,38 @@ fn newton_converges_to_its_tolerance_and_reports_it() {
 
 #[test]
 fn a_starved_pcg_reports_not_converged() {
-    let mut s = cloth(&["solver.max_iterations=1", "solver.tolerance=1e-12"]);
+    let mut s = cloth(&[
+        "solver.max_iterations=1",
+        "solver.tolerance=1e-12",
+        "guard.retry_unconverged=false",
+    ]);
     // The first step from flat rest is solved exactly in one iteration (A = M in the vertical
     // direction there); from then on one iteration cannot reach 1e-12.
     s.step();
     let reports: Vec<_> = (0..10).map(|_| s.step()).collect();
     assert!(
-        reports.iter().all(|r| !r.converged && r.iterations <= 1),
+        reports
+            .iter()
+            .all(|r| !r.converged && r.iterations <= 1 && r.retries == 0),
         "{reports:?}"
     );
     assert!(s.state().is_finite());
+}
+
+#[test]
+fn the_guard_retries_a_starved_pcg_with_substeps_then_the_direct_solver() {
+    let mut s = cloth(&["solver.max_iterations=1", "solver.tolerance=1e-12"]);
+    s.step();
+    for _ in 0..10 {
+        let r = s.step();
+        assert_eq!(r.unconverged, 1, "{r:?}");
+        assert_eq!(r.retries, 2, "substeps, then Cholesky: {r:?}");
+        assert!(
+            r.converged && r.residual <= 1e-12,
+            "the direct retry converged: {r:?}"
+        );
+        assert!(!r.rejected);
+    }
 }
 
 /// Error at t = 1 of the undamped spring chain's soft part against a fine reference.

@@ -5,11 +5,12 @@
 //! Jacobians) -> [`assemble`] (the system A dv = b of the implicit step) -> [`solve`]
 //! (filtered PCG or sparse Cholesky, honouring [`constraints`]) -> [`integrate`] (the
 //! integrators, which drive the loop above). [`scene`] reads a TOML scene and builds a
-//! [`Simulation`]; [`report`] is what a step tells about itself.
+//! [`Simulation`]; [`guard`] judges each step; [`report`] is what a step tells about itself.
 
 pub mod assemble;
 pub mod constraints;
 pub mod effects;
+pub mod guard;
 pub mod integrate;
 pub mod matrix;
 pub mod report;

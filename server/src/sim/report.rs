@@ -16,10 +16,14 @@ pub struct StepReport {
     pub solve_seconds: f64,
     /// Total energy after the step: kinetic plus the potentials of the effects.
     pub energy: f64,
-    /// Guard actions: the step was refused and the last good state kept.
+    /// Guard: the step was refused and the last good state kept.
     pub rejected: bool,
-    /// Guard actions: the step was retried with substeps or the direct solver.
+    /// Guard: retries of the step, with substeps or with the direct solver.
     pub retries: u32,
+    /// Guard: a blow-up (non-finite value, speed or energy jump) was detected.
+    pub blow_ups: u32,
+    /// Guard: a solve that did not converge was detected (and retried).
+    pub unconverged: u32,
     /// An explicit integrator ran with h above the scene's estimated stability limit.
     pub over_stability_limit: bool,
 }
@@ -36,6 +40,8 @@ impl StepReport {
         self.energy = o.energy;
         self.rejected |= o.rejected;
         self.retries += o.retries;
+        self.blow_ups += o.blow_ups;
+        self.unconverged += o.unconverged;
         self.over_stability_limit |= o.over_stability_limit;
     }
 }

@@ -15,6 +15,7 @@ use super::effects::{
     AirDrag, Anchor, AnchorSprings, ConstantForce, ConstantForces, Effect, Gravity, GroundContact,
     LinePenalty, MouseSpring, MouseSprings, Spring, Springs,
 };
+use super::guard::GuardSpec;
 use super::integrate::IntegratorKind;
 use super::solve::Preconditioner;
 use super::{Simulation, State, Vec3};
@@ -62,6 +63,8 @@ pub struct SceneSpec {
     pub effects: EffectsSpec,
     #[serde(default)]
     pub constraints: Vec<ConstraintSpec>,
+    #[serde(default)]
+    pub guard: GuardSpec,
 }
 
 #[derive(Clone, Debug, Deserialize)]
@@ -443,6 +446,15 @@ impl Scene {
         }
         if s.integrator.newton_max_iterations == 0 {
             return bad("integrator.newton_max_iterations", "must be >= 1");
+        }
+        if s.guard.max_speed <= 0.0 {
+            return bad("guard.max_speed", "must be > 0");
+        }
+        if s.guard.max_energy_gain <= 0.0 {
+            return bad("guard.max_energy_gain", "must be > 0");
+        }
+        if s.guard.retry_substeps == 0 {
+            return bad("guard.retry_substeps", "must be >= 1");
         }
         if s.solver.tolerance <= 0.0 {
             return bad("solver.tolerance", "must be > 0");

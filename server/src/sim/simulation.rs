@@ -2,7 +2,8 @@
 //! integrator, stepped by [`Simulation::step`] with no allocation.
 
 use super::constraints::Constraints;
-use super::effects::{ConstantForce, EffectSet, MouseSpring, Rates};
+use super::effects::{ConstantForce, Effect, EffectSet, MouseSpring, Rates};
+use super::guard::{judge, EnergyWatch, GuardSpec, Verdict};
 use super::integrate::{Integrator, IntegratorKind, Model, NewtonSettings};
 use super::matrix::BlockMatrix;
 use super::scene::{Scene, SceneError, SolverKind};
@@ -29,6 +30,10 @@ pub struct Simulation {
     steps: u64,
     rates: Rates,
     warm_start: bool,
+    guard: GuardSpec,
+    watch: EnergyWatch,
+    /// The direct solver a failing PCG step is retried with, built on first need.
+    fallback: Option<LinearSolver>,
 }
 
 impl Simulation {
@@ -67,7 +72,32 @@ impl Simulation {
             &state,
         );
         let rates = effects.rates(&state);
+        let watch = EnergyWatch::start(
+            state.kinetic_energy() + effects.potential(&state),
+            state.kinetic_energy(),
+        );
+        let limit = spec
+            .integrator
+            .method
+            .stable_step(rates.stiffness, rates.damping);
+        if let Some(limit) =
+            limit.filter(|&l| spec.guard.refuse_unstable_explicit && spec.integrator.dt > l)
+        {
+            return Err(SceneError {
+                origin: scene.origin.clone(),
+                field: "integrator.dt".into(),
+                message: format!(
+                    "h = {} exceeds the estimated stable step {limit:.3e} of {} on this scene \
+                     (guard.refuse_unstable_explicit is set)",
+                    spec.integrator.dt,
+                    spec.integrator.method.name()
+                ),
+            });
+        }
         Ok(Simulation {
+            guard: spec.guard.clone(),
+            watch,
+            fallback: None,
             dt: spec.integrator.dt,
             substeps: spec.integrator.substeps,
             warm_start: spec.solver.warm_start,
@@ -86,38 +116,103 @@ impl Simulation {
         })
     }
 
-    /// One step of h. A step that produced a non-finite value is refused: the last good
-    /// state is kept and the report says so.
+    /// One step of h, judged by the guards (see [`super::guard`]): a bad step is retried
+    /// with substeps, then with the direct solver; a step that still blows up is refused and
+    /// the last good state kept. A step that is only unconverged after the retries is kept
+    /// (it is finite and energy-bounded) and reported as not converged.
     pub fn step(&mut self) -> StepReport {
         self.last_good.copy_motion_from(&self.state);
         if !self.warm_start {
             self.integrator.forget();
         }
+        let mut report = self.attempt(self.dt, 1, false);
+        report.over_stability_limit = self
+            .explicit_step_limit()
+            .is_some_and(|limit| self.dt > limit);
+        let mut energy = self.energy();
+        let mut verdict = self.judge(energy, report.converged);
+        if verdict != Verdict::Good {
+            match verdict {
+                Verdict::Unconverged => report.unconverged += 1,
+                _ => report.blow_ups += 1,
+            }
+            let n = self.guard.retry_substeps;
+            let mut tries: [(f64, u32, bool); 2] =
+                [(self.dt / n as f64, n, false), (self.dt, 1, true)];
+            let direct_possible =
+                !self.integrator.kind.is_explicit() && matches!(self.solver, LinearSolver::Pcg(_));
+            if !direct_possible {
+                tries[1].1 = 0;
+            }
+            for (h, substeps, direct) in tries {
+                if substeps == 0 || verdict == Verdict::Good {
+                    continue;
+                }
+                self.state.copy_motion_from(&self.last_good);
+                self.integrator.forget();
+                let retry = self.attempt(h, substeps, direct);
+                report.retries += 1;
+                report.iterations += retry.iterations;
+                report.newton_iterations += retry.newton_iterations;
+                report.assemble_seconds += retry.assemble_seconds;
+                report.solve_seconds += retry.solve_seconds;
+                report.residual = retry.residual;
+                report.converged = retry.converged;
+                energy = self.energy();
+                verdict = self.judge(energy, retry.converged);
+            }
+            self.integrator.forget();
+        }
+        if matches!(verdict, Verdict::NonFinite | Verdict::BlowUp) {
+            self.state.copy_motion_from(&self.last_good);
+            report.rejected = true;
+            report.converged = false;
+            energy = self.energy();
+        } else {
+            self.time += self.dt;
+            self.steps += 1;
+            self.watch.accept(self.state.kinetic_energy());
+        }
+        report.energy = energy;
+        report
+    }
+
+    fn judge(&self, energy: f64, converged: bool) -> Verdict {
+        judge(&self.guard, &self.state, energy, &self.watch, converged)
+    }
+
+    /// Runs `substeps` integrator steps of h, with the scene's solver or the direct one.
+    fn attempt(&mut self, h: f64, substeps: u32, direct: bool) -> StepReport {
+        if direct && self.fallback.is_none() {
+            // Built once, on the first step that needs it (the symbolic analysis allocates).
+            self.fallback = Cholesky::new(&self.matrix, self.scene.spec.solver.tolerance)
+                .ok()
+                .map(|c| LinearSolver::Cholesky(Box::new(c)));
+        }
         let model = Model {
             effects: &self.effects,
             constraints: &self.constraints,
         };
-        let mut report = self.integrator.step(
-            &model,
-            &mut self.solver,
-            &mut self.matrix,
-            &mut self.state,
-            self.dt,
-        );
-        report.over_stability_limit = self
-            .explicit_step_limit()
-            .is_some_and(|limit| self.dt > limit);
-        if !self.state.is_finite() {
-            self.state.copy_motion_from(&self.last_good);
-            self.integrator.forget();
-            report.rejected = true;
-            report.converged = false;
-        } else {
-            self.time += self.dt;
-            self.steps += 1;
+        let solver = match (direct, self.fallback.as_mut()) {
+            (true, Some(f)) => f,
+            _ => &mut self.solver,
+        };
+        let mut total = StepReport::default();
+        for k in 0..substeps {
+            let r = self
+                .integrator
+                .step(&model, solver, &mut self.matrix, &mut self.state, h);
+            if k == 0 {
+                total = r;
+            } else {
+                total.absorb(&r);
+            }
+            if !self.state.is_finite() {
+                total.converged = false;
+                break;
+            }
         }
-        report.energy = self.energy();
-        report
+        total
     }
 
     /// One server tick: the scene's substeps.
@@ -179,6 +274,14 @@ impl Simulation {
         if !(dt > 0.0 && dt.is_finite()) {
             return Err(format!("h must be a finite number > 0, got {dt}"));
         }
+        if let Some(limit) = self.explicit_step_limit() {
+            if self.guard.refuse_unstable_explicit && dt > limit {
+                return Err(format!(
+                    "h = {dt} exceeds the estimated stable step {limit:.3e} of {}",
+                    self.integrator.kind.name()
+                ));
+            }
+        }
         self.dt = dt;
         Ok(())
     }
@@ -193,6 +296,16 @@ impl Simulation {
         self.integrator.forget();
         self.time = 0.0;
         self.steps = 0;
+        self.restart_watch();
+    }
+
+    fn restart_watch(&mut self) {
+        self.watch = EnergyWatch::start(self.energy(), self.state.kinetic_energy());
+    }
+
+    /// The guards' energy bookkeeping (budget and scale).
+    pub fn energy_watch(&self) -> EnergyWatch {
+        self.watch
     }
 
     /// Replaces the state's positions and velocities (same particle count), e.g. to keep
@@ -208,6 +321,7 @@ impl Simulation {
         self.state.copy_motion_from(from);
         self.constraints.filter(&mut self.state.v);
         self.integrator.forget();
+        self.restart_watch();
         Ok(())
     }
 
@@ -229,12 +343,20 @@ impl Simulation {
         forces: impl Iterator<Item = ConstantForce>,
         springs: impl Iterator<Item = MouseSpring>,
     ) {
+        // The energy the drags' potentials gain or lose here is work put in from outside.
+        let before = self.drag_potential();
         let f = &mut self.effects.drag_forces.forces;
         f.clear();
         f.extend(forces.take(MAX_DRAGS));
         let s = &mut self.effects.drag_springs.springs;
         s.clear();
         s.extend(springs.take(MAX_DRAGS));
+        self.watch.budget += self.drag_potential() - before;
+    }
+
+    fn drag_potential(&self) -> f64 {
+        self.effects.drag_forces.potential(&self.state)
+            + self.effects.drag_springs.potential(&self.state)
     }
 
     /// Centre of mass, for tests and reports.
