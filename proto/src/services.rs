@@ -1,0 +1,227 @@
+//! Service names under a namespace, the iceoryx2 config of a namespace, and the builders of
+//! every service with all its settings. The server creates each service with these builders
+//! and clients open them with the same ones: the first creator fixes a service's settings, and
+//! an opener that asks for more than that fails, so both sides must ask for the same.
+
+use std::fmt;
+use std::time::Duration;
+
+use iceoryx2::config::Config;
+use iceoryx2::prelude::*;
+use iceoryx2::service::builder::{event, publish_subscribe, request_response};
+
+use crate::types::{ControlRequest, ControlResponse, DragCommand, Particle, SceneHeader};
+use crate::types::{SceneItem, StateHeader, Stats};
+
+pub const DEFAULT_NAMESPACE: &str = "keel";
+/// The server's node name; a live node of this name means a server runs in the namespace.
+pub const SERVER_NODE_NAME: &str = "keel-server";
+
+/// Event ids on the `updates` event service: what the server just published.
+pub mod update {
+    pub const STATE: usize = 1;
+    pub const SCENE: usize = 2;
+    pub const STATS: usize = 3;
+    /// Sent once when the server shuts down cleanly.
+    pub const BYE: usize = 4;
+}
+
+// ---- settings -------------------------------------------------------------------------------
+
+/// Drag clients that can be connected at once (each holds one publisher on `drag`).
+pub const MAX_DRAG_CLIENTS: usize = 32;
+/// Processes (nodes) that can open a service at once: the server plus clients.
+pub const MAX_NODES: usize = 64;
+/// Subscribers to each of state, scene and stats.
+pub const MAX_SUBSCRIBERS: usize = 16;
+/// Control clients at once.
+pub const MAX_CONTROL_CLIENTS: usize = 32;
+/// Drag commands buffered per client between two ticks; with safe overflow the oldest go,
+/// and since every command carries the whole drag, the latest one is all that matters.
+pub const DRAG_BUFFER: usize = 8;
+/// How long a client waits for a control answer by default.
+pub const CONTROL_TIMEOUT: Duration = Duration::from_secs(5);
+
+// ---- namespace ------------------------------------------------------------------------------
+
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Namespace(String);
+
+#[derive(Debug)]
+pub struct NamespaceError(pub String);
+
+impl fmt::Display for NamespaceError {
+    fn fmt(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for NamespaceError {}
+
+impl Namespace {
+    /// 1 to 48 characters of [A-Za-z0-9_-]: it becomes part of file names.
+    pub fn new(name: &str) -> Result<Self, NamespaceError> {
+        let ok = !name.is_empty()
+            && name.len() <= 48
+            && name
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
+        if ok {
+            Ok(Namespace(name.to_string()))
+        } else {
+            Err(NamespaceError(format!(
+                "namespace `{name}`: use 1 to 48 characters of A-Z, a-z, 0-9, _ and -"
+            )))
+        }
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+
+    /// The iceoryx2 config of this namespace: its own file prefix, so servers and clients of
+    /// different namespaces never see each other's nodes or services, even by accident.
+    pub fn config(&self) -> Config {
+        let mut cfg = Config::global_config().clone();
+        cfg.global.prefix = FileName::new(self.file_prefix().as_bytes())
+            .expect("a validated namespace makes a valid file name");
+        cfg
+    }
+
+    /// `keel.NAMESPACE.`: the start of every file iceoryx2 creates for this namespace. A
+    /// namespace has no dots, so no namespace's prefix starts another's.
+    pub fn file_prefix(&self) -> String {
+        format!("keel.{}.", self.0)
+    }
+
+    /// `NAMESPACE/what`.
+    pub fn service_name(&self, what: &str) -> ServiceName {
+        ServiceName::new(&format!("{}/{what}", self.0))
+            .expect("a validated namespace makes a valid service name")
+    }
+}
+
+impl Default for Namespace {
+    fn default() -> Self {
+        Namespace(DEFAULT_NAMESPACE.to_string())
+    }
+}
+
+impl fmt::Display for Namespace {
+    fn fmt(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+// ---- builders -------------------------------------------------------------------------------
+
+/// `state`: the particles with a header. History 1 so a late joiner gets the latest state at
+/// once; safe overflow so a subscriber that stops reading never stalls the server.
+pub fn state<S: Service>(
+    node: &Node<S>,
+    ns: &Namespace,
+) -> publish_subscribe::Builder<[Particle], StateHeader, S> {
+    node.service_builder(&ns.service_name("state"))
+        .publish_subscribe::<[Particle]>()
+        .user_header::<StateHeader>()
+        .history_size(1)
+        .subscriber_max_buffer_size(2)
+        .subscriber_max_borrowed_samples(2)
+        .enable_safe_overflow(true)
+        .max_publishers(2)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .max_nodes(MAX_NODES)
+}
+
+/// `scene`: the topology, published at each load; history 1 for late joiners.
+pub fn scene<S: Service>(
+    node: &Node<S>,
+    ns: &Namespace,
+) -> publish_subscribe::Builder<[SceneItem], SceneHeader, S> {
+    node.service_builder(&ns.service_name("scene"))
+        .publish_subscribe::<[SceneItem]>()
+        .user_header::<SceneHeader>()
+        .history_size(1)
+        .subscriber_max_buffer_size(2)
+        .subscriber_max_borrowed_samples(1)
+        .enable_safe_overflow(true)
+        .max_publishers(2)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .max_nodes(MAX_NODES)
+}
+
+/// `stats`: one sample per tick.
+pub fn stats<S: Service>(
+    node: &Node<S>,
+    ns: &Namespace,
+) -> publish_subscribe::Builder<Stats, (), S> {
+    node.service_builder(&ns.service_name("stats"))
+        .publish_subscribe::<Stats>()
+        .history_size(1)
+        .subscriber_max_buffer_size(4)
+        .subscriber_max_borrowed_samples(2)
+        .enable_safe_overflow(true)
+        .max_publishers(2)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .max_nodes(MAX_NODES)
+}
+
+/// `drag`: many publishers (one per client), one subscriber (the server).
+pub fn drag<S: Service>(
+    node: &Node<S>,
+    ns: &Namespace,
+) -> publish_subscribe::Builder<DragCommand, (), S> {
+    node.service_builder(&ns.service_name("drag"))
+        .publish_subscribe::<DragCommand>()
+        .history_size(0)
+        .subscriber_max_buffer_size(DRAG_BUFFER)
+        .subscriber_max_borrowed_samples(2)
+        .enable_safe_overflow(true)
+        .max_publishers(MAX_DRAG_CLIENTS)
+        .max_subscribers(2)
+        .max_nodes(MAX_NODES)
+}
+
+/// `control`: request-response, one answer per request.
+pub fn control<S: Service>(
+    node: &Node<S>,
+    ns: &Namespace,
+) -> request_response::Builder<ControlRequest, (), ControlResponse, (), S> {
+    node.service_builder(&ns.service_name("control"))
+        .request_response::<ControlRequest, ControlResponse>()
+        .max_active_requests_per_client(2)
+        .max_response_buffer_size(2)
+        .max_servers(2)
+        .max_clients(MAX_CONTROL_CLIENTS)
+        .max_nodes(MAX_NODES)
+}
+
+/// `updates`: the server notifies after each publish (ids in [`update`]); clients block on it.
+pub fn updates<S: Service>(node: &Node<S>, ns: &Namespace) -> event::Builder<S> {
+    node.service_builder(&ns.service_name("updates"))
+        .event()
+        .max_notifiers(2)
+        .max_listeners(MAX_NODES)
+        .max_nodes(MAX_NODES)
+        .event_id_max_value(8)
+}
+
+/// `control-request`: clients notify after sending a request, to wake the server.
+pub fn control_request<S: Service>(node: &Node<S>, ns: &Namespace) -> event::Builder<S> {
+    node.service_builder(&ns.service_name("control-request"))
+        .event()
+        .max_notifiers(MAX_NODES)
+        .max_listeners(2)
+        .max_nodes(MAX_NODES)
+        .event_id_max_value(8)
+}
+
+/// `control-reply`: the server notifies after answering, to wake the waiting clients.
+pub fn control_reply<S: Service>(node: &Node<S>, ns: &Namespace) -> event::Builder<S> {
+    node.service_builder(&ns.service_name("control-reply"))
+        .event()
+        .max_notifiers(2)
+        .max_listeners(MAX_NODES)
+        .max_nodes(MAX_NODES)
+        .event_id_max_value(8)
+}

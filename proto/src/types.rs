@@ -1,0 +1,344 @@
+//! The payloads. All are `#[repr(C)]`, plain old data, with an explicit `type_name` so that
+//! other languages (and other crates) can open the services; padding is spelled out as
+//! `_reserved` fields so the layout is the same everywhere.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+// ---- state --------------------------------------------------------------------------------
+
+/// One particle of the `state` slice.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::Particle")]
+pub struct Particle {
+    pub position: [f64; 3],
+    pub velocity: [f64; 3],
+}
+
+/// The user header of each `state` sample. The slice holds `particle_count` particles (read
+/// the count from here, not from the slice: some bindings report the slice length in bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::StateHeader")]
+pub struct StateHeader {
+    /// Server ticks since start (every tick, paused or not, counts).
+    pub tick: u64,
+    /// Simulation steps since the scene was loaded or reset.
+    pub steps: u64,
+    /// Simulated time in seconds since the scene was loaded or reset.
+    pub sim_time: f64,
+    /// Bumped on every scene load; matches [`SceneHeader::generation`].
+    pub generation: u64,
+    pub particle_count: u64,
+    /// Wall clock (ns since the Unix epoch) when the sample was sent: for latency figures.
+    pub sent_unix_ns: u64,
+    /// 1 while paused.
+    pub paused: u32,
+    pub _reserved: u32,
+}
+
+// ---- scene --------------------------------------------------------------------------------
+
+/// Kinds of [`SceneItem`].
+pub mod item {
+    /// A spring between particles `a` and `b`.
+    pub const EDGE: u32 = 1;
+    /// Particle `a` is pinned.
+    pub const PIN: u32 = 2;
+    /// Particle `a` moves on a line of direction `direction` through its initial position.
+    pub const LINE: u32 = 3;
+    /// Particle `a` moves in a plane of normal `direction` through its initial position.
+    pub const PLANE: u32 = 4;
+}
+
+/// One element of the scene topology: an edge or a constraint.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::SceneItem")]
+pub struct SceneItem {
+    /// One of [`item`].
+    pub kind: u32,
+    pub a: u32,
+    pub b: u32,
+    pub _reserved: u32,
+    pub direction: [f64; 3],
+}
+
+pub const SCENE_NAME_MAX: usize = 32;
+
+/// The user header of a `scene` sample; the slice holds the edges first, then constraints.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::SceneHeader")]
+pub struct SceneHeader {
+    pub generation: u64,
+    pub particle_count: u64,
+    pub edge_count: u64,
+    pub constraint_count: u64,
+    /// Simulated seconds per server tick (h times the substeps).
+    pub tick_seconds: f64,
+    pub name_len: u32,
+    pub _reserved: u32,
+    pub name: [u8; SCENE_NAME_MAX],
+}
+
+impl SceneHeader {
+    pub fn name(&self) -> &str {
+        text(&self.name, self.name_len)
+    }
+}
+
+// ---- stats --------------------------------------------------------------------------------
+
+/// Published every tick, paused or not.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::Stats")]
+pub struct Stats {
+    pub tick: u64,
+    pub steps: u64,
+    pub sim_time: f64,
+    pub generation: u64,
+    pub particle_count: u64,
+    /// Wall time of this tick's simulation step (0 when paused).
+    pub step_seconds: f64,
+    pub assemble_seconds: f64,
+    pub solve_seconds: f64,
+    /// Wall time of the whole tick: commands, step and publish.
+    pub tick_seconds: f64,
+    pub iterations: u32,
+    pub newton_iterations: u32,
+    pub residual: f64,
+    pub energy: f64,
+    /// 1 when every solve of the step converged.
+    pub converged: u32,
+    pub paused: u32,
+    /// Ticks whose work outlasted the period (total since start).
+    pub overruns: u64,
+    /// Simulated seconds per wall second over the last second (1.0 = real time; 0 when paused).
+    pub real_time_factor: f64,
+    pub rate_hz: f64,
+    pub active_drags: u32,
+    pub _reserved: u32,
+    /// Drag commands refused (bad index, non-finite, over the clamp, unknown, too many drags).
+    pub rejected_drags: u64,
+    /// Control requests answered with an error.
+    pub rejected_controls: u64,
+    /// Drags ended by their lease or by the death of their client.
+    pub expired_drags: u64,
+    /// Steps the core refused because they produced a non-finite state.
+    pub rejected_steps: u64,
+}
+
+// ---- control ------------------------------------------------------------------------------
+
+/// Control operations ([`ControlRequest::op`]).
+pub mod op {
+    /// Answers with the server's status; changes nothing.
+    pub const PING: u32 = 1;
+    pub const PAUSE: u32 = 2;
+    pub const RESUME: u32 = 3;
+    /// `count` steps, only while paused.
+    pub const STEP: u32 = 4;
+    pub const RESET: u32 = 5;
+    /// `text` is a path to a scene file (read by the server).
+    pub const LOAD_PATH: u32 = 6;
+    /// `text` is the scene itself (TOML).
+    pub const LOAD_TEXT: u32 = 7;
+    /// `value` is the new tick rate in Hz.
+    pub const SET_RATE: u32 = 8;
+    /// `text` is `PATH=VALUE`, a scene value by dotted path.
+    pub const SET_VALUE: u32 = 9;
+    pub const SHUTDOWN: u32 = 10;
+}
+
+/// Scene text (or a path) in a control request; bigger scenes load by path.
+pub const CONTROL_TEXT_MAX: usize = 64 * 1024;
+pub const CONTROL_MESSAGE_MAX: usize = 1024;
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
+#[type_name("keel::ControlRequest")]
+pub struct ControlRequest {
+    /// One of [`op`].
+    pub op: u32,
+    pub text_len: u32,
+    pub count: u64,
+    pub value: f64,
+    pub text: [u8; CONTROL_TEXT_MAX],
+}
+
+impl Default for ControlRequest {
+    fn default() -> Self {
+        ControlRequest {
+            op: 0,
+            text_len: 0,
+            count: 0,
+            value: 0.0,
+            text: [0; CONTROL_TEXT_MAX],
+        }
+    }
+}
+
+impl ControlRequest {
+    pub fn new(op: u32) -> Self {
+        ControlRequest {
+            op,
+            ..Default::default()
+        }
+    }
+
+    /// A request carrying text; fails when the text does not fit.
+    pub fn with_text(op: u32, s: &str) -> Result<Self, String> {
+        let mut r = Self::new(op);
+        r.text_len = set_text(&mut r.text, s).ok_or_else(|| {
+            format!(
+                "{} bytes do not fit a control request ({CONTROL_TEXT_MAX} bytes at most)",
+                s.len()
+            )
+        })?;
+        Ok(r)
+    }
+
+    /// The text, or None when `text_len` is out of range or the bytes are not UTF-8.
+    pub fn text(&self) -> Option<&str> {
+        let n = self.text_len as usize;
+        std::str::from_utf8(self.text.get(..n)?).ok()
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
+#[type_name("keel::ControlResponse")]
+pub struct ControlResponse {
+    /// 1 when the request was carried out; otherwise `message` names the error.
+    pub ok: u32,
+    pub paused: u32,
+    /// The server's state after the request.
+    pub tick: u64,
+    pub steps: u64,
+    pub generation: u64,
+    pub particle_count: u64,
+    pub rate_hz: f64,
+    /// The server's iceoryx2 node id (high and low 64 bits), to watch its liveness.
+    pub server_node: [u64; 2],
+    pub message_len: u32,
+    pub _reserved: u32,
+    pub message: [u8; CONTROL_MESSAGE_MAX],
+}
+
+impl Default for ControlResponse {
+    fn default() -> Self {
+        ControlResponse {
+            ok: 0,
+            paused: 0,
+            tick: 0,
+            steps: 0,
+            generation: 0,
+            particle_count: 0,
+            rate_hz: 0.0,
+            server_node: [0; 2],
+            message_len: 0,
+            _reserved: 0,
+            message: [0; CONTROL_MESSAGE_MAX],
+        }
+    }
+}
+
+impl ControlResponse {
+    /// Sets the message, cut at a character boundary when too long.
+    pub fn set_message(&mut self, s: &str) {
+        let mut n = s.len().min(CONTROL_MESSAGE_MAX);
+        while !s.is_char_boundary(n) {
+            n -= 1;
+        }
+        self.message[..n].copy_from_slice(&s.as_bytes()[..n]);
+        self.message_len = n as u32;
+    }
+
+    pub fn message(&self) -> &str {
+        text(&self.message, self.message_len)
+    }
+}
+
+// ---- drag ---------------------------------------------------------------------------------
+
+/// Drag actions ([`DragCommand::action`]).
+pub mod action {
+    /// Start a drag, or replace the one under the same handle.
+    pub const START: u32 = 1;
+    /// Move the drag on; an update of an unknown drag starts it, so a lost start loses nothing.
+    pub const UPDATE: u32 = 2;
+    pub const END: u32 = 3;
+}
+
+/// Drag kinds ([`DragCommand::kind`]).
+pub mod drag_kind {
+    /// `vector` is a constant force in newtons.
+    pub const FORCE: u32 = 1;
+    /// `vector` is a target point; a mouse spring of `stiffness` (per unit mass, 1/s^2)
+    /// pulls the particle there, its force clamped to `max_force`.
+    pub const SPRING: u32 = 2;
+}
+
+/// Default mouse-spring stiffness per unit mass (1/s^2) when a command gives 0.
+pub const DEFAULT_DRAG_STIFFNESS: f64 = 400.0;
+/// Default mouse-spring force limit (N) when a command gives 0.
+pub const DEFAULT_DRAG_MAX_FORCE: f64 = 1e4;
+/// A drag with no update for this long ends (the server may be started with another lease).
+pub const DEFAULT_DRAG_LEASE_MS: u64 = 500;
+/// How often clients refresh a held drag, well inside the lease.
+pub const DRAG_REFRESH_MS: u64 = 100;
+
+/// One drag command. Each carries the whole drag, so the latest one of a client wins.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("keel::DragCommand")]
+pub struct DragCommand {
+    /// The sender's iceoryx2 node id (high, low): its drags end when that node dies.
+    pub client_node: [u64; 2],
+    /// Tells apart several drags of one client (e.g. two fingers).
+    pub handle: u32,
+    /// One of [`action`].
+    pub action: u32,
+    /// One of [`drag_kind`].
+    pub kind: u32,
+    pub _reserved: u32,
+    pub particle: u64,
+    /// The force (FORCE) or the target point (SPRING).
+    pub vector: [f64; 3],
+    /// SPRING only; 0 means [`DEFAULT_DRAG_STIFFNESS`].
+    pub stiffness: f64,
+    /// SPRING only; 0 means [`DEFAULT_DRAG_MAX_FORCE`].
+    pub max_force: f64,
+    /// Counts up per client; for diagnostics.
+    pub seq: u64,
+}
+
+// ---- helpers ------------------------------------------------------------------------------
+
+/// Splits a u128 node id into the (high, low) pair the wire carries.
+pub fn split_id(id: u128) -> [u64; 2] {
+    [(id >> 64) as u64, id as u64]
+}
+
+pub fn join_id(id: [u64; 2]) -> u128 {
+    ((id[0] as u128) << 64) | id[1] as u128
+}
+
+/// Copies `s` into `buf`; returns its length, or None when it does not fit.
+pub fn set_text(buf: &mut [u8], s: &str) -> Option<u32> {
+    let b = s.as_bytes();
+    if b.len() > buf.len() {
+        return None;
+    }
+    buf[..b.len()].copy_from_slice(b);
+    Some(b.len() as u32)
+}
+
+/// The first `len` bytes of `buf` as text ("" when out of range or not UTF-8).
+pub fn text(buf: &[u8], len: u32) -> &str {
+    buf.get(..len as usize)
+        .and_then(|b| std::str::from_utf8(b).ok())
+        .unwrap_or("")
+}

@@ -1,0 +1,101 @@
+//! `keel-server run`: the interactive server. One thread, one loop, no busy spin.
+//!
+//! One tick, file by file:
+//! [`ticker`] decides when the tick is due and the loop in [`server`] waits for it in the
+//! iceoryx2 WaitSet (woken early by control requests, answered by [`commands`]) ->
+//! [`drags`] drains the drag commands, keeps the latest per client, ends expired or orphaned
+//! drags and hands them to the core -> the core steps (`Simulation::tick`) -> [`publish`]
+//! writes the state, the stats (and the scene after a load) and notifies the subscribers ->
+//! [`ticker`] schedules the next tick and counts overruns. [`ports`] creates the iceoryx2
+//! node and services (with the settings of `keel-proto`) and cleans up after crashed runs.
+
+pub mod commands;
+pub mod drags;
+pub mod ports;
+pub mod publish;
+pub mod server;
+pub mod ticker;
+pub mod topology;
+
+use std::path::PathBuf;
+
+use keel_proto::{Namespace, DEFAULT_DRAG_LEASE_MS, DEFAULT_NAMESPACE};
+
+use crate::headless::load_scene;
+use crate::sim::Simulation;
+
+#[derive(Debug, clap::Args)]
+pub struct RunArgs {
+    /// The scene file (default: the embedded cloth scene).
+    #[arg(long)]
+    pub scene: Option<PathBuf>,
+    /// Ticks per second (each tick advances the scene's substeps).
+    #[arg(long, default_value_t = 60.0)]
+    pub rate: f64,
+    /// Services live under this namespace; servers of different namespaces never meet.
+    #[arg(long, default_value = DEFAULT_NAMESPACE)]
+    pub namespace: String,
+    /// Override a scene value by its dotted path (repeatable).
+    #[arg(long = "set", value_name = "PATH=VALUE")]
+    pub sets: Vec<String>,
+    /// Start paused.
+    #[arg(long)]
+    pub paused: bool,
+    /// A drag with no update for this long ends (milliseconds).
+    #[arg(long, default_value_t = DEFAULT_DRAG_LEASE_MS)]
+    pub lease_ms: u64,
+    /// Drags asking for a larger force (N) are refused, for constant forces and spring limits.
+    #[arg(long, default_value_t = 1e6)]
+    pub max_drag_force: f64,
+    /// Mouse springs stiffer than this (per unit mass, 1/s^2) are refused.
+    #[arg(long, default_value_t = 1e6)]
+    pub max_drag_stiffness: f64,
+    /// Mouse-spring targets farther than this from the origin (m) are refused.
+    #[arg(long, default_value_t = 1e6)]
+    pub max_drag_distance: f64,
+}
+
+/// The limits a drag command must respect.
+#[derive(Clone, Copy, Debug)]
+pub struct DragLimits {
+    pub lease: std::time::Duration,
+    pub max_force: f64,
+    pub max_stiffness: f64,
+    pub max_distance: f64,
+}
+
+pub const MIN_RATE_HZ: f64 = 0.1;
+pub const MAX_RATE_HZ: f64 = 10_000.0;
+
+pub fn check_rate(hz: f64) -> Result<f64, String> {
+    if hz.is_finite() && (MIN_RATE_HZ..=MAX_RATE_HZ).contains(&hz) {
+        Ok(hz)
+    } else {
+        Err(format!(
+            "the rate must be between {MIN_RATE_HZ} and {MAX_RATE_HZ} Hz, got {hz}"
+        ))
+    }
+}
+
+pub fn run(args: &RunArgs) -> Result<(), String> {
+    // iceoryx2 warns on stderr about normal things (no config file); IOX2_LOG_LEVEL overrides.
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+    let ns = Namespace::new(&args.namespace).map_err(|e| e.to_string())?;
+    let rate = check_rate(args.rate).map_err(|e| format!("--rate: {e}"))?;
+    let positive = |name: &str, v: f64| {
+        if v.is_finite() && v > 0.0 {
+            Ok(v)
+        } else {
+            Err(format!("{name} must be a finite number > 0, got {v}"))
+        }
+    };
+    let limits = DragLimits {
+        lease: std::time::Duration::from_millis(args.lease_ms.max(1)),
+        max_force: positive("--max-drag-force", args.max_drag_force)?,
+        max_stiffness: positive("--max-drag-stiffness", args.max_drag_stiffness)?,
+        max_distance: positive("--max-drag-distance", args.max_drag_distance)?,
+    };
+    let scene = load_scene(args.scene.as_ref(), &args.sets, None, None)?;
+    let sim = Simulation::new(scene).map_err(|e| e.to_string())?;
+    server::serve(&ns, sim, rate, args.paused, limits)
+}

@@ -1,0 +1,134 @@
+//! Writing the state, the scene and the stats into shared memory, and waking the subscribers.
+//!
+//! The state is written straight into the loaned sample (one pass over the particles, no
+//! intermediate buffer), never with a non-finite value, and not at all while nobody
+//! subscribes: it is then marked stale and written as soon as someone does.
+
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::PortFactory;
+use keel_proto::services::update;
+use keel_proto::{Particle, StateHeader, Stats};
+
+use super::ports::Ports;
+use super::topology::Topology;
+use crate::sim::Simulation;
+
+/// What the header of the next state sample says besides the simulation's own counters.
+#[derive(Clone, Copy, Debug)]
+pub struct Counters {
+    pub tick: u64,
+    pub generation: u64,
+    pub paused: bool,
+}
+
+pub struct Publisher {
+    /// The simulation changed since the state was last published.
+    pub state_stale: bool,
+    /// States not published because they were not finite (should stay 0: the core refuses
+    /// such steps).
+    pub refused_states: u64,
+}
+
+impl Publisher {
+    pub fn new() -> Self {
+        Publisher {
+            state_stale: true,
+            refused_states: 0,
+        }
+    }
+
+    /// Lets new subscribers connect (and get the history) even while nothing is published.
+    pub fn update_connections(&self, ports: &Ports) {
+        let _ = ports.state.update_connections();
+        let _ = ports.scene.update_connections();
+        let _ = ports.stats.update_connections();
+    }
+
+    /// Publishes the state if it is stale and somebody subscribes. Returns true if sent.
+    pub fn state(&mut self, ports: &Ports, sim: &Simulation, c: Counters) -> bool {
+        if !self.state_stale {
+            return false;
+        }
+        if ports.state_service.dynamic_config().number_of_subscribers() == 0 {
+            return false;
+        }
+        let s = sim.state();
+        // The core already refuses non-finite steps; this is the last line before the wire.
+        if !s.is_finite() {
+            self.refused_states += 1;
+            return false;
+        }
+        let n = s.len();
+        let Ok(mut sample) = ports.state.loan_slice_uninit(n) else {
+            return false;
+        };
+        *sample.user_header_mut() = StateHeader {
+            tick: c.tick,
+            steps: sim.steps(),
+            sim_time: sim.time(),
+            generation: c.generation,
+            particle_count: n as u64,
+            sent_unix_ns: unix_ns(),
+            paused: c.paused as u32,
+            _reserved: 0,
+        };
+        let sample = sample.write_from_fn(|i| Particle {
+            position: s.x[i].into(),
+            velocity: s.v[i].into(),
+        });
+        if sample.send().is_err() {
+            return false;
+        }
+        self.state_stale = false;
+        let _ = ports
+            .updates
+            .notify_with_custom_event_id(EventId::new(update::STATE));
+        true
+    }
+
+    /// Publishes the topology (at start and after each load), whoever listens: it is kept as
+    /// history for late joiners.
+    pub fn scene(&self, ports: &Ports, t: &Topology) {
+        let Ok(mut sample) = ports.scene.loan_slice_uninit(t.items.len()) else {
+            eprintln!("keel-server: cannot loan a scene sample");
+            return;
+        };
+        *sample.user_header_mut() = t.header;
+        let sample = sample.write_from_slice(&t.items);
+        if sample.send().is_ok() {
+            let _ = ports
+                .updates
+                .notify_with_custom_event_id(EventId::new(update::SCENE));
+        }
+    }
+
+    pub fn stats(&self, ports: &Ports, stats: &Stats) {
+        if ports.stats.send_copy(*stats).is_ok() {
+            let _ = ports
+                .updates
+                .notify_with_custom_event_id(EventId::new(update::STATS));
+        }
+    }
+
+    /// Tells the clients the server is going away (they would notice anyway, later).
+    pub fn bye(&self, ports: &Ports) {
+        let _ = ports
+            .updates
+            .notify_with_custom_event_id(EventId::new(update::BYE));
+    }
+}
+
+impl Default for Publisher {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+pub fn unix_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}

@@ -1,0 +1,316 @@
+//! The loop: wait (WaitSet with the time left, woken early by control requests), answer the
+//! control requests, and on each due tick: drags -> step -> publish -> schedule.
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use keel_proto::{split_id, ControlRequest, ControlResponse, Namespace, Stats};
+
+use super::commands::{self, Outcome};
+use super::drags::Drags;
+use super::ports::Ports;
+use super::publish::{Counters, Publisher};
+use super::ticker::{Ticker, Wait};
+use super::topology::{topology, Topology};
+use super::DragLimits;
+use crate::sim::{Simulation, StepReport};
+
+type S = ipc::Service;
+type Request = ActiveRequest<S, ControlRequest, (), ControlResponse, ()>;
+
+/// How often the liveness of the dragging clients' nodes is checked (only while drags exist:
+/// listing the nodes reads the file system).
+const LIVENESS_PERIOD: Duration = Duration::from_millis(100);
+
+/// Everything the loop changes, apart from the iceoryx2 ports.
+pub struct Runtime {
+    pub sim: Simulation,
+    pub ticker: Ticker,
+    pub drags: Drags,
+    pub publisher: Publisher,
+    pub topology: Topology,
+    /// The topology must be (re)published.
+    pub scene_stale: bool,
+    pub paused: bool,
+    /// Ticks of a `step` request still to run, of `step_total`.
+    pub steps_left: u64,
+    step_total: u64,
+    step_interrupted: Option<&'static str>,
+    pub generation: u64,
+    pub tick: u64,
+    pub rejected_controls: u64,
+    rejected_steps: u64,
+    last_report: StepReport,
+    last_step_seconds: f64,
+    last_tick_seconds: f64,
+    dead: Vec<u128>,
+    last_liveness: Instant,
+    server_node: [u64; 2],
+}
+
+impl Runtime {
+    pub fn has_pending_step(&self) -> bool {
+        self.steps_left > 0
+    }
+
+    /// Cuts a running `step` short; its request is answered with the reason.
+    pub fn interrupt_step(&mut self, reason: &'static str) {
+        if self.steps_left > 0 {
+            self.steps_left = 0;
+            self.step_interrupted = Some(reason);
+        }
+    }
+
+    /// Hands the drags to the core when they changed (or `force`d after a reload).
+    pub fn drags_to_core(&mut self, force: bool) {
+        if self.drags.take_changed() || force {
+            self.sim
+                .set_drags(self.drags.forces(), self.drags.springs());
+        }
+    }
+
+    fn status(&self, ok: bool, message: &str) -> ControlResponse {
+        let mut r = ControlResponse {
+            ok: ok as u32,
+            paused: self.paused as u32,
+            tick: self.tick,
+            steps: self.sim.steps(),
+            generation: self.generation,
+            particle_count: self.sim.state().len() as u64,
+            rate_hz: self.ticker.rate_hz(),
+            server_node: self.server_node,
+            ..Default::default()
+        };
+        r.set_message(message);
+        r
+    }
+
+    /// One tick: drags in, one simulation tick (unless paused), state and stats out.
+    fn tick(&mut self, ports: &Ports, now: Instant) {
+        self.tick += 1;
+        self.publisher.update_connections(ports);
+
+        // Drags: the latest command of each client wins; then leases and dead clients.
+        let n = self.sim.state().len();
+        while let Ok(Some(sample)) = ports.drag.receive() {
+            self.drags
+                .apply(sample.origin().value(), sample.payload(), n, now);
+        }
+        self.drags.expire(now);
+        if !self.drags.is_empty() && now.duration_since(self.last_liveness) >= LIVENESS_PERIOD {
+            self.last_liveness = now;
+            ports.dead_nodes(&mut self.dead);
+            if !self.dead.is_empty() {
+                self.drags.remove_nodes(&self.dead);
+            }
+        }
+        self.drags_to_core(false);
+
+        // Step.
+        let mut sim_seconds = 0.0;
+        if !self.paused || self.steps_left > 0 {
+            let t0 = Instant::now();
+            let steps_before = self.sim.steps();
+            self.last_report = self.sim.tick();
+            self.last_step_seconds = t0.elapsed().as_secs_f64();
+            if self.last_report.rejected {
+                self.rejected_steps += 1;
+            }
+            sim_seconds = (self.sim.steps() - steps_before) as f64 * self.sim.dt();
+            self.steps_left = self.steps_left.saturating_sub(1);
+            self.publisher.state_stale = true;
+        } else {
+            self.last_report = StepReport::default();
+            self.last_step_seconds = 0.0;
+        }
+
+        // Publish: the topology first, so a viewer knows the new scene before its state.
+        if self.scene_stale {
+            self.publisher.scene(ports, &self.topology);
+            self.scene_stale = false;
+        }
+        let counters = Counters {
+            tick: self.tick,
+            generation: self.generation,
+            paused: self.paused && self.steps_left == 0,
+        };
+        self.publisher.state(ports, &self.sim, counters);
+        let stats = self.stats();
+        self.publisher.stats(ports, &stats);
+
+        let end = Instant::now();
+        self.last_tick_seconds = end.duration_since(now).as_secs_f64();
+        self.ticker.finish(end, sim_seconds);
+    }
+
+    fn stats(&self) -> Stats {
+        let r = &self.last_report;
+        Stats {
+            tick: self.tick,
+            steps: self.sim.steps(),
+            sim_time: self.sim.time(),
+            generation: self.generation,
+            particle_count: self.sim.state().len() as u64,
+            step_seconds: self.last_step_seconds,
+            assemble_seconds: r.assemble_seconds,
+            solve_seconds: r.solve_seconds,
+            tick_seconds: self.last_tick_seconds,
+            iterations: r.iterations,
+            newton_iterations: r.newton_iterations,
+            residual: r.residual,
+            energy: self.sim.energy(),
+            converged: r.converged as u32,
+            paused: self.paused as u32,
+            overruns: self.ticker.overruns,
+            real_time_factor: self.ticker.real_time_factor,
+            rate_hz: self.ticker.rate_hz(),
+            active_drags: self.drags.len() as u32,
+            _reserved: 0,
+            rejected_drags: self.drags.rejected,
+            rejected_controls: self.rejected_controls,
+            expired_drags: self.drags.expired,
+            rejected_steps: self.rejected_steps + self.publisher.refused_states,
+        }
+    }
+
+    /// Answers every waiting control request; returns true when asked to shut down.
+    fn controls(&mut self, ports: &Ports, pending: &mut Option<Request>, now: Instant) -> bool {
+        let mut answered = false;
+        let mut shutdown = false;
+        while let Ok(Some(req)) = ports.control.receive() {
+            let answer = match commands::execute(self, req.payload(), now) {
+                Ok(Outcome::Done(msg)) => Some(self.status(true, &msg)),
+                Ok(Outcome::Stepping) => {
+                    self.step_total = self.steps_left;
+                    self.step_interrupted = None;
+                    *pending = Some(req);
+                    continue;
+                }
+                Ok(Outcome::Shutdown) => {
+                    shutdown = true;
+                    Some(self.status(true, "shutting down"))
+                }
+                Err(msg) => {
+                    self.rejected_controls += 1;
+                    Some(self.status(false, &msg))
+                }
+            };
+            if let Some(a) = answer {
+                let _ = req.send_copy(a);
+                answered = true;
+            }
+        }
+        if self.steps_left == 0 {
+            if let Some(req) = pending.take() {
+                let done = self.step_total;
+                let a = match self.step_interrupted.take() {
+                    None => self.status(true, &format!("stepped {done} tick(s)")),
+                    Some(why) => self.status(false, &format!("step interrupted by {why}")),
+                };
+                let _ = req.send_copy(a);
+                answered = true;
+            }
+        }
+        if answered {
+            let _ = ports.control_reply.notify();
+        }
+        shutdown
+    }
+}
+
+pub fn serve(
+    ns: &Namespace,
+    sim: Simulation,
+    rate: f64,
+    paused: bool,
+    limits: DragLimits,
+) -> Result<(), String> {
+    let generation = 1;
+    let topo = topology(&sim, generation);
+    let ports = Ports::create(ns, sim.state().len(), topo.items.len())?;
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<S>()
+        .map_err(|e| format!("cannot create the WaitSet: {e:?}"))?;
+    let control_guard = waitset
+        .attach_notification(&ports.control_request)
+        .map_err(|e| format!("cannot attach to the WaitSet: {e:?}"))?;
+
+    let now = Instant::now();
+    let mut rt = Runtime {
+        ticker: Ticker::new(rate, now),
+        drags: Drags::new(limits),
+        publisher: Publisher::new(),
+        topology: topo,
+        scene_stale: true,
+        paused,
+        steps_left: 0,
+        step_total: 0,
+        step_interrupted: None,
+        generation,
+        tick: 0,
+        rejected_controls: 0,
+        rejected_steps: 0,
+        last_report: StepReport::default(),
+        last_step_seconds: 0.0,
+        last_tick_seconds: 0.0,
+        dead: Vec::with_capacity(64),
+        last_liveness: now,
+        server_node: split_id(ports.node.id().value()),
+        sim,
+    };
+    eprintln!(
+        "keel-server: `{}` ({} particles) at {rate} Hz in namespace `{ns}`{}",
+        rt.sim.scene().spec.name,
+        rt.sim.state().len(),
+        if paused { ", paused" } else { "" }
+    );
+
+    let mut pending: Option<Request> = None;
+    loop {
+        let now = Instant::now();
+        match rt.ticker.next(now) {
+            Wait::Tick => rt.tick(&ports, now),
+            Wait::WaitSet(timeout) => {
+                // The callback only has to notice; the requests are answered below.
+                let r = waitset
+                    .wait_and_process_once_with_timeout(
+                        |id| {
+                            if id.has_event_from(&control_guard) {
+                                let _ = ports.control_request.try_wait(|_| {});
+                            }
+                            CallbackProgression::Continue
+                        },
+                        timeout,
+                    )
+                    .map_err(|e| format!("waiting: {e:?}"))?;
+                if matches!(
+                    r,
+                    WaitSetRunResult::Interrupt | WaitSetRunResult::TerminationRequest
+                ) {
+                    break;
+                }
+            }
+            // Below the WaitSet's millisecond resolution; node.wait is a precise nanosleep
+            // that also reports SIGINT / SIGTERM.
+            Wait::Sleep(d) => {
+                if ports.node.wait(d).is_err() {
+                    break;
+                }
+            }
+        }
+        if rt.controls(&ports, &mut pending, Instant::now()) {
+            break;
+        }
+    }
+    rt.publisher.bye(&ports);
+    eprintln!("keel-server: shut down after {} ticks", rt.tick);
+    drop(pending);
+    drop(control_guard);
+    drop(waitset);
+    drop(ports);
+    super::ports::remove_leftovers(ns);
+    Ok(())
+}
