@@ -159,6 +159,8 @@ fn write_record(
                 "guard": {
                     "rejected": r.rejected,
                     "retries": r.retries,
+                    "blow_ups": r.blow_ups,
+                    "unconverged": r.unconverged,
                     "over_stability_limit": r.over_stability_limit,
                 },
             });

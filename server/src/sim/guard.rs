@@ -21,7 +21,9 @@ pub struct GuardSpec {
     /// Off: steps are taken as the integrator gives them (non-finite ones are still refused).
     #[serde(default = "yes")]
     pub enabled: bool,
-    /// A speed (m/s) above which a step counts as a blow-up.
+    /// A speed (m/s) above which a step counts as a blow-up. Off unless a scene sets it:
+    /// what speed is absurd depends on the scene (the particle-on-line's drag legitimately
+    /// reaches 1e6 m/s after two simulated minutes).
     #[serde(default = "default_max_speed")]
     pub max_speed: f64,
     /// Allowed energy rise above the budget, as a multiple of the run's energy scale.
@@ -53,7 +55,7 @@ impl Default for GuardSpec {
 }
 
 fn default_max_speed() -> f64 {
-    1e6
+    f64::MAX
 }
 fn default_gain() -> f64 {
     1.0

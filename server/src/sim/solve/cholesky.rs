@@ -171,10 +171,15 @@ impl Cholesky {
         }
         c.filter(x);
         let residual = super::relative_residual(a, b, c, x, &mut self.residual_scratch);
+        let b_norm = c.filtered_norm(b);
+        let diag_max = (0..a.dim())
+            .map(|i| a.block(a.diag_slot(i)).norm())
+            .fold(0.0, f64::max);
+        let floor = super::pcg::rounding_floor(diag_max, x);
         SolveStats {
             iterations: 1,
             residual,
-            converged: residual <= self.tolerance,
+            converged: residual <= self.tolerance || residual * b_norm <= floor,
         }
     }
 }

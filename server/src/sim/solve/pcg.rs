@@ -2,7 +2,10 @@
 //!
 //! dv starts from the caller's guess (the previous step's dv: a warm start) filtered into the
 //! constraint subspace; every search direction and residual is filtered, so constrained
-//! components never move. Stops when ||S r|| <= tol ||S b|| or at the iteration cap.
+//! components never move. Stops when ||S r|| <= tol ||S b|| or at the iteration cap, or
+//! when the residual is down to the rounding floor of A x (see [`rounding_floor`]): a
+//! right-hand side that is a small difference of large forces (a penalty balancing a drag)
+//! cannot be solved to a relative tolerance below that, and is then solved as well as it can be.
 
 use super::SolveStats;
 use crate::sim::constraints::Constraints;
@@ -24,6 +27,8 @@ pub struct Pcg {
     pub max_iterations: u32,
     pub preconditioner: Preconditioner,
     inv_diag: Vec<Mat3>,
+    /// Largest Frobenius norm of a diagonal block, for the rounding floor.
+    diag_max: f64,
     r: Vec<Vec3>,
     z: Vec<Vec3>,
     p: Vec<Vec3>,
@@ -38,6 +43,7 @@ impl Pcg {
             max_iterations,
             preconditioner: pc,
             inv_diag: vec![Mat3::identity(); n],
+            diag_max: 0.0,
             r: zeros.clone(),
             z: zeros.clone(),
             p: zeros.clone(),
@@ -46,8 +52,10 @@ impl Pcg {
     }
 
     fn build_preconditioner(&mut self, a: &BlockMatrix, c: &Constraints) {
+        self.diag_max = 0.0;
         for (i, inv) in self.inv_diag.iter_mut().enumerate() {
             let d = a.block(a.diag_slot(i));
+            self.diag_max = self.diag_max.max(d.norm());
             *inv = match self.preconditioner {
                 Preconditioner::None => Mat3::identity(),
                 Preconditioner::Jacobi => {
@@ -100,8 +108,8 @@ impl Pcg {
             *r = bi - q;
         }
         c.filter(&mut self.r);
-        let target = self.tolerance * b_norm;
         let mut r_norm = dot(&self.r, &self.r).sqrt();
+        let target = (self.tolerance * b_norm).max(rounding_floor(self.diag_max, x));
         if r_norm > b_norm {
             // A warm start worse than zero: start from zero instead.
             x.fill(Vec3::zeros());
@@ -140,10 +148,18 @@ impl Pcg {
             }
         }
         let residual = r_norm / b_norm;
+        let target = target.max(rounding_floor(self.diag_max, x));
         SolveStats {
             iterations,
             residual,
             converged: r_norm <= target && residual.is_finite(),
         }
     }
+}
+
+/// The size of the rounding error in computing A x: about eps ||A|| ||x||, with ||A|| taken
+/// as a few times the largest diagonal block (the off-diagonal blocks of an M-matrix-like
+/// system are bounded by the diagonal).
+pub fn rounding_floor(diag_max: f64, x: &[Vec3]) -> f64 {
+    64.0 * f64::EPSILON * diag_max * dot(x, x).sqrt()
 }
