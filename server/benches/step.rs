@@ -56,7 +56,14 @@ struct Row {
     stream_gbs: f64,
 }
 
-fn bench_cloth(n: usize, solver: &str, tolerance: &str, warm: usize, measure: usize, budget: Duration) -> Row {
+fn bench_cloth(
+    n: usize,
+    solver: &str,
+    tolerance: &str,
+    warm: usize,
+    measure: usize,
+    budget: Duration,
+) -> Row {
     let sets = vec![
         format!("cloth.nx={n}"),
         format!("cloth.ny={n}"),
@@ -128,7 +135,11 @@ fn main() {
         ("particle-on-line", "particle-on-line", vec![]),
         ("particle-on-line-hard", "particle-on-line-hard", vec![]),
         ("spring-chain (6 particles)", "spring-chain", vec![]),
-        ("cloth 2x2 (smallest cloth)", "cloth", vec!["cloth.nx=2".into(), "cloth.ny=2".into()]),
+        (
+            "cloth 2x2 (smallest cloth)",
+            "cloth",
+            vec!["cloth.nx=2".into(), "cloth.ny=2".into()],
+        ),
     ];
     for (label, name, sets) in smalls {
         if want(label) {
@@ -156,7 +167,15 @@ fn main() {
         let r = bench_cloth(n, solver, tol, warm, measure, Duration::from_secs(secs));
         println!(
             "| {} | {} | {:.2} | {:.1} | {:.2} | {:.2} | {:.3} | {:.1} | {:.1} |",
-            r.label, r.particles, r.ms_step, r.iterations, r.assemble_ms, r.solve_ms, r.ms_iter, r.gbs, r.stream_gbs
+            r.label,
+            r.particles,
+            r.ms_step,
+            r.iterations,
+            r.assemble_ms,
+            r.solve_ms,
+            r.ms_iter,
+            r.gbs,
+            r.stream_gbs
         );
     }
 }

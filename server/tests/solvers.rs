@@ -38,6 +38,54 @@ fn pcg_and_cholesky_agree_to_the_tolerance_on_the_same_step() {
 }
 
 #[test]
+fn multigrid_pcg_agrees_with_cholesky_and_needs_few_iterations() {
+    let sets = |extra: &'static str| {
+        [
+            "cloth.nx=20",
+            "cloth.ny=20",
+            "solver.tolerance=1e-10",
+            extra,
+        ]
+    };
+    let mut mg = sim("cloth", &sets("solver.preconditioner=multigrid"));
+    let mut bj = sim("cloth", &sets("solver.preconditioner=block-jacobi"));
+    let mut chol = sim("cloth", &sets("solver.kind=cholesky"));
+    let (mut it_mg, mut it_bj) = (0, 0);
+    for step in 0..15 {
+        let (rm, rb, rc) = (mg.step(), bj.step(), chol.step());
+        assert!(
+            rm.converged && rb.converged && rc.converged,
+            "step {step}: {rm:?}"
+        );
+        assert_eq!(rm.retries, 0);
+        it_mg += rm.iterations;
+        it_bj += rb.iterations;
+        let scale = chol.state().v.iter().map(|v| v.norm()).fold(0.0, f64::max);
+        for (a, b) in mg.state().v.iter().zip(&chol.state().v) {
+            assert!((a - b).norm() <= 1e-6 * scale, "step {step}");
+        }
+        let c = chol.state().clone();
+        mg.set_motion(&c).unwrap();
+        bj.set_motion(&c).unwrap();
+    }
+    assert!(
+        it_mg * 4 < it_bj,
+        "multigrid {it_mg} vs block-Jacobi {it_bj} iterations"
+    );
+}
+
+#[test]
+fn multigrid_needs_a_grid() {
+    let e = keel_server::sim::Simulation::new(common::scene(
+        "spring-chain",
+        &["solver.preconditioner=multigrid"],
+    ))
+    .err()
+    .unwrap();
+    assert_eq!(e.field, "solver.preconditioner");
+}
+
+#[test]
 fn pinned_particles_stay_exactly_fixed() {
     for kind in ["pcg", "cholesky"] {
         for method in [

@@ -17,7 +17,7 @@ use super::effects::{
 };
 use super::guard::GuardSpec;
 use super::integrate::IntegratorKind;
-use super::solve::Preconditioner;
+use super::solve::{GridHint, Preconditioner};
 use super::{Simulation, State, Vec3};
 
 /// The cloth scene, embedded so the server runs with no arguments.
@@ -96,6 +96,7 @@ pub enum PreconditionerSpec {
     None,
     Jacobi,
     BlockJacobi,
+    Multigrid,
 }
 
 #[derive(Clone, Debug, Deserialize)]
@@ -787,7 +788,17 @@ impl Scene {
             PreconditionerSpec::None => Preconditioner::None,
             PreconditionerSpec::Jacobi => Preconditioner::Jacobi,
             PreconditionerSpec::BlockJacobi => Preconditioner::BlockJacobi,
+            PreconditionerSpec::Multigrid => Preconditioner::Multigrid,
         }
+    }
+
+    /// The cloth grid, for the multigrid preconditioner.
+    pub fn grid_hint(&self) -> Option<GridHint> {
+        self.spec.cloth.as_ref().map(|c| GridHint {
+            nx: c.nx,
+            ny: c.ny,
+            offset: self.spec.particles.len(),
+        })
     }
 
     pub fn build(&self) -> Result<Simulation, SceneError> {

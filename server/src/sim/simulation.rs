@@ -7,7 +7,7 @@ use super::guard::{judge, EnergyWatch, GuardSpec, Verdict};
 use super::integrate::{Integrator, IntegratorKind, Model, NewtonSettings};
 use super::matrix::BlockMatrix;
 use super::scene::{Scene, SceneError, SolverKind};
-use super::solve::{Cholesky, LinearSolver, Pcg};
+use super::solve::{Cholesky, LinearSolver, Multigrid, Pcg, Preconditioner};
 use super::{State, StepReport, Vec3};
 
 /// Capacity reserved for run-time drags, so adding one never allocates in the tick.
@@ -48,19 +48,28 @@ impl Simulation {
         effects.drag_springs.springs.reserve(MAX_DRAGS);
         let matrix = BlockMatrix::from_couplings(state.len(), &effects.couplings());
         effects.bind(&matrix);
-        let solver = match spec.solver.kind {
-            SolverKind::Pcg => LinearSolver::Pcg(Pcg::new(
-                state.len(),
-                spec.solver.tolerance,
-                spec.solver.max_iterations,
-                scene.preconditioner(),
-            )),
-            SolverKind::Cholesky => LinearSolver::Cholesky(Box::new(
-                Cholesky::new(&matrix, spec.solver.tolerance).map_err(|message| SceneError {
-                    origin: scene.origin.clone(),
-                    field: "solver.kind".into(),
-                    message,
-                })?,
+        let scene_error = |field: &str, message: String| SceneError {
+            origin: scene.origin.clone(),
+            field: field.into(),
+            message,
+        };
+        let (tol, cap) = (spec.solver.tolerance, spec.solver.max_iterations);
+        let solver = match (spec.solver.kind, scene.preconditioner()) {
+            (SolverKind::Pcg, Preconditioner::Multigrid) => {
+                let mg = scene
+                    .grid_hint()
+                    .and_then(|g| Multigrid::new(&matrix, &constraints, g))
+                    .ok_or_else(|| {
+                        scene_error(
+                            "solver.preconditioner",
+                            "multigrid needs a [cloth] grid of more than 40 particles".into(),
+                        )
+                    })?;
+                LinearSolver::Pcg(Pcg::with_multigrid(state.len(), tol, cap, mg))
+            }
+            (SolverKind::Pcg, pc) => LinearSolver::Pcg(Pcg::new(state.len(), tol, cap, pc)),
+            (SolverKind::Cholesky, _) => LinearSolver::Cholesky(Box::new(
+                Cholesky::new(&matrix, tol).map_err(|m| scene_error("solver.kind", m))?,
             )),
         };
         let integrator = Integrator::new(

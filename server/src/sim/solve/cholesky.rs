@@ -136,14 +136,14 @@ impl Cholesky {
     ) -> SolveStats {
         self.fill_values(a, c);
         let mat = SparseColMatRef::new(self.pattern.as_ref(), &self.values);
-        let mut stack = MemStack::new(&mut self.scratch);
+        let stack = MemStack::new(&mut self.scratch);
         let llt = match self.symbolic.factorize_numeric_llt(
             &mut self.l_values,
             mat,
             Side::Lower,
             LltRegularization::default(),
             Par::Seq,
-            &mut stack,
+            stack,
             Default::default(),
         ) {
             Ok(llt) => llt,
@@ -164,7 +164,7 @@ impl Cholesky {
             Conj::No,
             MatMut::from_column_major_slice_mut(&mut self.rhs, n, 1),
             Par::Seq,
-            &mut stack,
+            stack,
         );
         for (i, xi) in x.iter_mut().enumerate() {
             *xi = Vec3::new(self.rhs[3 * i], self.rhs[3 * i + 1], self.rhs[3 * i + 2]);

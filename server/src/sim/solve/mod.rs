@@ -2,8 +2,10 @@
 //!
 //! [`pcg`]: Baraff & Witkin's filtered preconditioned conjugate gradient, warm-started.
 //! [`cholesky`]: faer's sparse Cholesky of the filtered system, symbolic analysis once.
+//! [`multigrid`]: a geometric multigrid V-cycle, PCG's preconditioner on grid scenes.
 
 pub mod cholesky;
+pub mod multigrid;
 pub mod pcg;
 
 use super::constraints::Constraints;
@@ -11,6 +13,7 @@ use super::matrix::BlockMatrix;
 use super::Vec3;
 
 pub use cholesky::Cholesky;
+pub use multigrid::{GridHint, Multigrid};
 pub use pcg::{Pcg, Preconditioner};
 
 /// What one linear solve reports.

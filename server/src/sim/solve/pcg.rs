@@ -7,6 +7,7 @@
 //! right-hand side that is a small difference of large forces (a penalty balancing a drag)
 //! cannot be solved to a relative tolerance below that, and is then solved as well as it can be.
 
+use super::multigrid::Multigrid;
 use super::SolveStats;
 use crate::sim::constraints::Constraints;
 use crate::sim::matrix::BlockMatrix;
@@ -20,12 +21,15 @@ pub enum Preconditioner {
     Jacobi,
     /// The inverse of each particle's (filtered) 3x3 diagonal block.
     BlockJacobi,
+    /// A geometric multigrid V-cycle (grid scenes; see [`super::multigrid`]).
+    Multigrid,
 }
 
 pub struct Pcg {
     pub tolerance: f64,
     pub max_iterations: u32,
     pub preconditioner: Preconditioner,
+    multigrid: Option<Box<Multigrid>>,
     inv_diag: Vec<Mat3>,
     /// Largest Frobenius norm of a diagonal block, for the rounding floor.
     diag_max: f64,
@@ -42,6 +46,7 @@ impl Pcg {
             tolerance,
             max_iterations,
             preconditioner: pc,
+            multigrid: None,
             inv_diag: vec![Mat3::identity(); n],
             diag_max: 0.0,
             r: zeros.clone(),
@@ -49,6 +54,17 @@ impl Pcg {
             p: zeros.clone(),
             q: zeros,
         }
+    }
+
+    /// A PCG preconditioned by the given multigrid hierarchy.
+    pub fn with_multigrid(n: usize, tolerance: f64, max_iterations: u32, mg: Multigrid) -> Self {
+        let mut p = Pcg::new(n, tolerance, max_iterations, Preconditioner::Multigrid);
+        p.multigrid = Some(Box::new(mg));
+        p
+    }
+
+    pub fn multigrid_levels(&self) -> usize {
+        self.multigrid.as_ref().map_or(0, |m| m.level_count())
     }
 
     fn build_preconditioner(&mut self, a: &BlockMatrix, c: &Constraints) {
@@ -61,8 +77,13 @@ impl Pcg {
                 Preconditioner::Jacobi => {
                     Mat3::from_diagonal(&d.diagonal().map(|x| if x > 0.0 { 1.0 / x } else { 1.0 }))
                 }
-                Preconditioner::BlockJacobi => d.try_inverse().unwrap_or_else(Mat3::identity),
+                Preconditioner::BlockJacobi | Preconditioner::Multigrid => {
+                    d.try_inverse().unwrap_or_else(Mat3::identity)
+                }
             };
+        }
+        if let Some(mg) = self.multigrid.as_mut() {
+            mg.setup(a, c);
         }
         if self.preconditioner == Preconditioner::BlockJacobi {
             // On a constrained particle invert S A_ii S + (I - S): the block as the filtered
@@ -75,7 +96,11 @@ impl Pcg {
         }
     }
 
-    fn precondition(&mut self, c: &Constraints) {
+    fn precondition(&mut self, a: &BlockMatrix, c: &Constraints) {
+        if let Some(mg) = self.multigrid.as_mut() {
+            mg.apply(a, c, &self.r, &mut self.z);
+            return;
+        }
         for ((z, r), m) in self.z.iter_mut().zip(&self.r).zip(&self.inv_diag) {
             *z = m * r;
         }
@@ -117,7 +142,7 @@ impl Pcg {
             c.filter(&mut self.r);
             r_norm = b_norm;
         }
-        self.precondition(c);
+        self.precondition(a, c);
         self.p.copy_from_slice(&self.z);
         let mut rz = dot(&self.r, &self.z);
         let mut iterations = 0;
@@ -139,7 +164,7 @@ impl Pcg {
             }
             iterations += 1;
             r_norm = dot(&self.r, &self.r).sqrt();
-            self.precondition(c);
+            self.precondition(a, c);
             let rz_new = dot(&self.r, &self.z);
             let beta = rz_new / rz;
             rz = rz_new;
