@@ -23,7 +23,7 @@ use crate::sim::IntegratorKind;
 use peer::{PeerMethod, PeerModel};
 use problems::{Problem, Reference};
 use references::{relative_error, RefState};
-use sweep::{Probe, Row, Sweep, TIGHT};
+use sweep::{Probe, Row, Sweep, Timing, TIGHT};
 
 #[derive(Debug, clap::Args)]
 pub struct StudyArgs {
@@ -87,8 +87,30 @@ pub struct ReferenceInfo {
 pub struct ProbeInfo {
     pub problem: &'static str,
     pub method: IntegratorKind,
-    pub horizon: f64,
     pub probe: Probe,
+}
+
+/// The size of the reference motion over the longest horizon a probe can need: the closed
+/// form, or the scene with RK4 at 16 times the reference's step (it only has to be stable
+/// and resolve the motion's extremes).
+fn probe_profile(p: &Problem) -> Result<references::Profile, String> {
+    let mut longest: f64 = 0.0;
+    for method in IntegratorKind::ALL.into_iter().filter(|k| k.is_explicit()) {
+        if let Some(e) = sweep::core_estimate(p, method)? {
+            longest = longest.max(e);
+        }
+    }
+    let horizon = 1.01 * longest * sweep::PROBE_ABOVE * sweep::PROBE_STEPS as f64;
+    match p.reference {
+        Reference::Exact(f) => Ok(references::exact_profile(
+            f,
+            horizon,
+            &p.scene.initial_state(),
+        )),
+        Reference::Computed { method, steps } => {
+            references::run_profile(&p.scene, method, 16.0 * p.end_time / steps as f64, horizon)
+        }
+    }
 }
 
 /// Everything one study measured.
@@ -105,8 +127,7 @@ pub struct Summary {
 struct Plan {
     tolerances: Vec<f64>,
     peer_tolerances: Vec<f64>,
-    min_time: f64,
-    probe_max_steps: u64,
+    timing: Timing,
 }
 
 impl Plan {
@@ -115,15 +136,16 @@ impl Plan {
             Plan {
                 tolerances: vec![1e-2, 1e-5, 1e-8],
                 peer_tolerances: vec![1e-3, 1e-6, 1e-9],
-                min_time: 0.0,
-                probe_max_steps: 1 << 14,
+                timing: Timing::ONCE,
             }
         } else {
             Plan {
                 tolerances: vec![1e-1, 1e-2, 1e-3, 1e-4, 1e-6, 1e-8, 1e-10],
                 peer_tolerances: (2..=10).map(|e| 10f64.powi(-e)).collect(),
-                min_time: 0.05,
-                probe_max_steps: 1 << 16,
+                timing: Timing {
+                    min_time: 0.05,
+                    min_reps: 3,
+                },
             }
         }
     }
@@ -184,7 +206,7 @@ pub fn accuracy(opts: &Options) -> Result<Summary, String> {
                     TIGHT,
                     Sweep::Step,
                     &reference,
-                    plan.min_time,
+                    plan.timing,
                 )?);
                 bar.inc(1);
             }
@@ -199,28 +221,30 @@ pub fn accuracy(opts: &Options) -> Result<Summary, String> {
                     tol,
                     Sweep::Tolerance,
                     &reference,
-                    plan.min_time,
+                    plan.timing,
                 )?);
                 bar.inc(1);
             }
         }
-        let probe_ref = if p.probe_time == p.end_time {
-            None
-        } else {
-            Some(references::reference(p, p.probe_time)?)
-        };
+        bar.set_message(format!("{}: stability probe reference", p.name));
+        let profile = probe_profile(p)?;
         for method in IntegratorKind::ALL.into_iter().filter(|k| k.is_explicit()) {
             bar.set_message(format!("{}: {} stability", p.name, method.name()));
-            let probe = sweep::probe(
-                p,
-                method,
-                probe_ref.as_ref().unwrap_or(&reference),
-                plan.probe_max_steps,
-            )?;
+            let probe = sweep::probe(p, method, &profile)?;
+            // Past the measured limit a run is unstable even when too few steps were taken
+            // for the growth to show by T (one step of h = T cannot grow).
+            let limit = probe.largest_stable_h.unwrap_or(0.0);
+            for r in rows
+                .iter_mut()
+                .filter(|r| r.problem == p.name && r.method == method.name())
+            {
+                if r.h > limit {
+                    r.stable = false;
+                }
+            }
             probes.push(ProbeInfo {
                 problem: p.name,
                 method,
-                horizon: p.probe_time,
                 probe,
             });
             bar.inc(1);
@@ -231,7 +255,7 @@ pub fn accuracy(opts: &Options) -> Result<Summary, String> {
             for method in PeerMethod::ALL {
                 bar.set_message(format!("{}: {}", p.name, method.name()));
                 for &tol in &plan.peer_tolerances {
-                    let row = peer_row(p, &model, method, tol, &reference, plan.min_time);
+                    let row = peer_row(p, &model, method, tol, &reference, plan.timing);
                     if row.stable {
                         agreement = Some(agreement.map_or(row.error, |a: f64| a.min(row.error)));
                     }
@@ -285,17 +309,19 @@ fn peer_row(
     method: PeerMethod,
     tol: f64,
     reference: &RefState,
-    min_time: f64,
+    timing: Timing,
 ) -> Row {
-    let initial = p.scene.initial_state();
+    // As Keel's runs: repeated, the fastest repetition counts.
     let mut total = 0.0;
+    let mut fastest = f64::INFINITY;
     let mut reps = 0u32;
     let result = loop {
         match peer::solve(model, method, tol, p.end_time) {
             Ok(run) => {
                 total += run.seconds;
+                fastest = fastest.min(run.seconds);
                 reps += 1;
-                if total >= min_time || reps >= 1000 {
+                if (total >= timing.min_time && reps >= timing.min_reps) || reps >= 1000 {
                     break Ok(run);
                 }
             }
@@ -307,7 +333,7 @@ fn peer_row(
             let energy = references::energy_of(&p.scene, &run.state).unwrap_or(f64::NAN);
             (
                 true,
-                relative_error(&run.state, &reference.state, &initial),
+                relative_error(&run.state, &reference.state, reference.bound.scale),
                 ((energy - reference.energy) / reference.energy_scale).abs(),
                 run.steps as u64,
             )
@@ -329,7 +355,7 @@ fn peer_row(
         error,
         energy_error,
         cpu_per_sim_second: if reps > 0 {
-            total / f64::from(reps) / p.end_time
+            fastest / p.end_time
         } else {
             f64::NAN
         },

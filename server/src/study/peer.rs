@@ -157,9 +157,9 @@ impl PeerModel {
                 f[s.j] -= fi;
             }
         }
-        for i in 0..n {
+        for (i, fi) in f.iter().enumerate() {
             Self::put(dy, i, &v(i));
-            Self::put(dy, n + i, &(self.projector[i] * f[i] / self.mass[i]));
+            Self::put(dy, n + i, &(self.projector[i] * fi / self.mass[i]));
         }
     }
 
@@ -185,9 +185,9 @@ impl PeerModel {
                 df[s.j] -= dfi;
             }
         }
-        for i in 0..n {
+        for (i, dfi) in df.iter().enumerate() {
             Self::put(out, i, &wv(i));
-            Self::put(out, n + i, &(self.projector[i] * df[i] / self.mass[i]));
+            Self::put(out, n + i, &(self.projector[i] * dfi / self.mass[i]));
         }
     }
 }

@@ -96,14 +96,22 @@ fn draw(path: &Path, problems: &[Problem], rows: &[Row]) -> Result<(), Box<dyn s
             .light_line_style(WHITE.mix(0.0))
             .draw()?;
         let clamp = |r: &Row| (r.cpu_per_sim_second, r.error.max(ylo));
+        // Lines follow the sweep (h, or the tolerance, decreasing), not the noisy time axis.
+        let in_order = |rs: &mut Vec<&Row>| {
+            rs.sort_by(|a, b| {
+                b.h.total_cmp(&a.h)
+                    .then(b.tolerance.total_cmp(&a.tolerance))
+            })
+        };
         for m in IntegratorKind::ALL {
             let c = colour(m.name());
-            let mut line: Vec<(f64, f64)> = mine
+            let mut sel: Vec<&Row> = mine
                 .iter()
+                .copied()
                 .filter(|r| r.method == m.name() && r.sweep == Sweep::Step)
-                .map(|r| clamp(r))
                 .collect();
-            line.sort_by(|a, b| a.0.total_cmp(&b.0));
+            in_order(&mut sel);
+            let line: Vec<(f64, f64)> = sel.iter().map(|r| clamp(r)).collect();
             if !line.is_empty() {
                 chart
                     .draw_series(LineSeries::new(line.clone(), c.stroke_width(2)))?
@@ -122,12 +130,13 @@ fn draw(path: &Path, problems: &[Problem], rows: &[Row]) -> Result<(), Box<dyn s
         }
         for m in PEERS {
             let c = colour(m);
-            let mut line: Vec<(f64, f64)> = mine
+            let mut sel: Vec<&Row> = mine
                 .iter()
+                .copied()
                 .filter(|r| r.method == m && r.sweep == Sweep::Peer)
-                .map(|r| clamp(r))
                 .collect();
-            line.sort_by(|a, b| a.0.total_cmp(&b.0));
+            sel.sort_by(|a, b| b.tolerance.total_cmp(&a.tolerance));
+            let line: Vec<(f64, f64)> = sel.iter().map(|r| clamp(r)).collect();
             if line.is_empty() {
                 continue;
             }
@@ -144,7 +153,7 @@ fn draw(path: &Path, problems: &[Problem], rows: &[Row]) -> Result<(), Box<dyn s
         }
         chart
             .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
+            .position(SeriesLabelPosition::LowerLeft)
             .border_style(BLACK)
             .background_style(WHITE.mix(0.85))
             .label_font(("sans-serif", 12))

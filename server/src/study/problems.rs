@@ -48,9 +48,6 @@ pub struct Problem {
     pub steps: Vec<u64>,
     /// Step count of the solver-tolerance sweep (h = end_time / n, about one frame).
     pub tolerance_steps: u64,
-    /// Horizon of the stability probe (the longer, the sharper the limit it finds); only
-    /// problems with a closed form can look past the end time.
-    pub probe_time: f64,
     /// Smooth problems with a closed form: where the orders are checked.
     pub smooth: bool,
     /// diffsol solves this problem too.
@@ -156,7 +153,7 @@ pub fn exact_state(f: ExactFn, t: f64, template: &State) -> State {
 /// All problems; `quick` shrinks the sweeps (and the cloth) to run in seconds.
 pub fn problems(quick: bool) -> Result<Vec<Problem>, String> {
     let exact_steps = if quick {
-        powers_of_two(2, 9)
+        powers_of_two(2, 11)
     } else {
         powers_of_two(0, 15)
     };
@@ -176,12 +173,13 @@ pub fn problems(quick: bool) -> Result<Vec<Problem>, String> {
             name: "decay-1d",
             description: "the seed's x' = -k x (a particle's velocity under air drag, k = c/m = 10 1/s)",
             scene: scene(DECAY, "scenes/decay-1d.toml", &[])?,
-            end_time: 1.0,
+            // Short enough that e^{-kT} is not yet rounding-sized: the order shows at
+            // moderate h.
+            end_time: 0.5,
             reference: Reference::Exact(decay_exact),
             rate: Rate::Decay(10.0),
             steps: exact_steps.clone(),
             tolerance_steps: 64,
-            probe_time: 100.0,
             smooth: true,
             peer: false,
         },
@@ -197,7 +195,6 @@ pub fn problems(quick: bool) -> Result<Vec<Problem>, String> {
             },
             steps: exact_steps.clone(),
             tolerance_steps: 64,
-            probe_time: 10.0,
             smooth: true,
             peer: true,
         },
@@ -213,7 +210,6 @@ pub fn problems(quick: bool) -> Result<Vec<Problem>, String> {
             },
             steps: exact_steps.clone(),
             tolerance_steps: 64,
-            probe_time: 10.0,
             smooth: true,
             peer: true,
         },
@@ -233,7 +229,6 @@ pub fn problems(quick: bool) -> Result<Vec<Problem>, String> {
             },
             steps: exact_steps,
             tolerance_steps: 64,
-            probe_time: 10.0,
             smooth: true,
             peer: false,
         },
@@ -253,7 +248,6 @@ pub fn problems(quick: bool) -> Result<Vec<Problem>, String> {
             },
             steps: chain_steps,
             tolerance_steps: 64,
-            probe_time: 1.0,
             smooth: false,
             peer: true,
         },
@@ -281,7 +275,6 @@ pub fn problems(quick: bool) -> Result<Vec<Problem>, String> {
             },
             steps: cloth_steps,
             tolerance_steps: 32,
-            probe_time: 0.5,
             smooth: false,
             peer: false,
         },

@@ -14,7 +14,7 @@ pub const LEVELS: [f64; 3] = [1e-2, 1e-4, 1e-6];
 /// Errors above this are not yet asymptotic (h too large for the order to show).
 const ORDER_CEILING: f64 = 1e-1;
 /// Below this the solver tolerance and rounding, not the step, set the error.
-const ORDER_FLOOR: f64 = 1e-9;
+const ORDER_FLOOR: f64 = 1e-11;
 /// Points of the fit: the smallest h above the floor.
 const ORDER_POINTS: usize = 5;
 
@@ -195,20 +195,25 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
     let _ = writeln!(
         o,
         "- Error: the state at the end time T against the reference, \
-         `||y - y_ref|| / max(||y(0)||, ||y_ref||)` with y every position (m) and velocity (m/s).\n\
+         `||y(T) - y_ref(T)|| / max_t ||y_ref(t)||` (t in [0, T]), y stacking every position \
+         (m) and velocity (m/s).\n\
          - Energy error: `|E(T) - E_ref(T)|` over max(|E(0)|, |E_ref|, kinetic energy of the reference), \
          E being Keel's kinetic plus potential energy.\n\
-         - Cost: time of the stepping loop on one thread (monotonic clock, repeated until {}), \
-         per simulated second. diffsol's cost includes building its problem and solver.\n\
+         - Cost: time of the stepping loop on one thread (monotonic clock; {}), per simulated \
+         second. Keel's excludes building the Simulation; diffsol's includes building its \
+         problem and solver.\n\
          - h sweep: h = T/n for n = powers of 2; solver and Newton tolerance {:.0e}. \
          Tolerance sweep: the implicit methods at one frame-sized h, with `solver.tolerance` and \
          `integrator.newton_tolerance` both set to the tolerance.\n\
-         - Unstable: a step refused or retried, or (explicit methods) an end state off by more \
-         than the motion's size (error > 1). Unstable runs are in the CSV, not on the plot.{}\n",
+         - Unstable: a step refused or retried, or (explicit methods) an end state grown out of \
+         the reference motion: a coordinate past twice its largest reference magnitude plus 1% \
+         of the motion's size (wrong phase or too much damping stay inside; growth does not); \
+         or an explicit run whose h is above the largest stable h its stability probe measured \
+         (below). Unstable runs are in the CSV, not on the plot.{}\n",
         if s.quick {
-            "one run (quick)"
+            "one run each, quick"
         } else {
-            "at least 0.05 s had passed"
+            "the fastest of at least 3 repetitions and 0.05 s"
         },
         super::sweep::TIGHT,
         if s.guards_off {
@@ -278,14 +283,19 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
     let _ = writeln!(o, "\n## Stability of the explicit methods\n");
     let _ = writeln!(
         o,
-        "Largest stable h found by bisection on the number of steps over the probe horizon (same \
-         criterion as above), against the problem's rate; the first unstable h of the h sweep; \
-         and the core's own estimate (`explicit_step_limit`). The seed's limit for explicit \
-         Euler on x' = -k x is h < 2/k.\n"
+        "Largest stable and smallest unstable h found by bisection on log h (to 1e-4), a run \
+         of {} steps being stable when it stays inside the reference motion (criterion above); \
+         scaled by the problem's rate; the smallest h of the h sweep that was unstable; and \
+         the core's own estimate (`explicit_step_limit`). The seed's limit for explicit Euler \
+         on x' = -k x is h < 2/k. Explicit Euler amplifies an undamped oscillation by \
+         sqrt(1 + h^2 w^2) > 1 per step at every h: its \"stable\" h there is only where {} \
+         steps stay under a doubling.\n",
+        super::sweep::PROBE_STEPS,
+        super::sweep::PROBE_STEPS
     );
     let _ = writeln!(
         o,
-        "| problem | rate (1/s) | method | horizon (s) | largest stable h | scaled | first unstable h in the sweep | core estimate |\n|---|---|---|---|---|---|---|---|"
+        "| problem | rate (1/s) | method | largest stable h | smallest unstable h | scaled | smallest unstable h of the sweep | core estimate |\n|---|---|---|---|---|---|---|---|"
     );
     for pi in &s.probes {
         let Some(p) = problems.iter().find(|p| p.name == pi.problem) else {
@@ -295,6 +305,7 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
             .probe
             .largest_stable_h
             .map_or("none".to_string(), |h| format!("{h:.4e}"));
+
         let scaledh = pi
             .probe
             .largest_stable_h
@@ -312,8 +323,10 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
             p.name,
             rate_text(p.rate),
             pi.method.name(),
-            pi.horizon,
             largest,
+            pi.probe
+                .smallest_unstable_h
+                .map_or("none".to_string(), |h| format!("{h:.4e}")),
             scaledh,
             first_unstable.map_or("none".to_string(), sci),
             pi.probe.core_estimate.map_or("-".to_string(), sci)
@@ -328,10 +341,10 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
             let _ = writeln!(
                 o,
                 "\nThe seed's speed limit, measured: explicit Euler on decay-1d (k = 10) stays \
-                 stable up to h = {h:.4} (first unstable: {}), against 2/k = 0.2.",
+                 stable up to h = {h:.5} (first unstable: {}), against 2/k = 0.2.",
                 pi.probe
                     .smallest_unstable_h
-                    .map_or("none".to_string(), |u| format!("{u:.4}"))
+                    .map_or("none".to_string(), |u| format!("{u:.5}"))
             );
         }
     }
@@ -476,6 +489,62 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
         }
         let _ = writeln!(o);
     }
+    let _ = writeln!(
+        o,
+        "**Keel against diffsol**: the cheapest run reaching each error level, among Keel's \
+         fixed-step runs (any method; the implicit ones alone) and diffsol's; time per \
+         simulated second.\n"
+    );
+    let _ = writeln!(
+        o,
+        "| problem | error <= | Keel, any | Keel, implicit | diffsol | fastest |\n|---|---|---|---|---|---|"
+    );
+    for p in problems.iter().filter(|p| p.peer) {
+        for l in LEVELS {
+            let best = |keep: &dyn Fn(&Row) -> bool| {
+                s.rows
+                    .iter()
+                    .filter(|r| r.problem == p.name && r.stable && r.error <= l && keep(r))
+                    .min_by(|a, b| a.cpu_per_sim_second.total_cmp(&b.cpu_per_sim_second))
+            };
+            let any = best(&|r| r.sweep != Sweep::Peer);
+            let implicit = best(&|r| {
+                r.sweep != Sweep::Peer
+                    && IntegratorKind::parse(&r.method).is_some_and(|k| !k.is_explicit())
+            });
+            let peer = best(&|r| r.sweep == Sweep::Peer);
+            let cell = |r: Option<&Row>| {
+                r.map_or("not reached".to_string(), |r| {
+                    format!(
+                        "{} ({}): {}",
+                        r.method,
+                        setting(r),
+                        sci(r.cpu_per_sim_second)
+                    )
+                })
+            };
+            let fastest = [any, peer]
+                .into_iter()
+                .flatten()
+                .min_by(|a, b| a.cpu_per_sim_second.total_cmp(&b.cpu_per_sim_second))
+                .map_or("-".to_string(), |r| {
+                    if r.sweep == Sweep::Peer {
+                        "diffsol".to_string()
+                    } else {
+                        "Keel".to_string()
+                    }
+                });
+            let _ = writeln!(
+                o,
+                "| {} | {l:.0e} | {} | {} | {} | {fastest} |",
+                p.name,
+                cell(any),
+                cell(implicit),
+                cell(peer)
+            );
+        }
+    }
+    let _ = writeln!(o);
     let _ = writeln!(o, "## Unstable runs\n");
     let _ = writeln!(
         o,

@@ -4,7 +4,7 @@
 use std::time::Instant;
 
 use super::problems::Problem;
-use super::references::{relative_error, RefState};
+use super::references::{relative_error, Bound, Profile, RefState};
 use crate::sim::{IntegratorKind, Scene, Simulation, State};
 
 /// Which sweep a row belongs to.
@@ -55,6 +55,20 @@ pub struct Row {
     pub over_core_limit: bool,
 }
 
+/// How long to time a run.
+#[derive(Clone, Copy, Debug)]
+pub struct Timing {
+    pub min_time: f64,
+    pub min_reps: u32,
+}
+
+impl Timing {
+    pub const ONCE: Timing = Timing {
+        min_time: 0.0,
+        min_reps: 1,
+    };
+}
+
 /// What a run measures.
 pub struct Measured {
     pub state: State,
@@ -83,21 +97,23 @@ fn configured(
         .map_err(|e| e.to_string())
 }
 
-/// Runs `steps` steps of h = horizon / steps, repeated until `min_time` has passed (small
-/// runs take microseconds: one alone would time the clock).
+/// Runs `steps` steps of h, repeated until `min_time` has passed and at least `min_reps`
+/// times (small runs take microseconds: one alone would time the clock); the time is the
+/// fastest repetition's, the least disturbed by other work on the machine. `bound`: the size of the reference motion
+/// over the run, which an explicit run that grows out of is unstable.
+#[allow(clippy::too_many_arguments)]
 pub fn run(
     p: &Problem,
     method: IntegratorKind,
+    h: f64,
     steps: u64,
     tolerance: f64,
-    horizon: f64,
-    reference: &RefState,
-    min_time: f64,
+    bound: &Bound,
+    timing: Timing,
 ) -> Result<Measured, String> {
-    let h = horizon / steps as f64;
     let scene = configured(&p.scene, method, h, tolerance)?;
-    let initial = scene.initial_state();
     let mut total = 0.0;
+    let mut fastest = f64::INFINITY;
     let mut reps = 0u32;
     loop {
         let mut sim = Simulation::new(scene.clone()).map_err(|e| e.to_string())?;
@@ -116,17 +132,18 @@ pub fn run(
                 break;
             }
         }
-        total += t.elapsed().as_secs_f64();
+        let elapsed = t.elapsed().as_secs_f64();
+        total += elapsed;
+        fastest = fastest.min(elapsed);
         reps += 1;
         let state = sim.state().clone();
-        let blown =
-            method.is_explicit() && !(relative_error(&state, &reference.state, &initial) <= 1.0);
+        let blown = method.is_explicit() && bound.exceeded_by(&state);
         let stable = !refused && state.is_finite() && !blown;
-        if !stable || total >= min_time || reps >= 10_000 {
+        if !stable || (total >= timing.min_time && reps >= timing.min_reps) || reps >= 10_000 {
             return Ok(Measured {
                 state,
                 stable,
-                seconds_per_run: total / f64::from(reps),
+                seconds_per_run: fastest,
                 newton,
                 linear,
                 unconverged,
@@ -144,21 +161,21 @@ pub fn row(
     tolerance: f64,
     sweep: Sweep,
     reference: &RefState,
-    min_time: f64,
+    timing: Timing,
 ) -> Result<Row, String> {
-    let m = run(p, method, steps, tolerance, p.end_time, reference, min_time)?;
-    let initial = p.scene.initial_state();
+    let h = p.end_time / steps as f64;
+    let m = run(p, method, h, steps, tolerance, &reference.bound, timing)?;
     let energy = super::references::energy_of(&p.scene, &m.state).unwrap_or(f64::NAN);
     let per_step = |n: u64| n as f64 / steps as f64;
     Ok(Row {
         problem: p.name,
         method: method.name().to_string(),
         sweep,
-        h: p.end_time / steps as f64,
+        h,
         steps,
         tolerance,
         stable: m.stable,
-        error: relative_error(&m.state, &reference.state, &initial),
+        error: relative_error(&m.state, &reference.state, reference.bound.scale),
         energy_error: ((energy - reference.energy) / reference.energy_scale).abs(),
         cpu_per_sim_second: m.seconds_per_run / p.end_time,
         newton_per_step: per_step(m.newton),
@@ -168,61 +185,75 @@ pub fn row(
     })
 }
 
-/// The stability probe of an explicit method: the largest h = horizon / n that stays stable
-/// over the horizon, by bisection on n (assuming stability is monotone in h). None when no n
-/// up to `max_steps` is stable.
+/// Steps of a stability probe: a per-step growth g shows as g^200, so the limit found is
+/// where g passes about 1 + ln(2)/200.
+pub const PROBE_STEPS: u64 = 200;
+/// The probe's bracket, around the core's estimate e of the limit: [e / 1e4, 4 e].
+pub const PROBE_ABOVE: f64 = 4.0;
+const PROBE_BELOW: f64 = 1e-4;
+
+/// The stability probe of an explicit method: the largest h for which PROBE_STEPS steps stay
+/// inside the reference motion, by bisection on log h (assuming stability is monotone in h).
 pub struct Probe {
+    /// None: unstable even at the bracket's low end.
     pub largest_stable_h: Option<f64>,
-    /// The smallest h found unstable (None when even h = horizon was stable).
+    /// None: stable even at the bracket's high end.
     pub smallest_unstable_h: Option<f64>,
     pub core_estimate: Option<f64>,
 }
 
-pub fn probe(
-    p: &Problem,
-    method: IntegratorKind,
-    reference: &RefState,
-    max_steps: u64,
-) -> Result<Probe, String> {
-    let horizon = p.probe_time;
-    let stable = |n: u64| -> Result<bool, String> {
-        Ok(run(p, method, n, TIGHT, horizon, reference, 0.0)?.stable)
+/// The core's estimate of an explicit method's stable step on a problem.
+pub fn core_estimate(p: &Problem, method: IntegratorKind) -> Result<Option<f64>, String> {
+    Ok(
+        Simulation::new(configured(&p.scene, method, p.end_time, TIGHT)?)
+            .map_err(|e| e.to_string())?
+            .explicit_step_limit(),
+    )
+}
+
+pub fn probe(p: &Problem, method: IntegratorKind, profile: &Profile) -> Result<Probe, String> {
+    let core = core_estimate(p, method)?;
+    let Some(estimate) = core.filter(|e| e.is_finite() && *e > 0.0) else {
+        return Err(format!(
+            "{}: no explicit step estimate for {}",
+            p.name,
+            method.name()
+        ));
     };
-    let core_estimate = Simulation::new(configured(&p.scene, method, horizon, TIGHT)?)
-        .map_err(|e| e.to_string())?
-        .explicit_step_limit();
-    if stable(1)? {
+    let stable = |h: f64| -> Result<bool, String> {
+        let horizon = h * PROBE_STEPS as f64;
+        let bound = profile
+            .at(horizon)
+            .ok_or_else(|| format!("{}: the probe's reference is too short", p.name))?;
+        Ok(run(p, method, h, PROBE_STEPS, TIGHT, bound, Timing::ONCE)?.stable)
+    };
+    let (mut lo, mut hi) = (estimate * PROBE_BELOW, estimate * PROBE_ABOVE);
+    if !stable(lo)? {
         return Ok(Probe {
-            largest_stable_h: Some(horizon),
-            smallest_unstable_h: None,
-            core_estimate,
+            largest_stable_h: None,
+            smallest_unstable_h: Some(lo),
+            core_estimate: core,
         });
     }
-    // Double n until stable, then bisect between the last unstable and the first stable n.
-    let mut lo = 1u64;
-    let mut hi = 2u64;
-    while !stable(hi)? {
-        lo = hi;
-        hi *= 2;
-        if hi > max_steps {
-            return Ok(Probe {
-                largest_stable_h: None,
-                smallest_unstable_h: Some(horizon / lo as f64),
-                core_estimate,
-            });
-        }
+    if stable(hi)? {
+        return Ok(Probe {
+            largest_stable_h: Some(hi),
+            smallest_unstable_h: None,
+            core_estimate: core,
+        });
     }
-    while hi - lo > 1 {
-        let mid = lo + (hi - lo) / 2;
+    // Geometric bisection to a relative width of 1e-4.
+    while hi / lo > 1.0 + 1e-4 {
+        let mid = (lo * hi).sqrt();
         if stable(mid)? {
-            hi = mid;
-        } else {
             lo = mid;
+        } else {
+            hi = mid;
         }
     }
     Ok(Probe {
-        largest_stable_h: Some(horizon / hi as f64),
-        smallest_unstable_h: Some(horizon / lo as f64),
-        core_estimate,
+        largest_stable_h: Some(lo),
+        smallest_unstable_h: Some(hi),
+        core_estimate: core,
     })
 }
