@@ -46,11 +46,7 @@ pub fn clean_stale(config: &Config, ns: &Namespace) -> Result<u32, String> {
     let mut live_server = None;
     Node::<S>::list(config, |state| {
         match state {
-            NodeState::Dead(view) => {
-                if view.try_remove_stale_resources().is_ok() {
-                    cleaned += 1;
-                }
-            }
+            NodeState::Dead(view) => cleaned += view.try_remove_stale_resources().is_ok() as u32,
             NodeState::Alive(view) => {
                 if let Some(d) = view.details() {
                     if d.name().as_str() == SERVER_NODE_NAME {
@@ -139,10 +135,6 @@ impl Ports {
             .subscriber_builder()
             .create()
             .map_err(fail("drag subscriber"))?;
-        let control = control_service
-            .server_builder()
-            .create()
-            .map_err(fail("control server"))?;
         let updates = updates_service
             .notifier_builder()
             .create()
@@ -155,6 +147,11 @@ impl Ports {
             .notifier_builder()
             .create()
             .map_err(fail("control-reply notifier"))?;
+        // Last: clients take an answer to their first request as "the server is ready".
+        let control = control_service
+            .server_builder()
+            .create()
+            .map_err(fail("control server"))?;
         Ok(Ports {
             state,
             scene,

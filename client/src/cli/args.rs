@@ -1,0 +1,160 @@
+//! Command-line arguments, shared by the CLI and the script lines.
+
+use std::time::Duration;
+
+use clap::{Args, Parser, Subcommand};
+use keel_proto::DEFAULT_NAMESPACE;
+
+/// The Keel client: drag particles, control and watch a running keel-server.
+#[derive(Debug, Parser)]
+#[command(name = "keel", version)]
+pub struct Cli {
+    /// The server's namespace.
+    #[arg(long, global = true, default_value = DEFAULT_NAMESPACE)]
+    pub namespace: String,
+    /// How long to wait for the server when connecting (e.g. 500ms, 2s).
+    #[arg(long, global = true, default_value = "2s")]
+    pub timeout: String,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Print the states as JSON lines (tick, step, t, positions, velocities).
+    Watch {
+        /// Print the stats instead, one JSON line per tick.
+        #[arg(long)]
+        stats: bool,
+        /// Stop after N lines.
+        #[arg(long)]
+        count: Option<u64>,
+    },
+    /// Drag a particle: a constant force or a spring to a point, for a while or until Ctrl-C.
+    Drag(DragArgs),
+    Pause,
+    Resume,
+    /// Advance exactly N ticks while paused.
+    Step {
+        n: u64,
+    },
+    /// Back to the scene's initial state.
+    Reset,
+    /// Load a scene file.
+    Load {
+        file: String,
+    },
+    /// Set a scene value by dotted path, e.g. integrator.dt=0.01.
+    Set {
+        #[arg(value_name = "PATH=VALUE")]
+        path_value: String,
+    },
+    /// Change the tick rate (Hz).
+    Rate {
+        hz: f64,
+    },
+    /// Print the server's status.
+    Status,
+    /// Ask the server to shut down.
+    Shutdown,
+    /// Write the states to a file as JSON lines.
+    Record {
+        #[arg(long)]
+        out: String,
+        /// Stop after this long (e.g. 2s); default: until Ctrl-C.
+        #[arg(long)]
+        duration: Option<String>,
+    },
+    /// Run a timed list of commands (see docs/script.md).
+    Script {
+        file: String,
+    },
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct DragArgs {
+    #[arg(long)]
+    pub particle: u64,
+    /// A constant force FX,FY,FZ (N).
+    #[arg(long, allow_hyphen_values = true, conflicts_with = "to")]
+    pub force: Option<String>,
+    /// A spring pulling the particle to X,Y,Z.
+    #[arg(long, allow_hyphen_values = true)]
+    pub to: Option<String>,
+    /// Spring stiffness per unit mass (1/s^2), with --to.
+    #[arg(long, requires = "to")]
+    pub stiffness: Option<f64>,
+    /// How long to hold the drag (e.g. 500ms, 2s); default: until Ctrl-C.
+    #[arg(long = "for")]
+    pub r#for: Option<String>,
+}
+
+type Effect = (Option<[f64; 3]>, Option<[f64; 3]>);
+
+impl DragArgs {
+    /// (force, target): exactly one is set.
+    pub fn effect(&self) -> Result<Effect, String> {
+        match (&self.force, &self.to) {
+            (Some(f), None) => Ok((Some(parse_vec("--force", f)?), None)),
+            (None, Some(t)) => Ok((None, Some(parse_vec("--to", t)?))),
+            _ => Err("drag needs one of --force FX,FY,FZ or --to X,Y,Z".into()),
+        }
+    }
+}
+
+pub fn parse_vec(name: &str, s: &str) -> Result<[f64; 3], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let bad = || format!("{name} `{s}`: expected three finite numbers X,Y,Z");
+    if parts.len() != 3 {
+        return Err(bad());
+    }
+    let mut v = [0.0; 3];
+    for (x, p) in v.iter_mut().zip(&parts) {
+        *x = p.parse::<f64>().map_err(|_| bad())?;
+        if !x.is_finite() {
+            return Err(bad());
+        }
+    }
+    Ok(v)
+}
+
+/// `500ms`, `2s`, `1.5s`, `1m`, or a bare number of seconds.
+pub fn parse_duration(s: &str) -> Result<Duration, String> {
+    let t = s.trim();
+    let (num, scale) = if let Some(n) = t.strip_suffix("ms") {
+        (n, 1e-3)
+    } else if let Some(n) = t.strip_suffix('s') {
+        (n, 1.0)
+    } else if let Some(n) = t.strip_suffix('m') {
+        (n, 60.0)
+    } else {
+        (t, 1.0)
+    };
+    let v: f64 = num
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}` is not a duration (like 500ms, 2s, 1m)"))?;
+    let secs = v * scale;
+    if !(0.0..1e9).contains(&secs) {
+        return Err(format!("`{s}` is not a duration >= 0"));
+    }
+    Ok(Duration::from_secs_f64(secs))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn durations_and_vectors() {
+        assert_eq!(parse_duration("500ms").unwrap(), Duration::from_millis(500));
+        assert_eq!(parse_duration("2s").unwrap(), Duration::from_secs(2));
+        assert_eq!(parse_duration("1.5").unwrap(), Duration::from_millis(1500));
+        assert_eq!(parse_duration("1m").unwrap(), Duration::from_secs(60));
+        assert!(parse_duration("-1s").is_err());
+        assert!(parse_duration("soon").is_err());
+        assert_eq!(parse_vec("v", "1,-2, 3e1").unwrap(), [1.0, -2.0, 30.0]);
+        assert!(parse_vec("v", "1,2").is_err());
+        assert!(parse_vec("v", "1,nan,2").is_err());
+    }
+}

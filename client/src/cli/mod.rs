@@ -1,0 +1,177 @@
+//! The CLI's commands: parsing ([`Cli`]), running them against a [`Client`], and the JSON
+//! lines they print ([`json`]). `script` ([`script`]) runs the same commands on a timeline.
+
+pub mod args;
+pub mod json;
+pub mod script;
+
+use std::io::{BufWriter, Write};
+use std::time::{Duration, Instant};
+
+use keel_client::{Client, Drag, Error};
+use keel_proto::DRAG_REFRESH_MS;
+
+pub use args::{Cli, Command, DragArgs};
+
+pub fn run(cli: Cli) -> Result<(), Error> {
+    let timeout = args::parse_duration(&cli.timeout).map_err(Error::Invalid)?;
+    // Check what can be checked before connecting.
+    if let Command::Drag(d) = &cli.command {
+        d.effect().map_err(Error::Invalid)?;
+    }
+    let mut c = Client::connect(&cli.namespace, timeout)?;
+    execute(&mut c, &cli.command)
+}
+
+/// Runs one command to its end.
+pub fn execute(c: &mut Client, cmd: &Command) -> Result<(), Error> {
+    match cmd {
+        Command::Status => print_status(c.ping()?),
+        Command::Pause => print_status(c.pause()?),
+        Command::Resume => print_status(c.resume()?),
+        Command::Step { n } => print_status(c.step(*n)?),
+        Command::Reset => print_status(c.reset()?),
+        Command::Load { file } => print_status(load(c, file)?),
+        Command::Set { path_value } => print_status(c.set(path_value)?),
+        Command::Rate { hz } => print_status(c.set_rate(*hz)?),
+        Command::Shutdown => print_status(c.shutdown()?),
+        Command::Watch { stats, count } => watch(c, *stats, *count),
+        Command::Record { out, duration } => record(c, out, duration.as_deref()),
+        Command::Drag(d) => drag(c, d),
+        Command::Script { file } => script::run_file(c, file),
+    }
+}
+
+fn print_status(s: keel_client::Status) -> Result<(), Error> {
+    println!("{}", json::status(&s));
+    Ok(())
+}
+
+/// Sends the file's text (the server may not see the client's files); a file too big for
+/// a request goes by absolute path instead.
+pub fn load(c: &mut Client, file: &str) -> Result<keel_client::Status, Error> {
+    let text = std::fs::read_to_string(file)
+        .map_err(|e| Error::Invalid(format!("{file}: cannot read: {e}")))?;
+    if text.len() <= keel_proto::CONTROL_TEXT_MAX {
+        c.load_text(&text)
+    } else {
+        let abs =
+            std::fs::canonicalize(file).map_err(|e| Error::Invalid(format!("{file}: {e}")))?;
+        c.load_path(&abs.to_string_lossy())
+    }
+}
+
+fn watch(c: &mut Client, stats: bool, count: Option<u64>) -> Result<(), Error> {
+    let mut out = std::io::stdout().lock();
+    let mut printed = 0;
+    let forever = Duration::from_secs(365 * 24 * 3600);
+    while count.is_none_or(|n| printed < n) {
+        let line = if stats {
+            match c.wait_stats(forever) {
+                Ok(s) => json::stats(&s),
+                Err(Error::Interrupted) => break,
+                Err(e) => return Err(e),
+            }
+        } else {
+            match c.wait_state(forever) {
+                Ok(s) => json::state(&s),
+                Err(Error::Interrupted) => break,
+                Err(e) => return Err(e),
+            }
+        };
+        // A closed pipe (`| head`) ends the watch quietly.
+        if writeln!(out, "{line}").and_then(|_| out.flush()).is_err() {
+            break;
+        }
+        printed += 1;
+    }
+    Ok(())
+}
+
+fn record(c: &mut Client, out: &str, duration: Option<&str>) -> Result<(), Error> {
+    let limit = duration
+        .map(args::parse_duration)
+        .transpose()
+        .map_err(Error::Invalid)?;
+    let file = std::fs::File::create(out).map_err(|e| Error::Invalid(format!("{out}: {e}")))?;
+    let mut w = BufWriter::new(file);
+    let start = Instant::now();
+    let mut lines = 0u64;
+    loop {
+        let left = match limit {
+            Some(l) => l.saturating_sub(start.elapsed()),
+            None => Duration::from_secs(365 * 24 * 3600),
+        };
+        if left.is_zero() {
+            break;
+        }
+        match c.wait_state(left) {
+            Ok(s) => {
+                writeln!(w, "{}", json::state(&s))
+                    .map_err(|e| Error::Invalid(format!("{out}: {e}")))?;
+                lines += 1;
+            }
+            Err(Error::Timeout(_)) | Err(Error::Interrupted) => break,
+            Err(e) => return Err(e),
+        }
+    }
+    w.flush()
+        .map_err(|e| Error::Invalid(format!("{out}: {e}")))?;
+    eprintln!("keel: recorded {lines} states to {out}");
+    Ok(())
+}
+
+/// Starts a drag and confirms the server took it: a refused drag shows up as a rise of
+/// `rejected_drags` in the stats of the following ticks.
+pub fn start_drag(c: &mut Client, d: &DragArgs) -> Result<Drag, Error> {
+    let (force, target) = d.effect().map_err(Error::Invalid)?;
+    let n = c.ping()?.particle_count;
+    if d.particle >= n {
+        return Err(Error::Invalid(format!(
+            "--particle {}: out of range, the scene has {n} particles",
+            d.particle
+        )));
+    }
+    let before = c.wait_stats(Duration::from_secs(5))?;
+    let drag = match (force, target) {
+        (Some(f), _) => c.drag_force(d.particle, f)?,
+        (_, Some(t)) => c.drag_to(d.particle, t, d.stiffness)?,
+        _ => unreachable!("effect() gives one of them"),
+    };
+    // Two ticks later the command has been seen.
+    let after = c.wait_stats_where(Duration::from_secs(5), |s| s.tick >= before.tick + 2)?;
+    if after.rejected_drags > before.rejected_drags {
+        return Err(Error::Refused(
+            "the drag was rejected (a value beyond the server's limits?)".into(),
+        ));
+    }
+    Ok(drag)
+}
+
+fn drag(c: &mut Client, d: &DragArgs) -> Result<(), Error> {
+    let limit = d
+        .r#for
+        .as_deref()
+        .map(args::parse_duration)
+        .transpose()
+        .map_err(Error::Invalid)?;
+    let mut drag = start_drag(c, d)?;
+    let start = Instant::now();
+    let refresh = Duration::from_millis(DRAG_REFRESH_MS);
+    let result = loop {
+        let left = limit.map(|l| l.saturating_sub(start.elapsed()));
+        if left.is_some_and(|l| l.is_zero()) {
+            break Ok(());
+        }
+        match c.idle(left.map_or(refresh, |l| l.min(refresh))) {
+            Ok(true) => {}
+            Ok(false) => break Ok(()), // Ctrl-C ends the drag
+            Err(e) => break Err(e),
+        }
+        if let Err(e) = c.refresh(&mut drag) {
+            break Err(e);
+        }
+    };
+    let released = c.release(drag);
+    result.and(released)
+}

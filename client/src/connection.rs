@@ -1,0 +1,687 @@
+//! The connection to one server: its ports, the control round trip, drags and the waits.
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::config::Config;
+use iceoryx2::port::client::Client as RrClient;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
+
+use keel_proto::services::{self, update, CONTROL_TIMEOUT};
+use keel_proto::{action, drag_kind, join_id, op, split_id, ControlRequest, ControlResponse};
+use keel_proto::{DragCommand, Namespace, Particle, SceneHeader, SceneItem, StateHeader, Stats};
+
+use crate::error::{ipc, Error};
+
+type S = ipc::Service;
+
+/// How long a wait blocks at most before it checks the server's liveness again.
+const WAIT_SLICE: Duration = Duration::from_millis(100);
+/// How often the server node's liveness is looked up while waiting.
+const ALIVE_CHECK: Duration = Duration::from_millis(250);
+
+/// The server's state as a control answer reports it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Status {
+    pub tick: u64,
+    pub steps: u64,
+    pub generation: u64,
+    pub particle_count: u64,
+    pub rate_hz: f64,
+    pub paused: bool,
+    pub message: String,
+}
+
+impl From<&ControlResponse> for Status {
+    fn from(r: &ControlResponse) -> Self {
+        Status {
+            tick: r.tick,
+            steps: r.steps,
+            generation: r.generation,
+            particle_count: r.particle_count,
+            rate_hz: r.rate_hz,
+            paused: r.paused != 0,
+            message: r.message().to_string(),
+        }
+    }
+}
+
+/// A copy of one published state.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StateSample {
+    pub header: StateHeader,
+    pub particles: Vec<Particle>,
+}
+
+/// A copy of the published topology.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SceneTopology {
+    pub header: SceneHeader,
+    pub items: Vec<SceneItem>,
+}
+
+impl SceneTopology {
+    pub fn edges(&self) -> impl Iterator<Item = (u32, u32)> + '_ {
+        self.items
+            .iter()
+            .filter(|i| i.kind == keel_proto::item::EDGE)
+            .map(|i| (i.a, i.b))
+    }
+
+    pub fn pinned(&self) -> impl Iterator<Item = u32> + '_ {
+        self.items
+            .iter()
+            .filter(|i| i.kind == keel_proto::item::PIN)
+            .map(|i| i.a)
+    }
+}
+
+/// A drag this client holds: the last command sent, resent by [`Client::refresh`].
+#[derive(Clone, Debug)]
+pub struct Drag {
+    cmd: DragCommand,
+}
+
+impl Drag {
+    pub fn particle(&self) -> u64 {
+        self.cmd.particle
+    }
+
+    pub fn handle(&self) -> u32 {
+        self.cmd.handle
+    }
+}
+
+pub struct Client {
+    ns: Namespace,
+    // Ports first: they must go before their services and the node.
+    control: RrClient<S, ControlRequest, (), ControlResponse, ()>,
+    control_request: Notifier<S>,
+    control_reply: Listener<S>,
+    updates: Listener<S>,
+    drag: Option<Publisher<S, DragCommand, ()>>,
+    state: Option<Subscriber<S, [Particle], StateHeader>>,
+    scene: Option<Subscriber<S, [SceneItem], SceneHeader>>,
+    stats: Option<Subscriber<S, Stats, ()>>,
+    state_service: publish_subscribe::PortFactory<S, [Particle], StateHeader>,
+    scene_service: publish_subscribe::PortFactory<S, [SceneItem], SceneHeader>,
+    stats_service: publish_subscribe::PortFactory<S, Stats, ()>,
+    drag_service: publish_subscribe::PortFactory<S, DragCommand, ()>,
+    _control_service: request_response::PortFactory<S, ControlRequest, (), ControlResponse, ()>,
+    _events: [event::PortFactory<S>; 3],
+    node: Node<S>,
+    config: Config,
+    server_node: u128,
+    last_alive_check: Instant,
+    next_handle: u32,
+    seq: u64,
+    latest_scene: Option<SceneTopology>,
+    /// The particle count of the server's scene at the last answer.
+    pub particle_count: u64,
+}
+
+struct Services {
+    state: publish_subscribe::PortFactory<S, [Particle], StateHeader>,
+    scene: publish_subscribe::PortFactory<S, [SceneItem], SceneHeader>,
+    stats: publish_subscribe::PortFactory<S, Stats, ()>,
+    drag: publish_subscribe::PortFactory<S, DragCommand, ()>,
+    control: request_response::PortFactory<S, ControlRequest, (), ControlResponse, ()>,
+    updates: event::PortFactory<S>,
+    request: event::PortFactory<S>,
+    reply: event::PortFactory<S>,
+}
+
+/// Opens (never creates: only the server does) every service of the namespace.
+fn open_services(node: &Node<S>, ns: &Namespace) -> Result<Services, String> {
+    let e = |what: &str, err: &dyn std::fmt::Debug| format!("{what}: {err:?}");
+    Ok(Services {
+        state: services::state(node, ns)
+            .open()
+            .map_err(|x| e("state", &x))?,
+        scene: services::scene(node, ns)
+            .open()
+            .map_err(|x| e("scene", &x))?,
+        stats: services::stats(node, ns)
+            .open()
+            .map_err(|x| e("stats", &x))?,
+        drag: services::drag(node, ns).open().map_err(|x| e("drag", &x))?,
+        control: services::control(node, ns)
+            .open()
+            .map_err(|x| e("control", &x))?,
+        updates: services::updates(node, ns)
+            .open()
+            .map_err(|x| e("updates", &x))?,
+        request: services::control_request(node, ns)
+            .open()
+            .map_err(|x| e("control-request", &x))?,
+        reply: services::control_reply(node, ns)
+            .open()
+            .map_err(|x| e("control-reply", &x))?,
+    })
+}
+
+impl Client {
+    /// Connects to the server of `namespace`, waiting up to `timeout` for it to appear and
+    /// answer. Fails with [`Error::NoServer`] when it does not.
+    pub fn connect(namespace: &str, timeout: Duration) -> Result<Client, Error> {
+        iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
+        let ns = Namespace::new(namespace).map_err(|e| Error::Invalid(e.to_string()))?;
+        let config = ns.config();
+        let node = NodeBuilder::new()
+            .name(&NodeName::new("keel-client").map_err(ipc("node name"))?)
+            .config(&config)
+            // The CLI handles Ctrl-C itself through node.wait().
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<S>()
+            .map_err(ipc("cannot create the iceoryx2 node"))?;
+        let start = Instant::now();
+        let svc = loop {
+            match open_services(&node, &ns) {
+                Ok(s) => break s,
+                Err(detail) if start.elapsed() >= timeout => {
+                    return Err(Error::NoServer {
+                        namespace: ns.to_string(),
+                        detail: format!("waited {timeout:?}; {detail}"),
+                    })
+                }
+                Err(_) => std::thread::sleep(Duration::from_millis(20)),
+            }
+        };
+        let control = svc
+            .control
+            .client_builder()
+            .create()
+            .map_err(ipc("control client"))?;
+        let control_request = svc
+            .request
+            .notifier_builder()
+            .create()
+            .map_err(ipc("control-request notifier"))?;
+        let control_reply = svc
+            .reply
+            .listener_builder()
+            .create()
+            .map_err(ipc("control-reply listener"))?;
+        let updates = svc
+            .updates
+            .listener_builder()
+            .create()
+            .map_err(ipc("updates listener"))?;
+        let mut c = Client {
+            ns,
+            control,
+            control_request,
+            control_reply,
+            updates,
+            drag: None,
+            state: None,
+            scene: None,
+            stats: None,
+            state_service: svc.state,
+            scene_service: svc.scene,
+            stats_service: svc.stats,
+            drag_service: svc.drag,
+            _control_service: svc.control,
+            _events: [svc.updates, svc.request, svc.reply],
+            node,
+            config,
+            server_node: 0,
+            last_alive_check: Instant::now(),
+            next_handle: 0,
+            seq: 0,
+            latest_scene: None,
+            particle_count: 0,
+        };
+        // Services can outlive a crashed server: only an answer proves one is there.
+        let left = timeout.saturating_sub(start.elapsed());
+        match c.request(
+            ControlRequest::new(op::PING),
+            left.max(Duration::from_millis(500)),
+        ) {
+            Ok(_) => Ok(c),
+            Err(Error::Timeout(_)) => Err(Error::NoServer {
+                namespace: c.ns.to_string(),
+                detail: "its services exist but nobody answers".into(),
+            }),
+            Err(e) => Err(e),
+        }
+    }
+
+    pub fn namespace(&self) -> &str {
+        self.ns.as_str()
+    }
+
+    /// The iceoryx2 node of this client (its id goes into drag commands).
+    pub fn node_id(&self) -> u128 {
+        self.node.id().value()
+    }
+
+    // ---- control ---------------------------------------------------------------------
+
+    /// Sends a control request and waits for its answer.
+    pub fn request(&mut self, req: ControlRequest, timeout: Duration) -> Result<Status, Error> {
+        let start = Instant::now();
+        let mut pending = self.send_request(&req)?;
+        loop {
+            // Sent before the server's port existed (it is starting): nobody will answer
+            // this one, so send it again.
+            if pending.number_of_server_connections() == 0 {
+                std::thread::sleep(Duration::from_millis(10));
+                self.check_alive()?;
+                if start.elapsed() >= timeout {
+                    return Err(Error::Timeout("no server took the control request".into()));
+                }
+                pending = self.send_request(&req)?;
+                continue;
+            }
+            if let Some(resp) = pending.receive().map_err(ipc("receiving an answer"))? {
+                let r = resp.payload();
+                self.server_node = join_id(r.server_node);
+                self.particle_count = r.particle_count;
+                let status = Status::from(r);
+                return if r.ok == 1 {
+                    Ok(status)
+                } else {
+                    Err(Error::Refused(status.message))
+                };
+            }
+            let left = timeout.saturating_sub(start.elapsed());
+            if left.is_zero() {
+                return Err(Error::Timeout("no answer to the control request".into()));
+            }
+            let _ = self.control_reply.timed_wait(|_| {}, left.min(WAIT_SLICE));
+            self.check_alive()?;
+        }
+    }
+
+    fn send_request(
+        &mut self,
+        req: &ControlRequest,
+    ) -> Result<
+        iceoryx2::pending_response::PendingResponse<S, ControlRequest, (), ControlResponse, ()>,
+        Error,
+    > {
+        let pending = self
+            .control
+            .send_copy(*req)
+            .map_err(ipc("sending a control request"))?;
+        let _ = self.control_request.notify();
+        Ok(pending)
+    }
+
+    fn simple(&mut self, op: u32) -> Result<Status, Error> {
+        self.request(ControlRequest::new(op), CONTROL_TIMEOUT)
+    }
+
+    pub fn ping(&mut self) -> Result<Status, Error> {
+        self.simple(op::PING)
+    }
+
+    pub fn pause(&mut self) -> Result<Status, Error> {
+        self.simple(op::PAUSE)
+    }
+
+    pub fn resume(&mut self) -> Result<Status, Error> {
+        self.simple(op::RESUME)
+    }
+
+    pub fn reset(&mut self) -> Result<Status, Error> {
+        self.simple(op::RESET)
+    }
+
+    pub fn shutdown(&mut self) -> Result<Status, Error> {
+        self.simple(op::SHUTDOWN)
+    }
+
+    /// Advances exactly `n` ticks (the server must be paused); answers when they are done.
+    pub fn step(&mut self, n: u64) -> Result<Status, Error> {
+        let mut r = ControlRequest::new(op::STEP);
+        r.count = n;
+        // The ticks run on the schedule: allow for them at a slow rate.
+        let status = self.ping()?;
+        let run = Duration::from_secs_f64(n as f64 / status.rate_hz.max(0.1));
+        self.request(r, CONTROL_TIMEOUT + run * 2)
+    }
+
+    pub fn set_rate(&mut self, hz: f64) -> Result<Status, Error> {
+        let mut r = ControlRequest::new(op::SET_RATE);
+        r.value = hz;
+        self.request(r, CONTROL_TIMEOUT)
+    }
+
+    /// Sets a scene value by dotted path: `PATH=VALUE`.
+    pub fn set(&mut self, path_value: &str) -> Result<Status, Error> {
+        let r = ControlRequest::with_text(op::SET_VALUE, path_value).map_err(Error::Invalid)?;
+        self.request(r, CONTROL_TIMEOUT)
+    }
+
+    /// Loads a scene from its TOML text.
+    pub fn load_text(&mut self, text: &str) -> Result<Status, Error> {
+        let r = ControlRequest::with_text(op::LOAD_TEXT, text).map_err(Error::Invalid)?;
+        self.request(r, CONTROL_TIMEOUT)
+    }
+
+    /// Loads a scene file the server reads itself (give an absolute path).
+    pub fn load_path(&mut self, path: &str) -> Result<Status, Error> {
+        let r = ControlRequest::with_text(op::LOAD_PATH, path).map_err(Error::Invalid)?;
+        self.request(r, CONTROL_TIMEOUT)
+    }
+
+    // ---- liveness --------------------------------------------------------------------
+
+    /// Fails with [`Error::ServerGone`] when the server's node no longer lives. Looks it up
+    /// at most every 250 ms; cheap to call often.
+    pub fn check_alive(&mut self) -> Result<(), Error> {
+        if self.server_node == 0 || self.last_alive_check.elapsed() < ALIVE_CHECK {
+            return Ok(());
+        }
+        self.last_alive_check = Instant::now();
+        let id = self.server_node;
+        let mut alive = false;
+        let listed = Node::<S>::list(&self.config, |state| {
+            if let NodeState::Alive(view) = &state {
+                if iceoryx2::node::NodeView::id(view).value() == id {
+                    alive = true;
+                    return CallbackProgression::Stop;
+                }
+            }
+            CallbackProgression::Continue
+        });
+        if listed.is_ok() && !alive {
+            return Err(self.gone());
+        }
+        Ok(())
+    }
+
+    fn gone(&self) -> Error {
+        Error::ServerGone {
+            namespace: self.ns.to_string(),
+        }
+    }
+
+    /// Blocks on the server's update events until `poll` yields, the timeout passes, or the
+    /// server goes away.
+    fn wait_until<T>(
+        &mut self,
+        timeout: Duration,
+        mut poll: impl FnMut(&mut Self) -> Result<Option<T>, Error>,
+        what: &str,
+    ) -> Result<T, Error> {
+        let start = Instant::now();
+        loop {
+            if let Some(v) = poll(self)? {
+                return Ok(v);
+            }
+            let left = timeout.saturating_sub(start.elapsed());
+            if left.is_zero() {
+                return Err(Error::Timeout(format!("no {what} within {timeout:?}")));
+            }
+            let mut bye = false;
+            let r = self.updates.timed_wait(
+                |e| bye |= e.id.as_value() == update::BYE,
+                left.min(WAIT_SLICE),
+            );
+            if bye {
+                return Err(self.gone());
+            }
+            if r.is_err() {
+                // A signal (Ctrl-C) interrupted the wait.
+                return Err(Error::Timeout(format!(
+                    "interrupted while waiting for {what}"
+                )));
+            }
+            self.check_alive()?;
+        }
+    }
+
+    /// Waits up to `d` doing nothing but watching the server; false when Ctrl-C was pressed.
+    pub fn idle(&mut self, d: Duration) -> Result<bool, Error> {
+        let start = Instant::now();
+        loop {
+            let left = d.saturating_sub(start.elapsed());
+            if left.is_zero() {
+                return Ok(true);
+            }
+            if self.node.wait(left.min(WAIT_SLICE)).is_err() {
+                return Ok(false);
+            }
+            let mut bye = false;
+            let _ = self
+                .updates
+                .try_wait(|e| bye |= e.id.as_value() == update::BYE);
+            if bye {
+                return Err(self.gone());
+            }
+            self.check_alive()?;
+        }
+    }
+
+    // ---- state, scene, stats -------------------------------------------------------------
+
+    fn state_port(&mut self) -> Result<&Subscriber<S, [Particle], StateHeader>, Error> {
+        if self.state.is_none() {
+            let s = self
+                .state_service
+                .subscriber_builder()
+                .create()
+                .map_err(ipc("state subscriber"))?;
+            self.state = Some(s);
+        }
+        Ok(self.state.as_ref().expect("just created"))
+    }
+
+    /// Subscribes to the state now (a late joiner gets the latest state at once).
+    pub fn subscribe_state(&mut self) -> Result<(), Error> {
+        self.state_port().map(|_| ())
+    }
+
+    /// The newest state that arrived since the last call, if any (never blocks).
+    pub fn try_state(&mut self) -> Result<Option<StateSample>, Error> {
+        let port = self.state_port()?;
+        let mut latest = None;
+        while let Some(sample) = port.receive().map_err(ipc("receiving the state"))? {
+            let header = *sample.user_header();
+            let n = (header.particle_count as usize).min(sample.payload().len());
+            latest = Some(StateSample {
+                header,
+                particles: sample.payload()[..n].to_vec(),
+            });
+        }
+        Ok(latest)
+    }
+
+    /// Waits for the next state (the latest one at once for a new subscriber).
+    pub fn wait_state(&mut self, timeout: Duration) -> Result<StateSample, Error> {
+        self.subscribe_state()?;
+        self.wait_until(timeout, |c| c.try_state(), "state")
+    }
+
+    /// Waits for a state that satisfies `pred`.
+    pub fn wait_state_where(
+        &mut self,
+        timeout: Duration,
+        mut pred: impl FnMut(&StateSample) -> bool,
+    ) -> Result<StateSample, Error> {
+        self.subscribe_state()?;
+        self.wait_until(
+            timeout,
+            |c| Ok(c.try_state()?.filter(|s| pred(s))),
+            "matching state",
+        )
+    }
+
+    fn try_scene(&mut self) -> Result<Option<SceneTopology>, Error> {
+        if self.scene.is_none() {
+            let s = self
+                .scene_service
+                .subscriber_builder()
+                .create()
+                .map_err(ipc("scene subscriber"))?;
+            self.scene = Some(s);
+        }
+        let port = self.scene.as_ref().expect("just created");
+        let mut fresh = None;
+        while let Some(sample) = port.receive().map_err(ipc("receiving the scene"))? {
+            fresh = Some(SceneTopology {
+                header: *sample.user_header(),
+                items: sample.payload().to_vec(),
+            });
+        }
+        if fresh.is_some() {
+            self.latest_scene = fresh.clone();
+        }
+        Ok(fresh)
+    }
+
+    /// The newest topology: at once when known, else waits for it.
+    pub fn scene(&mut self, timeout: Duration) -> Result<SceneTopology, Error> {
+        self.try_scene()?;
+        if let Some(s) = &self.latest_scene {
+            return Ok(s.clone());
+        }
+        self.wait_until(timeout, |c| c.try_scene(), "scene")
+    }
+
+    /// Waits for a topology newer than `generation`.
+    pub fn wait_scene_after(
+        &mut self,
+        generation: u64,
+        timeout: Duration,
+    ) -> Result<SceneTopology, Error> {
+        self.wait_until(
+            timeout,
+            |c| {
+                c.try_scene()?;
+                Ok(c.latest_scene
+                    .clone()
+                    .filter(|s| s.header.generation > generation))
+            },
+            "new scene",
+        )
+    }
+
+    /// The newest stats sample since the last call, if any.
+    pub fn try_stats(&mut self) -> Result<Option<Stats>, Error> {
+        if self.stats.is_none() {
+            let s = self
+                .stats_service
+                .subscriber_builder()
+                .create()
+                .map_err(ipc("stats subscriber"))?;
+            self.stats = Some(s);
+        }
+        let port = self.stats.as_ref().expect("just created");
+        let mut latest = None;
+        while let Some(sample) = port.receive().map_err(ipc("receiving stats"))? {
+            latest = Some(*sample.payload());
+        }
+        Ok(latest)
+    }
+
+    pub fn wait_stats(&mut self, timeout: Duration) -> Result<Stats, Error> {
+        self.wait_until(timeout, |c| c.try_stats(), "stats")
+    }
+
+    /// Waits for stats that satisfy `pred`.
+    pub fn wait_stats_where(
+        &mut self,
+        timeout: Duration,
+        mut pred: impl FnMut(&Stats) -> bool,
+    ) -> Result<Stats, Error> {
+        self.wait_until(
+            timeout,
+            |c| Ok(c.try_stats()?.filter(|s| pred(s))),
+            "matching stats",
+        )
+    }
+
+    // ---- drags ---------------------------------------------------------------------------
+
+    /// Sends one drag command as is (no checks: the server validates).
+    pub fn send_drag_command(&mut self, mut cmd: DragCommand) -> Result<(), Error> {
+        if self.drag.is_none() {
+            let p = self
+                .drag_service
+                .publisher_builder()
+                .create()
+                .map_err(ipc("drag publisher"))?;
+            self.drag = Some(p);
+        }
+        self.seq += 1;
+        cmd.seq = self.seq;
+        if cmd.client_node == [0; 2] {
+            cmd.client_node = split_id(self.node_id());
+        }
+        self.drag
+            .as_ref()
+            .expect("just created")
+            .send_copy(cmd)
+            .map_err(ipc("sending a drag"))?;
+        Ok(())
+    }
+
+    fn start(
+        &mut self,
+        particle: u64,
+        kind: u32,
+        vector: [f64; 3],
+        stiffness: f64,
+    ) -> Result<Drag, Error> {
+        self.next_handle += 1;
+        let cmd = DragCommand {
+            handle: self.next_handle,
+            action: action::START,
+            kind,
+            particle,
+            vector,
+            stiffness,
+            ..Default::default()
+        };
+        self.send_drag_command(cmd)?;
+        Ok(Drag { cmd })
+    }
+
+    /// Starts a constant force (N) on a particle. Refresh it within the lease (500 ms).
+    pub fn drag_force(&mut self, particle: u64, force: [f64; 3]) -> Result<Drag, Error> {
+        self.start(particle, drag_kind::FORCE, force, 0.0)
+    }
+
+    /// Starts a mouse spring pulling a particle to `target` (stiffness per unit mass, 1/s^2;
+    /// None for the default).
+    pub fn drag_to(
+        &mut self,
+        particle: u64,
+        target: [f64; 3],
+        stiffness: Option<f64>,
+    ) -> Result<Drag, Error> {
+        self.start(
+            particle,
+            drag_kind::SPRING,
+            target,
+            stiffness.unwrap_or(0.0),
+        )
+    }
+
+    /// Moves a drag on: the new force or target.
+    pub fn update_drag(&mut self, drag: &mut Drag, vector: [f64; 3]) -> Result<(), Error> {
+        drag.cmd.action = action::UPDATE;
+        drag.cmd.vector = vector;
+        self.send_drag_command(drag.cmd)
+    }
+
+    /// Resends the drag unchanged, so its lease does not run out.
+    pub fn refresh(&mut self, drag: &mut Drag) -> Result<(), Error> {
+        drag.cmd.action = action::UPDATE;
+        self.send_drag_command(drag.cmd)
+    }
+
+    pub fn release(&mut self, drag: Drag) -> Result<(), Error> {
+        let mut cmd = drag.cmd;
+        cmd.action = action::END;
+        self.send_drag_command(cmd)
+    }
+}

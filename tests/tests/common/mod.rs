@@ -1,0 +1,233 @@
+//! The harness of the interactive tests: the real `keel-server` and `keel` binaries, each
+//! test under its own namespace.
+//!
+//! Finding the binaries: integration tests of one crate cannot see the binaries of another
+//! (`CARGO_BIN_EXE_*` is per package), so the harness runs `cargo build --bins -p keel-server
+//! -p keel-client` once per test process (a no-op when they are fresh; the `cargo` that runs
+//! the tests is `env!("CARGO")`), in the profile of the test executable, and takes them from
+//! the target directory next to it: `<target>/<profile>/deps/<test>` -> `<target>/<profile>`.
+//! `CARGO_TARGET_DIR` is honoured because the inner cargo inherits the environment.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use keel_client::Client;
+
+/// Generous: the machine may be loaded; tests measure ticks, not wall time.
+pub const TIMEOUT: Duration = Duration::from_secs(30);
+
+fn bin_dir() -> &'static PathBuf {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let exe = std::env::current_exe().expect("the test executable's path");
+        let dir = exe
+            .parent()
+            .and_then(Path::parent)
+            .expect("<target>/<profile>/deps/<test>")
+            .to_path_buf();
+        let release = dir.file_name().is_some_and(|n| n == "release");
+        let workspace = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let mut cmd = Command::new(option_env!("CARGO").unwrap_or("cargo"));
+        cmd.current_dir(&workspace).args([
+            "build",
+            "--bins",
+            "-p",
+            "keel-server",
+            "-p",
+            "keel-client",
+        ]);
+        if release {
+            cmd.arg("--release");
+        }
+        let status = cmd.status().expect("running cargo build for the binaries");
+        assert!(
+            status.success(),
+            "cargo build of keel-server and keel failed"
+        );
+        dir
+    })
+}
+
+pub fn server_bin() -> PathBuf {
+    bin_dir().join("keel-server")
+}
+
+pub fn keel_bin() -> PathBuf {
+    bin_dir().join("keel")
+}
+
+pub fn scene(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../scenes")
+        .join(name)
+}
+
+/// A namespace no other test (or test run) uses.
+pub fn namespace(tag: &str) -> String {
+    static N: AtomicU32 = AtomicU32::new(0);
+    format!(
+        "t-{tag}-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    )
+}
+
+/// A scene written to a temporary file (the server takes a path).
+pub fn scene_file(ns: &str, text: &str) -> PathBuf {
+    let p = std::env::temp_dir().join(format!("keel-test-{ns}.toml"));
+    std::fs::write(&p, text).expect("writing a scene file");
+    p
+}
+
+/// Free particles on the x axis, no effects at all: a force is all that moves them.
+pub fn free_particles(n: usize) -> String {
+    let mut s = String::from(
+        "name = \"free\"\n[integrator]\nmethod = \"implicit-euler\"\ndt = 0.016666666666666666\n",
+    );
+    for i in 0..n {
+        s += &format!("[[particles]]\nposition = [{i}.0, 0.0, 0.0]\nmass = 1.0\n");
+    }
+    s
+}
+
+pub struct Server {
+    pub ns: String,
+    child: Option<Child>,
+}
+
+impl Server {
+    /// Starts `keel-server run` with these arguments under a fresh namespace and waits until
+    /// it answers.
+    pub fn start(tag: &str, args: &[&str]) -> Server {
+        let ns = namespace(tag);
+        Self::start_in(&ns, args)
+    }
+
+    pub fn start_in(ns: &str, args: &[&str]) -> Server {
+        let child = Command::new(server_bin())
+            .args(["run", "--namespace", ns])
+            .args(args)
+            .stdin(Stdio::null())
+            .spawn()
+            .expect("starting keel-server");
+        let s = Server {
+            ns: ns.to_string(),
+            child: Some(child),
+        };
+        // Ready when a client gets an answer.
+        s.client();
+        s
+    }
+
+    pub fn with_scene(tag: &str, scene: &Path, extra: &[&str]) -> Server {
+        let path = scene.to_str().expect("a UTF-8 path");
+        let mut args = vec!["--scene", path];
+        args.extend_from_slice(extra);
+        Self::start(tag, &args)
+    }
+
+    pub fn client(&self) -> Client {
+        Client::connect(&self.ns, TIMEOUT).expect("connecting to the test server")
+    }
+
+    /// Runs `keel --namespace NS ARGS...` to its end.
+    pub fn keel(&self, args: &[&str]) -> Output {
+        Command::new(keel_bin())
+            .args(["--namespace", &self.ns, "--timeout", "20s"])
+            .args(args)
+            .stdin(Stdio::null())
+            .output()
+            .expect("running keel")
+    }
+
+    /// Starts `keel --namespace NS ARGS...` in the background.
+    pub fn spawn_keel(&self, args: &[&str], stdout: Stdio) -> Child {
+        Command::new(keel_bin())
+            .args(["--namespace", &self.ns, "--timeout", "20s"])
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(stdout)
+            .spawn()
+            .expect("starting keel")
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.as_ref().expect("running").id()
+    }
+
+    /// Sends a signal by name (TERM, KILL, STOP, CONT) to the server.
+    pub fn signal(&self, sig: &str) {
+        signal(self.pid(), sig);
+    }
+
+    /// Waits for the server to exit (after a signal or shutdown); its exit status.
+    pub fn wait_exit(&mut self) -> std::process::ExitStatus {
+        let mut child = self.child.take().expect("running");
+        let start = Instant::now();
+        loop {
+            if let Some(st) = child.try_wait().expect("waiting for the server") {
+                return st;
+            }
+            if start.elapsed() > TIMEOUT {
+                let _ = child.kill();
+                panic!("the server did not exit");
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        if let Some(child) = &self.child {
+            signal(child.id(), "TERM");
+            let _ = self.wait_exit();
+        }
+    }
+}
+
+pub fn signal(pid: u32, sig: &str) {
+    let ok = Command::new("kill")
+        .args([&format!("-{sig}"), &pid.to_string()])
+        .status()
+        .expect("running kill")
+        .success();
+    assert!(ok, "kill -{sig} {pid} failed");
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Files under /dev/shm and the iceoryx2 temp folder that belong to the namespace.
+pub fn leftovers(ns: &str) -> Vec<String> {
+    let prefix = format!("keel.{ns}.");
+    let mut out = Vec::new();
+    let mut scan = |dir: &Path| {
+        let Ok(rd) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in rd.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with(&prefix) {
+                out.push(e.path().display().to_string());
+            }
+        }
+    };
+    scan(Path::new("/dev/shm"));
+    let tmp = std::env::temp_dir().join("iceoryx2");
+    for sub in ["nodes", "services"] {
+        scan(&tmp.join(sub));
+    }
+    if let Ok(rd) = std::fs::read_dir(tmp.join("nodes")) {
+        for e in rd.flatten() {
+            scan(&e.path());
+        }
+    }
+    out
+}

@@ -1,0 +1,426 @@
+//! The interactive server, end to end: the real `keel-server run` driven by client
+//! processes (`keel`) and by the client library, each test under its own namespace.
+//! Assertions count ticks and steps, never wall time; timeouts are generous.
+
+mod common;
+
+use std::process::Stdio;
+use std::time::Duration;
+
+use common::*;
+use keel_client::Error;
+use keel_proto::{action, drag_kind, op, ControlRequest, DragCommand};
+
+const WAIT: Duration = TIMEOUT;
+
+fn particle_on_line(tag: &str, extra: &[&str]) -> Server {
+    // The scene's own constant force is switched off: only the drag pulls.
+    let mut args = vec!["--set", "effects.constant_forces.0.force=[0.0, 0.0, 0.0]"];
+    args.extend_from_slice(extra);
+    Server::with_scene(tag, &scene("particle-on-line.toml"), &args)
+}
+
+#[test]
+fn a_drag_pulls_the_particle_along_the_line_and_stops_accelerating_when_released() {
+    // A long lease: the test steps by hand and must not race it.
+    let server = particle_on_line("line", &["--paused", "--lease-ms", "60000"]);
+    let mut c = server.client();
+    let s0 = c.wait_state(WAIT).expect("the initial state");
+    assert_eq!(s0.particles[0].velocity, [0.0; 3]);
+
+    // F = (60, 30, 0) N on 1 kg: x accelerates at 60 m/s^2, the penalty holds y near 0.
+    let drag = c.drag_force(0, [60.0, 30.0, 0.0]).unwrap();
+    c.wait_stats_where(WAIT, |s| s.active_drags == 1).unwrap();
+    let st = c.step(10).expect("step 10");
+    let s1 = c
+        .wait_state_where(WAIT, |s| s.header.steps == st.steps)
+        .unwrap();
+    let p = s1.particles[0];
+    let dt = 1.0 / 60.0;
+    // Backward Euler under a constant force: v = F t / m exactly.
+    assert!((p.velocity[0] - 60.0 * 10.0 * dt).abs() < 1e-6, "{p:?}");
+    assert!(p.position[0] > 0.5, "pulled along x: {p:?}");
+    assert!(p.position[1].abs() < 1e-6, "stays near the axis: {p:?}");
+    assert!(p.position[2].abs() < 1e-12, "stays in its plane: {p:?}");
+
+    c.release(drag).unwrap();
+    c.wait_stats_where(WAIT, |s| s.active_drags == 0).unwrap();
+    let st = c.step(10).unwrap();
+    let s2 = c
+        .wait_state_where(WAIT, |s| s.header.steps == st.steps)
+        .unwrap();
+    let q = s2.particles[0];
+    assert!(
+        (q.velocity[0] - p.velocity[0]).abs() < 1e-9,
+        "no acceleration after the release: {p:?} -> {q:?}"
+    );
+    assert!(q.position[0] > p.position[0] + 9.0 * dt * p.velocity[0]);
+    assert!(q.position[1].abs() < 1e-6);
+}
+
+#[test]
+fn pause_step_n_resume_advances_exactly_n_ticks() {
+    let server = Server::with_scene("step", &scene("spring-chain.toml"), &[]);
+    let mut c = server.client();
+    let paused = c.pause().unwrap();
+    assert!(paused.paused);
+    let done = c.step(7).expect("step 7");
+    assert_eq!(done.steps, paused.steps + 7);
+    // Twenty more ticks pass: nothing moves while paused.
+    let t = c.wait_stats(WAIT).unwrap().tick;
+    let later = c.wait_stats_where(WAIT, |s| s.tick >= t + 20).unwrap();
+    assert_eq!(later.steps, paused.steps + 7);
+    let s = c.wait_state(WAIT).unwrap();
+    assert_eq!(s.header.steps, paused.steps + 7);
+
+    // Step needs the pause; after resume it runs again.
+    c.resume().unwrap();
+    assert!(matches!(c.step(1), Err(Error::Refused(_))));
+    c.wait_stats_where(WAIT, |s| s.steps > paused.steps + 7 + 5)
+        .unwrap();
+}
+
+#[test]
+fn a_late_joiner_gets_the_latest_state_and_the_scene_at_once() {
+    let server = Server::with_scene("late", &scene("spring-chain.toml"), &[]);
+    let mut first = server.client();
+    first.wait_stats_where(WAIT, |s| s.steps >= 20).unwrap();
+    first.subscribe_state().unwrap();
+    let paused = first.pause().unwrap();
+    // Paused: no new state is published from here on, only the history can deliver it.
+    let last = first
+        .wait_state_where(WAIT, |s| s.header.steps == paused.steps)
+        .unwrap();
+
+    let mut late = server.client();
+    let s = late.wait_state(WAIT).expect("the history sample");
+    assert_eq!(s.header.steps, paused.steps);
+    assert_eq!(s.particles, last.particles);
+    let scene = late.scene(WAIT).expect("the scene from history");
+    assert_eq!(scene.header.name(), "spring-chain");
+    assert_eq!(scene.header.particle_count, 6);
+    let edges: Vec<_> = scene.edges().collect();
+    assert_eq!(edges, vec![(0, 1), (1, 2), (2, 3), (3, 4), (4, 5)]);
+    assert_eq!(scene.pinned().collect::<Vec<_>>(), vec![0]);
+}
+
+#[test]
+fn a_client_killed_in_mid_drag_leaves_no_force_behind() {
+    let server = Server::with_scene(
+        "kill",
+        &scene_file(&namespace("kill-scene"), &free_particles(1)),
+        &[],
+    );
+    let mut c = server.client();
+    let mut dragger = server.spawn_keel(
+        &["drag", "--particle", "0", "--force", "20,0,0"],
+        Stdio::null(),
+    );
+    c.wait_stats_where(WAIT, |s| s.active_drags == 1)
+        .expect("the drag starts");
+    // Mid-drag: the particle is accelerating.
+    let a = c.wait_state(WAIT).unwrap();
+    let b = c
+        .wait_state_where(WAIT, |s| s.header.steps > a.header.steps)
+        .unwrap();
+    assert!(b.particles[0].velocity[0] > a.particles[0].velocity[0]);
+
+    dragger.kill().unwrap(); // SIGKILL: no chance to release
+    dragger.wait().unwrap();
+    let killed_at = c.wait_stats(WAIT).unwrap();
+    let gone = c
+        .wait_stats_where(WAIT, |s| s.active_drags == 0)
+        .expect("the drag ends");
+    // Within the lease (500 ms = 30 ticks at 60 Hz), with room for a loaded machine.
+    assert!(
+        gone.tick - killed_at.tick <= 45,
+        "the drag lasted {} ticks after the kill",
+        gone.tick - killed_at.tick
+    );
+    assert_eq!(gone.expired_drags, killed_at.expired_drags + 1);
+    // No force: the velocity stays put.
+    let s1 = c
+        .wait_state_where(WAIT, |s| s.header.tick > gone.tick)
+        .unwrap();
+    let s2 = c
+        .wait_state_where(WAIT, |s| s.header.steps >= s1.header.steps + 5)
+        .unwrap();
+    assert_eq!(s1.particles[0].velocity, s2.particles[0].velocity);
+}
+
+#[test]
+fn two_clients_drag_different_particles_at_once() {
+    let server = Server::with_scene(
+        "two",
+        &scene_file(&namespace("two-scene"), &free_particles(3)),
+        &[],
+    );
+    let mut c = server.client();
+    let mut a = server.spawn_keel(
+        &["drag", "--particle", "0", "--force", "10,0,0"],
+        Stdio::null(),
+    );
+    let mut b = server.spawn_keel(
+        &[
+            "drag",
+            "--particle",
+            "2",
+            "--to",
+            "2,-5,0",
+            "--stiffness",
+            "50",
+        ],
+        Stdio::null(),
+    );
+    c.wait_stats_where(WAIT, |s| s.active_drags == 2)
+        .expect("both drags active");
+    let s0 = c.wait_state(WAIT).unwrap();
+    let s1 = c
+        .wait_state_where(WAIT, |s| s.header.steps >= s0.header.steps + 10)
+        .unwrap();
+    let (p0, p1, p2) = (s1.particles[0], s1.particles[1], s1.particles[2]);
+    assert!(p0.velocity[0] > s0.particles[0].velocity[0], "{p0:?}");
+    assert_eq!(p0.velocity[1], 0.0);
+    assert!(p2.position[1] < s0.particles[2].position[1], "{p2:?}");
+    assert!(p2.position[1] < 0.0 && p2.position[0] == 2.0, "{p2:?}");
+    assert_eq!(p1.velocity, [0.0; 3], "the undragged particle stays");
+    for child in [&mut a, &mut b] {
+        common::signal(child.id(), "INT"); // Ctrl-C: each releases its drag
+        assert!(child.wait().unwrap().success());
+    }
+    let st = c.wait_stats_where(WAIT, |s| s.active_drags == 0).unwrap();
+    assert_eq!(st.expired_drags, 0, "released, not expired");
+}
+
+#[test]
+fn bad_input_is_rejected_counted_or_answered_while_the_server_keeps_ticking() {
+    let server = particle_on_line("bad", &[]);
+    let mut c = server.client();
+    let base = c.wait_stats(WAIT).unwrap();
+
+    // Drags: every command below is refused and counted, none applied.
+    let good = DragCommand {
+        action: action::START,
+        kind: drag_kind::FORCE,
+        particle: 0,
+        vector: [1.0, 0.0, 0.0],
+        ..Default::default()
+    };
+    let bad = [
+        DragCommand {
+            particle: 1,
+            ..good
+        }, // out of range
+        DragCommand {
+            particle: u64::MAX,
+            ..good
+        },
+        DragCommand {
+            vector: [f64::NAN, 0.0, 0.0],
+            ..good
+        },
+        DragCommand {
+            vector: [0.0, f64::INFINITY, 0.0],
+            ..good
+        },
+        DragCommand {
+            vector: [1e12, 0.0, 0.0],
+            ..good
+        }, // beyond the clamp
+        DragCommand { kind: 7, ..good },   // unknown kind
+        DragCommand { action: 9, ..good }, // unknown action
+        DragCommand {
+            kind: drag_kind::SPRING,
+            stiffness: -1.0,
+            ..good
+        },
+        DragCommand {
+            kind: drag_kind::SPRING,
+            vector: [1e300, 0.0, 0.0],
+            ..good
+        }, // target beyond the clamp
+    ];
+    for cmd in bad {
+        c.send_drag_command(cmd).unwrap();
+        // One per tick, so the buffer never overflows.
+        let t = c.wait_stats(WAIT).unwrap().tick;
+        c.wait_stats_where(WAIT, |s| s.tick > t).unwrap();
+    }
+    let after = c
+        .wait_stats_where(WAIT, |s| s.rejected_drags >= base.rejected_drags + 9)
+        .unwrap();
+    assert_eq!(after.rejected_drags, base.rejected_drags + 9);
+    assert_eq!(after.active_drags, 0);
+    let s = c.wait_state(WAIT).unwrap();
+    assert_eq!(s.particles[0].velocity, [0.0; 3], "nothing was applied");
+
+    // Control: each answered with an error naming it.
+    let refused = |r: Result<keel_client::Status, Error>, needle: &str| match r {
+        Err(Error::Refused(m)) => assert!(m.contains(needle), "`{m}` lacks `{needle}`"),
+        other => panic!("expected a refusal naming `{needle}`, got {other:?}"),
+    };
+    refused(c.request(ControlRequest::new(999), WAIT), "unknown");
+    refused(c.step(3), "paused");
+    refused(c.set_rate(f64::NAN), "rate");
+    refused(c.set_rate(0.0), "rate");
+    refused(c.set("solver.nonsense=3"), "nonsense");
+    refused(c.set("no equals sign"), "PATH=VALUE");
+    refused(c.set("integrator.dt=nan"), "finite");
+    let mut long = ControlRequest::new(op::LOAD_TEXT);
+    long.text_len = u32::MAX;
+    refused(c.request(long, WAIT), "too long");
+    let mut bad_utf8 = ControlRequest::new(op::SET_VALUE);
+    bad_utf8.text[..2].copy_from_slice(&[0xff, 0xfe]);
+    bad_utf8.text_len = 2;
+    refused(c.request(bad_utf8, WAIT), "UTF-8");
+    // The answers came between two ticks: wait for the stats of a later one.
+    let now = c.ping().unwrap();
+    let st = c.wait_stats_where(WAIT, |s| s.tick > now.tick).unwrap();
+    assert_eq!(st.rejected_controls, base.rejected_controls + 9);
+
+    // The CLI says so and exits non-zero; also when there is no server.
+    let o = server.keel(&["step", "0"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("refused"), "{}", stderr(&o));
+    let o = server.keel(&[
+        "drag",
+        "--particle",
+        "0",
+        "--force",
+        "1e12,0,0",
+        "--for",
+        "1s",
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("rejected"), "{}", stderr(&o));
+    let o = server.keel(&["drag", "--particle", "0", "--force", "1,x,0"]);
+    assert!(!o.status.success());
+    let o = std::process::Command::new(keel_bin())
+        .args([
+            "--namespace",
+            &namespace("nobody"),
+            "--timeout",
+            "200ms",
+            "status",
+        ])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("no keel server"), "{}", stderr(&o));
+
+    // Still ticking and stepping.
+    let end = c.wait_stats(WAIT).unwrap();
+    c.wait_stats_where(WAIT, |s| s.steps >= end.steps + 10)
+        .expect("the server keeps stepping");
+}
+
+#[test]
+fn a_subscriber_that_stops_reading_does_not_slow_the_tick() {
+    let server = Server::with_scene("slow", &scene("spring-chain.toml"), &["--rate", "200"]);
+    // Two stalled readers: a library subscriber never read, and a `keel watch` process whose
+    // stdout nobody reads (it blocks on the full pipe and stops taking samples).
+    let mut stalled = server.client();
+    stalled.subscribe_state().unwrap();
+    let mut watch = server.spawn_keel(&["watch"], Stdio::piped());
+
+    let mut c = server.client();
+    let first = c.wait_state(WAIT).unwrap();
+    let mut last = first.header.tick;
+    for _ in 0..400 {
+        let s = c
+            .wait_state_where(WAIT, |s| s.header.tick > last)
+            .expect("states keep coming");
+        last = s.header.tick;
+    }
+    let stats = c.wait_stats(WAIT).unwrap();
+    // 400 states in a row, and the ticks never waited on the stalled readers (a blocked
+    // send would hang; the bound only allows for a preempted process).
+    assert!(stats.tick_seconds < 0.1, "{stats:?}");
+    // The stalled subscriber gets the newest state, not an old one: overflow, not a queue.
+    let newest = stalled.try_state().unwrap().expect("a state");
+    assert!(
+        newest.header.tick >= last,
+        "{} < {last}",
+        newest.header.tick
+    );
+    let _ = watch.kill();
+    let _ = watch.wait();
+}
+
+#[test]
+fn a_broken_scene_load_answers_an_error_and_the_old_scene_keeps_running() {
+    let server = Server::with_scene("load", &scene("spring-chain.toml"), &[]);
+    let mut c = server.client();
+    let before = c.ping().unwrap();
+    let cases = [
+        c.load_text("this is [[ not toml"),
+        c.load_text(
+            "[integrator]\ndt = -1.0\n[[particles]]\nposition = [0.0, 0.0, 0.0]\nmass = 1.0\n",
+        ),
+        c.load_path("/nonexistent/scene.toml"),
+        c.load_text(&free_particles(2).replace("mass = 1.0", "mass = -1.0")),
+    ];
+    let needles = ["TOML", "integrator.dt", "cannot read", "mass"];
+    for (r, needle) in cases.into_iter().zip(needles) {
+        match r {
+            Err(Error::Refused(m)) => assert!(m.contains(needle), "`{m}` lacks `{needle}`"),
+            other => panic!("expected a refusal naming {needle}, got {other:?}"),
+        }
+    }
+    let o = server.keel(&["load", "/nonexistent/scene.toml"]);
+    assert!(!o.status.success());
+
+    let now = c.ping().unwrap();
+    assert_eq!(now.generation, before.generation);
+    assert_eq!(now.particle_count, 6);
+    assert!(!now.paused);
+    c.wait_stats_where(WAIT, |s| s.steps >= now.steps + 10)
+        .expect("the old scene keeps running");
+    assert_eq!(c.scene(WAIT).unwrap().header.name(), "spring-chain");
+
+    // A good load still works afterwards, and is published.
+    let loaded = c.load_text(&free_particles(2)).unwrap();
+    assert_eq!(loaded.generation, before.generation + 1);
+    let scene = c.wait_scene_after(before.generation, WAIT).unwrap();
+    assert_eq!(scene.header.particle_count, 2);
+}
+
+#[test]
+fn a_crashed_server_is_cleaned_up_by_the_next_and_a_clean_stop_leaves_nothing() {
+    let ns = namespace("crash");
+    let chain = scene("spring-chain.toml");
+    let mut crashed = Server::start_in(&ns, &["--scene", chain.to_str().unwrap()]);
+    crashed.signal("KILL");
+    crashed.wait_exit();
+    assert!(!leftovers(&ns).is_empty(), "a SIGKILL leaves files behind");
+
+    let mut next = Server::start_in(&ns, &[]);
+    let mut c = next.client();
+    assert_eq!(
+        c.ping().unwrap().particle_count,
+        32 * 32,
+        "the default cloth"
+    );
+    drop(c);
+    next.signal("TERM");
+    assert!(next.wait_exit().success());
+    assert_eq!(leftovers(&ns), Vec::<String>::new());
+}
+
+#[test]
+fn clients_notice_when_the_server_goes_away() {
+    for sig in ["TERM", "KILL"] {
+        let mut server = Server::with_scene("gone", &scene("spring-chain.toml"), &[]);
+        let mut c = server.client();
+        c.wait_stats(WAIT).unwrap();
+        server.signal(sig);
+        server.wait_exit();
+        let r = c.wait_stats_where(WAIT, |_| false);
+        assert!(matches!(r, Err(Error::ServerGone { .. })), "{sig}: {r:?}");
+        let r = c.ping();
+        assert!(
+            matches!(r, Err(Error::ServerGone { .. }) | Err(Error::Timeout(_))),
+            "{sig}: {r:?}"
+        );
+    }
+}
