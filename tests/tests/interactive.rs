@@ -424,3 +424,46 @@ fn clients_notice_when_the_server_goes_away() {
         );
     }
 }
+
+#[test]
+fn a_script_runs_its_timed_commands_and_names_the_line_that_fails() {
+    let server = Server::with_scene(
+        "script",
+        &scene_file(&namespace("script-scene"), &free_particles(1)),
+        &["--paused"],
+    );
+    let mut c = server.client();
+    let before = c.ping().unwrap();
+    let ok = scene_file(
+        &namespace("script-ok"),
+        "# pause, step, drag while stepping, release\n\
+         0s    pause\n\
+         +0s   step 4\n\
+         +0s   drag --particle 0 --force 6,0,0 --for 300ms\n\
+         +50ms step 3\n",
+    );
+    let o = server.keel(&["script", ok.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let after = c.ping().unwrap();
+    assert_eq!(after.steps, before.steps + 7);
+    // The drag acted during the last 3 steps only: v = F t / m.
+    let s = c.wait_state(WAIT).unwrap();
+    assert!(
+        (s.particles[0].velocity[0] - 6.0 * 3.0 / 60.0).abs() < 1e-9,
+        "{s:?}"
+    );
+    c.wait_stats_where(WAIT, |s| s.active_drags == 0)
+        .expect("the script released its drag at its end");
+
+    let bad = scene_file(
+        &namespace("script-bad"),
+        "0s pause\n0.1s step 0\n0.2s resume\n",
+    );
+    let o = server.keel(&["script", bad.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("line 2"), "{}", stderr(&o));
+    assert!(
+        c.ping().unwrap().paused,
+        "the script stopped at the failing line"
+    );
+}
