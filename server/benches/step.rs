@@ -3,7 +3,8 @@
 //! bandwidth) next to a plain streaming read of the same bytes, measured in the same run.
 //! Also: what a scene does not list costs nothing (particle-on-line vs. cloth machinery).
 //!
-//! cargo bench -p keel-server --bench step [-- FILTER]   (FILTER matches a row's label)
+//! cargo bench -p keel-server --bench step [-- FILTER]   (FILTER matches a row's label;
+//! `strain` runs the correctness check of cloth-100 against h/10)
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -56,21 +57,40 @@ struct Row {
     stream_gbs: f64,
 }
 
-fn bench_cloth(
+struct Case {
     n: usize,
-    solver: &str,
-    tolerance: &str,
+    solver: &'static str,
+    preconditioner: &'static str,
+    tolerance: &'static str,
     warm: usize,
     measure: usize,
     budget: Duration,
-) -> Row {
-    let sets = vec![
+}
+
+fn sets(n: usize, solver: &str, preconditioner: &str, tolerance: &str) -> Vec<String> {
+    vec![
         format!("cloth.nx={n}"),
         format!("cloth.ny={n}"),
         format!("solver.kind={solver}"),
+        format!("solver.preconditioner={preconditioner}"),
         format!("solver.tolerance={tolerance}"),
         "solver.max_iterations=2000".to_string(),
-    ];
+    ]
+}
+
+fn label(c: &Case) -> String {
+    match c.solver {
+        "cholesky" => format!("cloth {0}x{0} cholesky", c.n),
+        _ => format!(
+            "cloth {0}x{0} pcg {1} tol {2}",
+            c.n, c.preconditioner, c.tolerance
+        ),
+    }
+}
+
+fn bench_cloth(c: &Case) -> Row {
+    let (n, solver, warm, measure, budget) = (c.n, c.solver, c.warm, c.measure, c.budget);
+    let sets = sets(n, solver, c.preconditioner, c.tolerance);
     let mut sim = scene("cloth", &sets).build().unwrap();
     for _ in 0..warm {
         sim.step();
@@ -96,7 +116,7 @@ fn bench_cloth(
         (f64::NAN, f64::NAN)
     };
     Row {
-        label: format!("cloth {n}x{n} {solver} tol {tolerance}"),
+        label: label(c),
         particles: n * n,
         ms_step: median(&mut ms),
         iterations,
@@ -151,20 +171,33 @@ fn main() {
     println!("## Implicit Euler cloth step, h = 1/60, from flat (median ms/step)");
     println!("| case | particles | ms/step | CG iterations/step | assembly ms | solve ms | ms/CG iteration | GB/s per CG iteration | stream read GB/s (same bytes) |");
     println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
-    let cases: Vec<(usize, &str, &str, usize, usize, u64)> = vec![
-        (32, "pcg", "1e-3", 30, 60, 10),
-        (32, "cholesky", "1e-3", 30, 60, 10),
-        (100, "pcg", "1e-3", 30, 30, 20),
-        (100, "cholesky", "1e-3", 5, 10, 20),
-        (316, "pcg", "1e-3", 3, 5, 60),
-        (316, "cholesky", "1e-3", 1, 2, 60),
+    let case = |n, solver, preconditioner, tolerance, warm, measure, secs| Case {
+        n,
+        solver,
+        preconditioner,
+        tolerance,
+        warm,
+        measure,
+        budget: Duration::from_secs(secs),
+    };
+    let cases = [
+        case(32, "pcg", "block-jacobi", "1e-3", 30, 60, 10),
+        case(32, "pcg", "multigrid", "1e-3", 30, 60, 10),
+        case(32, "cholesky", "block-jacobi", "1e-3", 30, 60, 10),
+        case(100, "pcg", "block-jacobi", "1e-3", 30, 30, 20),
+        case(100, "pcg", "block-jacobi", "1e-2", 30, 30, 20),
+        case(100, "pcg", "multigrid", "1e-3", 30, 30, 20),
+        case(100, "pcg", "multigrid", "1e-2", 30, 30, 20),
+        case(100, "cholesky", "block-jacobi", "1e-3", 5, 10, 20),
+        case(316, "pcg", "block-jacobi", "1e-3", 3, 5, 60),
+        case(316, "pcg", "multigrid", "1e-3", 3, 5, 60),
+        case(316, "cholesky", "block-jacobi", "1e-3", 1, 2, 60),
     ];
-    for (n, solver, tol, warm, measure, secs) in cases {
-        let label = format!("cloth {n}x{n} {solver} tol {tol}");
-        if !want(&label) {
+    for c in &cases {
+        if !want(&label(c)) {
             continue;
         }
-        let r = bench_cloth(n, solver, tol, warm, measure, Duration::from_secs(secs));
+        let r = bench_cloth(c);
         println!(
             "| {} | {} | {:.2} | {:.1} | {:.2} | {:.2} | {:.3} | {:.1} | {:.1} |",
             r.label,
@@ -178,4 +211,81 @@ fn main() {
             r.stream_gbs
         );
     }
+
+    if want("strain") {
+        println!();
+        println!(
+            "## Correctness: edge strain of cloth-100 after 2 s against h/10 with tolerance 1e-8"
+        );
+        println!("| run | mean strain | max strain | mean vs reference | max vs reference |");
+        println!("| --- | --- | --- | --- | --- |");
+        let reference = strain_after(
+            &[
+                "solver.preconditioner=multigrid",
+                "solver.tolerance=1e-8",
+                "integrator.dt=0.0016666666666666668",
+            ],
+            1200,
+        );
+        println!(
+            "| h/10, multigrid, tol 1e-8 (reference) | {:.5} | {:.5} | - | - |",
+            reference.0, reference.1
+        );
+        for (name, sets) in [
+            (
+                "h, multigrid, tol 1e-2",
+                vec!["solver.preconditioner=multigrid", "solver.tolerance=1e-2"],
+            ),
+            (
+                "h, multigrid, tol 1e-3",
+                vec!["solver.preconditioner=multigrid", "solver.tolerance=1e-3"],
+            ),
+            (
+                "h, block-jacobi, tol 1e-3",
+                vec![
+                    "solver.preconditioner=block-jacobi",
+                    "solver.tolerance=1e-3",
+                ],
+            ),
+        ] {
+            let (mean, max) = strain_after(&sets, 120);
+            println!(
+                "| {name} | {mean:.5} | {max:.5} | {:+.1}% | {:+.1}% |",
+                100.0 * (mean / reference.0 - 1.0),
+                100.0 * (max / reference.1 - 1.0)
+            );
+        }
+    }
+}
+
+/// Mean and max strain (l - L)/L of the structural edges of cloth-100 after `steps` steps.
+fn strain_after(sets: &[&str], steps: usize) -> (f64, f64) {
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    let scene = scene("cloth-100", &sets);
+    let c = scene.spec.cloth.clone().unwrap();
+    let mut sim = scene.build().unwrap();
+    for _ in 0..steps {
+        sim.step();
+    }
+    let x = &sim.state().x;
+    let (dx, dz) = (c.width / (c.nx - 1) as f64, c.height / (c.ny - 1) as f64);
+    let (mut sum, mut max, mut count) = (0.0, 0.0f64, 0);
+    for j in 0..c.ny {
+        for i in 0..c.nx {
+            let p = j * c.nx + i;
+            for (q, rest) in [
+                (i + 1 < c.nx).then(|| (p + 1, dx)),
+                (j + 1 < c.ny).then(|| (p + c.nx, dz)),
+            ]
+            .into_iter()
+            .flatten()
+            {
+                let strain = ((x[p] - x[q]).norm() - rest).abs() / rest;
+                sum += strain;
+                max = max.max(strain);
+                count += 1;
+            }
+        }
+    }
+    (sum / count as f64, max)
 }

@@ -4,7 +4,7 @@
 //! bilinear prolongation P (scalar weights times I3) and Galerkin coarse operators
 //! A_c = P^T A_f P, where A_f = S A S + (I - S) is the filtered fine system, so pins and other
 //! constraints are seen by every level. Smoothing is one symmetric block Gauss-Seidel sweep
-//! (forward before, backward after), the bottom level is solved by a dense Cholesky. With a
+//! (forward before, fused with the residual; backward after), the bottom level is solved by a dense Cholesky. With a
 //! zero initial guess this V-cycle is a fixed symmetric positive definite operator, which CG
 //! needs. Structures and the two-stage Galerkin plans (A P, then P^T (A P)) are built once per
 //! scene; each step refills values in place: no allocation.
@@ -344,17 +344,16 @@ impl Multigrid {
         let filtered = l == 0;
         {
             let level = &mut self.levels[l];
-            level.x.fill(Vec3::zeros());
             let op = level.a.as_ref().unwrap_or(a);
-            gauss_seidel(op, &level.dinv, &level.b, &mut level.x, c, filtered, false);
-            // r = b - A x, filtered on the fine level.
-            op.mul(&level.x, &mut level.r);
-            for (ri, bi) in level.r.iter_mut().zip(&level.b) {
-                *ri = bi - *ri;
-            }
-            if filtered {
-                c.filter(&mut level.r);
-            }
+            presmooth_and_residual(
+                op,
+                &level.dinv,
+                &level.b,
+                &mut level.x,
+                &mut level.r,
+                c,
+                filtered,
+            );
         }
         {
             let (fine, coarse) = self.levels.split_at_mut(l + 1);
@@ -380,7 +379,7 @@ impl Multigrid {
             c.filter(&mut f.x);
         }
         let op = f.a.as_ref().unwrap_or(a);
-        gauss_seidel(op, &f.dinv, &f.b, &mut f.x, c, filtered, true);
+        backward_gauss_seidel(op, &f.dinv, &f.b, &mut f.x, c, filtered);
     }
 
     pub fn grid(&self) -> GridHint {
@@ -388,27 +387,26 @@ impl Multigrid {
     }
 }
 
-/// One block Gauss-Seidel sweep, x_i = D_i^-1 (b_i - sum_{j != i} A_ij x_j), forward or
-/// backward; on the filtered level each update is filtered (x stays in the subspace, so
-/// A x = A S x there).
-fn gauss_seidel(
+/// A forward block Gauss-Seidel sweep from x = 0, and the residual r = S (b - A x) after it.
+///
+/// From a zero guess the sweep only needs the lower triangle (x_j = 0 for j > i when row i is
+/// updated), and then D x_i = s_i (the row's right-hand side), so the residual is just
+/// r_i = -S_i sum_{j > i} A_ij x_j: the two together cost one pass over the matrix, not two.
+fn presmooth_and_residual(
     a: &BlockMatrix,
     dinv: &[Mat3],
     b: &[Vec3],
     x: &mut [Vec3],
+    r: &mut [Vec3],
     c: &Constraints,
     filtered: bool,
-    backward: bool,
 ) {
-    let n = a.dim();
     let (rows, cols, blocks) = (a.row_start(), a.cols(), a.blocks());
-    let mut update = |i: usize| {
+    for i in 0..a.dim() {
         let mut s = b[i];
-        for k in rows[i] as usize..rows[i + 1] as usize {
-            let j = cols[k] as usize;
-            if j != i {
-                s -= blocks[k] * x[j];
-            }
+        let (start, diag) = (rows[i] as usize, a.diag_slot(i));
+        for k in start..diag {
+            s -= blocks[k] * x[cols[k] as usize];
         }
         let mut xi = dinv[i] * s;
         if filtered {
@@ -417,10 +415,43 @@ fn gauss_seidel(
             }
         }
         x[i] = xi;
-    };
-    if backward {
-        (0..n).rev().for_each(&mut update);
-    } else {
-        (0..n).for_each(&mut update);
+    }
+    for i in 0..a.dim() {
+        let mut ri = Vec3::zeros();
+        for k in a.diag_slot(i) + 1..rows[i + 1] as usize {
+            ri -= blocks[k] * x[cols[k] as usize];
+        }
+        r[i] = ri;
+    }
+    if filtered {
+        c.filter(r);
+    }
+}
+
+/// A backward block Gauss-Seidel sweep, x_i = D_i^-1 (b_i - sum_{j != i} A_ij x_j) for i from
+/// last to first; on the filtered level each update is filtered (x stays in the subspace, so
+/// A x = A S x there).
+fn backward_gauss_seidel(
+    a: &BlockMatrix,
+    dinv: &[Mat3],
+    b: &[Vec3],
+    x: &mut [Vec3],
+    c: &Constraints,
+    filtered: bool,
+) {
+    let (rows, cols, blocks) = (a.row_start(), a.cols(), a.blocks());
+    for i in (0..a.dim()).rev() {
+        let mut s = b[i];
+        let d = a.diag_slot(i);
+        for k in (rows[i] as usize..d).chain(d + 1..rows[i + 1] as usize) {
+            s -= blocks[k] * x[cols[k] as usize];
+        }
+        let mut xi = dinv[i] * s;
+        if filtered {
+            if let Some(f) = c.filter_of(i) {
+                xi = f * xi;
+            }
+        }
+        x[i] = xi;
     }
 }
