@@ -174,6 +174,86 @@ fn scaled(rate: Rate, h: f64) -> String {
     }
 }
 
+/// The headline statements, each computed from the tables below.
+fn findings(o: &mut String, problems: &[Problem], s: &Summary) {
+    let a = &s.analysis;
+    let _ = writeln!(o, "## Findings\n");
+    let smooth: Vec<&Problem> = problems.iter().filter(|p| p.smooth).collect();
+    let mut parts = Vec::new();
+    for m in IntegratorKind::ALL {
+        let orders: Vec<f64> = smooth
+            .iter()
+            .filter_map(|p| a.order(p.name, m.name()))
+            .collect();
+        if orders.is_empty() {
+            continue;
+        }
+        let lo = orders.iter().cloned().fold(f64::INFINITY, f64::min);
+        let hi = orders.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        parts.push(format!("{} {lo:.2}..{hi:.2}", m.name()));
+    }
+    let _ = writeln!(
+        o,
+        "- Observed orders on the {} problems with a closed form: {}.",
+        smooth.len(),
+        parts.join(", ")
+    );
+    let mut wins: Vec<(String, usize)> = Vec::new();
+    for c in &a.cheapest {
+        if let Some(i) = c.row {
+            let m = s.rows[i].method.clone();
+            match wins.iter_mut().find(|w| w.0 == m) {
+                Some(w) => w.1 += 1,
+                None => wins.push((m, 1)),
+            }
+        }
+    }
+    wins.sort_by(|x, y| y.1.cmp(&x.1));
+    let _ = writeln!(
+        o,
+        "- Cheapest run per problem and error level (1e-2, 1e-4, 1e-6; {} cases): {}.",
+        a.cheapest.len(),
+        wins.iter()
+            .map(|(m, n)| format!("{m} {n}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    for p in problems.iter().filter(|p| p.peer) {
+        let mut ratios = Vec::new();
+        for l in LEVELS {
+            let best = |peer: bool| {
+                s.rows
+                    .iter()
+                    .filter(|r| r.problem == p.name && r.stable && r.error <= l)
+                    .filter(|r| {
+                        if peer {
+                            r.sweep == Sweep::Peer
+                        } else {
+                            r.sweep != Sweep::Peer
+                                && IntegratorKind::parse(&r.method)
+                                    .is_some_and(|k| !k.is_explicit())
+                        }
+                    })
+                    .map(|r| r.cpu_per_sim_second)
+                    .fold(f64::INFINITY, f64::min)
+            };
+            let (keel, peer) = (best(false), best(true));
+            if keel.is_finite() && peer.is_finite() {
+                ratios.push(format!("{:.1}x at {l:.0e}", keel / peer));
+            }
+        }
+        if !ratios.is_empty() {
+            let _ = writeln!(
+                o,
+                "- {}: Keel's best implicit run over diffsol's best, in time per simulated second: {}.",
+                p.name,
+                ratios.join(", ")
+            );
+        }
+    }
+    let _ = writeln!(o);
+}
+
 pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<(), String> {
     let a = &s.analysis;
     let mut o = String::new();
@@ -191,6 +271,7 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
         s.seconds
     );
     let _ = writeln!(o, "![work-precision](work-precision.svg)\n");
+    findings(&mut o, problems, s);
     let _ = writeln!(o, "## Method\n");
     let _ = writeln!(
         o,
