@@ -23,13 +23,20 @@ fn median(xs: &mut [f64]) -> f64 {
     xs[xs.len() / 2]
 }
 
-/// GB/s of a plain sum over `bytes` bytes of f64, best of a few passes.
+/// GB/s of a plain streaming read of `bytes` bytes (a sum with eight independent
+/// accumulators, so it is not bound by the latency of one add chain), best of a few passes.
 fn stream_read(bytes: usize) -> f64 {
     let v = vec![1.0f64; bytes / 8];
     let mut best = f64::INFINITY;
     for _ in 0..5 {
         let t = Instant::now();
-        black_box(v.iter().sum::<f64>());
+        let mut acc = [0.0f64; 8];
+        for c in v.chunks_exact(8) {
+            for (a, x) in acc.iter_mut().zip(c) {
+                *a += x;
+            }
+        }
+        black_box(acc);
         best = best.min(t.elapsed().as_secs_f64());
     }
     bytes as f64 / best / 1e9

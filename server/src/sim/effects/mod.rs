@@ -109,9 +109,14 @@ impl Linearization<'_> {
         }
     }
 
-    /// The same for df/dv.
-    pub fn pair_v(&mut self, slots: &PairSlots, d: &Mat3) {
-        self.pair(slots, &(d * self.cv));
+    /// A pair interaction in both x (block k, as in `pair_x`) and v (block d), written once.
+    pub fn pair_xv(&mut self, i: usize, j: usize, slots: &PairSlots, k: &Mat3, d: &Mat3) {
+        self.pair(slots, &(k * self.cx + d * self.cv));
+        if let Some(w) = self.w {
+            let kw = k * (w[i] - w[j]);
+            self.dfdx_w[i] += kw;
+            self.dfdx_w[j] -= kw;
+        }
     }
 
     fn pair(&mut self, slots: &PairSlots, b: &Mat3) {

@@ -76,23 +76,30 @@ impl Effect for Springs {
 
     fn linearize(&self, st: &State, lin: &mut Linearization) {
         for (s, slots) in self.springs.iter().zip(&self.slots) {
-            let fi = Self::force(s, st);
-            lin.f[s.i] += fi;
-            lin.f[s.j] -= fi;
-            let (_, l, u) = direction(s, &st.x);
-            let (kx, uu) = match u {
+            let (d, l, u) = direction(s, &st.x);
+            let dv = st.v[s.i] - st.v[s.j];
+            let (fi, kx, dvv) = match u {
                 Some(u) => {
                     let uu = outer(&u);
+                    // The clamp keeps the system matrix SPD under compression.
                     let transverse = (1.0 - s.rest / l).max(0.0);
-                    (-(uu + (Mat3::identity() - uu) * transverse) * s.k, Some(uu))
+                    let kx = -(uu + (Mat3::identity() - uu) * transverse) * s.k;
+                    let f = if s.rest == 0.0 {
+                        -d * s.k - u * (s.damping * dv.dot(&u))
+                    } else {
+                        -u * (s.k * (l - s.rest) + s.damping * dv.dot(&u))
+                    };
+                    (f, kx, uu * -s.damping)
                 }
-                None if s.rest == 0.0 => (Mat3::from_diagonal_element(-s.k), None),
-                None => (Mat3::zeros(), None),
+                // Coincident ends: only a zero-length spring has a (linear) force there.
+                None if s.rest == 0.0 => {
+                    (-d * s.k, Mat3::from_diagonal_element(-s.k), Mat3::zeros())
+                }
+                None => (Vec3::zeros(), Mat3::zeros(), Mat3::zeros()),
             };
-            lin.pair_x(s.i, s.j, slots, &kx);
-            if let (Some(uu), true) = (uu, s.damping != 0.0) {
-                lin.pair_v(slots, &(uu * -s.damping));
-            }
+            lin.f[s.i] += fi;
+            lin.f[s.j] -= fi;
+            lin.pair_xv(s.i, s.j, slots, &kx, &dvv);
         }
     }
 
