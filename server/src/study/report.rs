@@ -208,7 +208,7 @@ fn findings(o: &mut String, problems: &[Problem], s: &Summary) {
             }
         }
     }
-    wins.sort_by(|x, y| y.1.cmp(&x.1));
+    wins.sort_by_key(|w| std::cmp::Reverse(w.1));
     let _ = writeln!(
         o,
         "- Cheapest run per problem and error level (1e-2, 1e-4, 1e-6; {} cases): {}.",
