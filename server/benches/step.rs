@@ -200,6 +200,7 @@ fn main() {
         case(316, "pcg", "multigrid", "1e-3", 3, 5, 60),
         case(316, "cholesky", "block-jacobi", "1e-3", 1, 2, 60),
     ];
+    let mut rows = Vec::new();
     for c in &cases {
         if !want(&label(c)) {
             continue;
@@ -217,6 +218,13 @@ fn main() {
             r.gbs,
             r.stream_gbs
         );
+        rows.push((c.solver, c.preconditioner, c.tolerance, r));
+    }
+    if let Ok(path) = std::env::var("KEEL_BENCH_PLOT") {
+        match plot(&path, &rows) {
+            Ok(()) => println!("\n(plot written to {path})"),
+            Err(e) => eprintln!("plot {path}: {e}"),
+        }
     }
 
     if want("strain") {
@@ -295,4 +303,62 @@ fn strain_after(sets: &[&str], steps: usize) -> (f64, f64) {
         }
     }
     (sum / count as f64, max)
+}
+
+/// ms/step against particle count, log-log, one line per solver configuration.
+fn plot(path: &str, rows: &[(&str, &str, &str, Row)]) -> Result<(), Box<dyn std::error::Error>> {
+    use plotters::prelude::*;
+    let root = SVGBackend::new(path, (900, 600)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            "Implicit Euler cloth step, h = 1/60 (one core)",
+            ("sans-serif", 22),
+        )
+        .margin(20)
+        .x_label_area_size(50)
+        .y_label_area_size(70)
+        .build_cartesian_2d(
+            (500f64..200_000f64).log_scale(),
+            (0.1f64..100_000f64).log_scale(),
+        )?;
+    chart
+        .configure_mesh()
+        .x_desc("particles")
+        .y_desc("ms per step")
+        .draw()?;
+    let mut configs: Vec<(&str, &str, &str)> = rows.iter().map(|r| (r.0, r.1, r.2)).collect();
+    configs.dedup();
+    let colours = [RED, BLUE, GREEN, BLACK, MAGENTA, CYAN];
+    for (k, cfg) in configs.iter().enumerate() {
+        let pts: Vec<(f64, f64)> = rows
+            .iter()
+            .filter(|r| (r.0, r.1, r.2) == *cfg)
+            .map(|r| (r.3.particles as f64, r.3.ms_step))
+            .collect();
+        let colour = colours[k % colours.len()];
+        let name = match cfg.0 {
+            "cholesky" => "faer sparse Cholesky".to_string(),
+            _ => format!("PCG, {}, tol {}", cfg.1, cfg.2),
+        };
+        chart
+            .draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))?
+            .label(name)
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+            });
+        chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, colour.filled())))?;
+    }
+    let budget = [(500.0, 16.7), (200_000.0, 16.7)];
+    chart
+        .draw_series(LineSeries::new(budget, BLACK.mix(0.4)))?
+        .label("16.7 ms (60 Hz)")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.4)));
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    Ok(())
 }
