@@ -4,13 +4,15 @@
 //! [`ticker`] decides when the tick is due and the loop in [`server`] waits for it in the
 //! iceoryx2 WaitSet (woken early by control requests, answered by [`commands`]) ->
 //! [`drags`] drains the drag commands, keeps the latest per client, ends expired or orphaned
-//! drags and hands them to the core -> the core steps (`Simulation::tick`) -> [`publish`]
+//! drags (dead clients are spotted by [`liveness`] on its own thread) and hands them to the
+//! core -> the core steps (`Simulation::tick`) -> [`publish`]
 //! writes the state, the stats (and the scene after a load) and notifies the subscribers ->
 //! [`ticker`] schedules the next tick and counts overruns. [`ports`] creates the iceoryx2
 //! node and services (with the settings of `keel-proto`) and cleans up after crashed runs.
 
 pub mod commands;
 pub mod drags;
+pub mod liveness;
 pub mod ports;
 pub mod publish;
 pub mod server;

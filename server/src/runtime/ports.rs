@@ -171,19 +171,6 @@ impl Ports {
             config,
         })
     }
-
-    /// The ids of the dead nodes in the namespace, written into `out` (kept allocated); their
-    /// stale resources are removed on the way.
-    pub fn dead_nodes(&self, out: &mut Vec<u128>) {
-        out.clear();
-        let _ = Node::<S>::list(&self.config, |state| {
-            if let NodeState::Dead(view) = state {
-                out.push(view.id().value());
-                let _ = view.try_remove_stale_resources();
-            }
-            CallbackProgression::Continue
-        });
-    }
 }
 
 /// After a clean shutdown: when no node of the namespace is left, removes the one file

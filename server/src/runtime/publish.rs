@@ -56,11 +56,6 @@ impl Publisher {
             return false;
         }
         let s = sim.state();
-        // The core already refuses non-finite steps; this is the last line before the wire.
-        if !s.is_finite() {
-            self.refused_states += 1;
-            return false;
-        }
         let n = s.len();
         let Ok(mut sample) = ports.state.loan_slice_uninit(n) else {
             return false;
@@ -75,10 +70,24 @@ impl Publisher {
             paused: c.paused as u32,
             _reserved: 0,
         };
-        let sample = sample.write_from_fn(|i| Particle {
-            position: s.x[i].into(),
-            velocity: s.v[i].into(),
-        });
+        // The core already refuses non-finite steps; this is the last line before the wire,
+        // checked in the same pass as the copy: c * 0 is 0 for a finite c and NaN otherwise,
+        // so the sum is NaN exactly when some value is not finite (no branch in the loop).
+        let mut bad = 0.0;
+        for (dst, (x, v)) in sample.payload_mut().iter_mut().zip(s.x.iter().zip(&s.v)) {
+            bad += (x.x * 0.0 + x.y * 0.0 + x.z * 0.0) + (v.x * 0.0 + v.y * 0.0 + v.z * 0.0);
+            dst.write(Particle {
+                position: [x.x, x.y, x.z],
+                velocity: [v.x, v.y, v.z],
+            });
+        }
+        // SAFETY: the loop wrote every element: the slice has n = x.len() = v.len() elements.
+        let sample = unsafe { sample.assume_init() };
+        if bad != 0.0 {
+            // Dropping the loan returns it unsent (bad is NaN here, and NaN != 0).
+            self.refused_states += 1;
+            return false;
+        }
         if sample.send().is_err() {
             return false;
         }

@@ -1,7 +1,7 @@
 //! The loop: wait (WaitSet with the time left, woken early by control requests), answer the
 //! control requests, and on each due tick: drags -> step -> publish -> schedule.
 
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::prelude::*;
@@ -10,6 +10,7 @@ use keel_proto::{split_id, ControlRequest, ControlResponse, Namespace, Stats};
 
 use super::commands::{self, Outcome};
 use super::drags::Drags;
+use super::liveness::Liveness;
 use super::ports::Ports;
 use super::publish::{Counters, Publisher};
 use super::ticker::{Ticker, Wait};
@@ -19,10 +20,6 @@ use crate::sim::{Simulation, StepReport};
 
 type S = ipc::Service;
 type Request = ActiveRequest<S, ControlRequest, (), ControlResponse, ()>;
-
-/// How often the liveness of the dragging clients' nodes is checked (only while drags exist:
-/// listing the nodes reads the file system).
-const LIVENESS_PERIOD: Duration = Duration::from_millis(100);
 
 /// Everything the loop changes, apart from the iceoryx2 ports.
 pub struct Runtime {
@@ -46,7 +43,7 @@ pub struct Runtime {
     last_step_seconds: f64,
     last_tick_seconds: f64,
     dead: Vec<u128>,
-    last_liveness: Instant,
+    liveness: Liveness,
     server_node: [u64; 2],
 }
 
@@ -99,13 +96,11 @@ impl Runtime {
                 .apply(sample.origin().value(), sample.payload(), n, now);
         }
         self.drags.expire(now);
-        if !self.drags.is_empty() && now.duration_since(self.last_liveness) >= LIVENESS_PERIOD {
-            self.last_liveness = now;
-            ports.dead_nodes(&mut self.dead);
-            if !self.dead.is_empty() {
-                self.drags.remove_nodes(&self.dead);
-            }
+        self.liveness.take_dead(&mut self.dead);
+        if !self.dead.is_empty() {
+            self.drags.remove_nodes(&self.dead);
         }
+        self.liveness.set_wanted(!self.drags.is_empty());
         self.drags_to_core(false);
 
         // Step.
@@ -257,7 +252,7 @@ pub fn serve(
         last_step_seconds: 0.0,
         last_tick_seconds: 0.0,
         dead: Vec::with_capacity(64),
-        last_liveness: now,
+        liveness: Liveness::start(ports.config.clone()),
         server_node: split_id(ports.node.id().value()),
         sim,
     };
@@ -308,6 +303,7 @@ pub fn serve(
     rt.publisher.bye(&ports);
     eprintln!("keel-server: shut down after {} ticks", rt.tick);
     drop(pending);
+    drop(rt);
     drop(control_guard);
     drop(waitset);
     drop(ports);
