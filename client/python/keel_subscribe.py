@@ -1,0 +1,250 @@
+"""Follow a Keel server's `state` stream from Python, without copying the particles.
+
+    from keel_subscribe import subscribe
+    for s in subscribe("keel"):
+        print(s.tick, s.positions[0], s.velocities[0])
+
+Each yielded `State` holds numpy arrays `positions` and `velocities` of shape (n, 3) that are
+views straight into the iceoryx2 shared-memory sample: no copy is made. The sample is handed
+back to iceoryx2 when the generator moves on, so the arrays are valid only until the next
+iteration; call `.copy()` on them (or `State.copy()`) to keep them.
+
+Needs the iceoryx2 PyPI package 0.10.x and numpy. The ctypes structs below mirror
+keel-proto's `#[repr(C)]` types; their `type_name()` must return the Rust `#[type_name]`, or
+the service refuses to open (IncompatibleTypes).
+
+Run as a script it prints JSON lines like `keel watch`:
+
+    python keel_subscribe.py --namespace keel --count 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any, Iterator, Optional
+
+import iceoryx2 as iox2
+import numpy as np
+
+
+class Particle(ctypes.Structure):
+    """keel_proto::Particle: position then velocity, 6 x f64 = 48 bytes."""
+
+    _fields_ = [
+        ("position", ctypes.c_double * 3),
+        ("velocity", ctypes.c_double * 3),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "keel::Particle"
+
+
+class StateHeader(ctypes.Structure):
+    """keel_proto::StateHeader, the user header of every `state` sample."""
+
+    _fields_ = [
+        ("tick", ctypes.c_uint64),
+        ("steps", ctypes.c_uint64),
+        ("sim_time", ctypes.c_double),
+        ("generation", ctypes.c_uint64),
+        ("particle_count", ctypes.c_uint64),
+        ("sent_unix_ns", ctypes.c_uint64),
+        ("paused", ctypes.c_uint32),
+        ("_reserved", ctypes.c_uint32),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "keel::StateHeader"
+
+
+assert ctypes.sizeof(Particle) == 48
+assert ctypes.sizeof(StateHeader) == 56
+
+# The settings of keel-proto's `state` builder (proto/src/services.rs): an opener must ask for
+# exactly what the server created the service with.
+MAX_SUBSCRIBERS = 16
+MAX_NODES = 64
+
+
+@dataclass
+class State:
+    tick: int
+    steps: int
+    sim_time: float
+    generation: int
+    paused: bool
+    positions: np.ndarray
+    velocities: np.ndarray
+    # Keeps the shared-memory sample alive (and so the arrays valid) while this is held.
+    _sample: Any = None
+
+    def copy(self) -> "State":
+        return State(
+            self.tick,
+            self.steps,
+            self.sim_time,
+            self.generation,
+            self.paused,
+            self.positions.copy(),
+            self.velocities.copy(),
+        )
+
+
+class NoServer(RuntimeError):
+    pass
+
+
+def _config(namespace: str) -> Any:
+    # keel-proto's Namespace::config: each namespace has its own file prefix, so a server in
+    # another namespace is invisible.
+    cfg = iox2.config.default()
+    cfg.global_cfg.prefix = iox2.FileName.new(f"keel.{namespace}.")
+    return cfg
+
+
+def _open_state(node: Any, namespace: str) -> Any:
+    return (
+        node.service_builder(iox2.ServiceName.new(f"{namespace}/state"))
+        .publish_subscribe(iox2.Slice[Particle])
+        .user_header(StateHeader)
+        .history_size(1)
+        .subscriber_max_buffer_size(2)
+        .subscriber_max_borrowed_samples(2)
+        .enable_safe_overflow(True)
+        .max_publishers(2)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .max_nodes(MAX_NODES)
+        .open()
+    )
+
+
+def _view(sample: Any) -> State:
+    h = sample.user_header().contents
+    # The Python package's Slice.len() counts bytes, not particles: the count comes from the
+    # header, bounded by the bytes actually there so a bad header cannot read past the sample.
+    n = int(h.particle_count)
+    n_bytes = sample.payload().len()
+    n = max(0, min(n, n_bytes // ctypes.sizeof(Particle)))
+    if n == 0:
+        empty = np.zeros((0, 3))
+        pos = vel = empty
+    else:
+        raw = (ctypes.c_double * (6 * n)).from_address(sample.payload_ptr)
+        # A view over the shared memory, (n, 2, 3): [:, 0] positions, [:, 1] velocities.
+        arr = np.frombuffer(raw, dtype=np.float64).reshape(n, 2, 3)
+        pos, vel = arr[:, 0, :], arr[:, 1, :]
+        # Read-only: the memory is the publisher's.
+        pos.flags.writeable = False
+        vel.flags.writeable = False
+    return State(
+        int(h.tick),
+        int(h.steps),
+        float(h.sim_time),
+        int(h.generation),
+        bool(h.paused),
+        pos,
+        vel,
+        sample,
+    )
+
+
+def subscribe(
+    namespace: str = "keel",
+    connect_timeout: float = 5.0,
+    idle_timeout: Optional[float] = None,
+    poll_interval: float = 0.001,
+    stale_after: Optional[float] = 1.0,
+) -> Iterator[State]:
+    """Yields every state the server publishes.
+
+    A joiner first gets the service's history sample. The server publishes only while
+    somebody subscribes, so that sample can be from the last time anyone listened; it is
+    skipped when older than `stale_after` seconds (None keeps it).
+
+    Waits up to `connect_timeout` seconds for the service; raises NoServer when it never
+    appears. Ends (returns) when no state came for `idle_timeout` seconds, if given.
+    """
+    iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
+    node = iox2.NodeBuilder.new().config(_config(namespace)).create(iox2.ServiceType.Ipc)
+    start = time.monotonic()
+    while True:
+        try:
+            service = _open_state(node, namespace)
+            break
+        except Exception as e:  # the service does not exist (yet)
+            if time.monotonic() - start > connect_timeout:
+                raise NoServer(
+                    f"no keel server in namespace `{namespace}` after {connect_timeout} s: {e}"
+                ) from e
+            time.sleep(0.05)
+    subscriber = service.subscriber_builder().create()
+    last = time.monotonic()
+    try:
+        while True:
+            sample = subscriber.receive()
+            if sample is None:
+                if idle_timeout is not None and time.monotonic() - last > idle_timeout:
+                    return
+                time.sleep(poll_interval)
+                continue
+            last = time.monotonic()
+            if stale_after is not None:
+                age = time.time_ns() - sample.user_header().contents.sent_unix_ns
+                stale_after_first, stale_after = stale_after, None
+                if age > stale_after_first * 1e9:
+                    sample.delete()
+                    continue
+            try:
+                yield _view(sample)
+            finally:
+                # Hand the sample back before the next receive: at most two may be borrowed.
+                sample.delete()
+    finally:
+        # Explicitly, not at interpreter exit (which may skip it): a port left behind by an
+        # unclean exit is taken over, stale sample included, by the next subscriber.
+        subscriber.delete()
+        node.delete() if hasattr(node, "delete") else None
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--namespace", default="keel")
+    ap.add_argument("--count", type=int, default=None, help="stop after N states")
+    ap.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the server")
+    args = ap.parse_args(argv)
+    printed = 0
+    states = subscribe(args.namespace, args.timeout, idle_timeout=args.timeout)
+    try:
+        for s in states:
+            line = {
+                "tick": s.tick,
+                "step": s.steps,
+                "t": s.sim_time,
+                "generation": s.generation,
+                "paused": s.paused,
+                "positions": s.positions.tolist(),
+                "velocities": s.velocities.tolist(),
+            }
+            print(json.dumps(line), flush=True)
+            printed += 1
+            if args.count is not None and printed >= args.count:
+                break
+    except NoServer as e:
+        print(f"keel_subscribe: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        pass
+    finally:
+        states.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
