@@ -82,7 +82,7 @@ pub fn execute(rt: &mut Runtime, req: &ControlRequest, now: Instant) -> Result<O
                 .scene()
                 .with_value(path.trim(), value.trim())
                 .map_err(|e| e.to_string())?;
-            load(rt, scene, true)
+            load(rt, scene, true).map(|_| Outcome::Done(format!("set {}", t.trim())))
         }
         op::SET_RATE => {
             let hz = check_rate(req.value)?;

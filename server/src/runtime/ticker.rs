@@ -9,6 +9,7 @@
 use std::time::{Duration, Instant};
 
 pub struct Ticker {
+    rate_hz: f64,
     period: Duration,
     /// When the next tick is due.
     due: Instant,
@@ -36,6 +37,7 @@ pub enum Wait {
 impl Ticker {
     pub fn new(rate_hz: f64, now: Instant) -> Self {
         Ticker {
+            rate_hz,
             period: Duration::from_secs_f64(1.0 / rate_hz),
             due: now,
             overruns: 0,
@@ -46,7 +48,7 @@ impl Ticker {
     }
 
     pub fn rate_hz(&self) -> f64 {
-        1.0 / self.period.as_secs_f64()
+        self.rate_hz
     }
 
     pub fn period(&self) -> Duration {
@@ -55,6 +57,7 @@ impl Ticker {
 
     /// A new rate takes effect from now on.
     pub fn set_rate(&mut self, rate_hz: f64, now: Instant) {
+        self.rate_hz = rate_hz;
         self.period = Duration::from_secs_f64(1.0 / rate_hz);
         self.due = now + self.period;
     }
