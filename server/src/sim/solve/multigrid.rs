@@ -52,8 +52,10 @@ fn weights_1d(c: &[usize], f: usize) -> Vec<(usize, f64)> {
 struct Transfer {
     /// For each fine node, up to four (coarse node, weight); unused entries have NONE.
     parents: Vec<[(u32, f64); 4]>,
-    /// Stage 1, B = A_f P: (fine slot, B slot, weight, fine column j for its filter or NONE).
-    ap_plan: Vec<(u32, u32, f64, u32)>,
+    /// Stage 1, B = A_f P: (fine slot, B slot, weight) for free fine columns...
+    ap_plan: Vec<(u32, u32, f64)>,
+    /// ... and (fine slot, B slot, weight, fine column j) for constrained ones (A_ij S_j).
+    ap_filtered: Vec<(u32, u32, f64, u32)>,
     b: Vec<Mat3>,
     /// The fine row of each B slot (for the left filter of stage 2).
     b_row: Vec<u32>,
@@ -141,6 +143,7 @@ impl Multigrid {
             let mut b_slots: HashMap<(u32, u32), u32> = HashMap::new();
             let mut b_row = Vec::new();
             let mut ap_plan = Vec::new();
+            let mut ap_filtered = Vec::new();
             for i in 0..fine_n {
                 let (s, e) = (
                     current.row_start()[i] as usize,
@@ -154,7 +157,10 @@ impl Multigrid {
                             b_row.push(i as u32);
                             len
                         });
-                        ap_plan.push((k as u32, slot, w, filter_index(j)));
+                        match filter_index(j) {
+                            NONE => ap_plan.push((k as u32, slot, w)),
+                            fj => ap_filtered.push((k as u32, slot, w, fj)),
+                        }
                     }
                 }
             }
@@ -195,6 +201,7 @@ impl Multigrid {
             level.to_coarse = Some(Transfer {
                 parents,
                 ap_plan,
+                ap_filtered,
                 b: vec![Mat3::zeros(); b_slots.len()],
                 b_row,
                 ptap_plan,
@@ -239,14 +246,11 @@ impl Multigrid {
             };
             let coarse = rest[0].a.as_mut().expect("coarse levels own their matrix");
             t.b.fill(Mat3::zeros());
-            for &(k, bs, w, fj) in &t.ap_plan {
-                let blk = op.block(k as usize);
-                let blk = if fj != NONE {
-                    blk * c.filter_of(fj as usize).unwrap()
-                } else {
-                    *blk
-                };
-                t.b[bs as usize] += blk * w;
+            for &(k, bs, w) in &t.ap_plan {
+                t.b[bs as usize] += op.block(k as usize) * w;
+            }
+            for &(k, bs, w, j) in &t.ap_filtered {
+                t.b[bs as usize] += op.block(k as usize) * c.filter_of(j as usize).unwrap() * w;
             }
             if l == 0 {
                 for (bs, &i) in t.b_row.iter().enumerate() {
@@ -441,9 +445,9 @@ fn backward_gauss_seidel(
 ) {
     let (rows, cols, blocks) = (a.row_start(), a.cols(), a.blocks());
     for i in (0..a.dim()).rev() {
-        let mut s = b[i];
-        let d = a.diag_slot(i);
-        for k in (rows[i] as usize..d).chain(d + 1..rows[i + 1] as usize) {
+        // b_i - sum over the whole row, with the diagonal term added back: one plain loop.
+        let mut s = b[i] + a.block(a.diag_slot(i)) * x[i];
+        for k in rows[i] as usize..rows[i + 1] as usize {
             s -= blocks[k] * x[cols[k] as usize];
         }
         let mut xi = dinv[i] * s;
