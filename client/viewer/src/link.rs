@@ -1,0 +1,344 @@
+//! The link to the server: one thread that owns the keel-client connection, so that
+//! connecting, waiting for control answers and noticing a dead server never block the UI.
+//!
+//! iceoryx2's ipc ports are !Send, so the `Client` is created, used and dropped on this
+//! thread only; the UI talks to it through a channel (commands in) and a mutex (latest
+//! state, scene and stats out).
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, Sender, TryRecvError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use keel_client::{Client, Drag, Error, SceneTopology, StateSample};
+use keel_proto::{Stats, DRAG_REFRESH_MS};
+
+/// What the UI asks for.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Cmd {
+    /// A mouse spring to `vector` (stiffness per unit mass, 1/s^2) or, with `spring` false, a
+    /// constant force `vector` in newtons.
+    DragStart {
+        particle: u64,
+        spring: bool,
+        vector: [f64; 3],
+        stiffness: f64,
+    },
+    DragMove([f64; 3]),
+    DragEnd,
+    Pause,
+    Resume,
+    Step(u64),
+    Reset,
+    Load(PathBuf),
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum Conn {
+    /// Looking for a server; `detail` says why the last try failed.
+    Connecting {
+        attempts: u64,
+        detail: String,
+    },
+    Connected,
+    /// Was connected; the server went away. Reconnecting.
+    Lost {
+        detail: String,
+        attempts: u64,
+    },
+}
+
+/// What the UI reads each frame.
+pub struct Shared {
+    pub conn: Conn,
+    pub state: Option<StateSample>,
+    pub scene: Option<SceneTopology>,
+    pub stats: Option<Stats>,
+    /// The last control answer or error, for the panel.
+    pub message: String,
+    /// Times a connection was made (1 = the first; more = reconnected).
+    pub sessions: u64,
+    /// States received in this process.
+    pub states_received: u64,
+}
+
+pub struct Link {
+    pub shared: Arc<Mutex<Shared>>,
+    tx: Sender<Cmd>,
+    quit: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+/// Called by the link thread when something new arrived, or when the process was asked to
+/// terminate (true).
+pub type Notify = Box<dyn Fn(bool) + Send>;
+
+impl Link {
+    pub fn start(namespace: String, notify: Notify) -> Link {
+        let shared = Arc::new(Mutex::new(Shared {
+            conn: Conn::Connecting {
+                attempts: 0,
+                detail: String::new(),
+            },
+            state: None,
+            scene: None,
+            stats: None,
+            message: String::new(),
+            sessions: 0,
+            states_received: 0,
+        }));
+        let (tx, rx) = std::sync::mpsc::channel();
+        let quit = Arc::new(AtomicBool::new(false));
+        let thread = {
+            let shared = shared.clone();
+            let quit = quit.clone();
+            std::thread::Builder::new()
+                .name("keel-link".into())
+                .spawn(move || run(&namespace, &shared, &rx, &quit, &notify))
+                .ok()
+        };
+        if thread.is_none() {
+            lock(&shared).message = "could not start the link thread".into();
+        }
+        Link {
+            shared,
+            tx,
+            quit,
+            thread,
+        }
+    }
+
+    pub fn send(&self, cmd: Cmd) {
+        // Fails only when the thread is gone, which the panel shows already.
+        let _ = self.tx.send(cmd);
+    }
+}
+
+impl Drop for Link {
+    fn drop(&mut self) {
+        self.quit.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// A poisoned lock only means a panic elsewhere; the data is still the latest we have.
+pub fn lock(m: &Mutex<Shared>) -> std::sync::MutexGuard<'_, Shared> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn run(ns: &str, shared: &Mutex<Shared>, rx: &Receiver<Cmd>, quit: &AtomicBool, notify: &Notify) {
+    let mut attempts = 0u64;
+    while !quit.load(Ordering::Relaxed) {
+        attempts += 1;
+        match Client::connect(ns, Duration::from_millis(500)) {
+            Ok(mut c) => {
+                attempts = 0;
+                {
+                    let mut s = lock(shared);
+                    s.conn = Conn::Connected;
+                    s.sessions += 1;
+                    // A new server may have another scene: forget the old one.
+                    s.scene = None;
+                }
+                notify(false);
+                // Commands sent while disconnected are stale (a drag long released).
+                while rx.try_recv().is_ok() {}
+                let end = session(&mut c, shared, rx, quit, notify);
+                drop(c);
+                match end {
+                    End::Quit => break,
+                    End::Terminate => {
+                        notify(true);
+                        break;
+                    }
+                    End::Lost(detail) => {
+                        lock(shared).conn = Conn::Lost {
+                            detail,
+                            attempts: 0,
+                        };
+                        notify(false);
+                    }
+                }
+            }
+            Err(e) => {
+                {
+                    let mut s = lock(shared);
+                    let detail = e.to_string();
+                    s.conn = match &s.conn {
+                        Conn::Lost { detail: d, .. } => Conn::Lost {
+                            detail: d.clone(),
+                            attempts,
+                        },
+                        _ => Conn::Connecting { attempts, detail },
+                    };
+                }
+                notify(false);
+                // Commands cannot reach anyone now.
+                while rx.try_recv().is_ok() {}
+                sleep_unless(quit, Duration::from_millis(250));
+            }
+        }
+    }
+}
+
+fn sleep_unless(quit: &AtomicBool, d: Duration) {
+    let start = Instant::now();
+    while start.elapsed() < d && !quit.load(Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+enum End {
+    /// The UI closed.
+    Quit,
+    /// SIGINT or SIGTERM: iceoryx2's node caught it, so the window must close itself.
+    Terminate,
+    Lost(String),
+}
+
+fn session(
+    c: &mut Client,
+    shared: &Mutex<Shared>,
+    rx: &Receiver<Cmd>,
+    quit: &AtomicBool,
+    notify: &Notify,
+) -> End {
+    let mut drag: Option<Drag> = None;
+    let mut last_sent = Instant::now();
+    let lost = |e: Error| End::Lost(e.to_string());
+    if let Err(e) = c.subscribe_state() {
+        return lost(e);
+    }
+    let mut generation = None;
+    loop {
+        if quit.load(Ordering::Relaxed) {
+            if let Some(d) = drag.take() {
+                let _ = c.release(d);
+            }
+            return End::Quit;
+        }
+        // Commands, in order: a drag's start, moves and end must reach the server as made.
+        loop {
+            let cmd = match rx.try_recv() {
+                Ok(cmd) => cmd,
+                Err(TryRecvError::Empty) => break,
+                Err(TryRecvError::Disconnected) => return End::Quit,
+            };
+            match apply(c, &mut drag, cmd) {
+                Ok(Some(msg)) => lock(shared).message = msg,
+                Ok(None) => {}
+                Err(e @ (Error::ServerGone { .. } | Error::NoServer { .. })) => return lost(e),
+                Err(e) => lock(shared).message = e.to_string(),
+            }
+            last_sent = Instant::now();
+        }
+        if let Some(d) = drag.as_mut() {
+            if last_sent.elapsed() >= Duration::from_millis(DRAG_REFRESH_MS) {
+                if let Err(e) = c.refresh(d) {
+                    lock(shared).message = e.to_string();
+                }
+                last_sent = Instant::now();
+            }
+        }
+
+        let mut fresh = false;
+        // Zero timeout: the known scene at once, or a Timeout when none came yet.
+        match c.scene(Duration::ZERO) {
+            Ok(sc) if generation != Some(sc.header.generation) => {
+                generation = Some(sc.header.generation);
+                lock(shared).scene = Some(sc);
+                fresh = true;
+            }
+            Ok(_) | Err(Error::Timeout(_)) => {}
+            Err(e) => return lost(e),
+        }
+        match c.try_state() {
+            Ok(Some(st)) => {
+                let mut s = lock(shared);
+                s.state = Some(st);
+                s.states_received += 1;
+                fresh = true;
+            }
+            Ok(None) => {}
+            Err(e) => return lost(e),
+        }
+        match c.try_stats() {
+            Ok(Some(st)) => {
+                lock(shared).stats = Some(st);
+                fresh = true;
+            }
+            Ok(None) => {}
+            Err(e) => return lost(e),
+        }
+        if fresh {
+            notify(false);
+        }
+        // Also notices the server's death (its node) and its goodbye.
+        match c.idle(Duration::from_millis(3)) {
+            Ok(true) => {}
+            Ok(false) => {
+                if let Some(d) = drag.take() {
+                    let _ = c.release(d);
+                }
+                return End::Terminate;
+            }
+            Err(e) => return lost(e),
+        }
+    }
+}
+
+/// Carries out one command; Some(text) to show in the panel.
+fn apply(c: &mut Client, drag: &mut Option<Drag>, cmd: Cmd) -> Result<Option<String>, Error> {
+    match cmd {
+        Cmd::DragStart {
+            particle,
+            spring,
+            vector,
+            stiffness,
+        } => {
+            if let Some(d) = drag.take() {
+                c.release(d)?;
+            }
+            *drag = Some(if spring {
+                c.drag_to(particle, vector, Some(stiffness))?
+            } else {
+                c.drag_force(particle, vector)?
+            });
+            Ok(None)
+        }
+        Cmd::DragMove(v) => {
+            if let Some(d) = drag.as_mut() {
+                c.update_drag(d, v)?;
+            }
+            Ok(None)
+        }
+        Cmd::DragEnd => {
+            if let Some(d) = drag.take() {
+                c.release(d)?;
+            }
+            Ok(None)
+        }
+        Cmd::Pause => c
+            .pause()
+            .map(|s| Some(format!("paused at step {}", s.steps))),
+        Cmd::Resume => c.resume().map(|_| Some("running".into())),
+        Cmd::Step(n) => c
+            .step(n)
+            .map(|s| Some(format!("stepped {n}: step {}", s.steps))),
+        Cmd::Reset => c.reset().map(|_| Some("reset".into())),
+        Cmd::Load(p) => {
+            let path = std::fs::canonicalize(&p)
+                .map_err(|e| Error::Invalid(format!("{}: {e}", p.display())))?;
+            c.load_path(&path.to_string_lossy()).map(|s| {
+                Some(format!(
+                    "loaded {} ({} particles)",
+                    p.display(),
+                    s.particle_count
+                ))
+            })
+        }
+    }
+}

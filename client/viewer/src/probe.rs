@@ -1,0 +1,52 @@
+//! `--probe FILE`: the viewer writes what it shows, for tests that drive it with a real mouse
+//! (where on screen each particle is drawn, whether it is connected, what it drags). Written
+//! to a temporary file and renamed, so a reader never sees half a file.
+
+use std::path::PathBuf;
+
+use eframe::egui::{Pos2, Rect};
+use keel_client::StateSample;
+
+use crate::link::Conn;
+
+pub struct Probe {
+    pub path: PathBuf,
+}
+
+impl Probe {
+    pub fn write(
+        &self,
+        canvas: Rect,
+        conn: &Conn,
+        state: Option<&StateSample>,
+        screen: &[Pos2],
+        dragging: Option<usize>,
+    ) {
+        let conn = match conn {
+            Conn::Connected => "connected",
+            Conn::Connecting { .. } => "connecting",
+            Conn::Lost { .. } => "lost",
+        };
+        let mut s = format!(
+            "{{\"canvas\":[{},{},{},{}],\"conn\":\"{conn}\",\"tick\":{},\"generation\":{},\"dragging\":{},\"screen\":[",
+            canvas.min.x,
+            canvas.min.y,
+            canvas.max.x,
+            canvas.max.y,
+            state.map_or(0, |s| s.header.tick),
+            state.map_or(0, |s| s.header.generation),
+            dragging.map_or("null".to_string(), |i| i.to_string()),
+        );
+        for (i, p) in screen.iter().enumerate() {
+            if i > 0 {
+                s.push(',');
+            }
+            s += &format!("[{:.1},{:.1}]", p.x, p.y);
+        }
+        s.push_str("]}\n");
+        let tmp = self.path.with_extension("tmp");
+        if std::fs::write(&tmp, s).is_ok() {
+            let _ = std::fs::rename(&tmp, &self.path);
+        }
+    }
+}
