@@ -56,16 +56,22 @@ impl Simulation {
         let (tol, cap) = (spec.solver.tolerance, spec.solver.max_iterations);
         let solver = match (spec.solver.kind, scene.preconditioner()) {
             (SolverKind::Pcg, Preconditioner::Multigrid) => {
-                let mg = scene
-                    .grid_hint()
-                    .and_then(|g| Multigrid::new(&matrix, &constraints, g))
-                    .ok_or_else(|| {
-                        scene_error(
-                            "solver.preconditioner",
-                            "multigrid needs a [cloth] grid of more than 40 particles".into(),
-                        )
-                    })?;
-                LinearSolver::Pcg(Pcg::with_multigrid(state.len(), tol, cap, mg))
+                let grid = scene.grid_hint().ok_or_else(|| {
+                    scene_error(
+                        "solver.preconditioner",
+                        "multigrid needs a [cloth] grid".into(),
+                    )
+                })?;
+                // A grid too small to coarsen is solved as well by block-Jacobi.
+                match Multigrid::new(&matrix, &constraints, grid) {
+                    Some(mg) => LinearSolver::Pcg(Pcg::with_multigrid(state.len(), tol, cap, mg)),
+                    None => LinearSolver::Pcg(Pcg::new(
+                        state.len(),
+                        tol,
+                        cap,
+                        Preconditioner::BlockJacobi,
+                    )),
+                }
             }
             (SolverKind::Pcg, pc) => LinearSolver::Pcg(Pcg::new(state.len(), tol, cap, pc)),
             (SolverKind::Cholesky, _) => LinearSolver::Cholesky(Box::new(
