@@ -168,14 +168,28 @@ impl Client {
     /// Connects to the server of `namespace`, waiting up to `timeout` for it to appear and
     /// answer. Fails with [`Error::NoServer`] when it does not.
     pub fn connect(namespace: &str, timeout: Duration) -> Result<Client, Error> {
+        Self::connect_with(namespace, timeout, false)
+    }
+
+    /// As [`Client::connect`]; with `handle_signals`, SIGINT and SIGTERM no longer end the
+    /// process but make waits return [`Error::Interrupted`] and [`Client::idle`] false, so
+    /// the caller can release its drags first (the `keel` CLI does).
+    pub fn connect_with(
+        namespace: &str,
+        timeout: Duration,
+        handle_signals: bool,
+    ) -> Result<Client, Error> {
         iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
         let ns = Namespace::new(namespace).map_err(|e| Error::Invalid(e.to_string()))?;
         let config = ns.config();
         let node = NodeBuilder::new()
             .name(&NodeName::new("keel-client").map_err(ipc("node name"))?)
             .config(&config)
-            // The CLI handles Ctrl-C itself through node.wait().
-            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .signal_handling_mode(if handle_signals {
+                SignalHandlingMode::HandleTerminationRequests
+            } else {
+                SignalHandlingMode::Disabled
+            })
             .create::<S>()
             .map_err(ipc("cannot create the iceoryx2 node"))?;
         let start = Instant::now();

@@ -19,7 +19,8 @@ pub fn run(cli: Cli) -> Result<(), Error> {
     if let Command::Drag(d) = &cli.command {
         d.effect().map_err(Error::Invalid)?;
     }
-    let mut c = Client::connect(&cli.namespace, timeout)?;
+    // Ctrl-C must end a drag with a release, not kill the process mid-drag.
+    let mut c = Client::connect_with(&cli.namespace, timeout, true)?;
     execute(&mut c, &cli.command)
 }
 
