@@ -9,6 +9,7 @@
 mod common;
 
 use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
@@ -57,38 +58,46 @@ fn python_subscriber_sees_the_positions_keel_watch_sees_for_the_same_tick() {
     let Some(py) = python() else { return };
     // The falling cloth: every tick has new positions, so agreeing ticks are a real check.
     let server = Server::with_scene("py", &scene("cloth.toml"), &[]);
-    let count = "60";
-    let py_child = Command::new(&py)
+    // keel watch first, and the Python side only once watch prints: both then see the same
+    // ticks. Watch covers ~10 s at 60 Hz; the Python side takes 30 states well within that.
+    let mut watch = server.spawn_keel(&["watch", "--count", "600"], Stdio::piped());
+    let mut watch_stdout = BufReader::new(watch.stdout.take().expect("piped"));
+    let mut first = String::new();
+    watch_stdout
+        .read_line(&mut first)
+        .expect("keel watch's first line");
+    let rest = std::thread::spawn(move || {
+        let mut s = String::new();
+        watch_stdout.read_to_string(&mut s).map(|_| s)
+    });
+    let py_out = Command::new(&py)
         .current_dir(python_dir())
         .args([
             "keel_subscribe.py",
             "--namespace",
             &server.ns,
             "--count",
-            count,
+            "30",
         ])
         .args(["--timeout", "20"])
         .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("starting the Python subscriber");
-    let watch = server.spawn_keel(&["watch", "--count", count], Stdio::piped());
-    let py_out = py_child.wait_with_output().expect("the Python subscriber");
-    let watch_out = watch.wait_with_output().expect("keel watch");
+        .output()
+        .expect("running the Python subscriber");
+    let watch_text = first
+        + &rest
+            .join()
+            .expect("the reader")
+            .expect("keel watch's output");
+    let watch_status = watch.wait().expect("keel watch");
     assert!(
         py_out.status.success(),
         "keel_subscribe.py failed: {}",
         stderr(&py_out)
     );
-    assert!(
-        watch_out.status.success(),
-        "keel watch failed: {}",
-        stderr(&watch_out)
-    );
+    assert!(watch_status.success(), "keel watch failed");
     let py_states = by_tick(&String::from_utf8_lossy(&py_out.stdout));
-    let rust_states = by_tick(&String::from_utf8_lossy(&watch_out.stdout));
-    assert_eq!(py_states.len(), 60, "one line per state");
+    let rust_states = by_tick(&watch_text);
+    assert_eq!(py_states.len(), 30, "one line per state");
 
     let common: Vec<u64> = py_states
         .keys()

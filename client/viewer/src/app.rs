@@ -64,7 +64,9 @@ impl ViewerApp {
             gesture: None,
             cursor: None,
             drag_vector: None,
-            stiffness: DEFAULT_DRAG_STIFFNESS,
+            // Stiffer than the server's default: per unit mass, and a cloth particle weighs
+            // a gram, so 400/s^2 barely moves it against its springs.
+            stiffness: DEFAULT_DRAG_STIFFNESS * 25.0,
             force_gain: 1.0,
             step_count: 1,
             scenes_dir,
@@ -298,7 +300,7 @@ impl ViewerApp {
             ui.label("spring k");
             ui.add(
                 egui::DragValue::new(&mut self.stiffness)
-                    .range(1.0..=1e5)
+                    .range(1.0..=1e6)
                     .speed(10.0),
             );
             ui.label("1/s²");

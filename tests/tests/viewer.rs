@@ -1,0 +1,353 @@
+//! The viewer as a person uses it: the real server, the real `keel-viewer` window under Xvfb,
+//! a mouse drag made with xdotool, and the result read back from the server's state.
+//!
+//! Needs Xvfb, xdotool and ImageMagick's `import` (.ci/run installs them). Without them the
+//! tests skip with a message, except in CI (CI=true), where that is a failure.
+//!
+//! Where to press: the viewer runs with `--probe FILE` and writes there where it draws each
+//! particle (window coordinates), whether it is connected and what it drags.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use common::*;
+use serde_json::Value;
+
+const WAIT: Duration = TIMEOUT;
+
+fn have(tool: &str) -> bool {
+    Command::new("sh")
+        .args(["-c", &format!("command -v {tool}")])
+        .stdout(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+/// None (skip) when the X tools are missing outside CI.
+fn tools() -> Option<()> {
+    let missing: Vec<&str> = ["Xvfb", "xdotool", "import"]
+        .into_iter()
+        .filter(|t| !have(t))
+        .collect();
+    if missing.is_empty() {
+        return Some(());
+    }
+    assert!(
+        std::env::var("CI").ok().as_deref() != Some("true"),
+        "{missing:?} missing: in CI the viewer tests must run (.ci/run installs them)"
+    );
+    eprintln!(
+        "SKIPPED: {missing:?} not installed; `apt-get install xvfb xdotool imagemagick \
+         libgl1-mesa-dri` to run the viewer tests"
+    );
+    None
+}
+
+/// The keel-viewer binary, built once per test process next to the server's.
+fn viewer_bin() -> PathBuf {
+    static BIN: OnceLock<PathBuf> = OnceLock::new();
+    BIN.get_or_init(|| {
+        let dir = server_bin()
+            .parent()
+            .expect("the binaries' folder")
+            .to_path_buf();
+        let release = dir.file_name().is_some_and(|n| n == "release");
+        let workspace = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let mut cmd = Command::new(option_env!("CARGO").unwrap_or("cargo"));
+        cmd.current_dir(&workspace)
+            .args(["build", "--bin", "keel-viewer", "-p", "keel-viewer"]);
+        if release {
+            cmd.arg("--release");
+        }
+        assert!(
+            cmd.status().expect("cargo build").success(),
+            "building keel-viewer failed"
+        );
+        dir.join("keel-viewer")
+    })
+    .clone()
+}
+
+/// A private X server; `-displayfd` picks a free display, so tests can run side by side.
+struct Xvfb {
+    child: Child,
+    display: String,
+}
+
+impl Xvfb {
+    fn start() -> Xvfb {
+        let mut child = Command::new("Xvfb")
+            .args([
+                "-screen",
+                "0",
+                "1280x800x24",
+                "-nolisten",
+                "tcp",
+                "-displayfd",
+                "1",
+            ])
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("starting Xvfb");
+        // It prints the display number once it accepts clients (slow on a loaded machine).
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().expect("piped"))
+            .read_line(&mut line)
+            .expect("reading Xvfb's display number");
+        let n = line.trim();
+        assert!(
+            !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()),
+            "Xvfb gave no display number: {line:?}"
+        );
+        Xvfb {
+            child,
+            display: format!(":{n}"),
+        }
+    }
+
+    /// Runs an X tool on this display.
+    fn run(&self, prog: &str, args: &[&str]) -> String {
+        let out = Command::new(prog)
+            .args(args)
+            .env("DISPLAY", &self.display)
+            .stdin(Stdio::null())
+            .output()
+            .unwrap_or_else(|e| panic!("running {prog}: {e}"));
+        assert!(
+            out.status.success(),
+            "{prog} {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    }
+}
+
+impl Drop for Xvfb {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+struct Viewer {
+    child: Child,
+    probe: PathBuf,
+    window: String,
+}
+
+impl Viewer {
+    fn start(x: &Xvfb, ns: &str) -> Viewer {
+        let probe = std::env::temp_dir().join(format!("keel-viewer-probe-{ns}.json"));
+        let _ = std::fs::remove_file(&probe);
+        let child = Command::new(viewer_bin())
+            .args(["--namespace", ns, "--size", "1100x720", "--probe"])
+            .arg(&probe)
+            .env("DISPLAY", &x.display)
+            .stdin(Stdio::null())
+            .spawn()
+            .expect("starting keel-viewer");
+        // No window manager: the window sits at the origin, its client area is the window.
+        let title = format!("^keel-viewer: {ns}$");
+        let window = x
+            .run(
+                "xdotool",
+                &["search", "--sync", "--onlyvisible", "--name", &title],
+            )
+            .lines()
+            .next()
+            .expect("the viewer's window id")
+            .to_string();
+        Viewer {
+            child,
+            probe,
+            window,
+        }
+    }
+
+    fn probe(&self) -> Option<Value> {
+        let text = std::fs::read_to_string(&self.probe).ok()?;
+        serde_json::from_str(&text).ok()
+    }
+
+    fn wait_probe(&self, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
+        let start = Instant::now();
+        loop {
+            if let Some(v) = self.probe().filter(|v| pred(v)) {
+                return v;
+            }
+            assert!(
+                start.elapsed() < WAIT,
+                "the viewer never showed {what}; last probe {:?}",
+                self.probe()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    /// Where particle `i` is drawn, in window pixels.
+    fn particle_at(&self, i: usize) -> (f64, f64) {
+        let v = self.wait_probe("the particles", |v| {
+            v["conn"] == "connected" && v["screen"].as_array().is_some_and(|s| s.len() > i)
+        });
+        let p = &v["screen"][i];
+        (p[0].as_f64().expect("x"), p[1].as_f64().expect("y"))
+    }
+}
+
+impl Drop for Viewer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        let _ = std::fs::remove_file(&self.probe);
+    }
+}
+
+/// Presses at `from` (window pixels), moves to `to` in steps, and leaves the button down.
+fn press_and_move(x: &Xvfb, v: &Viewer, from: (f64, f64), to: (f64, f64)) {
+    let at = |p: (f64, f64)| [format!("{:.0}", p.0), format!("{:.0}", p.1)];
+    let [fx, fy] = at(from);
+    x.run("xdotool", &["mousemove", "--window", &v.window, &fx, &fy]);
+    std::thread::sleep(Duration::from_millis(200));
+    x.run("xdotool", &["mousedown", "1"]);
+    std::thread::sleep(Duration::from_millis(100));
+    for k in 1..=10 {
+        let s = k as f64 / 10.0;
+        let [tx, ty] = at((from.0 + (to.0 - from.0) * s, from.1 + (to.1 - from.1) * s));
+        x.run("xdotool", &["mousemove", "--window", &v.window, &tx, &ty]);
+        std::thread::sleep(Duration::from_millis(30));
+    }
+}
+
+fn particle_on_line(tag: &str) -> Server {
+    // The scene's own force is switched off: only the mouse moves the particle.
+    Server::with_scene(
+        tag,
+        &scene("particle-on-line.toml"),
+        &["--set", "effects.constant_forces.0.force=[0.0, 0.0, 0.0]"],
+    )
+}
+
+#[test]
+fn a_mouse_drag_in_the_viewer_pulls_the_particle_along_the_line_and_ends_on_release() {
+    let Some(()) = tools() else { return };
+    let x = Xvfb::start();
+    let mut server = particle_on_line("view");
+    let viewer = Viewer::start(&x, &server.ns);
+    let mut c = server.client();
+    let s0 = c.wait_state(WAIT).expect("a state");
+    assert_eq!(s0.particles[0].position, [0.0; 3], "at rest at the origin");
+
+    // Grab the particle and pull it 250 px to the right: a spring to the cursor, in the
+    // view plane (z = 0), so toward +x along the line.
+    let p = viewer.particle_at(0);
+    press_and_move(&x, &viewer, p, (p.0 + 250.0, p.1 + 40.0));
+    let st = c
+        .wait_stats_where(WAIT, |s| s.active_drags == 1)
+        .expect("the viewer's drag reached the server");
+    assert_eq!(st.rejected_drags, 0);
+    let moved = c
+        .wait_state_where(WAIT, |s| s.particles[0].position[0] > 0.5)
+        .expect("the particle follows the cursor along x");
+    let q = moved.particles[0];
+    assert!(
+        q.position[1].abs() < 1e-3,
+        "the penalty holds it on the line although the cursor is below it: {q:?}"
+    );
+    assert_eq!(q.position[2], 0.0, "stays in its plane: {q:?}");
+    let probe = viewer.wait_probe("the drag", |v| v["dragging"] == 0);
+    assert_eq!(probe["conn"], "connected");
+    // The particle is drawn where it now is: to the right of where it was grabbed.
+    let drawn = viewer.particle_at(0);
+    assert!(drawn.0 > p.0 + 20.0, "drawn at {drawn:?}, grabbed at {p:?}");
+
+    x.run("xdotool", &["mouseup", "1"]);
+    c.wait_stats_where(WAIT, |s| s.active_drags == 0)
+        .expect("the release ends the drag");
+    viewer.wait_probe("the release", |v| v["dragging"].is_null());
+
+    // The server goes away: the viewer says so; a new server comes: it reconnects.
+    server.signal("TERM");
+    let _ = server.wait_exit();
+    viewer.wait_probe("the lost server", |v| v["conn"] == "lost");
+    let ns = server.ns.clone();
+    drop(server);
+    let server = Server::start_in(
+        &ns,
+        &[
+            "--scene",
+            scene("particle-on-line.toml").to_str().expect("utf-8"),
+            "--set",
+            "effects.constant_forces.0.force=[0.0, 0.0, 0.0]",
+        ],
+    );
+    viewer.wait_probe("the reconnection", |v| {
+        v["conn"] == "connected" && v["tick"].as_u64().is_some_and(|t| t > 0)
+    });
+    // And drags again through the new connection.
+    let mut c = server.client();
+    let p = viewer.particle_at(0);
+    press_and_move(&x, &viewer, p, (p.0 + 100.0, p.1));
+    c.wait_stats_where(WAIT, |s| s.active_drags == 1)
+        .expect("a drag after the reconnection");
+    x.run("xdotool", &["mouseup", "1"]);
+    c.wait_stats_where(WAIT, |s| s.active_drags == 0)
+        .expect("released");
+}
+
+#[test]
+fn dragging_the_cloth_with_shift_applies_a_constant_force_and_a_screenshot_shows_it() {
+    let Some(()) = tools() else { return };
+    let x = Xvfb::start();
+    let server = Server::with_scene("viewcloth", &scene("cloth.toml"), &[]);
+    let viewer = Viewer::start(&x, &server.ns);
+    let mut c = server.client();
+    let topo = c.scene(WAIT).expect("the scene");
+    let pinned: Vec<u32> = topo.pinned().collect();
+    // The corner farthest from the pins hangs free.
+    let corner = [0usize, 31, 32 * 31, 32 * 32 - 1]
+        .into_iter()
+        .find(|i| !pinned.contains(&(*i as u32)))
+        .expect("a free corner");
+    // Let it fall a little first, so the picture shows a draped cloth.
+    let t0 = c.wait_stats(WAIT).expect("stats").tick;
+    c.wait_stats_where(WAIT, |s| s.tick > t0 + 40)
+        .expect("ticks");
+
+    let p = viewer.particle_at(corner);
+    x.run("xdotool", &["keydown", "shift"]);
+    press_and_move(&x, &viewer, p, (p.0 - 60.0, p.1 - 120.0));
+    x.run("xdotool", &["keyup", "shift"]);
+    c.wait_stats_where(WAIT, |s| s.active_drags == 1)
+        .expect("the constant-force drag reached the server");
+    let probe = viewer.wait_probe("the drag of the corner", |v| {
+        v["dragging"].as_u64() == Some(corner as u64)
+    });
+    assert_eq!(probe["conn"], "connected");
+    std::thread::sleep(Duration::from_millis(700));
+
+    let shots = Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/viewer-shots");
+    std::fs::create_dir_all(&shots).expect("the screenshot folder");
+    let png = shots.join("cloth-drag.png");
+    x.run("import", &["-window", "root", png.to_str().expect("utf-8")]);
+    let bytes = std::fs::read(&png).expect("the screenshot");
+    assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n"));
+    // A drawn window, not a blank screen: a flat image compresses to almost nothing.
+    assert!(bytes.len() > 20_000, "screenshot of {} bytes", bytes.len());
+
+    x.run("xdotool", &["mouseup", "1"]);
+    let st = c
+        .wait_stats_where(WAIT, |s| s.active_drags == 0)
+        .expect("the release ends the drag");
+    assert_eq!(
+        st.rejected_drags, 0,
+        "the viewer's commands were all accepted"
+    );
+    assert_eq!(st.rejected_steps, 0, "the cloth survived the drag");
+}
