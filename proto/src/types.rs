@@ -113,7 +113,8 @@ pub struct Stats {
     /// 1 when every solve of the step converged.
     pub converged: u32,
     pub paused: u32,
-    /// Ticks whose work outlasted the period (total since start).
+    /// Ticks that ended after the next one was due, from long work or a late wake-up (total
+    /// since start); their missed slots were dropped, not caught up.
     pub overruns: u64,
     /// Simulated seconds per wall second over the last second (1.0 = real time; 0 when paused).
     pub real_time_factor: f64,
