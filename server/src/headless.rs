@@ -153,6 +153,7 @@ fn write_record(
                     "newton_iterations": r.newton_iterations,
                     "residual": r.residual,
                     "converged": r.converged,
+                    "at_rounding_floor": r.at_rounding_floor,
                     "assemble_ms": r.assemble_seconds * 1e3,
                     "solve_ms": r.solve_seconds * 1e3,
                 },
@@ -161,6 +162,7 @@ fn write_record(
                     "retries": r.retries,
                     "blow_ups": r.blow_ups,
                     "unconverged": r.unconverged,
+                    "speed_clamps": r.speed_clamps,
                     "over_stability_limit": r.over_stability_limit,
                 },
             });

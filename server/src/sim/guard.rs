@@ -72,6 +72,8 @@ pub enum Verdict {
     Good,
     NonFinite,
     BlowUp,
+    /// Faster than max_speed, with the energy within its budget: retried, then clamped.
+    TooFast,
     Unconverged,
 }
 
@@ -107,6 +109,7 @@ pub fn judge(
     energy: f64,
     watch: &EnergyWatch,
     converged: bool,
+    at_rounding_floor: bool,
 ) -> Verdict {
     if !s.is_finite() || !energy.is_finite() {
         return Verdict::NonFinite;
@@ -114,14 +117,14 @@ pub fn judge(
     if !g.enabled {
         return Verdict::Good;
     }
-    if max_speed(s) > g.max_speed {
-        return Verdict::BlowUp;
-    }
     let scale = watch.kinetic_max.max(s.kinetic_energy()) + watch.budget.abs();
     if scale > 0.0 && energy - watch.budget > g.max_energy_gain * scale {
         return Verdict::BlowUp;
     }
-    if !converged && g.retry_unconverged {
+    if max_speed(s) > g.max_speed {
+        return Verdict::TooFast;
+    }
+    if !converged && !at_rounding_floor && g.retry_unconverged {
         return Verdict::Unconverged;
     }
     Verdict::Good

@@ -68,18 +68,26 @@ impl IntegratorKind {
     }
 
     /// Largest stable h for an explicit method, given the scene's fastest stiffness (k/m)
-    /// and damping (c/m) rates: decay x' = -l x needs h l below the method's real-axis bound
-    /// (2 for the Euler methods, 2.785 for RK4); oscillation at w = sqrt(k/m) needs h w
-    /// below 2 (symplectic Euler), 2.828 (RK4). Explicit Euler gains energy on any undamped
-    /// oscillation; 2/w is where that growth turns into an explosion within a few steps.
+    /// and damping (c/m) rates. Decay x' = -l x needs h l below the method's real-axis bound
+    /// (2 for the Euler methods, 2.785 for RK4). Oscillation at w = sqrt(k/m) with damping
+    /// rate d = c/m: symplectic Euler needs h w < 2, RK4 h w < 2.828, and explicit Euler,
+    /// whose |1 + h lambda|^2 = 1 - h d + h^2 w^2, needs h < d / w^2: without damping it is
+    /// stable at no h at all (the limit is then 0).
     pub fn stable_step(self, stiffness: f64, damping: f64) -> Option<f64> {
-        let (real, imag) = match self {
-            IntegratorKind::ExplicitEuler | IntegratorKind::SymplecticEuler => (2.0, 2.0),
-            IntegratorKind::Rk4 => (2.785, 2.828),
+        let omega = stiffness.sqrt();
+        let limit = match self {
+            IntegratorKind::ExplicitEuler => {
+                let oscillation = if stiffness > 0.0 {
+                    damping / stiffness
+                } else {
+                    f64::INFINITY
+                };
+                (2.0 / damping).min(oscillation)
+            }
+            IntegratorKind::SymplecticEuler => (2.0 / damping).min(2.0 / omega),
+            IntegratorKind::Rk4 => (2.785 / damping).min(2.828 / omega),
             _ => return None,
         };
-        let omega = stiffness.sqrt();
-        let limit = (real / damping).min(imag / omega);
         Some(limit)
     }
 }
@@ -310,6 +318,7 @@ impl Integrator {
                 report.solve_seconds += t_solve.elapsed().as_secs_f64();
                 report.iterations += stats.iterations;
                 report.converged &= stats.converged;
+                report.at_rounding_floor |= stats.at_rounding_floor;
                 report.newton_iterations += 1;
                 for i in 0..s.len() {
                     self.dv[i] += self.delta[i];
@@ -346,4 +355,5 @@ fn absorb_solve(r: &mut StepReport, s: &SolveStats) {
     r.iterations += s.iterations;
     r.residual = s.residual;
     r.converged &= s.converged;
+    r.at_rounding_floor |= s.at_rounding_floor;
 }

@@ -129,6 +129,21 @@ impl BlockMatrix {
         }
     }
 
+    /// || |A| |x| ||: the size of the terms a product A x sums, elementwise. eps times this
+    /// is the rounding error of computing A x (and so of a residual b - A x).
+    pub fn abs_mul_norm(&self, x: &[Vec3]) -> f64 {
+        let mut sum = 0.0;
+        for i in 0..self.n {
+            let (a, b) = (self.row_start[i] as usize, self.row_start[i + 1] as usize);
+            let mut acc = Vec3::zeros();
+            for k in a..b {
+                acc += self.blocks[k].abs() * x[self.cols[k] as usize].abs();
+            }
+            sum += acc.norm_squared();
+        }
+        sum.sqrt()
+    }
+
     /// Bytes one `mul` reads from the matrix and the vectors, for bandwidth figures.
     pub fn mul_bytes(&self) -> usize {
         let nb = self.blocks.len();

@@ -12,6 +12,9 @@ pub struct StepReport {
     pub residual: f64,
     /// Every solve (and Newton loop) of the step reached its tolerance.
     pub converged: bool,
+    /// A solve stopped short of its tolerance at the rounding floor of A x (then the guards
+    /// do not retry: nothing would do better).
+    pub at_rounding_floor: bool,
     pub assemble_seconds: f64,
     pub solve_seconds: f64,
     /// Total energy after the step: kinetic plus the potentials of the effects.
@@ -24,6 +27,8 @@ pub struct StepReport {
     pub blow_ups: u32,
     /// Guard: a solve that did not converge was detected (and retried).
     pub unconverged: u32,
+    /// Guard: velocities clamped to the scene's max_speed.
+    pub speed_clamps: u32,
     /// An explicit integrator ran with h above the scene's estimated stability limit.
     pub over_stability_limit: bool,
 }
@@ -35,6 +40,7 @@ impl StepReport {
         self.newton_iterations += o.newton_iterations;
         self.residual = o.residual;
         self.converged &= o.converged;
+        self.at_rounding_floor |= o.at_rounding_floor;
         self.assemble_seconds += o.assemble_seconds;
         self.solve_seconds += o.solve_seconds;
         self.energy = o.energy;
@@ -42,6 +48,7 @@ impl StepReport {
         self.retries += o.retries;
         self.blow_ups += o.blow_ups;
         self.unconverged += o.unconverged;
+        self.speed_clamps += o.speed_clamps;
         self.over_stability_limit |= o.over_stability_limit;
     }
 }

@@ -145,7 +145,7 @@ impl Simulation {
             .explicit_step_limit()
             .is_some_and(|limit| self.dt > limit);
         let mut energy = self.energy();
-        let mut verdict = self.judge(energy, report.converged);
+        let mut verdict = self.judge(energy, &report);
         if verdict != Verdict::Good {
             match verdict {
                 Verdict::Unconverged => report.unconverged += 1,
@@ -173,10 +173,24 @@ impl Simulation {
                 report.solve_seconds += retry.solve_seconds;
                 report.residual = retry.residual;
                 report.converged = retry.converged;
+                report.at_rounding_floor = retry.at_rounding_floor;
                 energy = self.energy();
-                verdict = self.judge(energy, retry.converged);
+                verdict = self.judge(energy, &retry);
             }
             self.integrator.forget();
+        }
+        if verdict == Verdict::TooFast {
+            let limit = self.guard.max_speed;
+            for v in &mut self.state.v {
+                let speed = v.norm();
+                if speed > limit {
+                    *v *= limit / speed;
+                }
+            }
+            report.speed_clamps += 1;
+            // The clamped state is no longer the solution of the step's system.
+            report.converged = false;
+            energy = self.energy();
         }
         if matches!(verdict, Verdict::NonFinite | Verdict::BlowUp) {
             self.state.copy_motion_from(&self.last_good);
@@ -192,8 +206,15 @@ impl Simulation {
         report
     }
 
-    fn judge(&self, energy: f64, converged: bool) -> Verdict {
-        judge(&self.guard, &self.state, energy, &self.watch, converged)
+    fn judge(&self, energy: f64, r: &StepReport) -> Verdict {
+        judge(
+            &self.guard,
+            &self.state,
+            energy,
+            &self.watch,
+            r.converged,
+            r.at_rounding_floor,
+        )
     }
 
     /// Runs `substeps` integrator steps of h, with the scene's solver or the direct one.

@@ -152,6 +152,7 @@ impl Cholesky {
                     iterations: 0,
                     residual: f64::INFINITY,
                     converged: false,
+                    at_rounding_floor: false,
                 }
             }
         };
@@ -172,14 +173,16 @@ impl Cholesky {
         c.filter(x);
         let residual = super::relative_residual(a, b, c, x, &mut self.residual_scratch);
         let b_norm = c.filtered_norm(b);
-        let diag_max = (0..a.dim())
-            .map(|i| a.block(a.diag_slot(i)).norm())
-            .fold(0.0, f64::max);
-        let floor = super::pcg::rounding_floor(diag_max, x);
+        let floor = if residual > self.tolerance {
+            super::pcg::exact_rounding_floor(a, x, b_norm)
+        } else {
+            0.0
+        };
         SolveStats {
             iterations: 1,
             residual,
-            converged: residual <= self.tolerance || residual * b_norm <= floor,
+            converged: residual <= self.tolerance,
+            at_rounding_floor: residual > self.tolerance && residual * b_norm <= floor,
         }
     }
 }

@@ -22,7 +22,11 @@ pub struct SolveStats {
     pub iterations: u32,
     /// Final filtered residual relative to the filtered right-hand side.
     pub residual: f64,
+    /// The residual reached tol ||S b||.
     pub converged: bool,
+    /// Stopped short of the tolerance at the rounding floor of A x: more iterations, substeps
+    /// or another solver cannot do better for this right-hand side.
+    pub at_rounding_floor: bool,
 }
 
 pub enum LinearSolver {

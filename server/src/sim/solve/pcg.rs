@@ -126,6 +126,7 @@ impl Pcg {
                 iterations: 0,
                 residual: if b_norm == 0.0 { 0.0 } else { f64::NAN },
                 converged: b_norm == 0.0,
+                at_rounding_floor: false,
             };
         }
         a.mul(x, &mut self.q);
@@ -134,7 +135,11 @@ impl Pcg {
         }
         c.filter(&mut self.r);
         let mut r_norm = dot(&self.r, &self.r).sqrt();
-        let target = (self.tolerance * b_norm).max(rounding_floor(self.diag_max, x));
+        let wanted = self.tolerance * b_norm;
+        // A cheap over-estimate of the rounding floor first; the exact one (a product with
+        // |A|) only once the residual gets down to the cheap one.
+        let mut floor = rounding_floor(self.diag_max, x);
+        let mut floor_is_exact = false;
         if r_norm > b_norm {
             // A warm start worse than zero: start from zero instead.
             x.fill(Vec3::zeros());
@@ -146,7 +151,17 @@ impl Pcg {
         self.p.copy_from_slice(&self.z);
         let mut rz = dot(&self.r, &self.z);
         let mut iterations = 0;
-        while r_norm > target && iterations < self.max_iterations {
+        while r_norm > wanted && iterations < self.max_iterations {
+            if r_norm <= floor {
+                if floor_is_exact {
+                    break;
+                }
+                floor = exact_rounding_floor(a, x, b_norm);
+                floor_is_exact = true;
+                if r_norm <= floor {
+                    break;
+                }
+            }
             a.mul(&self.p, &mut self.q);
             c.filter(&mut self.q);
             let pq = dot(&self.p, &self.q);
@@ -173,18 +188,26 @@ impl Pcg {
             }
         }
         let residual = r_norm / b_norm;
-        let target = target.max(rounding_floor(self.diag_max, x));
+        if r_norm > wanted && !floor_is_exact {
+            floor = exact_rounding_floor(a, x, b_norm);
+        }
         SolveStats {
             iterations,
             residual,
-            converged: r_norm <= target && residual.is_finite(),
+            converged: r_norm <= wanted,
+            at_rounding_floor: r_norm > wanted && r_norm <= floor,
         }
     }
 }
 
-/// The size of the rounding error in computing A x: about eps ||A|| ||x||, with ||A|| taken
-/// as a few times the largest diagonal block (the off-diagonal blocks of an M-matrix-like
-/// system are bounded by the diagonal).
-pub fn rounding_floor(diag_max: f64, x: &[Vec3]) -> f64 {
-    64.0 * f64::EPSILON * diag_max * dot(x, x).sqrt()
+/// An over-estimate of the rounding error of a residual b - A x: eps ||A|| ||x|| with
+/// ||A|| bounded by a few times the largest diagonal block.
+fn rounding_floor(diag_max: f64, x: &[Vec3]) -> f64 {
+    16.0 * f64::EPSILON * diag_max * dot(x, x).sqrt()
+}
+
+/// The rounding error of a residual b - A x, elementwise: a few eps (|| |A| |x| || + ||b||).
+/// A residual below it is noise: no solver can do better for this right-hand side.
+pub fn exact_rounding_floor(a: &BlockMatrix, x: &[Vec3], b_norm: f64) -> f64 {
+    4.0 * f64::EPSILON * (a.abs_mul_norm(x) + b_norm)
 }
