@@ -88,15 +88,19 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), String> {
         (None, Some(t)) => return Err(format!("--duration must be a finite number >= 0, got {t}")),
         (None, None) => 100,
     };
-    if let Some(limit) = sim.explicit_step_limit() {
-        if sim.dt() > limit {
-            eprintln!(
-                "warning: h = {} exceeds the estimated stable step {limit:.3e} of {} on this scene \
-                 (from its stiffest effect and lightest mass): expect a blow-up",
-                sim.dt(),
-                sim.integrator().name()
-            );
-        }
+    match sim.explicit_step_limit() {
+        Some(limit) if limit == 0.0 => eprintln!(
+            "warning: {} is unstable at every h on this scene (an undamped oscillation): \
+             expect a blow-up",
+            sim.integrator().name()
+        ),
+        Some(limit) if sim.dt() > limit => eprintln!(
+            "warning: h = {} exceeds the estimated stable step {limit:.3e} of {} on this scene \
+             (from its stiffest effect and lightest mass): expect a blow-up",
+            sim.dt(),
+            sim.integrator().name()
+        ),
+        _ => {}
     }
     let sink: Box<dyn Write> = match &args.out {
         Some(p) => Box::new(std::fs::File::create(p).map_err(|e| format!("{}: {e}", p.display()))?),
