@@ -198,6 +198,8 @@ fn plot_trajectory_writes_a_png_of_the_recorded_states() {
             &server.ns,
             "--particle",
             "5000",
+            "--timeout",
+            "20",
         ])
         .arg("--out")
         .arg(dir.join("bad.png"))
