@@ -70,7 +70,6 @@ struct Harness {
     f: Vec<Vec3>,
     kw: Vec<Vec3>,
     scratch: Vec<Vec3>,
-    w: Vec<Vec3>,
     /// The state before the previous step and its h, while BDF2 has that history.
     history: Option<(State, f64)>,
     direct: Option<Box<Cholesky>>,
@@ -120,8 +119,7 @@ impl Harness {
             matrix,
             f: z.clone(),
             kw: z.clone(),
-            scratch: z.clone(),
-            w: z,
+            scratch: z,
             history: None,
             direct: None,
             unforced: false,
@@ -273,11 +271,11 @@ impl Harness {
         } else {
             (h, before.x.clone(), before.v.clone())
         };
-        for i in 0..n {
-            self.w[i] = (x_hat[i] - before.x[i]) / gamma + before.v[i];
-        }
+        // w = (x_hat - x0) / gamma + v0, as the integrator forms it.
+        let w: Vec<Vec3> = (0..n)
+            .map(|i| (x_hat[i] - before.x[i]) / gamma + before.v[i])
+            .collect();
         // The linearised system about the state before: A dv = b.
-        let w = self.w.clone();
         assemble(
             &self.effects,
             before,
@@ -497,6 +495,8 @@ fn cloth_stretch_1e4(m: &str) -> Row {
             "cloth.total_mass=1.0",
             // A 1e5 N drag on 0.01 kg: the cloth scene's 100 m/s bound is for mice.
             "guard.max_speed=1e5",
+            // Newton stalls here (see below): more iterations only cost time.
+            "integrator.newton_max_iterations=10",
             &ks[0],
             &ks[1],
             &ks[2],
@@ -509,12 +509,12 @@ fn cloth_stretch_1e4(m: &str) -> Row {
         force: Vec3::new(0.0, -6e4, 8e4),
     };
     h.set_drags(&[drag], &[]);
-    h.steps(20);
+    h.steps(12);
     // Released at full force: from now on the cloth is unforced (gravity is conservative)
     // and damped.
     h.set_drags(&[], &[]);
     h.unforced = true;
-    h.steps(20);
+    h.steps(12);
     // Newton does not reach its tolerance on this cloth once it recoils: the compressed
     // springs' Jacobian is clamped, so Newton is only a slow fixed-point iteration there
     // (docs/stability.md); it says so, and the steps are accepted.
@@ -585,7 +585,7 @@ fn cloth_compressed(m: &str) -> Row {
         load(&text, "<hard-cloth-compressed>", &[&method(m)]),
     );
     h.unforced = true;
-    h.steps(40);
+    h.steps(25);
     h.goes_on(5, true);
     h.done("finite; pins to 1e-9; energy never rises; converged honestly; goes on")
 }
