@@ -263,6 +263,10 @@ fn a_mouse_drag_in_the_viewer_pulls_the_particle_along_the_line_and_ends_on_rele
     assert_eq!(q.position[2], 0.0, "stays in its plane: {q:?}");
     let probe = viewer.wait_probe("the drag", |v| v["dragging"] == 0);
     assert_eq!(probe["conn"], "connected");
+    assert_eq!(
+        probe["drag_kind"], "spring",
+        "a plain drag is a mouse spring"
+    );
     // The particle is drawn where it now is: to the right of where it was grabbed.
     let drawn = viewer.particle_at(0);
     assert!(drawn.0 > p.0 + 20.0, "drawn at {drawn:?}, grabbed at {p:?}");
@@ -321,6 +325,8 @@ fn dragging_the_cloth_with_shift_applies_a_constant_force_and_a_screenshot_shows
         .expect("ticks");
 
     let p = viewer.particle_at(corner);
+    // No window manager gives the window the keyboard: focus it, or Shift goes nowhere.
+    x.run("xdotool", &["windowfocus", "--sync", &viewer.window]);
     x.run("xdotool", &["keydown", "shift"]);
     press_and_move(&x, &viewer, p, (p.0 - 60.0, p.1 - 120.0));
     x.run("xdotool", &["keyup", "shift"]);
@@ -330,6 +336,10 @@ fn dragging_the_cloth_with_shift_applies_a_constant_force_and_a_screenshot_shows
         v["dragging"].as_u64() == Some(corner as u64)
     });
     assert_eq!(probe["conn"], "connected");
+    assert_eq!(
+        probe["drag_kind"], "force",
+        "Shift makes it a constant force"
+    );
     std::thread::sleep(Duration::from_millis(700));
 
     let shots = Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/viewer-shots");

@@ -498,7 +498,7 @@ impl ViewerApp {
             if self.last_probe.elapsed() >= Duration::from_millis(100) {
                 self.last_probe = Instant::now();
                 let dragging = match self.gesture {
-                    Some((Gesture::Particle { index, .. }, _)) => Some(index),
+                    Some((Gesture::Particle { index, spring, .. }, _)) => Some((index, spring)),
                     _ => None,
                 };
                 probe.write(rect, conn, state, &screen, dragging);

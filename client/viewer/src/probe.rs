@@ -20,7 +20,7 @@ impl Probe {
         conn: &Conn,
         state: Option<&StateSample>,
         screen: &[Pos2],
-        dragging: Option<usize>,
+        dragging: Option<(usize, bool)>,
     ) {
         let conn = match conn {
             Conn::Connected => "connected",
@@ -28,14 +28,19 @@ impl Probe {
             Conn::Lost { .. } => "lost",
         };
         let mut s = format!(
-            "{{\"canvas\":[{},{},{},{}],\"conn\":\"{conn}\",\"tick\":{},\"generation\":{},\"dragging\":{},\"screen\":[",
+            "{{\"canvas\":[{},{},{},{}],\"conn\":\"{conn}\",\"tick\":{},\"generation\":{},\"dragging\":{},\"drag_kind\":{},\"screen\":[",
             canvas.min.x,
             canvas.min.y,
             canvas.max.x,
             canvas.max.y,
             state.map_or(0, |s| s.header.tick),
             state.map_or(0, |s| s.header.generation),
-            dragging.map_or("null".to_string(), |i| i.to_string()),
+            dragging.map_or("null".to_string(), |(i, _)| i.to_string()),
+            match dragging {
+                Some((_, true)) => "\"spring\"",
+                Some((_, false)) => "\"force\"",
+                None => "null",
+            },
         );
         for (i, p) in screen.iter().enumerate() {
             if i > 0 {
