@@ -306,7 +306,10 @@ fn strain_after(sets: &[&str], steps: usize) -> (f64, f64) {
 }
 
 /// ms/step against particle count, log-log, one line per solver configuration.
-fn plot(path: &str, rows: &[(&str, &str, &str, Row)]) -> Result<(), Box<dyn std::error::Error>> {
+fn plot(
+    path: &str,
+    rows: &[(&'static str, &'static str, &'static str, Row)],
+) -> Result<(), Box<dyn std::error::Error>> {
     use plotters::prelude::*;
     let root = SVGBackend::new(path, (900, 600)).into_drawing_area();
     root.fill(&WHITE)?;
@@ -327,13 +330,22 @@ fn plot(path: &str, rows: &[(&str, &str, &str, Row)]) -> Result<(), Box<dyn std:
         .x_desc("particles")
         .y_desc("ms per step")
         .draw()?;
-    let mut configs: Vec<(&str, &str, &str)> = rows.iter().map(|r| (r.0, r.1, r.2)).collect();
-    configs.dedup();
+    // One line per configuration, in order of first appearance (Cholesky ignores the rest).
+    let key = |r: &(&'static str, &'static str, &'static str, Row)| match r.0 {
+        "cholesky" => ("cholesky", "", ""),
+        _ => (r.0, r.1, r.2),
+    };
+    let mut configs: Vec<(&str, &str, &str)> = Vec::new();
+    for r in rows {
+        if !configs.contains(&key(r)) {
+            configs.push(key(r));
+        }
+    }
     let colours = [RED, BLUE, GREEN, BLACK, MAGENTA, CYAN];
     for (k, cfg) in configs.iter().enumerate() {
         let pts: Vec<(f64, f64)> = rows
             .iter()
-            .filter(|r| (r.0, r.1, r.2) == *cfg)
+            .filter(|r| key(r) == *cfg)
             .map(|r| (r.3.particles as f64, r.3.ms_step))
             .collect();
         let colour = colours[k % colours.len()];
