@@ -200,6 +200,9 @@ fn publish() {
             while let Ok(Some(_)) = sub.receive() {}
         });
         assert!(sent > 0);
+        drop(sub);
+        drop(ports);
+        keel_server::runtime::ports::remove_leftovers(&ns);
         println!(
             "publish n={n} ({} kB): publish {t_pub:.2} us, memcpy {t_copy:.2} us, ratio {:.2}; \
              fixed: notify {t_notify:.2} us, loan+send {t_loan_send:.2} us; \

@@ -124,6 +124,16 @@ pub struct Client {
     pub particle_count: u64,
 }
 
+impl Drop for Client {
+    /// The last one out (the server gone) removes iceoryx2's node counter; the ports,
+    /// services and node go right after, with the fields.
+    fn drop(&mut self) {
+        // A server that died leaves its node behind: clean it up first.
+        let _ = self.node.try_cleanup_dead_nodes();
+        services::remove_node_counter(&self.ns, 1);
+    }
+}
+
 struct Services {
     state: publish_subscribe::PortFactory<S, [Particle], StateHeader>,
     scene: publish_subscribe::PortFactory<S, [SceneItem], SceneHeader>,
@@ -197,6 +207,8 @@ impl Client {
             match open_services(&node, &ns) {
                 Ok(s) => break s,
                 Err(detail) if start.elapsed() >= timeout => {
+                    // Nobody here: leave no trace of this attempt either.
+                    services::remove_node_counter(&ns, 1);
                     return Err(Error::NoServer {
                         namespace: ns.to_string(),
                         detail: format!("waited {timeout:?}; {detail}"),

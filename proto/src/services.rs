@@ -101,6 +101,30 @@ impl Namespace {
     }
 }
 
+/// Removes the one file iceoryx2 keeps on purpose after its last node of a namespace is gone
+/// (a 16-byte node counter in /dev/shm), so that short-lived namespaces (tests) leave nothing
+/// behind. Does nothing while more than `own` nodes (the caller's own, still alive) exist.
+pub fn remove_node_counter(ns: &Namespace, own: usize) {
+    let mut nodes = 0;
+    let _ = Node::<ipc::Service>::list(&ns.config(), |_| {
+        nodes += 1;
+        CallbackProgression::Continue
+    });
+    if nodes > own {
+        return;
+    }
+    let prefix = ns.file_prefix();
+    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+        for entry in dir.flatten() {
+            let name = entry.file_name();
+            let name = name.to_string_lossy();
+            if name.starts_with(&prefix) && name.ends_with(".global_mgmt") {
+                let _ = std::fs::remove_file(entry.path());
+            }
+        }
+    }
+}
+
 impl Default for Namespace {
     fn default() -> Self {
         Namespace(DEFAULT_NAMESPACE.to_string())

@@ -173,27 +173,7 @@ impl Ports {
     }
 }
 
-/// After a clean shutdown: when no node of the namespace is left, removes the one file
-/// iceoryx2 keeps on purpose (a 16-byte node counter in /dev/shm), so that short-lived
-/// namespaces (tests) leave nothing behind.
+/// After a clean shutdown: removes iceoryx2's node counter when no node is left.
 pub fn remove_leftovers(ns: &Namespace) {
-    let config = ns.config();
-    let mut nodes = 0;
-    let _ = Node::<S>::list(&config, |_| {
-        nodes += 1;
-        CallbackProgression::Continue
-    });
-    if nodes > 0 {
-        return;
-    }
-    let prefix = ns.file_prefix();
-    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
-        for entry in dir.flatten() {
-            let name = entry.file_name();
-            let name = name.to_string_lossy();
-            if name.starts_with(&prefix) && name.ends_with(".global_mgmt") {
-                let _ = std::fs::remove_file(entry.path());
-            }
-        }
-    }
+    keel_proto::services::remove_node_counter(ns, 0);
 }
