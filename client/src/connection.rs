@@ -212,7 +212,7 @@ impl Client {
                     return Err(Error::NoServer {
                         namespace: ns.to_string(),
                         detail: format!("waited {timeout:?}; {detail}"),
-                    })
+                    });
                 }
                 Err(_) => std::thread::sleep(Duration::from_millis(20)),
             }
