@@ -89,7 +89,7 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), String> {
         (None, None) => 100,
     };
     match sim.explicit_step_limit() {
-        Some(limit) if limit == 0.0 => eprintln!(
+        Some(0.0) => eprintln!(
             "warning: {} is unstable at every h on this scene (an undamped oscillation): \
              expect a blow-up",
             sim.integrator().name()

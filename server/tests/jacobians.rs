@@ -1,6 +1,9 @@
 //! Every effect's Jacobians against central finite differences of its force, and its
 //! (df/dx) w product against the assembled blocks.
 
+// Index loops mirror the (i, j) of the Jacobian blocks.
+#![allow(clippy::needless_range_loop)]
+
 use keel_server::sim::effects::*;
 use keel_server::sim::matrix::BlockMatrix;
 use keel_server::sim::{Mat3, State, Vec3};
