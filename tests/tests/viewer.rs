@@ -323,6 +323,21 @@ fn dragging_the_cloth_with_shift_applies_a_constant_force_and_a_screenshot_shows
     let t0 = c.wait_stats(WAIT).expect("stats").tick;
     c.wait_stats_where(WAIT, |s| s.tick > t0 + 40)
         .expect("ticks");
+    // Held still while the mouse aims (the swinging corner would leave the cursor behind),
+    // and once the viewer draws the paused cloth.
+    c.pause().expect("pause");
+    // A paused server publishes no new state: the view is still once two looks agree.
+    let mut last = viewer.probe().map(|v| v["tick"].clone());
+    let start = Instant::now();
+    loop {
+        std::thread::sleep(Duration::from_millis(400));
+        let now = viewer.probe().map(|v| v["tick"].clone());
+        if now == last && now.is_some() {
+            break;
+        }
+        assert!(start.elapsed() < WAIT, "the view never settled");
+        last = now;
+    }
 
     let p = viewer.particle_at(corner);
     // No window manager gives the window the keyboard: focus it, or Shift goes nowhere.
@@ -332,8 +347,14 @@ fn dragging_the_cloth_with_shift_applies_a_constant_force_and_a_screenshot_shows
     x.run("xdotool", &["keyup", "shift"]);
     c.wait_stats_where(WAIT, |s| s.active_drags == 1)
         .expect("the constant-force drag reached the server");
+    c.resume().expect("resume");
+    // Particles are 10 px apart: the press grabs the corner or a neighbour of it.
+    let near_corner = |i: u64| {
+        let (r, c, cr, cc) = (i / 32, i % 32, corner as u64 / 32, corner as u64 % 32);
+        r.abs_diff(cr) <= 2 && c.abs_diff(cc) <= 2
+    };
     let probe = viewer.wait_probe("the drag of the corner", |v| {
-        v["dragging"].as_u64() == Some(corner as u64)
+        v["dragging"].as_u64().is_some_and(near_corner)
     });
     assert_eq!(probe["conn"], "connected");
     assert_eq!(
