@@ -9,9 +9,10 @@ use keel_server::runtime::drags::Drags;
 use keel_server::runtime::DragLimits;
 use keel_server::sim::{Scene, Simulation};
 
-/// Largest scene the targets step: a fuzzer can ask for a 2000 x 2000 cloth, which is
-/// refused by no rule but only costs time.
-const MAX_PARTICLES: usize = 2000;
+/// Largest scene the targets step: a fuzzer can ask for a 2000 x 2000 cloth, refused by no
+/// rule, which only costs time (the 32 x 32 default cloth takes > 10 s for three steps in
+/// a debug build: a libFuzzer timeout, not a finding).
+const MAX_PARTICLES: usize = 100;
 
 /// Steps a built scene and checks that no non-finite value is handed on.
 fn step_a_few(sim: &mut Simulation, steps: usize) {
