@@ -216,7 +216,7 @@ pub fn probe(p: &Problem, method: IntegratorKind, profile: &Profile) -> Result<P
     // The core says 0 for explicit Euler on an undamped oscillation (stable at no h): the
     // probe then brackets around the oscillation's own scale, symplectic Euler's 2/w.
     let centre = match core {
-        Some(e) if e == 0.0 => core_estimate(p, IntegratorKind::SymplecticEuler)?,
+        Some(0.0) => core_estimate(p, IntegratorKind::SymplecticEuler)?,
         c => c,
     };
     let Some(estimate) = centre.filter(|e| e.is_finite() && *e > 0.0) else {
