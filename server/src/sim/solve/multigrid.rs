@@ -412,13 +412,7 @@ fn presmooth_and_residual(
         for k in start..diag {
             s -= blocks[k] * x[cols[k] as usize];
         }
-        let mut xi = dinv[i] * s;
-        if filtered {
-            if let Some(f) = c.filter_of(i) {
-                xi = f * xi;
-            }
-        }
-        x[i] = xi;
+        x[i] = relax(dinv, c, filtered, i, s);
     }
     for i in 0..a.dim() {
         let mut ri = Vec3::zeros();
@@ -450,12 +444,15 @@ fn backward_gauss_seidel(
         for k in rows[i] as usize..rows[i + 1] as usize {
             s -= blocks[k] * x[cols[k] as usize];
         }
-        let mut xi = dinv[i] * s;
-        if filtered {
-            if let Some(f) = c.filter_of(i) {
-                xi = f * xi;
-            }
-        }
-        x[i] = xi;
+        x[i] = relax(dinv, c, filtered, i, s);
+    }
+}
+
+/// The Gauss-Seidel update of row i, x_i = D_i^-1 s, filtered on the fine level.
+fn relax(dinv: &[Mat3], c: &Constraints, filtered: bool, i: usize, s: Vec3) -> Vec3 {
+    let xi = dinv[i] * s;
+    match (filtered, c.filter_of(i)) {
+        (true, Some(f)) => f * xi,
+        _ => xi,
     }
 }
