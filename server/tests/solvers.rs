@@ -74,6 +74,61 @@ fn multigrid_pcg_agrees_with_cholesky_and_needs_few_iterations() {
     );
 }
 
+/// The hierarchy starts in f32; a system whose diagonal outgrows the mass by more than f32
+/// can carry (a cloth 10^4 times stiffer) moves it to f64, and the solve stays as exact.
+#[test]
+fn multigrid_moves_to_f64_when_the_system_is_too_stiff_for_f32() {
+    for (stiffness, precision) in [("100", "f32"), ("1e6", "f64")] {
+        let sets = |extra: &'static str| {
+            let mut v = vec![
+                "cloth.nx=12".to_string(),
+                "cloth.ny=12".to_string(),
+                "solver.tolerance=1e-10".to_string(),
+                "solver.max_iterations=2000".to_string(),
+                extra.to_string(),
+            ];
+            for spring in ["stretch", "shear", "bend"] {
+                v.push(format!("cloth.{spring}={stiffness}"));
+            }
+            v
+        };
+        let (mg_sets, chol_sets) = (
+            sets("solver.preconditioner=multigrid"),
+            sets("solver.kind=cholesky"),
+        );
+        let mut mg = sim("cloth", &as_str(&mg_sets));
+        let mut chol = sim("cloth", &as_str(&chol_sets));
+        assert_eq!(mg.solver().multigrid_precision(), Some("f32"));
+        for step in 0..10 {
+            let (rm, rc) = (mg.step(), chol.step());
+            assert!(
+                rm.converged && rc.converged,
+                "k {stiffness}, step {step}: {rm:?}"
+            );
+            // The energy guard may retry a step of the stiff cloth: it must judge both alike.
+            assert_eq!(
+                rm.retries, rc.retries,
+                "k {stiffness}, step {step}: {rm:?} {rc:?}"
+            );
+            let scale = chol.state().v.iter().map(|v| v.norm()).fold(0.0, f64::max);
+            for (a, b) in mg.state().v.iter().zip(&chol.state().v) {
+                assert!((a - b).norm() <= 1e-6 * scale, "k {stiffness}, step {step}");
+            }
+            let c = chol.state().clone();
+            mg.set_motion(&c).unwrap();
+        }
+        assert_eq!(
+            mg.solver().multigrid_precision(),
+            Some(precision),
+            "k {stiffness}"
+        );
+    }
+}
+
+fn as_str(v: &[String]) -> Vec<&str> {
+    v.iter().map(|s| s.as_str()).collect()
+}
+
 #[test]
 fn multigrid_needs_a_grid() {
     let e = keel_server::sim::Simulation::new(common::scene(

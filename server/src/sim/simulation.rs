@@ -63,7 +63,7 @@ impl Simulation {
                     )
                 })?;
                 // A grid too small to coarsen is solved as well by block-Jacobi.
-                match Multigrid::new(&matrix, &constraints, grid) {
+                match Multigrid::new(&matrix, grid, &state.mass) {
                     Some(mg) => LinearSolver::Pcg(Pcg::with_multigrid(state.len(), tol, cap, mg)),
                     None => LinearSolver::Pcg(Pcg::new(
                         state.len(),
@@ -287,6 +287,10 @@ impl Simulation {
 
     pub fn constraints(&self) -> &Constraints {
         &self.constraints
+    }
+
+    pub fn solver(&self) -> &LinearSolver {
+        &self.solver
     }
 
     pub fn matrix(&self) -> &BlockMatrix {

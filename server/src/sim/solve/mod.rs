@@ -49,6 +49,14 @@ impl LinearSolver {
         }
     }
 
+    /// The multigrid hierarchy's precision ("f32" or "f64"), when PCG uses one.
+    pub fn multigrid_precision(&self) -> Option<&'static str> {
+        match self {
+            LinearSolver::Pcg(p) => p.multigrid_precision(),
+            LinearSolver::Cholesky(_) => None,
+        }
+    }
+
     pub fn name(&self) -> &'static str {
         match self {
             LinearSolver::Pcg(_) => "pcg",

@@ -2,14 +2,22 @@
 //!
 //! Levels coarsen the nx x ny grid by two in each direction (keeping both edges), with
 //! bilinear prolongation P (scalar weights times I3) and Galerkin coarse operators
-//! A_c = P^T A_f P, where A_f = S A S + (I - S) is the filtered fine system, so pins and other
-//! constraints are seen by every level. Smoothing is one symmetric block Gauss-Seidel sweep
-//! (forward before, fused with the residual; backward after), the bottom level is solved by a dense Cholesky. With a
-//! zero initial guess this V-cycle is a fixed symmetric positive definite operator, which CG
-//! needs. Structures and the two-stage Galerkin plans (A P, then P^T (A P)) are built once per
+//! A_c = P^T A_f P. Level 0 is a copy of the filtered system A_f = S A S + (I - S), so pins
+//! and other constraints are seen by every level and no sweep needs to filter. Smoothing is
+//! one symmetric block Gauss-Seidel sweep (forward before, fused with the residual; backward
+//! after); the bottom level is solved by a dense Cholesky. With a zero initial guess this
+//! V-cycle is a fixed symmetric positive definite operator, which CG needs.
+//!
+//! The hierarchy is kept in f32 while the system is mild enough (the diagonal at most
+//! [`F32_STIFFNESS_LIMIT`] times the mass): a preconditioner needs no more digits, and f32
+//! blocks padded to four lanes make each block-vector product three register multiplies and
+//! adds, in 48 bytes instead of 72. A stiffer system switches the hierarchy to f64 for good
+//! (once, at the setup that sees it). Structures and the Galerkin plans are built once per
 //! scene; each step refills values in place: no allocation.
 
-use std::collections::HashMap;
+use std::ops::{Add, AddAssign, Mul, Sub};
+
+use wide::{f32x4, f64x4};
 
 use crate::sim::constraints::Constraints;
 use crate::sim::matrix::BlockMatrix;
@@ -23,9 +31,131 @@ pub struct GridHint {
     pub offset: usize,
 }
 
-const NONE: u32 = u32::MAX;
 /// Stop coarsening at this many nodes; solve the bottom densely.
 const BOTTOM_NODES: usize = 40;
+
+/// Largest trace(A_ii) / m_i kept in f32. Rounding the operator to f32 perturbs it by about
+/// 6e-8 of its size; at this ratio that stays a few percent of the mass term, so every level
+/// remains positive definite.
+pub const F32_STIFFNESS_LIMIT: f64 = 1e5;
+
+/// The scalar a hierarchy is stored in, and its four-lane vector.
+pub trait Real: Copy + Default + 'static {
+    type X4: Copy
+        + Default
+        + Add<Output = Self::X4>
+        + Sub<Output = Self::X4>
+        + Mul<Output = Self::X4>
+        + AddAssign;
+    fn of(x: f64) -> Self;
+    fn get(self) -> f64;
+    fn splat(x: Self) -> Self::X4;
+    fn pack(a: [Self; 4]) -> Self::X4;
+    fn lanes(x: Self::X4) -> [Self; 4];
+}
+
+impl Real for f32 {
+    type X4 = f32x4;
+    fn of(x: f64) -> Self {
+        x as f32
+    }
+    fn get(self) -> f64 {
+        self as f64
+    }
+    fn splat(x: Self) -> f32x4 {
+        f32x4::splat(x)
+    }
+    fn pack(a: [Self; 4]) -> f32x4 {
+        f32x4::new(a)
+    }
+    fn lanes(x: f32x4) -> [Self; 4] {
+        x.to_array()
+    }
+}
+
+impl Real for f64 {
+    type X4 = f64x4;
+    fn of(x: f64) -> Self {
+        x
+    }
+    fn get(self) -> f64 {
+        self
+    }
+    fn splat(x: Self) -> f64x4 {
+        f64x4::splat(x)
+    }
+    fn pack(a: [Self; 4]) -> f64x4 {
+        f64x4::new(a)
+    }
+    fn lanes(x: f64x4) -> [Self; 4] {
+        x.to_array()
+    }
+}
+
+/// A 3-vector in four lanes (the fourth stays zero).
+#[derive(Clone, Copy, Default)]
+struct V4<T: Real>(T::X4);
+
+/// A 3x3 block as three columns of four lanes (the fourth lane of each stays zero), so a
+/// block-vector product is three whole-register multiplies and adds.
+#[derive(Clone, Copy, Default)]
+struct Block<T: Real>([T::X4; 3]);
+
+impl<T: Real> V4<T> {
+    fn of(v: &Vec3) -> Self {
+        V4(T::pack([T::of(v.x), T::of(v.y), T::of(v.z), T::default()]))
+    }
+
+    fn get(&self) -> Vec3 {
+        let l = T::lanes(self.0);
+        Vec3::new(l[0].get(), l[1].get(), l[2].get())
+    }
+
+    #[inline(always)]
+    fn add_scaled(&mut self, w: T, y: &V4<T>) {
+        self.0 += T::splat(w) * y.0;
+    }
+}
+
+impl<T: Real> Block<T> {
+    fn of(m: &Mat3) -> Self {
+        let col = |c: usize| {
+            T::pack([
+                T::of(m[(0, c)]),
+                T::of(m[(1, c)]),
+                T::of(m[(2, c)]),
+                T::default(),
+            ])
+        };
+        Block([col(0), col(1), col(2)])
+    }
+
+    fn get(&self) -> Mat3 {
+        let cols = self.0.map(T::lanes);
+        Mat3::from_fn(|r, c| cols[c][r].get())
+    }
+
+    /// self x.
+    #[inline(always)]
+    fn mul(&self, x: &V4<T>) -> V4<T> {
+        let l = T::lanes(x.0);
+        V4(self.0[0] * T::splat(l[0]) + self.0[1] * T::splat(l[1]) + self.0[2] * T::splat(l[2]))
+    }
+
+    /// s - self x.
+    #[inline(always)]
+    fn sub_mul(&self, s: &V4<T>, x: &V4<T>) -> V4<T> {
+        V4(s.0 - self.mul(x).0)
+    }
+
+    #[inline(always)]
+    fn add_scaled(&mut self, w: T, b: &Block<T>) {
+        let w = T::splat(w);
+        for c in 0..3 {
+            self.0[c] += w * b.0[c];
+        }
+    }
+}
 
 /// Coarse nodes along one axis: every other fine node, and the last one.
 fn coarse_positions(n: usize) -> Vec<usize> {
@@ -48,65 +178,163 @@ fn weights_1d(c: &[usize], f: usize) -> Vec<(usize, f64)> {
     }
 }
 
-/// One level's transfer to the next coarser one, and the plans of its Galerkin product.
-struct Transfer {
-    /// For each fine node, up to four (coarse node, weight); unused entries have NONE.
-    parents: Vec<[(u32, f64); 4]>,
-    /// Stage 1, B = A_f P: (fine slot, B slot, weight) for free fine columns...
-    ap_plan: Vec<(u32, u32, f64)>,
-    /// ... and (fine slot, B slot, weight, fine column j) for constrained ones (A_ij S_j).
-    ap_filtered: Vec<(u32, u32, f64, u32)>,
-    b: Vec<Mat3>,
-    /// The fine row of each B slot (for the left filter of stage 2).
-    b_row: Vec<u32>,
-    /// Stage 2, A_c = P^T B: (B slot, coarse slot, weight).
-    ptap_plan: Vec<(u32, u32, f64)>,
-    /// The (I - S) part of constrained fine nodes: (fine node, coarse slot, w_I w_J).
-    identity_plan: Vec<(u32, u32, f64)>,
+/// A level's block-sparse structure (CSR, both triangles, diagonal present).
+struct Csr {
+    rows: Vec<u32>,
+    cols: Vec<u32>,
+    diag: Vec<u32>,
 }
 
-struct Level {
-    /// The operator on coarse levels (level 0 uses the system matrix itself).
-    a: Option<BlockMatrix>,
+impl Csr {
+    fn of(m: &BlockMatrix) -> Self {
+        Csr {
+            rows: m.row_start().to_vec(),
+            cols: m.cols().to_vec(),
+            diag: (0..m.dim()).map(|i| m.diag_slot(i) as u32).collect(),
+        }
+    }
+
+    fn row(&self, i: usize) -> std::ops::Range<usize> {
+        self.rows[i] as usize..self.rows[i + 1] as usize
+    }
+}
+
+/// One level's transfer to the next coarser one, and the plan of its Galerkin product.
+///
+/// A_c = P^T A P is computed a fine row at a time: row i of A P gathers into a few local
+/// accumulators (one per coarse column it reaches), which are then scattered, weighted, into
+/// the coarse rows of i's parents. A P never goes to memory.
+struct Transfer<T: Real> {
+    /// The parents of fine node i are `parents[parent_start[i]..parent_start[i + 1]]`.
+    parent_start: Vec<u32>,
+    parents: Vec<(u32, T)>,
+    /// Row i's local accumulators are `local_start[i]..local_start[i + 1]` (as counts).
+    local_start: Vec<u32>,
+    /// For each fine block k and each parent of its column, in order: the local accumulator.
+    gather: Vec<u16>,
+    /// For each fine row, each local accumulator, each parent of the row: the coarse slot.
+    scatter: Vec<u32>,
+    acc: Vec<Block<T>>,
+}
+
+impl<T: Real> Transfer<T> {
+    fn parents_of(&self, i: usize) -> &[(u32, T)] {
+        &self.parents[self.parent_start[i] as usize..self.parent_start[i + 1] as usize]
+    }
+}
+
+struct Level<T: Real> {
     n: usize,
-    dinv: Vec<Mat3>,
-    x: Vec<Vec3>,
-    b: Vec<Vec3>,
-    r: Vec<Vec3>,
-    to_coarse: Option<Transfer>,
+    csr: Csr,
+    a: Vec<Block<T>>,
+    dinv: Vec<Block<T>>,
+    x: Vec<V4<T>>,
+    b: Vec<V4<T>>,
+    r: Vec<V4<T>>,
+    down: Option<Transfer<T>>,
+}
+
+/// The levels in one precision, and the bottom's dense factor (3m x 3m, row-major).
+struct Levels<T: Real> {
+    levels: Vec<Level<T>>,
+    dense: Vec<f64>,
+    dense_n: usize,
+}
+
+enum Hierarchy {
+    Single(Levels<f32>),
+    Double(Levels<f64>),
 }
 
 pub struct Multigrid {
-    levels: Vec<Level>,
-    /// The bottom level's dense matrix (3m x 3m, row-major), factored in place each setup.
-    dense: Vec<f64>,
-    dense_n: usize,
-    /// Level 0 nodes off the grid (listed particles) get block-Jacobi only.
+    hierarchy: Hierarchy,
     grid: GridHint,
+    /// Level 0's masses, to tell when the system is too stiff for f32.
+    mass: Vec<f64>,
 }
 
 impl Multigrid {
-    /// Builds the hierarchy for the system matrix `a` over a grid. None when the grid is too
-    /// small to coarsen.
-    pub fn new(a: &BlockMatrix, c: &Constraints, grid: GridHint) -> Option<Self> {
+    /// Builds the hierarchy for the system matrix `a` over a grid (in f32 until a setup finds
+    /// the system too stiff for it). None when the grid is too small to coarsen.
+    pub fn new(a: &BlockMatrix, grid: GridHint, mass: &[f64]) -> Option<Self> {
+        let levels = Levels::<f32>::new(a, grid)?;
+        Some(Multigrid {
+            hierarchy: Hierarchy::Single(levels),
+            grid,
+            mass: mass.to_vec(),
+        })
+    }
+
+    pub fn level_count(&self) -> usize {
+        match &self.hierarchy {
+            Hierarchy::Single(h) => h.levels.len(),
+            Hierarchy::Double(h) => h.levels.len(),
+        }
+    }
+
+    /// "f32" or "f64": the precision the hierarchy is in now.
+    pub fn precision(&self) -> &'static str {
+        match &self.hierarchy {
+            Hierarchy::Single(_) => "f32",
+            Hierarchy::Double(_) => "f64",
+        }
+    }
+
+    pub fn grid(&self) -> GridHint {
+        self.grid
+    }
+
+    /// Per step: the filtered copy of A, Galerkin products down the hierarchy, smoother
+    /// inverses, bottom factor.
+    pub fn setup(&mut self, a: &BlockMatrix, c: &Constraints) {
+        if let Hierarchy::Single(h) = &mut self.hierarchy {
+            let stiffness = h.fill_level0(a, c, &self.mass);
+            if stiffness <= F32_STIFFNESS_LIMIT {
+                h.setup_coarse();
+                return;
+            }
+            // Too stiff for f32: rebuild in f64, once (this allocates; it is not the steady
+            // state).
+            let double = Levels::<f64>::new(a, self.grid).expect("the grid coarsened before");
+            self.hierarchy = Hierarchy::Double(double);
+        }
+        if let Hierarchy::Double(h) = &mut self.hierarchy {
+            h.fill_level0(a, c, &self.mass);
+            h.setup_coarse();
+        }
+    }
+
+    /// z = V-cycle(r) on the filtered system (r filtered).
+    pub fn apply(&mut self, c: &Constraints, r: &[Vec3], z: &mut [Vec3]) {
+        match &mut self.hierarchy {
+            Hierarchy::Single(h) => h.apply(r, z),
+            Hierarchy::Double(h) => h.apply(r, z),
+        }
+        c.filter(z);
+    }
+}
+
+impl<T: Real> Levels<T> {
+    fn new(a: &BlockMatrix, grid: GridHint) -> Option<Self> {
         let n = a.dim();
         if grid.offset + grid.nx * grid.ny > n || grid.nx * grid.ny <= BOTTOM_NODES {
             return None;
         }
         let mut levels = Vec::new();
-        let mut fine_a: Option<BlockMatrix> = None;
-        let (mut nx, mut ny) = (grid.nx, grid.ny);
-        let mut fine_n = n;
+        let mut csr = Csr::of(a);
+        let (mut nx, mut ny, mut fine_n) = (grid.nx, grid.ny, n);
         loop {
-            let zeros = vec![Vec3::zeros(); fine_n];
+            let zeros = vec![V4::default(); fine_n];
+            let blocks = csr.cols.len();
             let mut level = Level {
-                a: fine_a.take(),
                 n: fine_n,
-                dinv: vec![Mat3::identity(); fine_n],
+                csr,
+                a: vec![Block::default(); blocks],
+                dinv: vec![Block::default(); fine_n],
                 x: zeros.clone(),
                 b: zeros.clone(),
                 r: zeros,
-                to_coarse: None,
+                down: None,
             };
             if nx * ny <= BOTTOM_NODES || nx < 3 || ny < 3 {
                 levels.push(level);
@@ -116,156 +344,101 @@ impl Multigrid {
             let (cnx, cny) = (cx.len(), cy.len());
             // Level 0 maps grid nodes through the offset; off-grid nodes have no parents.
             let offset = if levels.is_empty() { grid.offset } else { 0 };
-            let mut parents = vec![[(NONE, 0.0); 4]; fine_n];
+            let mut node_parents: Vec<Vec<(u32, f64)>> = vec![Vec::new(); fine_n];
             for j in 0..ny {
                 let wy = weights_1d(&cy, j);
                 for i in 0..nx {
-                    let wx = weights_1d(&cx, i);
-                    let mut k = 0;
-                    for &(ci, a_) in &wx {
-                        for &(cj, b_) in &wy {
-                            parents[offset + j * nx + i][k] = ((cj * cnx + ci) as u32, a_ * b_);
-                            k += 1;
-                        }
-                    }
-                }
-            }
-            let constrained = levels.is_empty();
-            let filter_index = |j: usize| -> u32 {
-                if constrained && c.filter_of(j).is_some() {
-                    j as u32
-                } else {
-                    NONE
-                }
-            };
-            // Stage 1 structure: B = A P, rows fine, columns coarse.
-            let current = level.a.as_ref().unwrap_or(a);
-            let mut b_slots: HashMap<(u32, u32), u32> = HashMap::new();
-            let mut b_row = Vec::new();
-            let mut ap_plan = Vec::new();
-            let mut ap_filtered = Vec::new();
-            for i in 0..fine_n {
-                let (s, e) = (
-                    current.row_start()[i] as usize,
-                    current.row_start()[i + 1] as usize,
-                );
-                for k in s..e {
-                    let j = current.cols()[k] as usize;
-                    for &(jc, w) in parents[j].iter().filter(|p| p.0 != NONE) {
-                        let len = b_slots.len() as u32;
-                        let slot = *b_slots.entry((i as u32, jc)).or_insert_with(|| {
-                            b_row.push(i as u32);
-                            len
-                        });
-                        match filter_index(j) {
-                            NONE => ap_plan.push((k as u32, slot, w)),
-                            fj => ap_filtered.push((k as u32, slot, w, fj)),
-                        }
-                    }
-                }
-            }
-            // Stage 2 structure: A_c = P^T B.
-            let mut pairs = Vec::new();
-            let mut entries = Vec::new();
-            for (&(i, jc), &slot) in &b_slots {
-                for &(ic, w) in parents[i as usize].iter().filter(|p| p.0 != NONE) {
-                    pairs.push((ic, jc));
-                    entries.push((slot, ic, jc, w));
-                }
-            }
-            let mut identity_entries = Vec::new();
-            if constrained {
-                for (i, _) in c.constrained() {
-                    let ps: Vec<(u32, f64)> =
-                        parents[i].iter().copied().filter(|p| p.0 != NONE).collect();
-                    for &(ic, wi) in &ps {
-                        for &(jc, wj) in &ps {
-                            pairs.push((ic, jc));
-                            identity_entries.push((i as u32, ic, jc, wi * wj));
+                    for &(ci, wa) in &weights_1d(&cx, i) {
+                        for &(cj, wb) in &wy {
+                            node_parents[offset + j * nx + i]
+                                .push(((cj * cnx + ci) as u32, wa * wb));
                         }
                     }
                 }
             }
             let coarse_n = cnx * cny;
-            let coarse = BlockMatrix::from_couplings(coarse_n, &pairs);
-            let slot = |ic: u32, jc: u32| coarse.slot(ic, jc).expect("declared") as u32;
-            let mut ptap_plan: Vec<(u32, u32, f64)> = entries
-                .iter()
-                .map(|&(b, ic, jc, w)| (b, slot(ic, jc), w))
-                .collect();
-            ptap_plan.sort_unstable_by_key(|e| e.1);
-            let identity_plan = identity_entries
-                .iter()
-                .map(|&(i, ic, jc, w)| (i, slot(ic, jc), w))
-                .collect();
-            level.to_coarse = Some(Transfer {
-                parents,
-                ap_plan,
-                ap_filtered,
-                b: vec![Mat3::zeros(); b_slots.len()],
-                b_row,
-                ptap_plan,
-                identity_plan,
-            });
+            let (transfer, coarse) = Transfer::plan(&level.csr, &node_parents, coarse_n)?;
+            level.down = Some(transfer);
             levels.push(level);
-            fine_a = Some(coarse);
+            csr = coarse;
             fine_n = coarse_n;
             nx = cnx;
             ny = cny;
         }
         let dense_n = 3 * levels.last().unwrap().n;
-        Some(Multigrid {
+        Some(Levels {
             levels,
             dense: vec![0.0; dense_n * dense_n],
             dense_n,
-            grid,
         })
     }
 
-    pub fn level_count(&self) -> usize {
-        self.levels.len()
+    /// Level 0 = S A S + (I - S) in T. Returns max_i trace(A_ii) / m_i.
+    fn fill_level0(&mut self, a: &BlockMatrix, c: &Constraints, mass: &[f64]) -> f64 {
+        let level = &mut self.levels[0];
+        let mut stiffness = 0.0f64;
+        for (i, &m) in mass.iter().enumerate().take(level.n) {
+            let si = c.filter_of(i);
+            for k in level.csr.row(i) {
+                let j = level.csr.cols[k] as usize;
+                let blk = a.block(k);
+                level.a[k] = match (si, c.filter_of(j)) {
+                    (None, None) => Block::of(blk),
+                    (si, sj) => {
+                        let l = si.map_or(*blk, |s| s * blk);
+                        let mut f = sj.map_or(l, |s| l * s);
+                        if i == j {
+                            f += Mat3::identity() - si.copied().unwrap_or_else(Mat3::identity);
+                        }
+                        Block::of(&f)
+                    }
+                };
+            }
+            let d = a.block(level.csr.diag[i] as usize);
+            if m > 0.0 {
+                stiffness = stiffness.max(d.trace() / m);
+            }
+        }
+        stiffness
     }
 
-    /// Per step: Galerkin products down the hierarchy, smoother inverses, bottom factor.
-    pub fn setup(&mut self, a: &BlockMatrix, c: &Constraints) {
+    /// Smoother inverses and Galerkin products down from level 0, then the bottom factor.
+    fn setup_coarse(&mut self) {
         for l in 0..self.levels.len() {
             let (fine, rest) = self.levels.split_at_mut(l + 1);
             let level = &mut fine[l];
-            let op = level.a.as_ref().unwrap_or(a);
-            // Smoother: inverse diagonal blocks of the filtered operator.
             for (i, d) in level.dinv.iter_mut().enumerate() {
-                let blk = op.block(op.diag_slot(i));
-                let blk = match (l, c.filter_of(i)) {
-                    (0, Some(s)) => s * blk * s + (Mat3::identity() - s),
-                    _ => *blk,
-                };
-                *d = blk.try_inverse().unwrap_or_else(Mat3::identity);
+                let blk = level.a[level.csr.diag[i] as usize].get();
+                *d = Block::of(&blk.try_inverse().unwrap_or_else(Mat3::identity));
             }
-            let Some(t) = level.to_coarse.as_mut() else {
+            let Some(t) = level.down.as_mut() else {
                 continue;
             };
-            let coarse = rest[0].a.as_mut().expect("coarse levels own their matrix");
-            t.b.fill(Mat3::zeros());
-            for &(k, bs, w) in &t.ap_plan {
-                t.b[bs as usize] += op.block(k as usize) * w;
-            }
-            for &(k, bs, w, j) in &t.ap_filtered {
-                t.b[bs as usize] += op.block(k as usize) * c.filter_of(j as usize).unwrap() * w;
-            }
-            if l == 0 {
-                for (bs, &i) in t.b_row.iter().enumerate() {
-                    if let Some(s) = c.filter_of(i as usize) {
-                        t.b[bs] = s * t.b[bs];
+            let coarse = &mut rest[0].a;
+            coarse.fill(Block::default());
+            let (mut g, mut s) = (0usize, 0usize);
+            for i in 0..level.n {
+                let (l0, l1) = (t.local_start[i] as usize, t.local_start[i + 1] as usize);
+                if l0 == l1 {
+                    continue;
+                }
+                let acc = &mut t.acc[..l1 - l0];
+                acc.fill(Block::default());
+                for k in level.csr.row(i) {
+                    let j = level.csr.cols[k] as usize;
+                    let (p0, p1) = (t.parent_start[j] as usize, t.parent_start[j + 1] as usize);
+                    for &(_, w) in &t.parents[p0..p1] {
+                        acc[t.gather[g] as usize].add_scaled(w, &level.a[k]);
+                        g += 1;
                     }
                 }
-            }
-            coarse.reset_to_mass(&[]);
-            for &(bs, cs, w) in &t.ptap_plan {
-                *coarse.block_mut(cs as usize) += t.b[bs as usize] * w;
-            }
-            for &(i, cs, w) in &t.identity_plan {
-                let s = c.filter_of(i as usize).unwrap();
-                *coarse.block_mut(cs as usize) += (Mat3::identity() - s) * w;
+                let (p0, p1) = (t.parent_start[i] as usize, t.parent_start[i + 1] as usize);
+                for blk in acc.iter() {
+                    for &(_, w) in &t.parents[p0..p1] {
+                        coarse[t.scatter[s] as usize].add_scaled(w, blk);
+                        s += 1;
+                    }
+                }
             }
         }
         self.factor_bottom();
@@ -273,17 +446,15 @@ impl Multigrid {
 
     fn factor_bottom(&mut self) {
         let bottom = self.levels.last().unwrap();
-        let m = bottom.a.as_ref().expect("the bottom is a coarse level");
         let n = self.dense_n;
         self.dense.fill(0.0);
-        for i in 0..m.dim() {
-            let (s, e) = (m.row_start()[i] as usize, m.row_start()[i + 1] as usize);
-            for k in s..e {
-                let j = m.cols()[k] as usize;
-                let blk = m.block(k);
+        for i in 0..bottom.n {
+            for k in bottom.csr.row(i) {
+                let j = bottom.csr.cols[k] as usize;
+                let blk = &bottom.a[k];
                 for r in 0..3 {
                     for q in 0..3 {
-                        self.dense[(3 * i + r) * n + 3 * j + q] = blk[(r, q)];
+                        self.dense[(3 * i + r) * n + 3 * j + q] = T::lanes(blk.0[q])[r].get();
                     }
                 }
             }
@@ -314,7 +485,7 @@ impl Multigrid {
         let (d, x, b) = (&self.dense, &mut level.x, &level.b);
         let mut y = [0.0f64; 3 * BOTTOM_NODES];
         for i in 0..n {
-            let mut s = b[i / 3][i % 3];
+            let mut s = T::lanes(b[i / 3].0)[i % 3].get();
             for k in 0..i {
                 s -= d[i * n + k] * y[k];
             }
@@ -328,131 +499,135 @@ impl Multigrid {
             y[i] = s / d[i * n + i];
         }
         for (i, xi) in x.iter_mut().enumerate() {
-            *xi = Vec3::new(y[3 * i], y[3 * i + 1], y[3 * i + 2]);
+            *xi = V4::of(&Vec3::new(y[3 * i], y[3 * i + 1], y[3 * i + 2]));
         }
     }
 
-    /// z = V-cycle(r) on the filtered system.
-    pub fn apply(&mut self, a: &BlockMatrix, c: &Constraints, r: &[Vec3], z: &mut [Vec3]) {
-        self.levels[0].b.copy_from_slice(r);
-        self.cycle(0, a, c);
-        z.copy_from_slice(&self.levels[0].x);
-        c.filter(z);
+    fn apply(&mut self, r: &[Vec3], z: &mut [Vec3]) {
+        for (b, ri) in self.levels[0].b.iter_mut().zip(r) {
+            *b = V4::of(ri);
+        }
+        self.cycle(0);
+        for (zi, x) in z.iter_mut().zip(&self.levels[0].x) {
+            *zi = x.get();
+        }
     }
 
-    fn cycle(&mut self, l: usize, a: &BlockMatrix, c: &Constraints) {
+    fn cycle(&mut self, l: usize) {
         if l + 1 == self.levels.len() {
             self.solve_bottom();
             return;
         }
-        let filtered = l == 0;
-        {
-            let level = &mut self.levels[l];
-            let op = level.a.as_ref().unwrap_or(a);
-            presmooth_and_residual(
-                op,
-                &level.dinv,
-                &level.b,
-                &mut level.x,
-                &mut level.r,
-                c,
-                filtered,
-            );
-        }
-        {
-            let (fine, coarse) = self.levels.split_at_mut(l + 1);
-            let (f, cl) = (&fine[l], &mut coarse[0]);
-            let t = f.to_coarse.as_ref().unwrap();
-            cl.b.fill(Vec3::zeros());
-            for (ri, ps) in f.r.iter().zip(&t.parents) {
-                for &(ic, w) in ps.iter().filter(|p| p.0 != NONE) {
-                    cl.b[ic as usize] += ri * w;
-                }
+        let (fine, coarse) = self.levels.split_at_mut(l + 1);
+        let (f, cl) = (&mut fine[l], &mut coarse[0]);
+        presmooth_and_residual(f);
+        let t = f.down.as_ref().unwrap();
+        cl.b.fill(V4::default());
+        for (i, ri) in f.r.iter().enumerate() {
+            for &(ic, w) in t.parents_of(i) {
+                cl.b[ic as usize].add_scaled(w, ri);
             }
         }
-        self.cycle(l + 1, a, c);
+        self.cycle(l + 1);
         let (fine, coarse) = self.levels.split_at_mut(l + 1);
         let (f, cl) = (&mut fine[l], &coarse[0]);
-        let t = f.to_coarse.as_ref().unwrap();
-        for (xi, ps) in f.x.iter_mut().zip(&t.parents) {
-            for &(ic, w) in ps.iter().filter(|p| p.0 != NONE) {
-                *xi += cl.x[ic as usize] * w;
+        let t = f.down.as_ref().unwrap();
+        for (i, xi) in f.x.iter_mut().enumerate() {
+            for &(ic, w) in t.parents_of(i) {
+                xi.add_scaled(w, &cl.x[ic as usize]);
             }
         }
-        if filtered {
-            c.filter(&mut f.x);
-        }
-        let op = f.a.as_ref().unwrap_or(a);
-        backward_gauss_seidel(op, &f.dinv, &f.b, &mut f.x, c, filtered);
-    }
-
-    pub fn grid(&self) -> GridHint {
-        self.grid
+        backward_gauss_seidel(f);
     }
 }
 
-/// A forward block Gauss-Seidel sweep from x = 0, and the residual r = S (b - A x) after it.
+impl<T: Real> Transfer<T> {
+    /// The Galerkin plan of one level, and the coarse level's structure. None if a fine row
+    /// reaches more coarse columns than a u16 counts.
+    fn plan(fine: &Csr, node_parents: &[Vec<(u32, f64)>], coarse_n: usize) -> Option<(Self, Csr)> {
+        let mut parent_start = vec![0u32];
+        let mut parents = Vec::new();
+        for ps in node_parents {
+            parents.extend(ps.iter().map(|&(p, w)| (p, T::of(w))));
+            parent_start.push(parents.len() as u32);
+        }
+        let (mut local_start, mut gather, mut pairs) = (vec![0u32], Vec::new(), Vec::new());
+        let mut max_local = 0;
+        for (i, row_parents) in node_parents.iter().enumerate() {
+            let mut local: Vec<u32> = Vec::new();
+            if !row_parents.is_empty() {
+                for k in fine.row(i) {
+                    for &(jc, _) in &node_parents[fine.cols[k] as usize] {
+                        let at = local.iter().position(|&c| c == jc).unwrap_or_else(|| {
+                            local.push(jc);
+                            local.len() - 1
+                        });
+                        gather.push(u16::try_from(at).ok()?);
+                    }
+                }
+                for &jc in &local {
+                    for &(ic, _) in row_parents {
+                        pairs.push((ic, jc));
+                    }
+                }
+            }
+            max_local = max_local.max(local.len());
+            local_start.push(local_start.last().unwrap() + local.len() as u32);
+        }
+        let coarse = BlockMatrix::from_couplings(coarse_n, &pairs);
+        let scatter = pairs
+            .iter()
+            .map(|&(ic, jc)| coarse.slot(ic, jc).expect("declared") as u32)
+            .collect();
+        let transfer = Transfer {
+            parent_start,
+            parents,
+            local_start,
+            gather,
+            scatter,
+            acc: vec![Block::default(); max_local],
+        };
+        Some((transfer, Csr::of(&coarse)))
+    }
+}
+
+/// A forward block Gauss-Seidel sweep from x = 0, and the residual r = b - A x after it.
 ///
 /// From a zero guess the sweep only needs the lower triangle (x_j = 0 for j > i when row i is
 /// updated), and then D x_i = s_i (the row's right-hand side), so the residual is just
-/// r_i = -S_i sum_{j > i} A_ij x_j: the two together cost one pass over the matrix, not two.
-fn presmooth_and_residual(
-    a: &BlockMatrix,
-    dinv: &[Mat3],
-    b: &[Vec3],
-    x: &mut [Vec3],
-    r: &mut [Vec3],
-    c: &Constraints,
-    filtered: bool,
-) {
-    let (rows, cols, blocks) = (a.row_start(), a.cols(), a.blocks());
-    for i in 0..a.dim() {
+/// r_i = -sum_{j > i} A_ij x_j: the two together cost one pass over the matrix, not two.
+fn presmooth_and_residual<T: Real>(f: &mut Level<T>) {
+    let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
+    let (b, x, r) = (&f.b, &mut f.x, &mut f.r);
+    for i in 0..f.n {
         let mut s = b[i];
-        let (start, diag) = (rows[i] as usize, a.diag_slot(i));
-        for k in start..diag {
-            s -= blocks[k] * x[cols[k] as usize];
+        for k in csr.rows[i] as usize..csr.diag[i] as usize {
+            s = a[k].sub_mul(&s, &x[csr.cols[k] as usize]);
         }
-        x[i] = relax(dinv, c, filtered, i, s);
+        x[i] = dinv[i].mul(&s);
     }
-    for i in 0..a.dim() {
-        let mut ri = Vec3::zeros();
-        for k in a.diag_slot(i) + 1..rows[i + 1] as usize {
-            ri -= blocks[k] * x[cols[k] as usize];
+    for (i, ri) in r.iter_mut().enumerate() {
+        let mut s = V4::default();
+        for k in csr.diag[i] as usize + 1..csr.rows[i + 1] as usize {
+            s = a[k].sub_mul(&s, &x[csr.cols[k] as usize]);
         }
-        r[i] = ri;
-    }
-    if filtered {
-        c.filter(r);
+        *ri = s;
     }
 }
 
 /// A backward block Gauss-Seidel sweep, x_i = D_i^-1 (b_i - sum_{j != i} A_ij x_j) for i from
-/// last to first; on the filtered level each update is filtered (x stays in the subspace, so
-/// A x = A S x there).
-fn backward_gauss_seidel(
-    a: &BlockMatrix,
-    dinv: &[Mat3],
-    b: &[Vec3],
-    x: &mut [Vec3],
-    c: &Constraints,
-    filtered: bool,
-) {
-    let (rows, cols, blocks) = (a.row_start(), a.cols(), a.blocks());
-    for i in (0..a.dim()).rev() {
-        // b_i - sum over the whole row, with the diagonal term added back: one plain loop.
-        let mut s = b[i] + a.block(a.diag_slot(i)) * x[i];
-        for k in rows[i] as usize..rows[i + 1] as usize {
-            s -= blocks[k] * x[cols[k] as usize];
+/// last to first.
+fn backward_gauss_seidel<T: Real>(f: &mut Level<T>) {
+    let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
+    let (b, x) = (&f.b, &mut f.x);
+    for i in (0..f.n).rev() {
+        let mut s = b[i];
+        for k in csr.rows[i] as usize..csr.diag[i] as usize {
+            s = a[k].sub_mul(&s, &x[csr.cols[k] as usize]);
         }
-        x[i] = relax(dinv, c, filtered, i, s);
-    }
-}
-
-/// The Gauss-Seidel update of row i, x_i = D_i^-1 s, filtered on the fine level.
-fn relax(dinv: &[Mat3], c: &Constraints, filtered: bool, i: usize, s: Vec3) -> Vec3 {
-    let xi = dinv[i] * s;
-    match (filtered, c.filter_of(i)) {
-        (true, Some(f)) => f * xi,
-        _ => xi,
+        for k in csr.diag[i] as usize + 1..csr.rows[i + 1] as usize {
+            s = a[k].sub_mul(&s, &x[csr.cols[k] as usize]);
+        }
+        x[i] = dinv[i].mul(&s);
     }
 }

@@ -67,6 +67,11 @@ impl Pcg {
         self.multigrid.as_ref().map_or(0, |m| m.level_count())
     }
 
+    /// The multigrid hierarchy's precision ("f32" or "f64"), if there is one.
+    pub fn multigrid_precision(&self) -> Option<&'static str> {
+        self.multigrid.as_ref().map(|m| m.precision())
+    }
+
     fn build_preconditioner(&mut self, a: &BlockMatrix, c: &Constraints) {
         self.diag_max = 0.0;
         for (i, inv) in self.inv_diag.iter_mut().enumerate() {
@@ -96,9 +101,9 @@ impl Pcg {
         }
     }
 
-    fn precondition(&mut self, a: &BlockMatrix, c: &Constraints) {
+    fn precondition(&mut self, c: &Constraints) {
         if let Some(mg) = self.multigrid.as_mut() {
-            mg.apply(a, c, &self.r, &mut self.z);
+            mg.apply(c, &self.r, &mut self.z);
             return;
         }
         for ((z, r), m) in self.z.iter_mut().zip(&self.r).zip(&self.inv_diag) {
@@ -147,7 +152,7 @@ impl Pcg {
             c.filter(&mut self.r);
             r_norm = b_norm;
         }
-        self.precondition(a, c);
+        self.precondition(c);
         self.p.copy_from_slice(&self.z);
         let mut rz = dot(&self.r, &self.z);
         let mut iterations = 0;
@@ -179,9 +184,17 @@ impl Pcg {
             }
             iterations += 1;
             r_norm = dot(&self.r, &self.r).sqrt();
-            self.precondition(a, c);
+            self.precondition(c);
             let rz_new = dot(&self.r, &self.z);
-            let beta = rz_new / rz;
+            // The multigrid hierarchy may be in f32, so not exactly the same operator every
+            // time: the flexible (Polak-Ribiere) beta, z_new . (r_new - r_old) / rz_old with
+            // r_new - r_old = -alpha q, keeps CG converging (Notay 2000). Equal to
+            // rz_new / rz for a fixed preconditioner.
+            let beta = if self.multigrid.is_some() {
+                -alpha * dot(&self.z, &self.q) / rz
+            } else {
+                rz_new / rz
+            };
             rz = rz_new;
             for (pi, zi) in self.p.iter_mut().zip(&self.z) {
                 *pi = zi + *pi * beta;
