@@ -1,15 +1,16 @@
-//! Per-step cost of the implicit cloth step (32x32, 100x100, 316x316) with each solver, the
-//! CG iterations per step, and per CG iteration the bytes touched over the time (effective
-//! bandwidth) next to a plain streaming read of the same bytes, measured in the same run.
+//! Per-step cost of the implicit step of `scenes/cloth-100.toml` at 32x32, 100x100 and
+//! 316x316 with each solver, the CG iterations per step, the preconditioner's setup, and per
+//! CG iteration the bytes touched over the time (effective bandwidth) next to a plain
+//! streaming read of the same bytes, measured in the same run.
 //! Also: what a scene does not list costs nothing (particle-on-line vs. cloth machinery).
 //!
 //! cargo bench -p keel-server --bench step [-- FILTER]   (FILTER matches a row's label;
-//! `strain` runs the correctness check of cloth-100 against h/10)
+//! `strain` runs the correctness check against h/10)
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
-use keel_server::sim::{Scene, Simulation};
+use keel_server::sim::Scene;
 
 fn scene(name: &str, sets: &[String]) -> Scene {
     let path = format!("{}/../scenes/{name}.toml", env!("CARGO_MANIFEST_DIR"));
@@ -42,16 +43,6 @@ fn stream_read(bytes: usize) -> f64 {
     bytes as f64 / best / 1e9
 }
 
-/// Bytes one filtered PCG iteration touches: the matrix-vector product plus the vector
-/// passes of the loop (dots, axpys, preconditioner with its 3x3 inverse blocks).
-fn pcg_bytes_per_iteration(sim: &Simulation) -> usize {
-    let n = sim.state().len();
-    let vec3 = 24;
-    // q = A p (in mul_bytes), p.q (2), x += a p, r -= a q (6), r.r (1), z = P r (2 + the
-    // 72-byte blocks), r.z (2), p = z + b p (3).
-    sim.matrix().mul_bytes() + n * (16 * vec3 + 72)
-}
-
 struct Row {
     label: String,
     particles: usize,
@@ -59,7 +50,10 @@ struct Row {
     iterations: f64,
     assemble_ms: f64,
     solve_ms: f64,
+    setup_ms: f64,
+    precision: &'static str,
     ms_iter: f64,
+    mb_iter: f64,
     gbs: f64,
     stream_gbs: f64,
 }
@@ -87,9 +81,9 @@ fn sets(n: usize, solver: &str, preconditioner: &str, tolerance: &str) -> Vec<St
 
 fn label(c: &Case) -> String {
     match c.solver {
-        "cholesky" => format!("cloth {0}x{0} cholesky", c.n),
+        "cholesky" => format!("cloth-100 at {0}x{0} cholesky", c.n),
         _ => format!(
-            "cloth {0}x{0} pcg {1} tol {2}",
+            "cloth-100 at {0}x{0} pcg {1} tol {2}",
             c.n, c.preconditioner, c.tolerance
         ),
     }
@@ -98,11 +92,12 @@ fn label(c: &Case) -> String {
 fn bench_cloth(c: &Case) -> Row {
     let (n, solver, warm, measure, budget) = (c.n, c.solver, c.warm, c.measure, c.budget);
     let sets = sets(n, solver, c.preconditioner, c.tolerance);
-    let mut sim = scene("cloth", &sets).build().unwrap();
+    let mut sim = scene("cloth-100", &sets).build().unwrap();
     for _ in 0..warm {
         sim.step();
     }
-    let (mut ms, mut its, mut asm, mut sol) = (Vec::new(), 0.0, Vec::new(), Vec::new());
+    let (mut ms, mut its, mut asm, mut sol, mut setup) =
+        (Vec::new(), 0.0, Vec::new(), Vec::new(), Vec::new());
     let start = Instant::now();
     while ms.len() < measure && (ms.len() < 2 || start.elapsed() < budget) {
         let t = Instant::now();
@@ -111,16 +106,20 @@ fn bench_cloth(c: &Case) -> Row {
         its += r.iterations as f64;
         asm.push(r.assemble_seconds * 1e3);
         sol.push(r.solve_seconds * 1e3);
+        setup.push(r.setup_seconds * 1e3);
     }
     let steps = ms.len() as f64;
     let iterations = its / steps;
-    let solve_ms = median(&mut sol);
-    let bytes = pcg_bytes_per_iteration(&sim);
-    let (ms_iter, gbs) = if solver == "pcg" && iterations > 0.0 {
-        let per = solve_ms / iterations;
-        (per, bytes as f64 / (per * 1e-3) / 1e9)
-    } else {
-        (f64::NAN, f64::NAN)
+    let (solve_ms, setup_ms) = (median(&mut sol), median(&mut setup));
+    // The loop runs `iterations` times; before it, one product and one preconditioner
+    // application more: iterations + 1 of them share the solve's time after the setup.
+    let bytes = sim.solver().bytes_per_iteration(sim.matrix());
+    let (ms_iter, gbs, mb_iter) = match bytes {
+        Some(bytes) if iterations > 0.0 => {
+            let per = (solve_ms - setup_ms) / (iterations + 1.0);
+            (per, bytes as f64 / (per * 1e-3) / 1e9, bytes as f64 / 1e6)
+        }
+        _ => (f64::NAN, f64::NAN, f64::NAN),
     };
     Row {
         label: label(c),
@@ -129,9 +128,12 @@ fn bench_cloth(c: &Case) -> Row {
         iterations,
         assemble_ms: median(&mut asm),
         solve_ms,
+        setup_ms,
+        precision: sim.solver().multigrid_precision().unwrap_or("f64"),
         ms_iter,
+        mb_iter,
         gbs,
-        stream_gbs: stream_read(bytes),
+        stream_gbs: bytes.map_or(f64::NAN, stream_read),
     }
 }
 
@@ -175,9 +177,13 @@ fn main() {
     }
 
     println!();
-    println!("## Implicit Euler cloth step, h = 1/60, from flat (median ms/step)");
-    println!("| case | particles | ms/step | CG iterations/step | assembly ms | solve ms | ms/CG iteration | GB/s per CG iteration | stream read GB/s (same bytes) |");
-    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    println!(
+        "## Implicit Euler step of cloth-100, h = 1/60, from flat (median ms/step, one thread)"
+    );
+    println!("| case | particles | ms/step | CG iterations/step | assembly ms | solve ms | of which setup ms | preconditioner precision | ms/CG iteration | ns/CG iteration/particle | MB/CG iteration | GB/s per CG iteration | stream read GB/s (same bytes) | stream / achieved |");
+    println!(
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"
+    );
     let case = |n, solver, preconditioner, tolerance, warm, measure, secs| Case {
         n,
         solver,
@@ -188,16 +194,19 @@ fn main() {
         budget: Duration::from_secs(secs),
     };
     let cases = [
-        case(32, "pcg", "block-jacobi", "1e-3", 30, 60, 10),
-        case(32, "pcg", "multigrid", "1e-3", 30, 60, 10),
+        case(32, "pcg", "block-jacobi", "1e-3", 30, 200, 10),
+        case(32, "pcg", "block-jacobi", "1e-2", 30, 200, 10),
+        case(32, "pcg", "multigrid", "1e-3", 30, 200, 10),
+        case(32, "pcg", "multigrid", "1e-2", 30, 200, 10),
         case(32, "cholesky", "block-jacobi", "1e-3", 30, 60, 10),
         case(100, "pcg", "block-jacobi", "1e-3", 30, 30, 20),
         case(100, "pcg", "block-jacobi", "1e-2", 30, 30, 20),
-        case(100, "pcg", "multigrid", "1e-3", 30, 30, 20),
-        case(100, "pcg", "multigrid", "1e-2", 30, 30, 20),
+        case(100, "pcg", "multigrid", "1e-3", 30, 60, 20),
+        case(100, "pcg", "multigrid", "1e-2", 30, 60, 20),
         case(100, "cholesky", "block-jacobi", "1e-3", 5, 10, 20),
         case(316, "pcg", "block-jacobi", "1e-3", 3, 5, 60),
-        case(316, "pcg", "multigrid", "1e-3", 3, 5, 60),
+        case(316, "pcg", "multigrid", "1e-3", 3, 8, 60),
+        case(316, "pcg", "multigrid", "1e-2", 3, 8, 60),
         case(316, "cholesky", "block-jacobi", "1e-3", 1, 2, 60),
     ];
     let mut rows = Vec::new();
@@ -207,16 +216,21 @@ fn main() {
         }
         let r = bench_cloth(c);
         println!(
-            "| {} | {} | {:.2} | {:.1} | {:.2} | {:.2} | {:.3} | {:.1} | {:.1} |",
+            "| {} | {} | {:.2} | {:.1} | {:.2} | {:.2} | {:.2} | {} | {:.3} | {:.1} | {:.2} | {:.1} | {:.1} | {:.2} |",
             r.label,
             r.particles,
             r.ms_step,
             r.iterations,
             r.assemble_ms,
             r.solve_ms,
+            r.setup_ms,
+            r.precision,
             r.ms_iter,
+            r.ms_iter * 1e6 / r.particles as f64,
+            r.mb_iter,
             r.gbs,
-            r.stream_gbs
+            r.stream_gbs,
+            r.stream_gbs / r.gbs
         );
         rows.push((c.solver, c.preconditioner, c.tolerance, r));
     }
@@ -232,48 +246,48 @@ fn main() {
         println!(
             "## Correctness: edge strain of cloth-100 after 2 s against h/10 with tolerance 1e-8"
         );
-        println!("| run | mean strain | max strain | mean vs reference | max vs reference |");
-        println!("| --- | --- | --- | --- | --- |");
-        let reference = strain_after(
-            &[
-                "solver.preconditioner=multigrid",
-                "solver.tolerance=1e-8",
-                "integrator.dt=0.0016666666666666668",
-            ],
-            1200,
-        );
         println!(
-            "| h/10, multigrid, tol 1e-8 (reference) | {:.5} | {:.5} | - | - |",
-            reference.0, reference.1
+            "| size | run | mean strain | max strain | mean vs reference | max vs reference |"
         );
-        for (name, sets) in [
-            (
-                "h, multigrid, tol 1e-2",
-                vec!["solver.preconditioner=multigrid", "solver.tolerance=1e-2"],
-            ),
-            (
-                "h, multigrid, tol 1e-3",
-                vec!["solver.preconditioner=multigrid", "solver.tolerance=1e-3"],
-            ),
-            (
-                "h, block-jacobi, tol 1e-3",
-                vec![
-                    "solver.preconditioner=block-jacobi",
-                    "solver.tolerance=1e-3",
+        println!("| --- | --- | --- | --- | --- | --- |");
+        for n in [100, 32] {
+            let size = format!("cloth.nx={n}");
+            let size_y = format!("cloth.ny={n}");
+            let reference = strain_after(
+                &[
+                    &size,
+                    &size_y,
+                    "solver.preconditioner=multigrid",
+                    "solver.tolerance=1e-8",
+                    "integrator.dt=0.0016666666666666668",
                 ],
-            ),
-        ] {
-            let (mean, max) = strain_after(&sets, 120);
-            println!(
-                "| {name} | {mean:.5} | {max:.5} | {:+.1}% | {:+.1}% |",
-                100.0 * (mean / reference.0 - 1.0),
-                100.0 * (max / reference.1 - 1.0)
+                1200,
             );
+            println!(
+                "| {n}x{n} | h/10, multigrid, tol 1e-8 (reference) | {:.5} | {:.5} | - | - |",
+                reference.0, reference.1
+            );
+            for (name, pc, tol) in [
+                ("h, multigrid, tol 1e-2", "multigrid", "1e-2"),
+                ("h, multigrid, tol 1e-3", "multigrid", "1e-3"),
+                ("h, block-jacobi, tol 1e-3", "block-jacobi", "1e-3"),
+            ] {
+                let (pc, tol) = (
+                    format!("solver.preconditioner={pc}"),
+                    format!("solver.tolerance={tol}"),
+                );
+                let (mean, max) = strain_after(&[&size, &size_y, &pc, &tol], 120);
+                println!(
+                    "| {n}x{n} | {name} | {mean:.5} | {max:.5} | {:+.1}% | {:+.1}% |",
+                    100.0 * (mean / reference.0 - 1.0),
+                    100.0 * (max / reference.1 - 1.0)
+                );
+            }
         }
     }
 }
 
-/// Mean and max strain (l - L)/L of the structural edges of cloth-100 after `steps` steps.
+/// Mean and max strain |l - L|/L of the structural edges of cloth-100 after `steps` steps.
 fn strain_after(sets: &[&str], steps: usize) -> (f64, f64) {
     let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
     let scene = scene("cloth-100", &sets);

@@ -160,6 +160,7 @@ fn write_record(
                     "at_rounding_floor": r.at_rounding_floor,
                     "assemble_ms": r.assemble_seconds * 1e3,
                     "solve_ms": r.solve_seconds * 1e3,
+                    "setup_ms": r.setup_seconds * 1e3,
                 },
                 "guard": {
                     "rejected": r.rejected,

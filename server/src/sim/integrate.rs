@@ -319,6 +319,7 @@ impl Integrator {
                 report.iterations += stats.iterations;
                 report.converged &= stats.converged;
                 report.at_rounding_floor |= stats.at_rounding_floor;
+                report.setup_seconds += stats.setup_seconds;
                 report.newton_iterations += 1;
                 for i in 0..s.len() {
                     self.dv[i] += self.delta[i];
@@ -356,4 +357,5 @@ fn absorb_solve(r: &mut StepReport, s: &SolveStats) {
     r.residual = s.residual;
     r.converged &= s.converged;
     r.at_rounding_floor |= s.at_rounding_floor;
+    r.setup_seconds += s.setup_seconds;
 }

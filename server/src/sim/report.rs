@@ -17,6 +17,8 @@ pub struct StepReport {
     pub at_rounding_floor: bool,
     pub assemble_seconds: f64,
     pub solve_seconds: f64,
+    /// Of solve_seconds, the time spent building preconditioners or numeric factors.
+    pub setup_seconds: f64,
     /// Total energy after the step: kinetic plus the potentials of the effects.
     pub energy: f64,
     /// Guard: the step was refused and the last good state kept.
@@ -43,6 +45,7 @@ impl StepReport {
         self.at_rounding_floor |= o.at_rounding_floor;
         self.assemble_seconds += o.assemble_seconds;
         self.solve_seconds += o.solve_seconds;
+        self.setup_seconds += o.setup_seconds;
         self.energy = o.energy;
         self.rejected |= o.rejected;
         self.retries += o.retries;

@@ -171,6 +171,7 @@ impl Simulation {
                 report.newton_iterations += retry.newton_iterations;
                 report.assemble_seconds += retry.assemble_seconds;
                 report.solve_seconds += retry.solve_seconds;
+                report.setup_seconds += retry.setup_seconds;
                 report.residual = retry.residual;
                 report.converged = retry.converged;
                 report.at_rounding_floor = retry.at_rounding_floor;

@@ -110,6 +110,7 @@ impl Linearization<'_> {
     }
 
     /// A pair interaction in both x (block k, as in `pair_x`) and v (block d), written once.
+    #[inline]
     pub fn pair_xv(&mut self, i: usize, j: usize, slots: &PairSlots, k: &Mat3, d: &Mat3) {
         self.pair(slots, &(k * self.cx + d * self.cv));
         if let Some(w) = self.w {
@@ -119,6 +120,7 @@ impl Linearization<'_> {
         }
     }
 
+    #[inline]
     fn pair(&mut self, slots: &PairSlots, b: &Mat3) {
         *self.matrix.block_mut(slots.ii as usize) += b;
         *self.matrix.block_mut(slots.jj as usize) += b;

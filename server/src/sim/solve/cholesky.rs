@@ -134,6 +134,7 @@ impl Cholesky {
         c: &Constraints,
         x: &mut [Vec3],
     ) -> SolveStats {
+        let t = std::time::Instant::now();
         self.fill_values(a, c);
         let mat = SparseColMatRef::new(self.pattern.as_ref(), &self.values);
         let stack = MemStack::new(&mut self.scratch);
@@ -153,9 +154,11 @@ impl Cholesky {
                     residual: f64::INFINITY,
                     converged: false,
                     at_rounding_floor: false,
+                    setup_seconds: t.elapsed().as_secs_f64(),
                 }
             }
         };
+        let setup_seconds = t.elapsed().as_secs_f64();
         for (i, bi) in b.iter().enumerate() {
             let v = c.filter_of(i).map_or(*bi, |s| s * bi);
             self.rhs[3 * i..3 * i + 3].copy_from_slice(v.as_slice());
@@ -183,6 +186,7 @@ impl Cholesky {
             residual,
             converged: residual <= self.tolerance,
             at_rounding_floor: residual > self.tolerance && residual * b_norm <= floor,
+            setup_seconds,
         }
     }
 }

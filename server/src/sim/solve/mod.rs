@@ -27,6 +27,9 @@ pub struct SolveStats {
     /// Stopped short of the tolerance at the rounding floor of A x: more iterations, substeps
     /// or another solver cannot do better for this right-hand side.
     pub at_rounding_floor: bool,
+    /// Of the solve's time, the part spent building the preconditioner (PCG) or the numeric
+    /// factor (Cholesky).
+    pub setup_seconds: f64,
 }
 
 pub enum LinearSolver {
@@ -46,6 +49,14 @@ impl LinearSolver {
         match self {
             LinearSolver::Pcg(p) => p.solve(a, b, c, x),
             LinearSolver::Cholesky(ch) => ch.solve(a, b, c, x),
+        }
+    }
+
+    /// Bytes one PCG iteration touches (None for Cholesky).
+    pub fn bytes_per_iteration(&self, a: &BlockMatrix) -> Option<usize> {
+        match self {
+            LinearSolver::Pcg(p) => Some(p.bytes_per_iteration(a)),
+            LinearSolver::Cholesky(_) => None,
         }
     }
 

@@ -284,6 +284,14 @@ impl Multigrid {
         self.grid
     }
 
+    /// Bytes one V-cycle (`apply`) reads and writes, for bandwidth figures.
+    pub fn cycle_bytes(&self) -> usize {
+        match &self.hierarchy {
+            Hierarchy::Single(h) => h.cycle_bytes(),
+            Hierarchy::Double(h) => h.cycle_bytes(),
+        }
+    }
+
     /// Per step: the filtered copy of A, Galerkin products down the hierarchy, smoother
     /// inverses, bottom factor.
     pub fn setup(&mut self, a: &BlockMatrix, c: &Constraints) {
@@ -371,6 +379,29 @@ impl<T: Real> Levels<T> {
             dense: vec![0.0; dense_n * dense_n],
             dense_n,
         })
+    }
+
+    fn cycle_bytes(&self) -> usize {
+        use std::mem::size_of;
+        let (block, v4) = (size_of::<Block<T>>(), size_of::<V4<T>>());
+        let mut bytes = 0;
+        for l in &self.levels {
+            let Some(t) = &l.down else {
+                // The bottom: forward and backward substitution read the dense factor's lower
+                // triangle once each.
+                bytes += self.dense_n * self.dense_n * 8 + 2 * l.n * v4;
+                continue;
+            };
+            // Two sweeps over the blocks, their columns and the inverse diagonal; the rows;
+            // b, x and r (x written twice, read by both sweeps); restriction and prolongation
+            // read the parents and the vectors on both levels.
+            let sweeps = 2 * (l.a.len() * (block + 4) + l.n * (block + 8));
+            let vectors = 8 * l.n * v4;
+            let transfer = 2 * (t.parents.len() * size_of::<(u32, T)>() + l.n * (4 + 2 * v4));
+            bytes += sweeps + vectors + transfer;
+        }
+        // r in and z out (f64), converted to and from level 0.
+        bytes + self.levels[0].n * 2 * (24 + v4)
     }
 
     /// Level 0 = S A S + (I - S) in T. Returns max_i trace(A_ii) / m_i.

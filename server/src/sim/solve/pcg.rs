@@ -67,6 +67,19 @@ impl Pcg {
         self.multigrid.as_ref().map_or(0, |m| m.level_count())
     }
 
+    /// Bytes one iteration of the loop reads and writes: the product A p, the vector passes
+    /// (p.q; x += alpha p and r -= alpha q; r.r; r.z; p = z + beta p; z.q for the flexible
+    /// beta) and the preconditioner.
+    pub fn bytes_per_iteration(&self, a: &BlockMatrix) -> usize {
+        let n = a.dim();
+        let vec3 = std::mem::size_of::<Vec3>();
+        let (passes, preconditioner) = match &self.multigrid {
+            Some(mg) => (16, mg.cycle_bytes()),
+            None => (14, n * (2 * vec3 + std::mem::size_of::<Mat3>())),
+        };
+        a.mul_bytes() + n * passes * vec3 + preconditioner
+    }
+
     /// The multigrid hierarchy's precision ("f32" or "f64"), if there is one.
     pub fn multigrid_precision(&self) -> Option<&'static str> {
         self.multigrid.as_ref().map(|m| m.precision())
@@ -119,7 +132,9 @@ impl Pcg {
         c: &Constraints,
         x: &mut [Vec3],
     ) -> SolveStats {
+        let t = std::time::Instant::now();
         self.build_preconditioner(a, c);
+        let setup_seconds = t.elapsed().as_secs_f64();
         c.filter(x);
         // Filtered right-hand side norm, using r as scratch.
         self.r.copy_from_slice(b);
@@ -132,6 +147,7 @@ impl Pcg {
                 residual: if b_norm == 0.0 { 0.0 } else { f64::NAN },
                 converged: b_norm == 0.0,
                 at_rounding_floor: false,
+                setup_seconds,
             };
         }
         a.mul(x, &mut self.q);
@@ -209,6 +225,7 @@ impl Pcg {
             residual,
             converged: r_norm <= wanted,
             at_rounding_floor: r_norm > wanted && r_norm <= floor,
+            setup_seconds,
         }
     }
 }
