@@ -296,9 +296,7 @@ impl Multigrid {
     /// inverses, bottom factor.
     pub fn setup(&mut self, a: &BlockMatrix, c: &Constraints) {
         if let Hierarchy::Single(h) = &mut self.hierarchy {
-            let stiffness = h.fill_level0(a, c, &self.mass);
-            if stiffness <= F32_STIFFNESS_LIMIT {
-                h.setup_coarse();
+            if h.setup(a, c, &self.mass) <= F32_STIFFNESS_LIMIT {
                 return;
             }
             // Too stiff for f32: rebuild in f64, once (this allocates; it is not the steady
@@ -307,8 +305,7 @@ impl Multigrid {
             self.hierarchy = Hierarchy::Double(double);
         }
         if let Hierarchy::Double(h) = &mut self.hierarchy {
-            h.fill_level0(a, c, &self.mass);
-            h.setup_coarse();
+            h.setup(a, c, &self.mass);
         }
     }
 
@@ -404,75 +401,32 @@ impl<T: Real> Levels<T> {
         bytes + self.levels[0].n * 2 * (24 + v4)
     }
 
-    /// Level 0 = S A S + (I - S) in T. Returns max_i trace(A_ii) / m_i.
-    fn fill_level0(&mut self, a: &BlockMatrix, c: &Constraints, mass: &[f64]) -> f64 {
-        let level = &mut self.levels[0];
+    /// One pass per level, a row at a time: on level 0 the row of S A S + (I - S) in T, then
+    /// the row's smoother inverse and its part of the Galerkin product (the row is still in
+    /// cache for both); last the bottom factor. Returns max_i trace(A_ii) / m_i.
+    fn setup(&mut self, a: &BlockMatrix, c: &Constraints, mass: &[f64]) -> f64 {
         let mut stiffness = 0.0f64;
-        for (i, &m) in mass.iter().enumerate().take(level.n) {
-            let si = c.filter_of(i);
-            for k in level.csr.row(i) {
-                let j = level.csr.cols[k] as usize;
-                let blk = a.block(k);
-                level.a[k] = match (si, c.filter_of(j)) {
-                    (None, None) => Block::of(blk),
-                    (si, sj) => {
-                        let l = si.map_or(*blk, |s| s * blk);
-                        let mut f = sj.map_or(l, |s| l * s);
-                        if i == j {
-                            f += Mat3::identity() - si.copied().unwrap_or_else(Mat3::identity);
-                        }
-                        Block::of(&f)
-                    }
-                };
-            }
-            let d = a.block(level.csr.diag[i] as usize);
-            if m > 0.0 {
-                stiffness = stiffness.max(d.trace() / m);
-            }
-        }
-        stiffness
-    }
-
-    /// Smoother inverses and Galerkin products down from level 0, then the bottom factor.
-    fn setup_coarse(&mut self) {
         for l in 0..self.levels.len() {
             let (fine, rest) = self.levels.split_at_mut(l + 1);
             let level = &mut fine[l];
-            for (i, d) in level.dinv.iter_mut().enumerate() {
-                let blk = level.a[level.csr.diag[i] as usize].get();
-                *d = Block::of(&blk.try_inverse().unwrap_or_else(Mat3::identity));
+            let mut coarse = rest.first_mut().map(|c| &mut c.a);
+            if let Some(coarse) = coarse.as_deref_mut() {
+                coarse.fill(Block::default());
             }
-            let Some(t) = level.down.as_mut() else {
-                continue;
-            };
-            let coarse = &mut rest[0].a;
-            coarse.fill(Block::default());
             let (mut g, mut s) = (0usize, 0usize);
             for i in 0..level.n {
-                let (l0, l1) = (t.local_start[i] as usize, t.local_start[i + 1] as usize);
-                if l0 == l1 {
-                    continue;
+                if l == 0 {
+                    stiffness = stiffness.max(fill_row(level, a, c, i, mass[i]));
                 }
-                let acc = &mut t.acc[..l1 - l0];
-                acc.fill(Block::default());
-                for k in level.csr.row(i) {
-                    let j = level.csr.cols[k] as usize;
-                    let (p0, p1) = (t.parent_start[j] as usize, t.parent_start[j + 1] as usize);
-                    for &(_, w) in &t.parents[p0..p1] {
-                        acc[t.gather[g] as usize].add_scaled(w, &level.a[k]);
-                        g += 1;
-                    }
-                }
-                let (p0, p1) = (t.parent_start[i] as usize, t.parent_start[i + 1] as usize);
-                for blk in acc.iter() {
-                    for &(_, w) in &t.parents[p0..p1] {
-                        coarse[t.scatter[s] as usize].add_scaled(w, blk);
-                        s += 1;
-                    }
+                let d = level.a[level.csr.diag[i] as usize].get();
+                level.dinv[i] = Block::of(&d.try_inverse().unwrap_or_else(Mat3::identity));
+                if let (Some(t), Some(coarse)) = (level.down.as_mut(), coarse.as_deref_mut()) {
+                    galerkin_row(t, &level.csr, &level.a, coarse, i, (&mut g, &mut s));
                 }
             }
         }
         self.factor_bottom();
+        stiffness
     }
 
     fn factor_bottom(&mut self) {
@@ -619,6 +573,71 @@ impl<T: Real> Transfer<T> {
             acc: vec![Block::default(); max_local],
         };
         Some((transfer, Csr::of(&coarse)))
+    }
+}
+
+/// Row i of level 0 = S A S + (I - S), in T. Returns trace(A_ii) / m_i (0 for no mass).
+fn fill_row<T: Real>(
+    level: &mut Level<T>,
+    a: &BlockMatrix,
+    c: &Constraints,
+    i: usize,
+    m: f64,
+) -> f64 {
+    let si = c.filter_of(i);
+    for k in level.csr.row(i) {
+        let j = level.csr.cols[k] as usize;
+        let blk = a.block(k);
+        level.a[k] = match (si, c.filter_of(j)) {
+            (None, None) => Block::of(blk),
+            (si, sj) => {
+                let l = si.map_or(*blk, |s| s * blk);
+                let mut f = sj.map_or(l, |s| l * s);
+                if i == j {
+                    f += Mat3::identity() - si.copied().unwrap_or_else(Mat3::identity);
+                }
+                Block::of(&f)
+            }
+        };
+    }
+    if m > 0.0 {
+        a.block(level.csr.diag[i] as usize).trace() / m
+    } else {
+        0.0
+    }
+}
+
+/// Row i's part of A_c = P^T A P: row i of A P into the local accumulators, then each,
+/// weighted, into the coarse rows of i's parents. `cursor` walks the gather and scatter plans.
+fn galerkin_row<T: Real>(
+    t: &mut Transfer<T>,
+    csr: &Csr,
+    a: &[Block<T>],
+    coarse: &mut [Block<T>],
+    i: usize,
+    cursor: (&mut usize, &mut usize),
+) {
+    let (g, s) = cursor;
+    let (l0, l1) = (t.local_start[i] as usize, t.local_start[i + 1] as usize);
+    if l0 == l1 {
+        return;
+    }
+    let acc = &mut t.acc[..l1 - l0];
+    acc.fill(Block::default());
+    for k in csr.row(i) {
+        let j = csr.cols[k] as usize;
+        let (p0, p1) = (t.parent_start[j] as usize, t.parent_start[j + 1] as usize);
+        for &(_, w) in &t.parents[p0..p1] {
+            acc[t.gather[*g] as usize].add_scaled(w, &a[k]);
+            *g += 1;
+        }
+    }
+    let (p0, p1) = (t.parent_start[i] as usize, t.parent_start[i + 1] as usize);
+    for blk in acc.iter() {
+        for &(_, w) in &t.parents[p0..p1] {
+            coarse[t.scatter[*s] as usize].add_scaled(w, blk);
+            *s += 1;
+        }
     }
 }
 
