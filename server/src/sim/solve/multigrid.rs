@@ -416,7 +416,8 @@ impl<T: Real> Levels<T> {
             let (mut g, mut s) = (0usize, 0usize);
             for i in 0..level.n {
                 if l == 0 {
-                    stiffness = stiffness.max(fill_row(level, a, c, i, mass[i]));
+                    let m = mass.get(i).copied().unwrap_or(0.0);
+                    stiffness = stiffness.max(fill_row(level, a, c, i, m));
                 }
                 let d = level.a[level.csr.diag[i] as usize].get();
                 level.dinv[i] = Block::of(&d.try_inverse().unwrap_or_else(Mat3::identity));
