@@ -235,6 +235,12 @@ fn main() {
         rows.push((c.solver, c.preconditioner, c.tolerance, r));
     }
     if let Ok(path) = std::env::var("KEEL_BENCH_PLOT") {
+        // cargo runs benches in the package's directory: a relative path is taken from the
+        // workspace root, where the command is typed.
+        let path = match std::path::Path::new(&path).is_relative() {
+            true => format!("{}/../{path}", env!("CARGO_MANIFEST_DIR")),
+            false => path,
+        };
         match plot(&path, &rows) {
             Ok(()) => println!("\n(plot written to {path})"),
             Err(e) => eprintln!("plot {path}: {e}"),

@@ -8,7 +8,6 @@ use std::time::{SystemTime, UNIX_EPOCH};
 
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
-use iceoryx2::service::port_factory::PortFactory;
 use keel_proto::services::update;
 use keel_proto::{Particle, StateHeader, Stats};
 
@@ -47,12 +46,12 @@ impl Publisher {
         let _ = ports.stats.update_connections();
     }
 
-    /// Publishes the state if it is stale and somebody subscribes. Returns true if sent.
+    /// Publishes the state if it is stale, whether or not anybody subscribes yet: the service
+    /// keeps the last sample as history, and a subscriber that joins late must get the
+    /// current state first, not the one from when the previous subscriber left. Returns true
+    /// if sent.
     pub fn state(&mut self, ports: &Ports, sim: &Simulation, c: Counters) -> bool {
         if !self.state_stale {
-            return false;
-        }
-        if ports.state_service.dynamic_config().number_of_subscribers() == 0 {
             return false;
         }
         let s = sim.state();
