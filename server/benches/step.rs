@@ -63,13 +63,21 @@ struct Case {
     solver: &'static str,
     preconditioner: &'static str,
     tolerance: &'static str,
+    threads: u32,
     warm: usize,
     measure: usize,
     budget: Duration,
 }
 
-fn sets(n: usize, solver: &str, preconditioner: &str, tolerance: &str) -> Vec<String> {
+fn sets(
+    n: usize,
+    solver: &str,
+    preconditioner: &str,
+    tolerance: &str,
+    threads: u32,
+) -> Vec<String> {
     vec![
+        format!("solver.threads={threads}"),
         format!("cloth.nx={n}"),
         format!("cloth.ny={n}"),
         format!("solver.kind={solver}"),
@@ -83,15 +91,18 @@ fn label(c: &Case) -> String {
     match c.solver {
         "cholesky" => format!("cloth-100 at {0}x{0} cholesky", c.n),
         _ => format!(
-            "cloth-100 at {0}x{0} pcg {1} tol {2}",
-            c.n, c.preconditioner, c.tolerance
+            "cloth-100 at {0}x{0} pcg {1} tol {2}{3}",
+            c.n,
+            c.preconditioner,
+            c.tolerance,
+            if c.threads == 2 { ", 2 threads" } else { "" }
         ),
     }
 }
 
 fn bench_cloth(c: &Case) -> Row {
     let (n, solver, warm, measure, budget) = (c.n, c.solver, c.warm, c.measure, c.budget);
-    let sets = sets(n, solver, c.preconditioner, c.tolerance);
+    let sets = sets(n, solver, c.preconditioner, c.tolerance, c.threads);
     let mut sim = scene("cloth-100", &sets).build().unwrap();
     for _ in 0..warm {
         sim.step();
@@ -178,7 +189,7 @@ fn main() {
 
     println!();
     println!(
-        "## Implicit Euler step of cloth-100, h = 1/60, from flat (median ms/step, one thread)"
+        "## Implicit Euler step of cloth-100, h = 1/60, from flat (median ms/step; one thread unless the case says 2)"
     );
     println!("| case | particles | ms/step | CG iterations/step | assembly ms | solve ms | of which setup ms | preconditioner precision | ms/CG iteration | ns/CG iteration/particle | MB/CG iteration | GB/s per CG iteration | stream read GB/s (same bytes) | stream / achieved |");
     println!(
@@ -189,6 +200,7 @@ fn main() {
         solver,
         preconditioner,
         tolerance,
+        threads: 1,
         warm,
         measure,
         budget: Duration::from_secs(secs),
@@ -209,6 +221,15 @@ fn main() {
         case(316, "pcg", "multigrid", "1e-2", 3, 8, 60),
         case(316, "cholesky", "block-jacobi", "1e-3", 1, 2, 60),
     ];
+    // PCG at tolerance 1e-2 also with its products A p on two threads (solver.threads = 2).
+    let cases: Vec<Case> = cases
+        .into_iter()
+        .flat_map(|c| {
+            let twin =
+                (c.solver == "pcg" && c.tolerance == "1e-2").then_some(Case { threads: 2, ..c });
+            std::iter::once(c).chain(twin)
+        })
+        .collect();
     let mut rows = Vec::new();
     for c in &cases {
         if !want(&label(c)) {
@@ -232,7 +253,10 @@ fn main() {
             r.stream_gbs,
             r.stream_gbs / r.gbs
         );
-        rows.push((c.solver, c.preconditioner, c.tolerance, r));
+        // The plot shows the one-thread rows (two threads: docs/performance.md, Threads).
+        if c.threads == 1 {
+            rows.push((c.solver, c.preconditioner, c.tolerance, r));
+        }
     }
     if let Ok(path) = std::env::var("KEEL_BENCH_PLOT") {
         // cargo runs benches in the package's directory: a relative path is taken from the

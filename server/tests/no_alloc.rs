@@ -59,6 +59,15 @@ fn steady_state_steps_do_not_allocate() {
         (
             "cloth",
             &[
+                "cloth.nx=16",
+                "cloth.ny=16",
+                "solver.preconditioner=multigrid",
+                "solver.threads=2",
+            ],
+        ),
+        (
+            "cloth",
+            &[
                 "cloth.nx=8",
                 "cloth.ny=8",
                 "integrator.method=implicit-newton",

@@ -154,6 +154,17 @@ fn non_positive_step_is_refused() {
 }
 
 #[test]
+fn threads_other_than_one_or_two_are_refused() {
+    for n in ["0", "3"] {
+        refused(
+            &format!("{ONE}[solver]\nthreads = {n}\n"),
+            "solver.threads",
+            "1 or 2",
+        );
+    }
+}
+
+#[test]
 fn syntax_errors_name_the_file_and_line() {
     let e = load("[integrator\ndt = 1").err().unwrap();
     assert!(

@@ -125,6 +125,24 @@ fn multigrid_moves_to_f64_when_the_system_is_too_stiff_for_f32() {
     }
 }
 
+/// With its products on two threads PCG takes the same steps: the halves of A p are the
+/// same sums in the same order.
+#[test]
+fn two_threads_give_the_same_steps_as_one() {
+    for pc in [
+        "solver.preconditioner=block-jacobi",
+        "solver.preconditioner=multigrid",
+    ] {
+        let mut one = cloth(&["cloth.nx=12", "cloth.ny=12", pc]);
+        let mut two = cloth(&["cloth.nx=12", "cloth.ny=12", pc, "solver.threads=2"]);
+        for step in 0..10 {
+            let (r1, r2) = (one.step(), two.step());
+            assert_eq!(r1.iterations, r2.iterations, "{pc}, step {step}");
+            assert_eq!(one.state().x, two.state().x, "{pc}, step {step}");
+        }
+    }
+}
+
 fn as_str(v: &[String]) -> Vec<&str> {
     v.iter().map(|s| s.as_str()).collect()
 }

@@ -119,7 +119,12 @@ impl BlockMatrix {
 
     /// y = A x.
     pub fn mul(&self, x: &[Vec3], y: &mut [Vec3]) {
-        for (i, yi) in y.iter_mut().enumerate() {
+        self.mul_rows(0, x, y);
+    }
+
+    /// Rows first.. of A x into y (as many rows as y holds).
+    pub fn mul_rows(&self, first: usize, x: &[Vec3], y: &mut [Vec3]) {
+        for (i, yi) in (first..).zip(y.iter_mut()) {
             let (a, b) = (self.row_start[i] as usize, self.row_start[i + 1] as usize);
             let mut acc = Vec3::zeros();
             for k in a..b {

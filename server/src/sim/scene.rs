@@ -114,6 +114,9 @@ pub struct SolverSpec {
     /// Start PCG from the previous step's dv.
     #[serde(default = "yes")]
     pub warm_start: bool,
+    /// 1, or 2 to compute PCG's products A p on a second thread.
+    #[serde(default = "one")]
+    pub threads: u32,
 }
 
 impl Default for SolverSpec {
@@ -124,6 +127,7 @@ impl Default for SolverSpec {
             max_iterations: default_max_iterations(),
             preconditioner: default_preconditioner(),
             warm_start: true,
+            threads: 1,
         }
     }
 }
@@ -462,6 +466,9 @@ impl Scene {
         }
         if s.solver.max_iterations == 0 {
             return bad("solver.max_iterations", "must be >= 1");
+        }
+        if !matches!(s.solver.threads, 1 | 2) {
+            return bad("solver.threads", "must be 1 or 2");
         }
         for (i, p) in s.particles.iter().enumerate() {
             if p.mass <= 0.0 {

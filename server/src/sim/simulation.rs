@@ -78,6 +78,15 @@ impl Simulation {
                 Cholesky::new(&matrix, tol).map_err(|m| scene_error("solver.kind", m))?,
             )),
         };
+        let mut solver = solver;
+        if let (LinearSolver::Pcg(p), 2) = (&mut solver, spec.solver.threads) {
+            p.use_second_thread().map_err(|e| {
+                scene_error(
+                    "solver.threads",
+                    format!("cannot start a second thread: {e}"),
+                )
+            })?;
+        }
         let integrator = Integrator::new(
             spec.integrator.method,
             NewtonSettings {

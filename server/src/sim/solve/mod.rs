@@ -5,6 +5,7 @@
 //! [`multigrid`]: a geometric multigrid V-cycle, PCG's preconditioner on grid scenes.
 
 pub mod cholesky;
+pub mod helper;
 pub mod multigrid;
 pub mod pcg;
 

@@ -7,6 +7,9 @@
 //! right-hand side that is a small difference of large forces (a penalty balancing a drag)
 //! cannot be solved to a relative tolerance below that, and is then solved as well as it can be.
 
+use std::sync::Mutex;
+
+use super::helper::Helper;
 use super::multigrid::Multigrid;
 use super::SolveStats;
 use crate::sim::constraints::Constraints;
@@ -30,6 +33,8 @@ pub struct Pcg {
     pub max_iterations: u32,
     pub preconditioner: Preconditioner,
     multigrid: Option<Box<Multigrid>>,
+    /// With `solver.threads = 2`: the thread that computes the second half of each A p.
+    helper: Option<Helper>,
     inv_diag: Vec<Mat3>,
     /// Largest Frobenius norm of a diagonal block, for the rounding floor.
     diag_max: f64,
@@ -47,6 +52,7 @@ impl Pcg {
             max_iterations,
             preconditioner: pc,
             multigrid: None,
+            helper: None,
             inv_diag: vec![Mat3::identity(); n],
             diag_max: 0.0,
             r: zeros.clone(),
@@ -61,6 +67,16 @@ impl Pcg {
         let mut p = Pcg::new(n, tolerance, max_iterations, Preconditioner::Multigrid);
         p.multigrid = Some(Box::new(mg));
         p
+    }
+
+    /// Computes the products A p on two threads (this one and a helper) from now on.
+    pub fn use_second_thread(&mut self) -> std::io::Result<()> {
+        self.helper = Some(Helper::new()?);
+        Ok(())
+    }
+
+    pub fn threads(&self) -> usize {
+        1 + self.helper.is_some() as usize
     }
 
     pub fn multigrid_levels(&self) -> usize {
@@ -150,7 +166,7 @@ impl Pcg {
                 setup_seconds,
             };
         }
-        a.mul(x, &mut self.q);
+        product(self.helper.as_ref(), a, x, &mut self.q);
         for ((r, bi), q) in self.r.iter_mut().zip(b).zip(&self.q) {
             *r = bi - q;
         }
@@ -183,7 +199,7 @@ impl Pcg {
                     break;
                 }
             }
-            a.mul(&self.p, &mut self.q);
+            product(self.helper.as_ref(), a, &self.p, &mut self.q);
             c.filter(&mut self.q);
             let pq = dot(&self.p, &self.q);
             if pq <= 0.0 || !pq.is_finite() {
@@ -228,6 +244,19 @@ impl Pcg {
             setup_seconds,
         }
     }
+}
+
+/// y = A x, the second half of the rows on the helper thread if there is one.
+fn product(helper: Option<&Helper>, a: &BlockMatrix, x: &[Vec3], y: &mut [Vec3]) {
+    let Some(helper) = helper else {
+        return a.mul(x, y);
+    };
+    let mid = y.len() / 2;
+    let (lo, hi) = y.split_at_mut(mid);
+    let hi = Mutex::new(hi);
+    helper.join(|| a.mul_rows(0, x, lo), &|| {
+        a.mul_rows(mid, x, &mut hi.lock().unwrap_or_else(|p| p.into_inner()))
+    });
 }
 
 /// An over-estimate of the rounding error of a residual b - A x: eps ||A|| ||x|| with

@@ -1,0 +1,148 @@
+//! A second thread for PCG's row-parallel loops (`solver.threads = 2`): one persistent helper,
+//! woken per job through a condition variable, so a job allocates nothing and an idle helper
+//! does not spin on the core the rest of the server shares.
+
+use std::hint::spin_loop;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::SeqCst};
+use std::sync::{Arc, Condvar, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// After a job the helper waits this long for the next one before it sleeps: PCG posts its
+/// products in bursts, and waking a sleeping thread costs tens of microseconds here.
+const SPIN: Duration = Duration::from_micros(50);
+
+/// A job for the helper, its lifetime erased: [`Helper::join`] does not return before the
+/// helper has finished with it.
+#[derive(Clone, Copy)]
+struct Job(*const (dyn Fn() + Sync));
+
+// SAFETY: the closure behind the pointer is Sync, and it outlives its use (see `join`).
+unsafe impl Send for Job {}
+
+#[derive(Default)]
+struct Shared {
+    job: Mutex<Option<Job>>,
+    /// Jobs posted and jobs finished so far.
+    posted: AtomicU64,
+    finished: AtomicU64,
+    /// The helper is (about to be) asleep on `wake`; set and read under `sleep`.
+    sleeping: AtomicBool,
+    quit: AtomicBool,
+    sleep: Mutex<()>,
+    wake: Condvar,
+}
+
+impl Shared {
+    fn post(&self) {
+        self.posted.fetch_add(1, SeqCst);
+        if self.sleeping.load(SeqCst) {
+            let _g = self.sleep.lock().unwrap_or_else(|p| p.into_inner());
+            self.wake.notify_one();
+        }
+    }
+}
+
+pub struct Helper {
+    shared: Arc<Shared>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Helper {
+    pub fn new() -> std::io::Result<Self> {
+        let shared = Arc::new(Shared::default());
+        let theirs = shared.clone();
+        let thread = std::thread::Builder::new()
+            .name("keel-solver-helper".into())
+            .spawn(move || serve(&theirs))?;
+        Ok(Helper {
+            shared,
+            thread: Some(thread),
+        })
+    }
+
+    /// Runs `mine` on this thread and `theirs` on the helper; returns when both are done.
+    pub fn join(&self, mine: impl FnOnce(), theirs: &(dyn Fn() + Sync)) {
+        // SAFETY: only the lifetime is erased; this function waits below until the helper
+        // has run the job, so `theirs` outlives every use of the pointer.
+        let job = Job(unsafe {
+            std::mem::transmute::<*const (dyn Fn() + Sync + '_), *const (dyn Fn() + Sync)>(theirs)
+        });
+        *self.shared.job.lock().unwrap_or_else(|p| p.into_inner()) = Some(job);
+        let ticket = self.shared.posted.load(SeqCst) + 1;
+        self.shared.post();
+        mine();
+        // The helper's half is about as long as this one: wait for it without sleeping.
+        let mut spins = 0u32;
+        while self.shared.finished.load(SeqCst) < ticket {
+            spins += 1;
+            if spins < 1 << 16 {
+                spin_loop();
+            } else {
+                std::thread::yield_now();
+            }
+        }
+    }
+}
+
+fn serve(shared: &Shared) {
+    let mut seen = 0u64;
+    loop {
+        let since = Instant::now();
+        let mut spins = 0u32;
+        while shared.posted.load(SeqCst) == seen && !shared.quit.load(SeqCst) {
+            spins += 1;
+            if !spins.is_multiple_of(64) || since.elapsed() < SPIN {
+                spin_loop();
+                continue;
+            }
+            let mut g = shared.sleep.lock().unwrap_or_else(|p| p.into_inner());
+            shared.sleeping.store(true, SeqCst);
+            while shared.posted.load(SeqCst) == seen && !shared.quit.load(SeqCst) {
+                g = shared.wake.wait(g).unwrap_or_else(|p| p.into_inner());
+            }
+            shared.sleeping.store(false, SeqCst);
+        }
+        if shared.quit.load(SeqCst) {
+            return;
+        }
+        seen += 1;
+        let job = shared.job.lock().unwrap_or_else(|p| p.into_inner()).take();
+        if let Some(job) = job {
+            // SAFETY: `join` keeps the closure alive until `finished` reaches its ticket.
+            unsafe { (*job.0)() };
+        }
+        shared.finished.store(seen, SeqCst);
+    }
+}
+
+impl Drop for Helper {
+    fn drop(&mut self) {
+        self.shared.quit.store(true, SeqCst);
+        self.shared.sleeping.store(true, SeqCst);
+        self.shared.post();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    #[test]
+    fn both_halves_run_before_join_returns() {
+        let h = Helper::new().unwrap();
+        let count = AtomicUsize::new(0);
+        for round in 1..=100 {
+            let mut mine = 0;
+            h.join(|| mine = 1, &|| {
+                count.fetch_add(1, Ordering::SeqCst);
+            });
+            assert_eq!(mine, 1);
+            assert_eq!(count.load(Ordering::SeqCst), round);
+        }
+    }
+}
