@@ -29,6 +29,8 @@ struct Shared {
     /// The helper is (about to be) asleep on `wake`; set and read under `sleep`.
     sleeping: AtomicBool,
     quit: AtomicBool,
+    /// A job panicked on the helper: `join` panics in turn, on the caller's thread.
+    panicked: AtomicBool,
     sleep: Mutex<()>,
     wake: Condvar,
 }
@@ -71,10 +73,31 @@ impl Helper {
         *self.shared.job.lock().unwrap_or_else(|p| p.into_inner()) = Some(job);
         let ticket = self.shared.posted.load(SeqCst) + 1;
         self.shared.post();
-        mine();
-        // The helper's half is about as long as this one: wait for it without sleeping.
+        // Waits in its drop, so even a panic in `mine` does not leave `theirs` borrowed.
+        {
+            let _wait = Finished {
+                shared: &self.shared,
+                ticket,
+            };
+            mine();
+        }
+        if self.shared.panicked.swap(false, SeqCst) {
+            panic!("a job on the solver's helper thread panicked");
+        }
+    }
+}
+
+/// Waits until the helper has finished job `ticket`.
+struct Finished<'a> {
+    shared: &'a Shared,
+    ticket: u64,
+}
+
+impl Drop for Finished<'_> {
+    fn drop(&mut self) {
+        // The helper's half is about as long as the caller's: wait for it without sleeping.
         let mut spins = 0u32;
-        while self.shared.finished.load(SeqCst) < ticket {
+        while self.shared.finished.load(SeqCst) < self.ticket {
             spins += 1;
             if spins < 1 << 16 {
                 spin_loop();
@@ -110,7 +133,10 @@ fn serve(shared: &Shared) {
         let job = shared.job.lock().unwrap_or_else(|p| p.into_inner()).take();
         if let Some(job) = job {
             // SAFETY: `join` keeps the closure alive until `finished` reaches its ticket.
-            unsafe { (*job.0)() };
+            let run = std::panic::AssertUnwindSafe(|| unsafe { (*job.0)() });
+            if std::panic::catch_unwind(run).is_err() {
+                shared.panicked.store(true, SeqCst);
+            }
         }
         shared.finished.store(seen, SeqCst);
     }
