@@ -64,7 +64,8 @@ impl Helper {
     }
 
     /// Runs `mine` on this thread and `theirs` on the helper; returns when both are done.
-    pub fn join(&self, mine: impl FnOnce(), theirs: &(dyn Fn() + Sync)) {
+    /// `&mut self`: one job at a time (two callers racing for the slot would be unsound).
+    pub fn join(&mut self, mine: impl FnOnce(), theirs: &(dyn Fn() + Sync)) {
         // SAFETY: only the lifetime is erased; this function waits below until the helper
         // has run the job, so `theirs` outlives every use of the pointer.
         let job = Job(unsafe {
@@ -160,7 +161,7 @@ mod tests {
 
     #[test]
     fn both_halves_run_before_join_returns() {
-        let h = Helper::new().unwrap();
+        let mut h = Helper::new().unwrap();
         let count = AtomicUsize::new(0);
         for round in 1..=100 {
             let mut mine = 0;

@@ -166,7 +166,7 @@ impl Pcg {
                 setup_seconds,
             };
         }
-        product(self.helper.as_ref(), a, x, &mut self.q);
+        product(self.helper.as_mut(), a, x, &mut self.q);
         for ((r, bi), q) in self.r.iter_mut().zip(b).zip(&self.q) {
             *r = bi - q;
         }
@@ -199,7 +199,7 @@ impl Pcg {
                     break;
                 }
             }
-            product(self.helper.as_ref(), a, &self.p, &mut self.q);
+            product(self.helper.as_mut(), a, &self.p, &mut self.q);
             c.filter(&mut self.q);
             let pq = dot(&self.p, &self.q);
             if pq <= 0.0 || !pq.is_finite() {
@@ -247,7 +247,7 @@ impl Pcg {
 }
 
 /// y = A x, the second half of the rows on the helper thread if there is one.
-fn product(helper: Option<&Helper>, a: &BlockMatrix, x: &[Vec3], y: &mut [Vec3]) {
+fn product(helper: Option<&mut Helper>, a: &BlockMatrix, x: &[Vec3], y: &mut [Vec3]) {
     let Some(helper) = helper else {
         return a.mul(x, y);
     };
