@@ -183,14 +183,23 @@ struct Csr {
     rows: Vec<u32>,
     cols: Vec<u32>,
     diag: Vec<u32>,
+    /// The largest j - i over the blocks (i, j): how far ahead of its row a row reaches.
+    reach: usize,
 }
 
 impl Csr {
     fn of(m: &BlockMatrix) -> Self {
+        let rows = m.row_start().to_vec();
+        let reach = (0..m.dim())
+            .filter(|&i| rows[i + 1] > rows[i])
+            .map(|i| (m.cols()[rows[i + 1] as usize - 1] as usize).saturating_sub(i))
+            .max()
+            .unwrap_or(0);
         Csr {
-            rows: m.row_start().to_vec(),
+            rows,
             cols: m.cols().to_vec(),
             diag: (0..m.dim()).map(|i| m.diag_slot(i) as u32).collect(),
+            reach,
         }
     }
 
@@ -647,22 +656,31 @@ fn galerkin_row<T: Real>(
 /// From a zero guess the sweep only needs the lower triangle (x_j = 0 for j > i when row i is
 /// updated), and then D x_i = s_i (the row's right-hand side), so the residual is just
 /// r_i = -sum_{j > i} A_ij x_j: the two together cost one pass over the matrix, not two.
+/// The residual of row i - reach is taken right after row i is swept (its x_j are all known
+/// then), while that row is still in cache: the matrix streams from memory once.
 fn presmooth_and_residual<T: Real>(f: &mut Level<T>) {
     let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
     let (b, x, r) = (&f.b, &mut f.x, &mut f.r);
+    let residual = |i: usize, x: &[V4<T>]| {
+        let mut s = V4::default();
+        for k in csr.diag[i] as usize + 1..csr.rows[i + 1] as usize {
+            s = a[k].sub_mul(&s, &x[csr.cols[k] as usize]);
+        }
+        s
+    };
+    let lag = csr.reach;
     for i in 0..f.n {
         let mut s = b[i];
         for k in csr.rows[i] as usize..csr.diag[i] as usize {
             s = a[k].sub_mul(&s, &x[csr.cols[k] as usize]);
         }
         x[i] = dinv[i].mul(&s);
-    }
-    for (i, ri) in r.iter_mut().enumerate() {
-        let mut s = V4::default();
-        for k in csr.diag[i] as usize + 1..csr.rows[i + 1] as usize {
-            s = a[k].sub_mul(&s, &x[csr.cols[k] as usize]);
+        if i >= lag {
+            r[i - lag] = residual(i - lag, x);
         }
-        *ri = s;
+    }
+    for i in f.n.saturating_sub(lag)..f.n {
+        r[i] = residual(i, x);
     }
 }
 
