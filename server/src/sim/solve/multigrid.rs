@@ -679,8 +679,9 @@ fn presmooth_and_residual<T: Real>(f: &mut Level<T>) {
             r[i - lag] = residual(i - lag, x);
         }
     }
-    for i in f.n.saturating_sub(lag)..f.n {
-        r[i] = residual(i, x);
+    let tail = f.n.saturating_sub(lag);
+    for (i, ri) in r.iter_mut().enumerate().skip(tail) {
+        *ri = residual(i, x);
     }
 }
 
