@@ -54,7 +54,7 @@ impl Simulation {
             message,
         };
         let (tol, cap) = (spec.solver.tolerance, spec.solver.max_iterations);
-        let solver = match (spec.solver.kind, scene.preconditioner()) {
+        let mut solver = match (spec.solver.kind, scene.preconditioner()) {
             (SolverKind::Pcg, Preconditioner::Multigrid) => {
                 let grid = scene.grid_hint().ok_or_else(|| {
                     scene_error(
@@ -78,7 +78,6 @@ impl Simulation {
                 Cholesky::new(&matrix, tol).map_err(|m| scene_error("solver.kind", m))?,
             )),
         };
-        let mut solver = solver;
         if let (LinearSolver::Pcg(p), 2) = (&mut solver, spec.solver.threads) {
             p.use_second_thread().map_err(|e| {
                 scene_error(

@@ -75,10 +75,6 @@ impl Pcg {
         Ok(())
     }
 
-    pub fn threads(&self) -> usize {
-        1 + self.helper.is_some() as usize
-    }
-
     pub fn multigrid_levels(&self) -> usize {
         self.multigrid.as_ref().map_or(0, |m| m.level_count())
     }
@@ -103,9 +99,14 @@ impl Pcg {
 
     fn build_preconditioner(&mut self, a: &BlockMatrix, c: &Constraints) {
         self.diag_max = 0.0;
+        // A V-cycle inverts its own (filtered, f32 or f64) diagonal blocks in its setup.
+        let needs_inverses = self.multigrid.is_none();
         for (i, inv) in self.inv_diag.iter_mut().enumerate() {
             let d = a.block(a.diag_slot(i));
             self.diag_max = self.diag_max.max(d.norm());
+            if !needs_inverses {
+                continue;
+            }
             *inv = match self.preconditioner {
                 Preconditioner::None => Mat3::identity(),
                 Preconditioner::Jacobi => {
