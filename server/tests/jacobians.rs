@@ -50,6 +50,8 @@ fn jacobian(e: &mut dyn Effect, s: &State, wrt_x: bool) -> Vec<Vec<Mat3>> {
         cv: if wrt_x { 0.0 } else { 1.0 },
         w: None,
         dfdx_w: &mut dw,
+        frame: None,
+        projection: keel_server::sim::effects::Projection::Clamp,
     };
     e.linearize(s, &mut lin);
     let mut dense = vec![vec![Mat3::zeros(); n]; n];
@@ -116,6 +118,8 @@ fn check(name: &str, mut e: Box<dyn Effect>, s: &State) {
         cv: 0.0,
         w: Some(&w),
         dfdx_w: &mut dw,
+        frame: None,
+        projection: keel_server::sim::effects::Projection::Clamp,
     };
     e.linearize(s, &mut lin);
     let f_ref = force(&*e, s);

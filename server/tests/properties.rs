@@ -183,7 +183,7 @@ fn run(c: &Case, sim: &mut Simulation) -> Result<usize, TestCaseError> {
             // than the guard's gain times the run's energy scale.
             let w = sim.energy_watch();
             let gain = sim.scene().spec.guard.max_energy_gain;
-            let scale = w.kinetic_max + w.budget.abs();
+            let scale = sim.energy_scale();
             prop_assert!(
                 r.energy - w.budget <= gain * scale * (1.0 + 1e-12),
                 "step {n}: energy {:e} over the budget {:e} (scale {scale:e}) {r:?}",

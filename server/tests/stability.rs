@@ -190,7 +190,7 @@ impl Harness {
         if spec.enabled && !r.rejected {
             // The guard's own promise on every accepted step, converged or not.
             let w = self.sim.energy_watch();
-            let scale = w.kinetic_max + w.budget.abs();
+            let scale = self.sim.energy_scale();
             assert!(
                 r.energy - w.budget <= spec.max_energy_gain * scale,
                 "{at}: accepted with energy {:e} above the budget {:e} {r:?}",
@@ -281,6 +281,8 @@ impl Harness {
             before,
             gamma,
             Some(&w),
+            None,
+            keel_server::sim::effects::Projection::Clamp,
             &mut self.matrix,
             &mut self.f,
             &mut self.kw,
@@ -313,22 +315,49 @@ impl Harness {
                 Some(if rel <= 10.0 * best { 1.0 } else { rel / tol })
             }
             IntegratorKind::ImplicitNewton | IntegratorKind::Bdf2 => {
-                // Newton's residual g = gamma f(x1, v1) - M (v1 - v_hat), relative to ||S b||.
-                self.f.fill(Vec3::zeros());
-                self.effects.add_force(&after, &mut self.f);
-                let g: Vec<Vec3> = (0..n)
-                    .map(|i| self.f[i] * gamma - (after.v[i] - v_hat[i]) * after.mass[i])
-                    .collect();
-                let scale = if b_norm == 0.0 {
-                    f64::MIN_POSITIVE
-                } else {
-                    b_norm
+                // Newton minimises E(v); its decrement lambda^2 = g^T A^-1 g (A the projected
+                // Hessian, solved directly here) at the accepted v1 must have fallen to the
+                // tolerance times its value at the first iterate v0 (or to rounding).
+                let start = State {
+                    x: (0..n).map(|i| x_hat[i] + before.v[i] * gamma).collect(),
+                    v: before.v.clone(),
+                    mass: before.mass.clone(),
                 };
-                let rel = self.constraints.filtered_norm(&g) / scale;
-                Some(rel / spec.integrator.newton_tolerance)
+                let l0 = self.decrement(&start, &before.x, gamma, &v_hat);
+                let l1 = self.decrement(&after, &before.x, gamma, &v_hat);
+                let floor = 1e-13 * (after.kinetic_energy() + self.sim.energy().abs()) + 1e-300;
+                Some(l1 / (spec.integrator.newton_tolerance * l0.max(floor)).max(floor))
             }
             _ => None,
         }
+    }
+
+    /// The Newton decrement g^T A^-1 g of backward Euler's (or BDF2's) incremental potential
+    /// at the state `s`, with the damping's geometry at `frame`, by a direct solve.
+    fn decrement(&mut self, s: &State, frame: &[Vec3], gamma: f64, v_hat: &[Vec3]) -> f64 {
+        let n = s.len();
+        let share = self.sim.inertia_share().to_vec();
+        assemble(
+            &self.effects,
+            s,
+            gamma,
+            None,
+            Some(frame),
+            keel_server::sim::effects::Projection::Share(&share),
+            &mut self.matrix,
+            &mut self.f,
+            &mut self.kw,
+        );
+        let b: Vec<Vec3> = (0..n)
+            .map(|i| self.f[i] * gamma - (s.v[i] - v_hat[i]) * s.mass[i])
+            .collect();
+        let chol = self.direct.get_or_insert_with(|| {
+            Box::new(Cholesky::new(&self.matrix, 1.0).expect("symbolic Cholesky"))
+        });
+        let mut x = vec![Vec3::zeros(); n];
+        chol.solve(&self.matrix, &b, &self.constraints, &mut x);
+        self.constraints.filter(&mut x);
+        b.iter().zip(&x).map(|(p, q)| p.dot(q)).sum::<f64>().max(0.0)
     }
 
     /// The relative residual of a direct (Cholesky) solve of A x = b, A in `self.matrix`.

@@ -6,16 +6,21 @@
 //! and the effects also give f(x, v) and, when asked, (df/dx) w for the right-hand side.
 //! One pass over the effects fills all three (a fused assembly): no effect is visited twice.
 
-use super::effects::{EffectSet, Linearization};
+use super::effects::{EffectSet, Linearization, Projection};
 use super::matrix::BlockMatrix;
 use super::{State, Vec3};
 
 /// Fills `matrix` with A, `f` with the force and, if `w` is given, `dfdx_w` with (df/dx) w.
+/// `frame`: the positions the damping forces take their geometry from (None: `s.x`; see
+/// [`Linearization::frame`]); `projection`: see [`Projection`].
+#[allow(clippy::too_many_arguments)]
 pub fn assemble(
     effects: &EffectSet,
     s: &State,
     gamma: f64,
     w: Option<&[Vec3]>,
+    frame: Option<&[Vec3]>,
+    projection: Projection,
     matrix: &mut BlockMatrix,
     f: &mut [Vec3],
     dfdx_w: &mut [Vec3],
@@ -30,6 +35,8 @@ pub fn assemble(
         cv: -gamma,
         w,
         dfdx_w,
+        frame,
+        projection,
     };
     effects.linearize(s, &mut lin);
 }

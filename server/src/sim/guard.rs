@@ -5,11 +5,24 @@
 //! scale (a blow-up seen before it reaches NaN), or a solve that did not converge. The budget
 //! is the initial energy plus the work the run-time drags put in: conservative motion keeps
 //! the total at the budget and damping and backward Euler take energy out, while a blow-up
-//! adds about as much energy as it has kinetic energy. The scale is the largest kinetic
-//! energy seen (this step's included) plus |budget|, so a particle accelerating from rest
-//! under explicit Euler (whose energy error is exactly its new kinetic energy over n) passes. [`super::Simulation::step`] then
-//! retries with substeps, then (implicit, PCG) with the direct solver, and refuses the step,
-//! keeping the last good state, when that fails too. Every action is counted in the report.
+//! adds about as much energy as it has kinetic energy.
+//!
+//! The scale must not grow with the motion it judges (else a blow-up widens its own
+//! allowance and is never seen: explicit Euler at h > 2/k once reached |v| = 4e153 with no
+//! blow-up counted). It is fixed at the start of the run (its kinetic energy plus the
+//! magnitude of every potential term, [`super::effects::Effect::potential_magnitude`]) and
+//! grows only by |budget| and by the work the scene's linear potentials (gravity, constant
+//! forces) can have done since ([`super::effects::Effect::work_scale`]): a particle falling
+//! under explicit Euler, whose energy error is its kinetic energy over n, passes; a spring
+//! or a damper blowing up, whose energy grows geometrically, is caught within a few steps. A
+//! floor from the rounding of positions (k (eps |x|)^2) keeps an exact equilibrium far from
+//! the origin from counting its rounding as a blow-up.
+//!
+//! [`super::Simulation::step`] then retries: a refused `implicit-euler` step first with the
+//! globalised Newton (`implicit-newton`) at the same h, then (PCG) with the direct solver,
+//! then with substeps (`retry_substeps`, growing fourfold up to `max_substeps`). A step that
+//! fails all of them is refused, the last good state kept, and the simulation stalls with a
+//! [`Stall`] saying why until the scene changes. Every action is counted in the report.
 
 use serde::Deserialize;
 
@@ -32,9 +45,12 @@ pub struct GuardSpec {
     /// Retry steps whose solve did not converge (not only blow-ups).
     #[serde(default = "yes")]
     pub retry_unconverged: bool,
-    /// Substeps of the first retry.
+    /// Substeps of the first substep retry; each further retry takes four times as many.
     #[serde(default = "default_substeps")]
     pub retry_substeps: u32,
+    /// The most substeps a retry takes (the floor of the retried h is dt / max_substeps).
+    #[serde(default = "default_max_substeps")]
+    pub max_substeps: u32,
     /// Refuse to run an explicit integrator with h above its estimated stable step (instead
     /// of warning).
     #[serde(default)]
@@ -49,6 +65,7 @@ impl Default for GuardSpec {
             max_energy_gain: default_gain(),
             retry_unconverged: true,
             retry_substeps: default_substeps(),
+            max_substeps: default_max_substeps(),
             refuse_unstable_explicit: false,
         }
     }
@@ -62,6 +79,9 @@ fn default_gain() -> f64 {
 }
 fn default_substeps() -> u32 {
     4
+}
+fn default_max_substeps() -> u32 {
+    64
 }
 fn yes() -> bool {
     true
@@ -82,20 +102,23 @@ pub enum Verdict {
 pub struct EnergyWatch {
     /// Initial energy plus the work put in by drags.
     pub budget: f64,
-    /// Largest kinetic energy of the accepted steps.
-    pub kinetic_max: f64,
+    /// The energy scale at the start: kinetic energy plus the magnitude of every potential
+    /// term, plus the rounding floor of the energy at the start's positions.
+    pub start_scale: f64,
 }
 
 impl EnergyWatch {
-    pub fn start(energy: f64, kinetic: f64) -> Self {
+    pub fn start(energy: f64, start_scale: f64) -> Self {
         EnergyWatch {
             budget: energy,
-            kinetic_max: kinetic,
+            start_scale,
         }
     }
 
-    pub fn accept(&mut self, kinetic: f64) {
-        self.kinetic_max = self.kinetic_max.max(kinetic);
+    /// The scale energy errors are judged against, given the work the linear potentials can
+    /// have done since the start.
+    pub fn scale(&self, work: f64) -> f64 {
+        self.start_scale + self.budget.abs() + work
     }
 }
 
@@ -108,6 +131,7 @@ pub fn judge(
     s: &State,
     energy: f64,
     watch: &EnergyWatch,
+    work: f64,
     converged: bool,
     at_rounding_floor: bool,
 ) -> Verdict {
@@ -117,8 +141,7 @@ pub fn judge(
     if !g.enabled {
         return Verdict::Good;
     }
-    let scale = watch.kinetic_max.max(s.kinetic_energy()) + watch.budget.abs();
-    if scale > 0.0 && energy - watch.budget > g.max_energy_gain * scale {
+    if energy - watch.budget > g.max_energy_gain * watch.scale(work) {
         return Verdict::BlowUp;
     }
     if max_speed(s) > g.max_speed {
@@ -128,4 +151,36 @@ pub fn judge(
         return Verdict::Unconverged;
     }
     Verdict::Good
+}
+
+/// Why a simulation cannot advance: the step that every fallback failed, and the check that
+/// refused its last attempt with the largest offending value.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Stall {
+    /// The number of the step that could not be taken (the steps taken so far, plus one).
+    pub step: u64,
+    /// Simulated time at the start of that step (s).
+    pub time: f64,
+    /// The failing check: "non-finite state", "energy rise", "speed" or "unconverged".
+    pub check: &'static str,
+    /// The largest offending value: the number of non-finite components, the energy rise
+    /// above the budget (J), the largest speed (m/s), or the Newton/linear residual.
+    pub value: f64,
+    /// The particle with the largest offending value, where the check has one.
+    pub particle: Option<usize>,
+}
+
+impl std::fmt::Display for Stall {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "step {} (t = {} s) cannot be taken after every fallback: {} check failed, \
+             largest offending value {:e}",
+            self.step, self.time, self.check, self.value
+        )?;
+        if let Some(i) = self.particle {
+            write!(f, " (particle {i})")?;
+        }
+        Ok(())
+    }
 }

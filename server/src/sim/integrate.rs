@@ -7,11 +7,31 @@
 //! Backward Euler: gamma = h, x_hat = x0, v_hat = v0. BDF2: gamma = 2h/3,
 //! x_hat = (4 x0 - x_prev)/3, v_hat = (4 v0 - v_prev)/3 (second order and L-stable: stiff modes
 //! are damped as by backward Euler, which implicit midpoint does not do; see docs/architecture.md).
+//!
 //! `implicit-euler` is the seed's linearised step: one solve of
 //!   (M - gamma D - gamma^2 K) dv = M (v_hat - v0) + gamma (f0 + gamma K w),  w = (x_hat - x0)/gamma + v0,
 //! which for backward Euler is Baraff & Witkin's (M - h D - h^2 K) dv = h (f0 + h K v0).
-//! `implicit-newton` and `bdf2` go on with Newton iterations on the residual
-//! g = M (v1 - v_hat) - gamma f(x1, v1) until ||S g|| <= tol ||S b||.
+//!
+//! `implicit-newton` and `bdf2` solve the same equation exactly, as a minimisation (Martin et
+//! al. 2011; Gast et al. 2015): v1 minimises the incremental potential
+//!   E(v) = 1/2 (v - v_hat)^T M (v - v_hat) + U(x_hat + gamma v) + gamma D(v),
+//! U the effects' potential, D(v) = 1/2 v^T C(x0) v the damping's dissipation potential with
+//! its geometry frozen at the step's start (so the damping force is -C(x0) v, and E exists).
+//! grad E = M (v - v_hat) - gamma f = g, the residual above; the Hessian is the system matrix
+//! A = M + gamma C + gamma^2 K with each effect's K projected to positive semi-definite (a
+//! spring's transverse eigenvalue k (1 - L/l) clamped at 0 under compression), so A is SPD at
+//! any stiffness and the Newton direction -A^-1 g descends. A backtracking (Armijo) line
+//! search on E accepts only iterates that lower E: the step cannot gain energy through the
+//! linearisation, however stiff the scene or large h. The inner solve is the scene's (filtered
+//! PCG, multigrid or Cholesky) with an Eisenstat-Walker forcing term (the relative tolerance
+//! of solve k is min(scene tolerance, ||S g_k|| / ||S g_0||)), so the iteration converges
+//! quadratically. It stops when the Newton decrement lambda^2 = -g . delta has fallen to
+//! `newton_tolerance` times the step's first one, when lambda^2 / 2 is at the rounding floor
+//! of E, or when ||S g|| is at the rounding floor of g (an exact equilibrium: no solve at all).
+//! Limit cases: E is bounded below (the inertia term grows quadratically, gravity and constant
+//! forces linearly), so the line search always finds a decrease unless the direction is not
+//! one (an inner solve that failed): then the step is reported unconverged and the guards
+//! take over (`super::Simulation::step`).
 
 use std::time::Instant;
 
@@ -19,9 +39,10 @@ use serde::{Deserialize, Serialize};
 
 use super::assemble::assemble;
 use super::constraints::Constraints;
-use super::effects::EffectSet;
+use super::effects::{EffectSet, Projection};
 use super::matrix::BlockMatrix;
 use super::solve::{LinearSolver, SolveStats};
+use super::state::{dot, norm, try_filled, try_zeros};
 use super::{State, StepReport, Vec3};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Hash)]
@@ -96,14 +117,26 @@ impl IntegratorKind {
 pub struct Model<'a> {
     pub effects: &'a EffectSet,
     pub constraints: &'a Constraints,
+    /// Per particle, mass over its number of pair couplings: what Newton's Hessian may keep
+    /// of a compressed spring's negative eigenvalue (see `effects/spring.rs`).
+    pub inertia_share: &'a [f64],
 }
 
 /// Settings of the Newton loop (implicit-newton, bdf2).
 #[derive(Clone, Copy, Debug)]
 pub struct NewtonSettings {
+    /// The relative Newton decrement lambda_k^2 / lambda_0^2 at which the iteration stops.
     pub tolerance: f64,
+    /// Newton iterations (linear solves) a step may take.
     pub max_iterations: u32,
 }
+
+/// Armijo's sufficient-decrease constant of the line search.
+const ARMIJO: f64 = 1e-4;
+/// Halvings of the line search before it gives up (a step of 2^-40 of Newton's).
+const MAX_HALVINGS: u32 = 40;
+/// Rounding floors: a few eps of the magnitudes a quantity is computed from.
+const FLOOR_EPS: f64 = 16.0 * f64::EPSILON;
 
 pub struct Integrator {
     pub kind: IntegratorKind,
@@ -128,28 +161,35 @@ pub struct Integrator {
 }
 
 impl Integrator {
-    pub fn new(kind: IntegratorKind, newton: NewtonSettings, s: &State) -> Self {
-        let z = vec![Vec3::zeros(); s.len()];
-        Integrator {
+    /// The integrator's buffers for the state `s`, allocated fallibly (an error names the
+    /// bytes asked for).
+    pub fn new(kind: IntegratorKind, newton: NewtonSettings, s: &State) -> Result<Self, String> {
+        let n = s.len();
+        let z = || try_zeros(n, "the integrator's vectors");
+        Ok(Integrator {
             kind,
             newton,
-            f: z.clone(),
-            dfdx_w: z.clone(),
-            w: z.clone(),
-            b: z.clone(),
-            dv: z.clone(),
-            delta: z.clone(),
-            x0: z.clone(),
-            v0: z.clone(),
-            x_hat: z.clone(),
-            v_hat: z.clone(),
-            x_prev: z.clone(),
-            v_prev: z.clone(),
+            f: z()?,
+            dfdx_w: z()?,
+            w: z()?,
+            b: z()?,
+            dv: z()?,
+            delta: z()?,
+            x0: z()?,
+            v0: z()?,
+            x_hat: z()?,
+            v_hat: z()?,
+            x_prev: z()?,
+            v_prev: z()?,
             prev_h: None,
-            stage: s.clone(),
-            kx: [z.clone(), z.clone(), z.clone(), z.clone()],
-            kv: [z.clone(), z.clone(), z.clone(), z],
-        }
+            stage: State {
+                x: z()?,
+                v: z()?,
+                mass: try_filled(n, 0.0, "the integrator's masses")?,
+            },
+            kx: [z()?, z()?, z()?, z()?],
+            kv: [z()?, z()?, z()?, z()?],
+        })
     }
 
     /// Forgets the history (BDF2) and the warm start: after a reset, a load or a refused step.
@@ -171,13 +211,27 @@ impl Integrator {
         s: &mut State,
         h: f64,
     ) -> StepReport {
-        match self.kind {
+        self.step_as(self.kind, m, solver, matrix, s, h)
+    }
+
+    /// One step with `kind` in place of the integrator's own: the guards retry a refused
+    /// `implicit-euler` step with `implicit-newton`.
+    pub fn step_as(
+        &mut self,
+        kind: IntegratorKind,
+        m: &Model,
+        solver: &mut LinearSolver,
+        matrix: &mut BlockMatrix,
+        s: &mut State,
+        h: f64,
+    ) -> StepReport {
+        match kind {
             IntegratorKind::ExplicitEuler => self.explicit_euler(m, s, h, false),
             IntegratorKind::SymplecticEuler => self.explicit_euler(m, s, h, true),
             IntegratorKind::Rk4 => self.rk4(m, s, h),
-            IntegratorKind::ImplicitEuler => self.implicit(m, solver, matrix, s, h, false, false),
-            IntegratorKind::ImplicitNewton => self.implicit(m, solver, matrix, s, h, false, true),
-            IntegratorKind::Bdf2 => self.implicit(m, solver, matrix, s, h, true, true),
+            IntegratorKind::ImplicitEuler => self.linearised(m, solver, matrix, s, h),
+            IntegratorKind::ImplicitNewton => self.newton(m, solver, matrix, s, h, false),
+            IntegratorKind::Bdf2 => self.newton(m, solver, matrix, s, h, true),
         }
     }
 
@@ -208,6 +262,7 @@ impl Integrator {
 
     fn rk4(&mut self, m: &Model, s: &mut State, h: f64) -> StepReport {
         let t = Instant::now();
+        self.stage.mass.copy_from_slice(&s.mass);
         self.kx[0].copy_from_slice(&s.v);
         Self::acceleration(m, s, &mut self.f, &mut self.kv[0]);
         for (stage, c) in [(1, 0.5 * h), (2, 0.5 * h), (3, h)] {
@@ -226,24 +281,12 @@ impl Integrator {
         explicit_report(t)
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn implicit(
-        &mut self,
-        m: &Model,
-        solver: &mut LinearSolver,
-        matrix: &mut BlockMatrix,
-        s: &mut State,
-        h: f64,
-        bdf2: bool,
-        newton: bool,
-    ) -> StepReport {
-        let mut report = StepReport {
-            converged: true,
-            ..Default::default()
-        };
+    /// Saves (x0, v0) and forms x_hat, v_hat; returns gamma (BDF2 only with a history of the
+    /// same h, else backward Euler).
+    fn begin(&mut self, s: &State, h: f64, bdf2: bool) -> f64 {
         self.x0.copy_from_slice(&s.x);
         self.v0.copy_from_slice(&s.v);
-        let gamma = if bdf2 && self.prev_h == Some(h) {
+        if bdf2 && self.prev_h == Some(h) {
             for i in 0..s.len() {
                 self.x_hat[i] = (self.x0[i] * 4.0 - self.x_prev[i]) / 3.0;
                 self.v_hat[i] = (self.v0[i] * 4.0 - self.v_prev[i]) / 3.0;
@@ -253,18 +296,41 @@ impl Integrator {
             self.x_hat.copy_from_slice(&self.x0);
             self.v_hat.copy_from_slice(&self.v0);
             h
+        }
+    }
+
+    /// Keeps this step's start as BDF2's history.
+    fn end(&mut self, h: f64) {
+        self.x_prev.copy_from_slice(&self.x0);
+        self.v_prev.copy_from_slice(&self.v0);
+        self.prev_h = Some(h);
+    }
+
+    /// The seed's linearised step (`implicit-euler`): one solve about (x0, v0).
+    fn linearised(
+        &mut self,
+        m: &Model,
+        solver: &mut LinearSolver,
+        matrix: &mut BlockMatrix,
+        s: &mut State,
+        h: f64,
+    ) -> StepReport {
+        let mut report = StepReport {
+            converged: true,
+            ..Default::default()
         };
+        let gamma = self.begin(s, h, false);
         for i in 0..s.len() {
             self.w[i] = (self.x_hat[i] - self.x0[i]) / gamma + self.v0[i];
         }
-
-        // The linearised step about (x0, v0).
         let t = Instant::now();
         assemble(
             m.effects,
             s,
             gamma,
             Some(&self.w),
+            None,
+            Projection::Clamp,
             matrix,
             &mut self.f,
             &mut self.dfdx_w,
@@ -280,59 +346,176 @@ impl Integrator {
         absorb_solve(&mut report, &stats);
         report.newton_iterations = 1;
         self.update(s, gamma);
-
-        if newton {
-            let mut scale = m.constraints.filtered_norm(&self.b);
-            if scale == 0.0 {
-                scale = f64::MIN_POSITIVE;
-            }
-            let mut newton_converged = false;
-            loop {
-                let t = Instant::now();
-                assemble(
-                    m.effects,
-                    s,
-                    gamma,
-                    None,
-                    matrix,
-                    &mut self.f,
-                    &mut self.dfdx_w,
-                );
-                // Right-hand side -g = gamma f - M (v1 - v_hat).
-                for i in 0..s.len() {
-                    self.b[i] = self.f[i] * gamma - (s.v[i] - self.v_hat[i]) * s.mass[i];
-                }
-                report.assemble_seconds += t.elapsed().as_secs_f64();
-                let g = m.constraints.filtered_norm(&self.b);
-                report.residual = g / scale;
-                if g <= self.newton.tolerance * scale {
-                    newton_converged = true;
-                    break;
-                }
-                if report.newton_iterations >= self.newton.max_iterations || !g.is_finite() {
-                    break;
-                }
-                let t_solve = Instant::now();
-                self.delta.fill(Vec3::zeros());
-                let stats = solver.solve(matrix, &self.b, m.constraints, &mut self.delta);
-                report.solve_seconds += t_solve.elapsed().as_secs_f64();
-                report.iterations += stats.iterations;
-                report.converged &= stats.converged;
-                report.at_rounding_floor |= stats.at_rounding_floor;
-                report.setup_seconds += stats.setup_seconds;
-                report.newton_iterations += 1;
-                for i in 0..s.len() {
-                    self.dv[i] += self.delta[i];
-                }
-                self.update(s, gamma);
-            }
-            report.converged &= newton_converged;
-        }
-
-        self.x_prev.copy_from_slice(&self.x0);
-        self.v_prev.copy_from_slice(&self.v0);
-        self.prev_h = Some(h);
+        self.end(h);
         report
+    }
+
+    /// Backward Euler (or BDF2) as the minimisation of E (see the module's header).
+    fn newton(
+        &mut self,
+        m: &Model,
+        solver: &mut LinearSolver,
+        matrix: &mut BlockMatrix,
+        s: &mut State,
+        h: f64,
+        bdf2: bool,
+    ) -> StepReport {
+        let mut report = StepReport::default();
+        let gamma = self.begin(s, h, bdf2);
+        self.stage.mass.copy_from_slice(&s.mass);
+        // The first iterate: v = v0, x = x_hat + gamma v0.
+        self.dv.fill(Vec3::zeros());
+        self.update(s, gamma);
+        let (mut e, mut e_mag) = self.incremental_potential(m, Trial::Current(&s.v), gamma);
+        let base_tolerance = solver.tolerance();
+        let (mut g0, mut g_floor, mut lambda0) = (0.0, 0.0, 0.0);
+        let mut converged = false;
+        // The exact Hessian first (near a minimum it is positive definite, and Newton
+        // quadratic); the projected one for the rest of the step once a solve with the exact
+        // one finds no descent direction (E has negative curvature there: a cloth that folds).
+        let mut exact = true;
+        loop {
+            let t = Instant::now();
+            assemble(
+                m.effects,
+                s,
+                gamma,
+                None,
+                Some(&self.x0),
+                if exact {
+                    Projection::Exact
+                } else {
+                    Projection::Share(m.inertia_share)
+                },
+                matrix,
+                &mut self.f,
+                &mut self.dfdx_w,
+            );
+            // b = -g = gamma f - M (v - v_hat).
+            for i in 0..s.len() {
+                self.b[i] = self.f[i] * gamma - (s.v[i] - self.v_hat[i]) * s.mass[i];
+            }
+            report.assemble_seconds += t.elapsed().as_secs_f64();
+            let g = m.constraints.filtered_norm(&self.b);
+            if !g.is_finite() || !e.is_finite() {
+                break;
+            }
+            if report.newton_iterations == 0 {
+                g0 = g;
+                g_floor = self.gradient_floor(matrix, s, gamma);
+            }
+            report.residual = if g0 > 0.0 { g / g0 } else { 0.0 };
+            if g <= g_floor {
+                // At the rounding floor of g: an equilibrium as exact as the arithmetic allows.
+                converged = true;
+                report.at_rounding_floor = g > 0.0;
+                break;
+            }
+            if report.newton_iterations >= self.newton.max_iterations {
+                break;
+            }
+            // Eisenstat-Walker forcing: solve as accurately as the gradient has fallen.
+            let forcing = if report.newton_iterations == 0 {
+                base_tolerance
+            } else {
+                base_tolerance.min((g / g0).max(1e-14))
+            };
+            solver.set_tolerance(forcing);
+            let t_solve = Instant::now();
+            self.delta.fill(Vec3::zeros());
+            let stats = solver.solve(matrix, &self.b, m.constraints, &mut self.delta);
+            solver.set_tolerance(base_tolerance);
+            report.solve_seconds += t_solve.elapsed().as_secs_f64();
+            report.iterations += stats.iterations;
+            report.setup_seconds += stats.setup_seconds;
+            report.newton_iterations += 1;
+            // The Newton decrement: lambda^2 = -g . delta = delta^T A delta.
+            let lambda2 = dot(&self.b, &self.delta);
+            if lambda2 == 0.0 && stats.converged {
+                converged = true;
+                break;
+            }
+            let failed = !(lambda2 > 0.0 && lambda2.is_finite())
+                || !(stats.converged || stats.at_rounding_floor);
+            if failed && exact {
+                // The exact Hessian is indefinite here (or the solve failed on it): project.
+                exact = false;
+                report.projected = true;
+                continue;
+            }
+            if !(lambda2 > 0.0 && lambda2.is_finite()) {
+                break; // not a descent direction: the inner solve failed
+            }
+            if lambda0 == 0.0 {
+                lambda0 = lambda2;
+            }
+            let e_floor = FLOOR_EPS * e_mag;
+            // Backtracking line search on E from the full Newton step.
+            let mut alpha = 1.0;
+            let mut accepted = None;
+            for _ in 0..=MAX_HALVINGS {
+                let (e_new, mag_new) = self.incremental_potential(m, Trial::Along(alpha), gamma);
+                if e_new <= e - ARMIJO * alpha * lambda2 + e_floor {
+                    accepted = Some((e_new, mag_new));
+                    break;
+                }
+                alpha *= 0.5;
+                report.line_search_cuts += 1;
+            }
+            let Some((e_new, mag_new)) = accepted else {
+                break; // no decrease along delta: E is at its floor or delta is wrong
+            };
+            for i in 0..s.len() {
+                self.dv[i] += self.delta[i] * alpha;
+            }
+            self.update(s, gamma);
+            (e, e_mag) = (e_new, mag_new);
+            if (alpha == 1.0 && lambda2 <= self.newton.tolerance * lambda0)
+                || 0.5 * lambda2 <= e_floor
+            {
+                // The step just taken was Newton's own and its decrement small: converged
+                // (quadratically, the next decrement is of the order of its square).
+                converged = true;
+                report.residual = lambda2 / lambda0;
+                break;
+            }
+        }
+        report.converged = converged && s.is_finite();
+        self.end(h);
+        report
+    }
+
+    /// E(v) and the magnitude of its terms (for its rounding floor), at x = x_hat + gamma v.
+    fn incremental_potential(&mut self, m: &Model, v: Trial, gamma: f64) -> (f64, f64) {
+        let stage = &mut self.stage;
+        let mut inertia = 0.0;
+        let mut magnitude = 0.0;
+        for i in 0..stage.len() {
+            let vi = match v {
+                Trial::Current(s) => s[i],
+                Trial::Along(alpha) => self.v0[i] + self.dv[i] + self.delta[i] * alpha,
+            };
+            let mi = stage.mass[i];
+            stage.v[i] = vi;
+            stage.x[i] = self.x_hat[i] + vi * gamma;
+            inertia += 0.5 * mi * (vi - self.v_hat[i]).norm_squared();
+            magnitude += 0.5 * mi * (vi.norm_squared() + self.v_hat[i].norm_squared());
+        }
+        let u = m.effects.potential(stage);
+        let d = gamma * m.effects.dissipation(stage, &self.x0);
+        let e = inertia + u + d;
+        (e, magnitude + m.effects.potential_magnitude(stage) + d.abs())
+    }
+
+    /// The rounding floor of ||S g||, g = M (v - v_hat) - gamma f: a few eps of the magnitudes
+    /// it is computed from, gamma |K| |x| bounded by |A| |x| / gamma.
+    fn gradient_floor(&self, matrix: &BlockMatrix, s: &State, gamma: f64) -> f64 {
+        let mut momentum = 0.0;
+        for i in 0..s.len() {
+            let p = (s.v[i].abs() + self.v_hat[i].abs()) * s.mass[i];
+            momentum += p.norm_squared();
+        }
+        FLOOR_EPS * (momentum.sqrt() + matrix.abs_mul_norm(&s.x) / gamma + gamma * norm(&self.f))
     }
 
     /// v1 = v0 + dv, x1 = x_hat + gamma v1.
@@ -342,6 +525,14 @@ impl Integrator {
             s.x[i] = self.x_hat[i] + s.v[i] * gamma;
         }
     }
+}
+
+/// Where the incremental potential is evaluated: at the given velocities, or at
+/// v0 + dv + alpha delta along the Newton direction.
+#[derive(Clone, Copy)]
+enum Trial<'a> {
+    Current(&'a [Vec3]),
+    Along(f64),
 }
 
 fn explicit_report(t: Instant) -> StepReport {

@@ -19,6 +19,7 @@ pub mod simulation;
 pub mod solve;
 pub mod state;
 
+pub use guard::Stall;
 pub use integrate::IntegratorKind;
 pub use report::StepReport;
 pub use scene::{Scene, SceneError};

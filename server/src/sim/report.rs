@@ -6,9 +6,16 @@ use serde::Serialize;
 pub struct StepReport {
     /// Linear-solver iterations over the whole step (all Newton iterations and substeps).
     pub iterations: u32,
-    /// Newton iterations (1 for the linearised step, 0 for explicit integrators).
+    /// Newton iterations: linear solves of the Newton loop (implicit-newton, bdf2; 0 when the
+    /// step started at an equilibrium), 1 for the linearised step, 0 for explicit integrators.
     pub newton_iterations: u32,
-    /// Relative residual of the last linear solve (the Newton residual for implicit-newton).
+    /// Halvings of the step length in Newton's line search, over the whole step.
+    pub line_search_cuts: u32,
+    /// Newton left the exact Hessian for the projected one (it was indefinite).
+    pub projected: bool,
+    /// Relative residual of the last linear solve; for implicit-newton and bdf2 the final
+    /// relative Newton decrement lambda^2 / lambda_0^2 (or ||S g|| / ||S g_0|| when the loop
+    /// stopped on the gradient).
     pub residual: f64,
     /// Every solve (and Newton loop) of the step reached its tolerance.
     pub converged: bool,
@@ -33,6 +40,10 @@ pub struct StepReport {
     pub speed_clamps: u32,
     /// An explicit integrator ran with h above the scene's estimated stability limit.
     pub over_stability_limit: bool,
+    /// Guard: the step could not be taken after every fallback. The state is the last good
+    /// one and the simulation is stalled until the scene changes; [`super::Simulation::stall`]
+    /// says which check failed.
+    pub stalled: bool,
 }
 
 impl StepReport {
@@ -40,6 +51,8 @@ impl StepReport {
     pub fn absorb(&mut self, o: &StepReport) {
         self.iterations += o.iterations;
         self.newton_iterations += o.newton_iterations;
+        self.line_search_cuts += o.line_search_cuts;
+        self.projected |= o.projected;
         self.residual = o.residual;
         self.converged &= o.converged;
         self.at_rounding_floor |= o.at_rounding_floor;
@@ -53,5 +66,6 @@ impl StepReport {
         self.unconverged += o.unconverged;
         self.speed_clamps += o.speed_clamps;
         self.over_stability_limit |= o.over_stability_limit;
+        self.stalled |= o.stalled;
     }
 }

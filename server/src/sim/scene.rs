@@ -295,10 +295,10 @@ fn yes() -> bool {
     true
 }
 fn default_newton_tolerance() -> f64 {
-    1e-8
+    1e-10
 }
 fn default_newton_iterations() -> u32 {
-    8
+    30
 }
 fn default_solver() -> SolverKind {
     SolverKind::Pcg

@@ -3,7 +3,7 @@
 
 use super::constraints::Constraints;
 use super::effects::{ConstantForce, Effect, EffectSet, MouseSpring, Rates};
-use super::guard::{judge, EnergyWatch, GuardSpec, Verdict};
+use super::guard::{judge, EnergyWatch, GuardSpec, Stall, Verdict};
 use super::integrate::{Integrator, IntegratorKind, Model, NewtonSettings};
 use super::matrix::BlockMatrix;
 use super::scene::{Scene, SceneError, SolverKind};
@@ -34,6 +34,16 @@ pub struct Simulation {
     watch: EnergyWatch,
     /// The direct solver a failing PCG step is retried with, built on first need.
     fallback: Option<LinearSolver>,
+    /// Set when a step failed every fallback: the run cannot advance until the scene changes
+    /// (a drag, a value, the integrator, h, a reset or the motion); cleared by those changes.
+    stall: Option<Stall>,
+    /// The positions the energy watch started at (for the work of the linear potentials).
+    watch_origin: Vec<Vec3>,
+    /// Scratch for the drags of [`Simulation::set_drags`], to see whether they changed.
+    spare_forces: Vec<ConstantForce>,
+    spare_springs: Vec<MouseSpring>,
+    /// Per particle, mass over its number of pair couplings (see [`Model::inertia_share`]).
+    inertia_share: Vec<f64>,
 }
 
 impl Simulation {
@@ -93,12 +103,10 @@ impl Simulation {
                 max_iterations: spec.integrator.newton_max_iterations,
             },
             &state,
-        );
+        )
+        .map_err(|m| scene_error("particles", m))?;
         let rates = effects.rates(&state);
-        let watch = EnergyWatch::start(
-            state.kinetic_energy() + effects.potential(&state),
-            state.kinetic_energy(),
-        );
+        let watch = start_watch(&effects, &state, rates);
         let limit = spec
             .integrator
             .method
@@ -121,6 +129,11 @@ impl Simulation {
             guard: spec.guard.clone(),
             watch,
             fallback: None,
+            stall: None,
+            watch_origin: state.x.clone(),
+            spare_forces: Vec::with_capacity(MAX_DRAGS),
+            spare_springs: Vec::with_capacity(MAX_DRAGS),
+            inertia_share: inertia_shares(&state, &effects.couplings()),
             dt: spec.integrator.dt,
             substeps: spec.integrator.substeps,
             warm_start: spec.solver.warm_start,
@@ -140,15 +153,27 @@ impl Simulation {
     }
 
     /// One step of h, judged by the guards (see [`super::guard`]): a bad step is retried
-    /// with substeps, then with the direct solver; a step that still blows up is refused and
-    /// the last good state kept. A step that is only unconverged after the retries is kept
-    /// (it is finite and energy-bounded) and reported as not converged.
+    /// (implicit-euler: with the globalised Newton; PCG: with the direct solver; then with
+    /// growing substeps); a step that still blows up is refused, the last good state kept,
+    /// and the simulation stalls ([`Simulation::stall`]) until the scene changes: while
+    /// stalled, a step does nothing and reports `stalled`. A step that is only unconverged
+    /// after the retries is kept (it is finite and energy-bounded) and reported as not
+    /// converged.
     pub fn step(&mut self) -> StepReport {
+        if self.stall.is_some() {
+            return StepReport {
+                rejected: true,
+                stalled: true,
+                energy: self.energy(),
+                ..Default::default()
+            };
+        }
         self.last_good.copy_motion_from(&self.state);
         if !self.warm_start {
             self.integrator.forget();
         }
-        let mut report = self.attempt(self.dt, 1, false);
+        let kind = self.integrator.kind;
+        let mut report = self.attempt(kind, self.dt, 1, false);
         report.over_stability_limit = self
             .explicit_step_limit()
             .is_some_and(|limit| self.dt > limit);
@@ -159,24 +184,18 @@ impl Simulation {
                 Verdict::Unconverged => report.unconverged += 1,
                 _ => report.blow_ups += 1,
             }
-            let n = self.guard.retry_substeps;
-            let mut tries: [(f64, u32, bool); 2] =
-                [(self.dt / n as f64, n, false), (self.dt, 1, true)];
-            let direct_possible =
-                !self.integrator.kind.is_explicit() && matches!(self.solver, LinearSolver::Pcg(_));
-            if !direct_possible {
-                tries[1].1 = 0;
-            }
-            for (h, substeps, direct) in tries {
-                if substeps == 0 || verdict == Verdict::Good {
-                    continue;
+            let (ladder, rungs) = self.retry_ladder();
+            for &(retry_kind, substeps, direct) in &ladder[..rungs] {
+                if verdict == Verdict::Good {
+                    break;
                 }
                 self.state.copy_motion_from(&self.last_good);
                 self.integrator.forget();
-                let retry = self.attempt(h, substeps, direct);
+                let retry = self.attempt(retry_kind, self.dt / substeps as f64, substeps, direct);
                 report.retries += 1;
                 report.iterations += retry.iterations;
                 report.newton_iterations += retry.newton_iterations;
+                report.line_search_cuts += retry.line_search_cuts;
                 report.assemble_seconds += retry.assemble_seconds;
                 report.solve_seconds += retry.solve_seconds;
                 report.setup_seconds += retry.setup_seconds;
@@ -202,17 +221,70 @@ impl Simulation {
             energy = self.energy();
         }
         if matches!(verdict, Verdict::NonFinite | Verdict::BlowUp) {
+            self.stall = Some(self.describe_stall(verdict, energy));
             self.state.copy_motion_from(&self.last_good);
             report.rejected = true;
+            report.stalled = true;
             report.converged = false;
             energy = self.energy();
         } else {
             self.time += self.dt;
             self.steps += 1;
-            self.watch.accept(self.state.kinetic_energy());
         }
         report.energy = energy;
         report
+    }
+
+    /// The retries of a bad step, in order: (integrator, substeps, direct solver).
+    fn retry_ladder(&self) -> ([(IntegratorKind, u32, bool); 8], usize) {
+        let kind = self.integrator.kind;
+        // Implicit retries solve the step exactly: the globalised Newton.
+        let exact = match kind {
+            IntegratorKind::ImplicitEuler => IntegratorKind::ImplicitNewton,
+            k => k,
+        };
+        let mut ladder = [(kind, 1, false); 8];
+        let mut n = 0;
+        if kind == IntegratorKind::ImplicitEuler {
+            ladder[n] = (exact, 1, false);
+            n += 1;
+        }
+        if !kind.is_explicit() && matches!(self.solver, LinearSolver::Pcg(_)) {
+            ladder[n] = (exact, 1, true);
+            n += 1;
+        }
+        let growth = self.guard.retry_substeps.max(2);
+        let mut substeps = growth;
+        while substeps <= self.guard.max_substeps && n < ladder.len() {
+            ladder[n] = (exact, substeps, false);
+            n += 1;
+            substeps = substeps.saturating_mul(4);
+        }
+        (ladder, n)
+    }
+
+    /// What refused the step, from the failed state (before the last good one is restored).
+    fn describe_stall(&self, verdict: Verdict, energy: f64) -> Stall {
+        let s = &self.state;
+        let (check, value, particle) = if verdict == Verdict::NonFinite || !energy.is_finite() {
+            let bad = |p: &Vec3| p.iter().filter(|c| !c.is_finite()).count();
+            let count: usize = s.x.iter().chain(&s.v).map(bad).sum();
+            let first = (0..s.len()).find(|&i| bad(&s.x[i]) + bad(&s.v[i]) > 0);
+            ("non-finite state", count as f64, first)
+        } else {
+            let fastest = (0..s.len()).max_by(|&a, &b| {
+                let ke = |i: usize| s.mass[i] * s.v[i].norm_squared();
+                ke(a).total_cmp(&ke(b))
+            });
+            ("energy rise", energy - self.watch.budget, fastest)
+        };
+        Stall {
+            step: self.steps + 1,
+            time: self.time,
+            check,
+            value,
+            particle,
+        }
     }
 
     fn judge(&self, energy: f64, r: &StepReport) -> Verdict {
@@ -221,13 +293,14 @@ impl Simulation {
             &self.state,
             energy,
             &self.watch,
+            self.effects.work_scale(&self.state, &self.watch_origin),
             r.converged,
             r.at_rounding_floor,
         )
     }
 
-    /// Runs `substeps` integrator steps of h, with the scene's solver or the direct one.
-    fn attempt(&mut self, h: f64, substeps: u32, direct: bool) -> StepReport {
+    /// Runs `substeps` steps of h of `kind`, with the scene's solver or the direct one.
+    fn attempt(&mut self, kind: IntegratorKind, h: f64, substeps: u32, direct: bool) -> StepReport {
         if direct && self.fallback.is_none() {
             // Built once, on the first step that needs it (the symbolic analysis allocates).
             self.fallback = Cholesky::new(&self.matrix, self.scene.spec.solver.tolerance)
@@ -237,6 +310,7 @@ impl Simulation {
         let model = Model {
             effects: &self.effects,
             constraints: &self.constraints,
+            inertia_share: &self.inertia_share,
         };
         let solver = match (direct, self.fallback.as_mut()) {
             (true, Some(f)) => f,
@@ -246,7 +320,7 @@ impl Simulation {
         for k in 0..substeps {
             let r = self
                 .integrator
-                .step(&model, solver, &mut self.matrix, &mut self.state, h);
+                .step_as(kind, &model, solver, &mut self.matrix, &mut self.state, h);
             if k == 0 {
                 total = r;
             } else {
@@ -268,6 +342,12 @@ impl Simulation {
             report.absorb(&r);
         }
         report
+    }
+
+    /// Why the run cannot advance, when it cannot: [`Simulation::step`] then takes no step
+    /// (it reports `stalled`) until a change of the scene clears this.
+    pub fn stall(&self) -> Option<&Stall> {
+        self.stall.as_ref()
     }
 
     pub fn state(&self) -> &State {
@@ -306,6 +386,11 @@ impl Simulation {
         &self.matrix
     }
 
+    /// Per particle, mass over its number of pair couplings (see [`Model::inertia_share`]).
+    pub fn inertia_share(&self) -> &[f64] {
+        &self.inertia_share
+    }
+
     pub fn effect_names(&self) -> Vec<&'static str> {
         self.effects.names()
     }
@@ -316,6 +401,7 @@ impl Simulation {
 
     pub fn set_integrator(&mut self, kind: IntegratorKind) {
         self.integrator.set_kind(kind);
+        self.stall = None;
     }
 
     /// Changes h in mid-run (BDF2 restarts with a backward Euler step).
@@ -332,6 +418,7 @@ impl Simulation {
             }
         }
         self.dt = dt;
+        self.stall = None;
         Ok(())
     }
 
@@ -348,13 +435,24 @@ impl Simulation {
         self.restart_watch();
     }
 
+    /// Starts the energy bookkeeping afresh at the current state (and clears a stall: the
+    /// state was changed from outside).
     fn restart_watch(&mut self) {
-        self.watch = EnergyWatch::start(self.energy(), self.state.kinetic_energy());
+        self.watch = start_watch(&self.effects, &self.state, self.rates);
+        self.watch_origin.copy_from_slice(&self.state.x);
+        self.stall = None;
     }
 
     /// The guards' energy bookkeeping (budget and scale).
     pub fn energy_watch(&self) -> EnergyWatch {
         self.watch
+    }
+
+    /// The scale the guards judge an energy rise against at the current state: the start's
+    /// scale, |budget| and the work of the linear potentials since the start.
+    pub fn energy_scale(&self) -> f64 {
+        self.watch
+            .scale(self.effects.work_scale(&self.state, &self.watch_origin))
     }
 
     /// Replaces the state's positions and velocities (same particle count), e.g. to keep
@@ -386,21 +484,30 @@ impl Simulation {
             .stable_step(self.rates.stiffness, self.rates.damping)
     }
 
-    /// Replaces the run-time drags; no allocation within [`MAX_DRAGS`].
+    /// Replaces the run-time drags; no allocation within [`MAX_DRAGS`]. Drags that differ
+    /// from the current ones clear a stall: the scene changed, so the step may go now.
     pub fn set_drags(
         &mut self,
         forces: impl Iterator<Item = ConstantForce>,
         springs: impl Iterator<Item = MouseSpring>,
     ) {
+        self.spare_forces.clear();
+        self.spare_forces.extend(forces.take(MAX_DRAGS));
+        self.spare_springs.clear();
+        self.spare_springs.extend(springs.take(MAX_DRAGS));
+        if self.spare_forces == self.effects.drag_forces.forces
+            && self.spare_springs == self.effects.drag_springs.springs
+        {
+            return;
+        }
         // The energy the drags' potentials gain or lose here is work put in from outside.
         let before = self.drag_potential();
-        let f = &mut self.effects.drag_forces.forces;
-        f.clear();
-        f.extend(forces.take(MAX_DRAGS));
-        let s = &mut self.effects.drag_springs.springs;
-        s.clear();
-        s.extend(springs.take(MAX_DRAGS));
-        self.watch.budget += self.drag_potential() - before;
+        std::mem::swap(&mut self.effects.drag_forces.forces, &mut self.spare_forces);
+        std::mem::swap(&mut self.effects.drag_springs.springs, &mut self.spare_springs);
+        let work = self.drag_potential() - before;
+        self.watch.budget += work;
+        self.watch.start_scale += work.abs();
+        self.stall = None;
     }
 
     fn drag_potential(&self) -> f64 {
@@ -419,4 +526,33 @@ impl Simulation {
             .sum::<Vec3>()
             / m
     }
+}
+
+/// The energy bookkeeping at the state `s`: the budget is its energy; the scale its kinetic
+/// energy plus the magnitude of every potential term, plus the rounding floor of the energy
+/// at these positions (a stiffness k/m moved by eps |x| on each particle).
+fn start_watch(effects: &EffectSet, s: &State, rates: Rates) -> EnergyWatch {
+    let kinetic = s.kinetic_energy();
+    let magnitude = kinetic + effects.potential_magnitude(s);
+    let reach = s.x.iter().map(|x| x.amax()).fold(0.0, f64::max);
+    let mass: f64 = s.mass.iter().sum();
+    let resolution = f64::EPSILON * reach;
+    let floor = 16.0 * (rates.stiffness * mass * resolution * resolution)
+        + 16.0 * f64::EPSILON * magnitude;
+    EnergyWatch::start(kinetic + effects.potential(s), magnitude + floor)
+}
+
+/// Each particle's mass over the number of pair couplings it takes part in (its own mass when
+/// it has none): the inertia each of its springs may count on (see [`Model::inertia_share`]).
+fn inertia_shares(s: &State, couplings: &[(u32, u32)]) -> Vec<f64> {
+    let mut degree = vec![0u32; s.len()];
+    for &(i, j) in couplings {
+        degree[i as usize] += 1;
+        degree[j as usize] += 1;
+    }
+    s.mass
+        .iter()
+        .zip(&degree)
+        .map(|(m, d)| m / f64::from((*d).max(1)))
+        .collect()
 }

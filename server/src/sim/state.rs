@@ -51,3 +51,23 @@ pub fn dot(a: &[Vec3], b: &[Vec3]) -> f64 {
 pub fn norm(a: &[Vec3]) -> f64 {
     dot(a, a).sqrt()
 }
+
+/// `n` zero vectors, allocated fallibly: an allocation the machine cannot give is an error
+/// naming what it was for and the bytes asked for, never an abort.
+pub fn try_zeros(n: usize, what: &str) -> Result<Vec<Vec3>, String> {
+    try_filled(n, Vec3::zeros(), what)
+}
+
+/// `n` copies of `value`, allocated fallibly (see [`try_zeros`]).
+pub fn try_filled<T: Clone>(n: usize, value: T, what: &str) -> Result<Vec<T>, String> {
+    let mut v = Vec::new();
+    v.try_reserve_exact(n).map_err(|_| {
+        format!(
+            "out of memory: {what} needs {} bytes ({n} x {} bytes)",
+            n.saturating_mul(std::mem::size_of::<T>()),
+            std::mem::size_of::<T>()
+        )
+    })?;
+    v.resize(n, value);
+    Ok(v)
+}

@@ -28,6 +28,10 @@ impl Effect for AirDrag {
         }
     }
 
+    fn dissipation(&self, s: &State, _frame: &[Vec3]) -> f64 {
+        0.5 * self.c * s.v.iter().map(|v| v.norm_squared()).sum::<f64>()
+    }
+
     fn rates(&self, s: &State) -> Rates {
         let m_min = s.mass.iter().cloned().fold(f64::INFINITY, f64::min);
         Rates {

@@ -3,7 +3,7 @@
 use super::{Effect, Linearization};
 use crate::sim::{State, Vec3};
 
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct ConstantForce {
     pub particle: usize,
     pub force: Vec3,
@@ -33,6 +33,20 @@ impl Effect for ConstantForces {
         self.forces
             .iter()
             .map(|c| -c.force.dot(&s.x[c.particle]))
+            .sum()
+    }
+
+    fn work_scale(&self, s: &State, reference: &[Vec3]) -> f64 {
+        self.forces
+            .iter()
+            .map(|c| c.force.dot(&(s.x[c.particle] - reference[c.particle])).abs())
+            .sum()
+    }
+
+    fn potential_magnitude(&self, s: &State) -> f64 {
+        self.forces
+            .iter()
+            .map(|c| c.force.dot(&s.x[c.particle]).abs())
             .sum()
     }
 }

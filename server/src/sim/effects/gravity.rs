@@ -28,4 +28,19 @@ impl Effect for Gravity {
             .map(|(x, m)| -m * self.g.dot(x))
             .sum()
     }
+
+    fn work_scale(&self, s: &State, reference: &[Vec3]) -> f64 {
+        s.x.iter()
+            .zip(reference)
+            .zip(&s.mass)
+            .map(|((x, r), m)| (m * self.g.dot(&(x - r))).abs())
+            .sum()
+    }
+
+    fn potential_magnitude(&self, s: &State) -> f64 {
+        s.x.iter()
+            .zip(&s.mass)
+            .map(|(x, m)| (m * self.g.dot(x)).abs())
+            .sum()
+    }
 }

@@ -35,15 +35,28 @@ impl Effect for GroundContact {
     fn linearize(&self, s: &State, lin: &mut Linearization) {
         let nn = outer(&self.normal);
         let (kx, dv) = (nn * -self.k, nn * -self.damping);
+        let frame = lin.frame.unwrap_or(&s.x);
         for i in 0..s.len() {
             let depth = self.depth(&s.x[i]);
             if depth > 0.0 {
-                lin.f[i] +=
-                    self.normal * (self.k * depth - self.damping * self.normal.dot(&s.v[i]));
+                lin.f[i] += self.normal * (self.k * depth);
                 lin.diag_x(i, &kx);
+            }
+            // The damping acts where the frame touches the ground (see Linearization::frame).
+            if self.depth(&frame[i]) > 0.0 {
+                lin.f[i] -= self.normal * (self.damping * self.normal.dot(&s.v[i]));
                 lin.diag_v(i, &dv);
             }
         }
+    }
+
+    fn dissipation(&self, s: &State, frame: &[Vec3]) -> f64 {
+        frame
+            .iter()
+            .zip(&s.v)
+            .filter(|(x, _)| self.depth(x) > 0.0)
+            .map(|(_, v)| 0.5 * self.damping * self.normal.dot(v).powi(2))
+            .sum()
     }
 
     fn potential(&self, s: &State) -> f64 {

@@ -59,6 +59,30 @@ pub trait Effect: Send {
         0.0
     }
 
+    /// A magnitude of the potential's terms, sum |U_term|, for rounding floors: what the
+    /// computed potential is accurate to a few eps of. The default, |U|, is right for sums of
+    /// non-negative terms; a linear potential (gravity, constant forces) overrides it.
+    fn potential_magnitude(&self, s: &State) -> f64 {
+        self.potential(s).abs()
+    }
+
+    /// The work the effect's linear potential can have done since the positions `reference`:
+    /// sum |F_i . (x_i - reference_i)| for a constant force F_i (gravity, constant forces),
+    /// 0 for every other effect. The guards' energy scale grows by it, so that energy an
+    /// explicit integrator legitimately converts (a falling particle) is not called a
+    /// blow-up, while a blow-up's own kinetic energy does not widen the scale.
+    fn work_scale(&self, _s: &State, _reference: &[Vec3]) -> f64 {
+        0.0
+    }
+
+    /// The dissipation potential D(v) = 1/2 v^T C v of the effect's damping forces
+    /// f_d = -C v, with C taken at the positions `frame` (the start of the implicit step):
+    /// the damping part of the incremental potential backward Euler minimises. 0 for an
+    /// effect without damping. Consistent with [`Effect::linearize`] given the same frame.
+    fn dissipation(&self, _s: &State, _frame: &[Vec3]) -> f64 {
+        0.0
+    }
+
     /// Off-diagonal couplings (i, j) this effect's Jacobians need. Diagonals always exist.
     fn couplings(&self, _out: &mut Vec<(u32, u32)>) {}
 
@@ -81,6 +105,30 @@ pub struct Linearization<'a> {
     /// When set, (df/dx) w is accumulated into `dfdx_w`.
     pub w: Option<&'a [Vec3]>,
     pub dfdx_w: &'a mut [Vec3],
+    /// The positions a damping force takes its geometry from (a spring's direction, whether
+    /// a particle touches the ground). None: the state's own positions. The Newton solve of
+    /// an implicit step passes the step's start, so that the damping force is -C(x0) v, the
+    /// gradient of [`Effect::dissipation`], and the step stays a minimisation.
+    pub frame: Option<&'a [Vec3]>,
+    /// What an effect does with a negative eigenvalue of its exact Hessian (a compressed
+    /// spring's transverse one).
+    pub projection: Projection<'a>,
+}
+
+/// How the effects' Hessians enter the system matrix.
+#[derive(Clone, Copy, Debug)]
+pub enum Projection<'a> {
+    /// Negative eigenvalues projected to 0: the matrix is SPD at any stiffness (the seed's
+    /// linearised step).
+    Clamp,
+    /// Negative eigenvalues kept as far as the particles' inertia carries them: per
+    /// particle, its mass over the number of pair couplings it has (kg), the share of its
+    /// inertia a pair effect may set against a negative eigenvalue and keep the matrix
+    /// positive definite (see `spring.rs`).
+    Share(&'a [f64]),
+    /// The exact Hessian, which may be indefinite: Newton's first choice (quadratic
+    /// convergence), left for `Share` when the solve finds no descent direction.
+    Exact,
 }
 
 impl Linearization<'_> {
@@ -170,6 +218,18 @@ impl EffectSet {
 
     pub fn potential(&self, s: &State) -> f64 {
         self.each().map(|e| e.potential(s)).sum()
+    }
+
+    pub fn potential_magnitude(&self, s: &State) -> f64 {
+        self.each().map(|e| e.potential_magnitude(s)).sum()
+    }
+
+    pub fn work_scale(&self, s: &State, reference: &[Vec3]) -> f64 {
+        self.each().map(|e| e.work_scale(s, reference)).sum()
+    }
+
+    pub fn dissipation(&self, s: &State, frame: &[Vec3]) -> f64 {
+        self.each().map(|e| e.dissipation(s, frame)).sum()
     }
 
     /// The fastest rates of the scene's own effects (drags are bounded separately).

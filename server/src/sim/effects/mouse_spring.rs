@@ -86,6 +86,16 @@ impl Effect for MouseSprings {
             .sum()
     }
 
+    fn dissipation(&self, s: &State, _frame: &[Vec3]) -> f64 {
+        self.springs
+            .iter()
+            .map(|ms| {
+                let i = ms.particle;
+                0.5 * ms.gains(s.mass[i]).1 * s.v[i].norm_squared()
+            })
+            .sum()
+    }
+
     fn rates(&self, _s: &State) -> Rates {
         self.springs.iter().fold(Rates::default(), |r, ms| {
             r.max(Rates {

@@ -6,7 +6,7 @@
 //! df_i/dv_i = -c u u^T. The damping force's dependence on x is left out of the Jacobian, as in
 //! Baraff & Witkin.
 
-use super::{outer, Effect, Linearization, Rates};
+use super::{outer, Effect, Linearization, Projection, Rates};
 use crate::sim::matrix::{BlockMatrix, PairSlots};
 use crate::sim::{Mat3, State, Vec3};
 
@@ -26,6 +26,21 @@ pub struct Springs {
 
 /// Below this length (relative to the rest length) a spring has no direction.
 const DEGENERATE: f64 = 1e-12;
+
+/// How much of a negative transverse eigenvalue, as a fraction t of k (-t k), a spring may keep
+/// in the Hessian of a step with matrix scale c2 = gamma^2 and still leave the system matrix
+/// positive definite, given its ends' inertia shares a and b (kg): the pair's transverse
+/// block [[a - c, c], [c, b - c]] (c = c2 t k) is positive definite iff c < ab / (a + b).
+/// Half of that is used: a margin against rounding and the other springs' parts.
+/// Why: the projection to 0 turns Newton into a slow fixed-point iteration wherever springs
+/// are compressed (a cloth that recoils or folds); the exact block, where the inertia can
+/// carry it, keeps Newton quadratic there.
+fn keepable(a: f64, b: f64, c2: f64, k: f64) -> f64 {
+    if a <= 0.0 || b <= 0.0 || c2 <= 0.0 || k <= 0.0 {
+        return 0.0;
+    }
+    0.5 * (a * b / (a + b)) / (c2 * k)
+}
 
 /// Direction and length of a spring, or None when the particles coincide.
 fn direction(s: &Spring, x: &[Vec3]) -> (Vec3, f64, Option<Vec3>) {
@@ -77,30 +92,61 @@ impl Effect for Springs {
     fn linearize(&self, st: &State, lin: &mut Linearization) {
         for (s, slots) in self.springs.iter().zip(&self.slots) {
             let (d, l, u) = direction(s, &st.x);
-            let dv = st.v[s.i] - st.v[s.j];
-            let (fi, kx, dvv) = match u {
+            // The damping's direction: at the frame when one is given (Linearization::frame).
+            let ud = match lin.frame {
+                Some(frame) => direction(s, frame).2,
+                None => u,
+            };
+            let (fe, kx) = match u {
                 Some(u) => {
                     let uu = outer(&u);
-                    // The clamp keeps the system matrix SPD under compression.
-                    let transverse = (1.0 - s.rest / l).max(0.0);
+                    // Under compression the exact Hessian's transverse eigenvalue k (1 - L/l)
+                    // is negative. Projected to 0 it keeps the system matrix SPD; with an
+                    // inertia share it is kept as far as the ends' inertia allows.
+                    let exact = 1.0 - s.rest / l;
+                    let transverse = match lin.projection {
+                        Projection::Clamp => exact.max(0.0),
+                        Projection::Share(share) => {
+                            exact.max(-keepable(share[s.i], share[s.j], -lin.cx, s.k))
+                        }
+                        Projection::Exact => exact,
+                    };
                     let kx = -(uu + (Mat3::identity() - uu) * transverse) * s.k;
                     let f = if s.rest == 0.0 {
-                        -d * s.k - u * (s.damping * dv.dot(&u))
+                        -d * s.k
                     } else {
-                        -u * (s.k * (l - s.rest) + s.damping * dv.dot(&u))
+                        -u * (s.k * (l - s.rest))
                     };
-                    (f, kx, uu * -s.damping)
+                    (f, kx)
                 }
                 // Coincident ends: only a zero-length spring has a (linear) force there.
-                None if s.rest == 0.0 => {
-                    (-d * s.k, Mat3::from_diagonal_element(-s.k), Mat3::zeros())
-                }
-                None => (Vec3::zeros(), Mat3::zeros(), Mat3::zeros()),
+                None if s.rest == 0.0 => (-d * s.k, Mat3::from_diagonal_element(-s.k)),
+                None => (Vec3::zeros(), Mat3::zeros()),
             };
+            let (fd, dvv) = match ud {
+                Some(ud) if s.damping != 0.0 => {
+                    let dv = st.v[s.i] - st.v[s.j];
+                    (-ud * (s.damping * dv.dot(&ud)), outer(&ud) * -s.damping)
+                }
+                _ => (Vec3::zeros(), Mat3::zeros()),
+            };
+            let fi = fe + fd;
             lin.f[s.i] += fi;
             lin.f[s.j] -= fi;
             lin.pair_xv(s.i, s.j, slots, &kx, &dvv);
         }
+    }
+
+    fn dissipation(&self, st: &State, frame: &[Vec3]) -> f64 {
+        self.springs
+            .iter()
+            .filter(|s| s.damping != 0.0)
+            .filter_map(|s| {
+                let u = direction(s, frame).2?;
+                let dv = st.v[s.i] - st.v[s.j];
+                Some(0.5 * s.damping * dv.dot(&u).powi(2))
+            })
+            .sum()
     }
 
     fn potential(&self, st: &State) -> f64 {

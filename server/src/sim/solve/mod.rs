@@ -53,6 +53,22 @@ impl LinearSolver {
         }
     }
 
+    /// The relative tolerance of a solve.
+    pub fn tolerance(&self) -> f64 {
+        match self {
+            LinearSolver::Pcg(p) => p.tolerance,
+            LinearSolver::Cholesky(ch) => ch.tolerance,
+        }
+    }
+
+    /// Sets the relative tolerance of the solves that follow (Newton's forcing term).
+    pub fn set_tolerance(&mut self, tolerance: f64) {
+        match self {
+            LinearSolver::Pcg(p) => p.tolerance = tolerance,
+            LinearSolver::Cholesky(ch) => ch.tolerance = tolerance,
+        }
+    }
+
     /// Bytes one PCG iteration touches (None for Cholesky).
     pub fn bytes_per_iteration(&self, a: &BlockMatrix) -> Option<usize> {
         match self {
