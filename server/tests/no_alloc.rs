@@ -93,30 +93,34 @@ fn steady_state_steps_do_not_allocate() {
         for _ in 0..3 {
             sim.step(); // warm-up: first-use buffers
         }
-        let before = ALLOCS.load(Ordering::Relaxed);
-        for k in 0..20 {
-            // Drags change every step, as they do when a client drags.
-            let f = Vec3::new(k as f64, 1.0, 0.0);
-            sim.set_drags(
-                std::iter::once(ConstantForce {
-                    particle: 0,
-                    force: f,
-                }),
-                std::iter::once(MouseSpring {
-                    particle: 1 % sim.state().len(),
-                    target: f,
-                    stiffness: 100.0,
-                    max_force: 10.0,
-                }),
-            );
-            sim.tick();
+        // Three windows of 20 steps, the fewest allocations counted: an allocation of the
+        // steady-state step shows in every window, a stray one of another thread (the last
+        // case's helper thread ending, the test harness) in one at most.
+        let mut fewest = usize::MAX;
+        for _ in 0..3 {
+            let before = ALLOCS.load(Ordering::Relaxed);
+            for k in 0..20 {
+                // Drags change every step, as they do when a client drags.
+                let f = Vec3::new(k as f64, 1.0, 0.0);
+                sim.set_drags(
+                    std::iter::once(ConstantForce {
+                        particle: 0,
+                        force: f,
+                    }),
+                    std::iter::once(MouseSpring {
+                        particle: 1 % sim.state().len(),
+                        target: f,
+                        stiffness: 100.0,
+                        max_force: 10.0,
+                    }),
+                );
+                sim.tick();
+            }
+            fewest = fewest.min(ALLOCS.load(Ordering::Relaxed) - before);
         }
-        let after = ALLOCS.load(Ordering::Relaxed);
         assert_eq!(
-            after - before,
-            0,
-            "{name} {sets:?}: {} allocations in 20 steps",
-            after - before
+            fewest, 0,
+            "{name} {sets:?}: {fewest} allocations in 20 steps"
         );
     }
 }

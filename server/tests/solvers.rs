@@ -274,16 +274,20 @@ fn a_starved_pcg_reports_not_converged() {
 }
 
 #[test]
-fn the_guard_retries_a_starved_pcg_with_substeps_then_the_direct_solver() {
+fn the_guard_retries_a_starved_pcg_with_the_globalised_newton() {
     let mut s = cloth(&["solver.max_iterations=1", "solver.tolerance=1e-12"]);
     s.step();
+    let tolerance = s.scene().spec.integrator.newton_tolerance;
     for _ in 0..10 {
         let r = s.step();
         assert_eq!(r.unconverged, 1, "{r:?}");
-        assert_eq!(r.retries, 2, "substeps, then Cholesky: {r:?}");
+        // Newton's loop converges though each inner solve is one PCG iteration (an inexact
+        // Newton method): the first retry takes the step.
+        assert_eq!(r.retries, 1, "the Newton retry: {r:?}");
+        assert!(r.newton_iterations > 1, "{r:?}");
         assert!(
-            r.converged && r.residual <= 1e-12,
-            "the direct retry converged: {r:?}"
+            r.converged && r.residual <= tolerance,
+            "the Newton retry converged: {r:?}"
         );
         assert!(!r.rejected);
     }

@@ -246,7 +246,9 @@ impl Harness {
     /// relative to its tolerance; None where it cannot be rebuilt from outside (the last
     /// attempt was a substep retry, or an explicit integrator: no solve).
     fn independent_residual(&mut self, before: &State, h: f64, r: &StepReport) -> Option<f64> {
-        let last_was_full_step = r.retries == 0 || r.retries == 2;
+        // A retried step was taken by another method (Newton for implicit-euler), the direct
+        // solver or substeps: only a first attempt is rebuilt here.
+        let last_was_full_step = r.retries == 0;
         if !last_was_full_step {
             return None;
         }
@@ -325,7 +327,10 @@ impl Harness {
                 };
                 let l0 = self.decrement(&start, &before.x, gamma, &v_hat);
                 let l1 = self.decrement(&after, &before.x, gamma, &v_hat);
-                let floor = 1e-13 * (after.kinetic_energy() + self.sim.energy().abs()) + 1e-300;
+                // A step stopped at the rounding floor of g (or of E) is judged against a
+                // floor of the energy's own rounding, far above 1e-13 of it on stiff scenes.
+                let rel = if r.at_rounding_floor { 1e-9 } else { 1e-13 };
+                let floor = rel * (after.kinetic_energy() + self.sim.energy().abs()) + 1e-300;
                 Some(l1 / (spec.integrator.newton_tolerance * l0.max(floor)).max(floor))
             }
             _ => None,
@@ -357,7 +362,11 @@ impl Harness {
         let mut x = vec![Vec3::zeros(); n];
         chol.solve(&self.matrix, &b, &self.constraints, &mut x);
         self.constraints.filter(&mut x);
-        b.iter().zip(&x).map(|(p, q)| p.dot(q)).sum::<f64>().max(0.0)
+        b.iter()
+            .zip(&x)
+            .map(|(p, q)| p.dot(q))
+            .sum::<f64>()
+            .max(0.0)
     }
 
     /// The relative residual of a direct (Cholesky) solve of A x = b, A in `self.matrix`.
@@ -798,6 +807,168 @@ fn newton_starved(m: &str) -> Row {
     h.done("finite; pin to 1e-9; energy within the guard's budget; reports unconverged; goes on")
 }
 
+/// Stiffness from 1e2 to 1e12 N/m, h from 1e-6 s to 1 s, on a 6 x 6 cloth and on the chain
+/// (whose masses alternate 1 and 1e-9 kg: a mass ratio of 1e9), both at rest length under
+/// gravity: every step is taken (t = n h), converged, finite, within the guard's budget.
+fn stiffness_sweep(m: &str) -> Row {
+    sweep(m, &[2, 4, 6, 8], "1e2..1e8")
+}
+
+/// The top of the sweep, k = 1e10 and 1e12 N/m (h^2 k/m up to 3.6e13 on the cloth at
+/// h = 1 s, 1e21 on the chain's 1e-9 kg masses): every step advances, finite and within the
+/// budget, but Newton misses its tolerance on a few steps (a known limit, docs/stability.md).
+fn stiffness_top(m: &str) -> Row {
+    sweep(m, &[10, 12], "1e10..1e12")
+}
+
+fn sweep(m: &str, exponents: &[i32], label: &str) -> Row {
+    let mut row = Row {
+        case: format!("stiffness {label} N/m, h 1e-6..1 s, mass ratio 1e9 ({m})"),
+        ..Default::default()
+    };
+    let mut unconverged = Vec::new();
+    for &e in exponents {
+        let k = format!("{}", 10f64.powi(e));
+        for h in ["1e-6", "1e-3", "0.016666666666666666", "1.0"] {
+            let dt = format!("integrator.dt={h}");
+            let cloth = [
+                "cloth.nx=6".to_string(),
+                "cloth.ny=6".into(),
+                format!("cloth.stretch={k}"),
+                format!("cloth.shear={k}"),
+                format!("cloth.bend={k}"),
+                "guard.max_speed=1e300".into(),
+                dt.clone(),
+                method(m),
+            ];
+            let mut chain = vec![dt.clone(), method(m)];
+            for i in 0..5 {
+                chain.push(format!("effects.springs.{i}.k={k}"));
+            }
+            for i in [1, 3, 5] {
+                chain.push(format!("particles.{i}.mass=1e-9"));
+            }
+            for (scene, sets) in [("cloth", cloth.to_vec()), ("spring-chain", chain)] {
+                let refs: Vec<&str> = sets.iter().map(|s| s.as_str()).collect();
+                let name = format!("{scene} k = {k}, h = {h} ({m})");
+                let mut c = Harness::of(&name, scene, &refs);
+                let steps = 8;
+                for n in 0..steps {
+                    let r = c.step();
+                    assert!(!r.rejected && !r.stalled, "{name}: step {n} refused: {r:?}");
+                    // Converged, or stopped at the rounding floor of E (mass ratio 1e9).
+                    if !(r.converged || r.at_rounding_floor) {
+                        unconverged.push(format!("{name} step {n}"));
+                    }
+                    row.floor += (!r.converged && r.at_rounding_floor) as usize;
+                }
+                let t = c.sim.time();
+                let want = steps as f64 * c.sim.dt();
+                assert!(
+                    (t - want).abs() <= 1e-9 * want,
+                    "{name}: t = {t}, not {want}"
+                );
+                row.steps += c.row.steps;
+                row.checked += c.row.checked;
+                row.retries += c.row.retries;
+                row.residual_ratio = row.residual_ratio.max(c.row.residual_ratio);
+            }
+        }
+    }
+    assert!(
+        unconverged.is_empty(),
+        "{}: unconverged: {unconverged:#?}",
+        row.case
+    );
+    row.asserts =
+        "every step taken (t = n h), converged, finite, pins to 1e-9, within the guard's budget"
+            .into();
+    row.result = "pass".into();
+    DONE.with(|d| d.borrow_mut().push(row.clone()));
+    row
+}
+
+/// A cloth particle thrown at 1e4 m/s under the cloth scene's own guard (max_speed 100 m/s
+/// lifted to 1e5 so that the throw itself is not clamped): every step is taken.
+fn thrown(m: &str) -> Row {
+    let mut h = Harness::of(
+        &format!("cloth particle thrown at 1e4 m/s ({m})"),
+        "cloth",
+        &[
+            "cloth.nx=12",
+            "cloth.ny=12",
+            "guard.max_speed=1e5",
+            &method(m),
+        ],
+    );
+    let mut s = h.sim.state().clone();
+    s.v[143] = Vec3::new(0.0, 1e4, 0.0);
+    h.sim.set_motion(&s).unwrap();
+    for n in 0..60 {
+        let r = h.step();
+        assert!(!r.rejected && !r.stalled, "{}: step {n}: {r:?}", h.name);
+    }
+    assert!(
+        (h.sim.time() - 1.0).abs() < 1e-9,
+        "{}: t = {}",
+        h.name,
+        h.sim.time()
+    );
+    h.done("every step taken (t = 1 s), finite, pins to 1e-9, within the guard's budget")
+}
+
+/// A particle resting at x = 1e8 m on a k = 1e9 N/m anchor (an exact equilibrium): Newton
+/// accepts it at once, with at most one iteration, every step converged, no retry.
+fn far_equilibrium(m: &str) -> Row {
+    let text = r#"
+name = "far-equilibrium"
+[integrator]
+dt = 0.016666666666666666
+[[particles]]
+position = [1e8, 0.0, 0.0]
+mass = 1.0
+[[effects.anchors]]
+particle = 0
+point = [1e8, 0.0, 0.0]
+k = 1e9
+"#;
+    let scene = load(text, "far-equilibrium", &[&method(m)]);
+    let mut h = Harness::new(
+        &format!("rest at x = 1e8 m on a 1e9 N/m anchor ({m})"),
+        scene,
+    );
+    for n in 0..60 {
+        let r = h.step();
+        assert!(r.converged && r.retries == 0, "{}: step {n}: {r:?}", h.name);
+        assert!(r.newton_iterations <= 1, "{}: step {n}: {r:?}", h.name);
+    }
+    assert_eq!(h.sim.state().x[0].x, 1e8, "{}: moved", h.name);
+    h.done("equilibrium kept exactly; at most 1 Newton iteration a step; no retry")
+}
+
+/// The stock cloth at 12 x 12: Newton converges quadratically, at most 5 iterations a step
+/// to a relative decrement of 1e-10, no step re-run.
+fn quadratic_newton(m: &str) -> Row {
+    let mut h = Harness::of(
+        &format!("stock cloth 12 x 12, Newton's convergence ({m})"),
+        "cloth",
+        &["cloth.nx=12", "cloth.ny=12", &method(m)],
+    );
+    let tol = h.sim.scene().spec.integrator.newton_tolerance;
+    assert!(tol <= 1e-10, "the default Newton tolerance is {tol}");
+    let mut most = 0;
+    for n in 0..60 {
+        let r = h.step();
+        assert!(r.converged && r.retries == 0, "{}: step {n}: {r:?}", h.name);
+        assert!(r.newton_iterations <= 5, "{}: step {n}: {r:?}", h.name);
+        assert!(r.residual <= tol, "{}: step {n}: {r:?}", h.name);
+        most = most.max(r.newton_iterations);
+    }
+    h.done(&format!(
+        "every step converged to a relative decrement of 1e-10 in at most {most} Newton iterations, none re-run"
+    ))
+}
+
 // ---- The tests, one per case, and the report -------------------------------------------
 
 struct Case {
@@ -808,6 +979,31 @@ struct Case {
 
 /// Every case, in report order.
 const CASES: &[Case] = &[
+    Case {
+        name: "stiffness sweep",
+        variants: IMPLICIT,
+        run: stiffness_sweep,
+    },
+    Case {
+        name: "stiffness 1e10..1e12",
+        variants: IMPLICIT,
+        run: stiffness_top,
+    },
+    Case {
+        name: "thrown at 1e4 m/s",
+        variants: IMPLICIT,
+        run: thrown,
+    },
+    Case {
+        name: "far equilibrium",
+        variants: &["implicit-newton", "bdf2"],
+        run: far_equilibrium,
+    },
+    Case {
+        name: "quadratic Newton",
+        variants: &["implicit-newton", "bdf2"],
+        run: quadratic_newton,
+    },
     Case {
         name: "stiff spring among soft",
         variants: IMPLICIT,
@@ -882,7 +1078,23 @@ const CASES: &[Case] = &[
 
 /// (case, variant, the core bug it fails on): run by their own ignored tests, so that
 /// `cargo test` stays green until the core is fixed; `-- --ignored` shows them failing.
-const KNOWN_BUGS: &[(&str, &str, &str)] = &[];
+const KNOWN_BUGS: &[(&str, &str, &str)] = &[
+    (
+        "stiffness 1e10..1e12",
+        "implicit-euler",
+        "k = 1e10..1e12 N/m at h = 1 s: steps advance, finite and within budget, but Newton (the retry) does not reach its tolerance on some",
+    ),
+    (
+        "stiffness 1e10..1e12",
+        "implicit-newton",
+        "k = 1e10..1e12 N/m: steps advance, finite and within budget, but Newton does not reach its tolerance on some",
+    ),
+    (
+        "stiffness 1e10..1e12",
+        "bdf2",
+        "k = 1e10..1e12 N/m: steps advance, finite and within budget, but Newton does not reach its tolerance on some",
+    ),
+];
 
 fn known_bug(case: &str, variant: &str) -> Option<&'static str> {
     KNOWN_BUGS
@@ -895,14 +1107,44 @@ fn known_bug(case: &str, variant: &str) -> Option<&'static str> {
 fn run_case(name: &str, known_bugs: bool) {
     let case = CASES.iter().find(|c| c.name == name).unwrap();
     let mut ran = 0;
+    let mut failed = Vec::new();
     for v in case.variants {
         if known_bug(name, v).is_some() == known_bugs {
-            let row = (case.run)(v);
-            eprintln!("{row:?}");
+            match catch_unwind(AssertUnwindSafe(|| (case.run)(v))) {
+                Ok(row) => eprintln!("{row:?}"),
+                Err(_) => failed.push(*v),
+            }
             ran += 1;
         }
     }
     assert!(ran > 0, "{name}: no variant ran");
+    assert!(failed.is_empty(), "{name}: failed under {failed:?}");
+}
+
+#[test]
+fn stiffness_1e2_to_1e8_h_1e_6_to_1_mass_ratio_1e9() {
+    run_case("stiffness sweep", false);
+}
+
+#[test]
+#[ignore = "known core limit: Newton unconverged on some steps at k >= 1e10 (docs/stability.md)"]
+fn stiffness_1e10_to_1e12_h_1e_6_to_1() {
+    run_case("stiffness 1e10..1e12", true);
+}
+
+#[test]
+fn a_particle_thrown_at_1e4_m_per_s() {
+    run_case("thrown at 1e4 m/s", false);
+}
+
+#[test]
+fn an_exact_equilibrium_far_from_the_origin() {
+    run_case("far equilibrium", false);
+}
+
+#[test]
+fn newton_converges_quadratically_on_the_stock_cloth() {
+    run_case("quadratic Newton", false);
 }
 
 #[test]

@@ -18,6 +18,12 @@
 //! floor from the rounding of positions (k (eps |x|)^2) keeps an exact equilibrium far from
 //! the origin from counting its rounding as a blow-up.
 //!
+//! A second check judges each step of a non-minimising integrator (explicit, or the seed's
+//! linearised implicit-euler) alone: it may not raise the energy it started with by
+//! more than max_energy_gain times that energy (plus its kinetic energy, the start's scale
+//! and the work of the linear potentials over the step), since a run's budget can stand far
+//! above its current energy once drags have worked on it.
+//!
 //! [`super::Simulation::step`] then retries: a refused `implicit-euler` step first with the
 //! globalised Newton (`implicit-newton`) at the same h, then (PCG) with the direct solver,
 //! then with substeps (`retry_substeps`, growing fourfold up to `max_substeps`). A step that
@@ -126,12 +132,27 @@ pub fn max_speed(s: &State) -> f64 {
     s.v.iter().map(|v| v.norm()).fold(0.0, f64::max)
 }
 
+/// What one step started from, for the per-step energy check: its energy, its kinetic energy
+/// and the work the linear potentials did over the step.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StepStart {
+    /// Whether the step is judged alone at all: not for the minimising integrators
+    /// (implicit-newton, bdf2), whose every iterate lowers the incremental potential, and
+    /// whose energy may legitimately rise within a step on a non-convex potential.
+    pub judged: bool,
+    pub energy: f64,
+    pub kinetic: f64,
+    pub work: f64,
+}
+
+#[allow(clippy::too_many_arguments)]
 pub fn judge(
     g: &GuardSpec,
     s: &State,
     energy: f64,
     watch: &EnergyWatch,
     work: f64,
+    start: &StepStart,
     converged: bool,
     at_rounding_floor: bool,
 ) -> Verdict {
@@ -142,6 +163,14 @@ pub fn judge(
         return Verdict::Good;
     }
     if energy - watch.budget > g.max_energy_gain * watch.scale(work) {
+        return Verdict::BlowUp;
+    }
+    // Within one step (the drags held fixed), the energy may rise by what the step's linear
+    // potentials converted, and not by more than the energy there was: a step that more than
+    // doubles the energy it started with is a blow-up even when earlier drags raised the
+    // budget far above it.
+    let step_scale = start.energy.abs() + start.kinetic + start.work + watch.start_scale;
+    if start.judged && energy - start.energy > g.max_energy_gain * step_scale {
         return Verdict::BlowUp;
     }
     if max_speed(s) > g.max_speed {

@@ -463,7 +463,10 @@ impl Integrator {
                 report.line_search_cuts += 1;
             }
             let Some((e_new, mag_new)) = accepted else {
-                break; // no decrease along delta: E is at its floor or delta is wrong
+                // No decrease along delta: E is at its rounding floor (the decrease Newton
+                // predicts is within a few orders of it), or delta is wrong.
+                report.at_rounding_floor = 0.5 * lambda2 <= 1e6 * e_floor;
+                break;
             };
             for i in 0..s.len() {
                 self.dv[i] += self.delta[i] * alpha;
@@ -504,7 +507,10 @@ impl Integrator {
         let u = m.effects.potential(stage);
         let d = gamma * m.effects.dissipation(stage, &self.x0);
         let e = inertia + u + d;
-        (e, magnitude + m.effects.potential_magnitude(stage) + d.abs())
+        (
+            e,
+            magnitude + m.effects.potential_magnitude(stage) + d.abs(),
+        )
     }
 
     /// The rounding floor of ||S g||, g = M (v - v_hat) - gamma f: a few eps of the magnitudes

@@ -3,7 +3,7 @@
 
 use super::constraints::Constraints;
 use super::effects::{ConstantForce, Effect, EffectSet, MouseSpring, Rates};
-use super::guard::{judge, EnergyWatch, GuardSpec, Stall, Verdict};
+use super::guard::{judge, EnergyWatch, GuardSpec, Stall, StepStart, Verdict};
 use super::integrate::{Integrator, IntegratorKind, Model, NewtonSettings};
 use super::matrix::BlockMatrix;
 use super::scene::{Scene, SceneError, SolverKind};
@@ -44,6 +44,8 @@ pub struct Simulation {
     spare_springs: Vec<MouseSpring>,
     /// Per particle, mass over its number of pair couplings (see [`Model::inertia_share`]).
     inertia_share: Vec<f64>,
+    /// The energy the current step started from (the guards' per-step check).
+    step_start: StepStart,
 }
 
 impl Simulation {
@@ -134,6 +136,7 @@ impl Simulation {
             spare_forces: Vec::with_capacity(MAX_DRAGS),
             spare_springs: Vec::with_capacity(MAX_DRAGS),
             inertia_share: inertia_shares(&state, &effects.couplings()),
+            step_start: StepStart::default(),
             dt: spec.integrator.dt,
             substeps: spec.integrator.substeps,
             warm_start: spec.solver.warm_start,
@@ -165,10 +168,19 @@ impl Simulation {
                 rejected: true,
                 stalled: true,
                 energy: self.energy(),
+                over_stability_limit: self
+                    .explicit_step_limit()
+                    .is_some_and(|limit| self.dt > limit),
                 ..Default::default()
             };
         }
         self.last_good.copy_motion_from(&self.state);
+        self.step_start = StepStart {
+            judged: true,
+            energy: self.energy(),
+            kinetic: self.state.kinetic_energy(),
+            work: 0.0,
+        };
         if !self.warm_start {
             self.integrator.forget();
         }
@@ -178,7 +190,7 @@ impl Simulation {
             .explicit_step_limit()
             .is_some_and(|limit| self.dt > limit);
         let mut energy = self.energy();
-        let mut verdict = self.judge(energy, &report);
+        let mut verdict = self.judge(kind, energy, &report);
         if verdict != Verdict::Good {
             match verdict {
                 Verdict::Unconverged => report.unconverged += 1,
@@ -203,7 +215,7 @@ impl Simulation {
                 report.converged = retry.converged;
                 report.at_rounding_floor = retry.at_rounding_floor;
                 energy = self.energy();
-                verdict = self.judge(energy, &retry);
+                verdict = self.judge(retry_kind, energy, &retry);
             }
             self.integrator.forget();
         }
@@ -287,13 +299,20 @@ impl Simulation {
         }
     }
 
-    fn judge(&self, energy: f64, r: &StepReport) -> Verdict {
+    fn judge(&self, kind: IntegratorKind, energy: f64, r: &StepReport) -> Verdict {
+        let minimising = matches!(kind, IntegratorKind::ImplicitNewton | IntegratorKind::Bdf2);
+        let start = StepStart {
+            judged: !minimising,
+            work: self.effects.work_scale(&self.state, &self.last_good.x),
+            ..self.step_start
+        };
         judge(
             &self.guard,
             &self.state,
             energy,
             &self.watch,
             self.effects.work_scale(&self.state, &self.watch_origin),
+            &start,
             r.converged,
             r.at_rounding_floor,
         )
@@ -318,9 +337,9 @@ impl Simulation {
         };
         let mut total = StepReport::default();
         for k in 0..substeps {
-            let r = self
-                .integrator
-                .step_as(kind, &model, solver, &mut self.matrix, &mut self.state, h);
+            let r =
+                self.integrator
+                    .step_as(kind, &model, solver, &mut self.matrix, &mut self.state, h);
             if k == 0 {
                 total = r;
             } else {
@@ -503,10 +522,12 @@ impl Simulation {
         // The energy the drags' potentials gain or lose here is work put in from outside.
         let before = self.drag_potential();
         std::mem::swap(&mut self.effects.drag_forces.forces, &mut self.spare_forces);
-        std::mem::swap(&mut self.effects.drag_springs.springs, &mut self.spare_springs);
+        std::mem::swap(
+            &mut self.effects.drag_springs.springs,
+            &mut self.spare_springs,
+        );
         let work = self.drag_potential() - before;
         self.watch.budget += work;
-        self.watch.start_scale += work.abs();
         self.stall = None;
     }
 
@@ -537,8 +558,8 @@ fn start_watch(effects: &EffectSet, s: &State, rates: Rates) -> EnergyWatch {
     let reach = s.x.iter().map(|x| x.amax()).fold(0.0, f64::max);
     let mass: f64 = s.mass.iter().sum();
     let resolution = f64::EPSILON * reach;
-    let floor = 16.0 * (rates.stiffness * mass * resolution * resolution)
-        + 16.0 * f64::EPSILON * magnitude;
+    let floor =
+        16.0 * (rates.stiffness * mass * resolution * resolution) + 16.0 * f64::EPSILON * magnitude;
     EnergyWatch::start(kinetic + effects.potential(s), magnitude + floor)
 }
 

@@ -39,7 +39,11 @@ impl Effect for ConstantForces {
     fn work_scale(&self, s: &State, reference: &[Vec3]) -> f64 {
         self.forces
             .iter()
-            .map(|c| c.force.dot(&(s.x[c.particle] - reference[c.particle])).abs())
+            .map(|c| {
+                c.force
+                    .dot(&(s.x[c.particle] - reference[c.particle]))
+                    .abs()
+            })
             .sum()
     }
 

@@ -36,14 +36,14 @@ impl Effect for GroundContact {
         let nn = outer(&self.normal);
         let (kx, dv) = (nn * -self.k, nn * -self.damping);
         let frame = lin.frame.unwrap_or(&s.x);
-        for i in 0..s.len() {
+        for (i, framed) in frame.iter().enumerate() {
             let depth = self.depth(&s.x[i]);
             if depth > 0.0 {
                 lin.f[i] += self.normal * (self.k * depth);
                 lin.diag_x(i, &kx);
             }
             // The damping acts where the frame touches the ground (see Linearization::frame).
-            if self.depth(&frame[i]) > 0.0 {
+            if self.depth(framed) > 0.0 {
                 lin.f[i] -= self.normal * (self.damping * self.normal.dot(&s.v[i]));
                 lin.diag_v(i, &dv);
             }
