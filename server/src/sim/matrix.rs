@@ -3,6 +3,7 @@
 //! The structure is built once per scene from the couplings the effects declare; each step
 //! only the values are refilled in place, through slots the effects looked up at bind time.
 
+use super::state::{try_filled, try_with_capacity};
 use super::{Mat3, Vec3};
 
 #[derive(Clone, Debug)]
@@ -25,9 +26,29 @@ pub struct PairSlots {
 
 impl BlockMatrix {
     /// The structure for `n` particles: every diagonal block, plus (i, j) and (j, i) for each
-    /// coupled pair. Pairs may repeat and come in any order.
+    /// coupled pair. Pairs may repeat and come in any order. Panics if the memory cannot be
+    /// had; [`BlockMatrix::try_from_couplings`] reports it instead.
     pub fn from_couplings(n: usize, pairs: &[(u32, u32)]) -> Self {
-        let mut entries: Vec<(u32, u32)> = Vec::with_capacity(n + 2 * pairs.len());
+        Self::try_from_couplings(n, pairs).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// [`BlockMatrix::from_couplings`], allocated fallibly: an error names the matrix size
+    /// and the bytes asked for (also when the blocks do not fit the u32 indices).
+    pub fn try_from_couplings(n: usize, pairs: &[(u32, u32)]) -> Result<Self, String> {
+        let most = pairs
+            .len()
+            .checked_mul(2)
+            .and_then(|p| p.checked_add(n))
+            .filter(|&m| u32::try_from(m).is_ok() && u32::try_from(n).is_ok())
+            .ok_or_else(|| {
+                format!(
+                    "the matrix of {n} particles and {} couplings has more blocks than its \
+                     32-bit indices count",
+                    pairs.len()
+                )
+            })?;
+        let what = |part: &str| format!("the system matrix's {part} ({n} particles)");
+        let mut entries: Vec<(u32, u32)> = try_with_capacity(most, &what("build entries"))?;
         entries.extend((0..n as u32).map(|i| (i, i)));
         for &(i, j) in pairs {
             if i != j {
@@ -37,25 +58,28 @@ impl BlockMatrix {
         }
         entries.sort_unstable();
         entries.dedup();
-        let mut row_start = vec![0u32; n + 1];
+        let mut row_start = try_filled(n + 1, 0u32, &what("rows"))?;
         for &(i, _) in &entries {
             row_start[i as usize + 1] += 1;
         }
         for i in 0..n {
             row_start[i + 1] += row_start[i];
         }
-        let cols: Vec<u32> = entries.iter().map(|&(_, j)| j).collect();
+        let mut cols: Vec<u32> = try_with_capacity(entries.len(), &what("columns"))?;
+        cols.extend(entries.iter().map(|&(_, j)| j));
+        let blocks = try_filled(entries.len(), Mat3::zeros(), &what("blocks"))?;
+        drop(entries);
         let mut m = BlockMatrix {
             n,
             row_start,
             cols,
-            blocks: vec![Mat3::zeros(); entries.len()],
+            blocks,
             diag: Vec::new(),
         };
-        m.diag = (0..n as u32)
-            .map(|i| m.slot(i, i).expect("diagonal present") as u32)
-            .collect();
-        m
+        let mut diag = try_with_capacity(n, &what("diagonal"))?;
+        diag.extend((0..n as u32).map(|i| m.slot(i, i).expect("diagonal present") as u32));
+        m.diag = diag;
+        Ok(m)
     }
 
     pub fn dim(&self) -> usize {

@@ -16,6 +16,7 @@ pub mod matrix;
 pub mod report;
 pub mod scene;
 pub mod simulation;
+pub mod sizes;
 pub mod solve;
 pub mod state;
 

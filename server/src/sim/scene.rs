@@ -17,7 +17,9 @@ use super::effects::{
 };
 use super::guard::GuardSpec;
 use super::integrate::IntegratorKind;
+use super::sizes::{self, SizeEstimate, MAX_PARTICLES, MAX_SPRINGS};
 use super::solve::{GridHint, Preconditioner};
+use super::state::try_filled;
 use super::{Simulation, State, Vec3};
 
 /// The cloth scene, embedded so the server runs with no arguments.
@@ -341,10 +343,11 @@ pub struct Scene {
 impl Scene {
     pub fn from_file(path: &Path) -> Result<Scene, SceneError> {
         let origin = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| SceneError {
+        // At most 64 MiB, checked from the metadata before reading and bounded while reading.
+        let text = sizes::read_scene_file(path).map_err(|message| SceneError {
             origin: origin.clone(),
             field: String::new(),
-            message: format!("cannot read: {e}"),
+            message,
         })?;
         Scene::from_text(&text, &origin)
     }
@@ -425,12 +428,100 @@ impl Scene {
         Ok(scene)
     }
 
-    /// Number of particles: the listed ones, then the cloth's.
+    /// Number of particles: the listed ones, then the cloth's (saturating; a validated scene
+    /// has at most [`MAX_PARTICLES`]).
     pub fn particle_count(&self) -> usize {
-        self.spec.particles.len() + self.spec.cloth.as_ref().map_or(0, |c| c.nx * c.ny)
+        self.spec.particles.len().saturating_add(
+            self.spec
+                .cloth
+                .as_ref()
+                .map_or(0, |c| c.nx.saturating_mul(c.ny)),
+        )
+    }
+
+    /// Number of springs: the listed ones, then the cloth's (saturating; a validated scene has
+    /// at most [`MAX_SPRINGS`]).
+    pub fn spring_count(&self) -> usize {
+        self.spec
+            .effects
+            .springs
+            .len()
+            .saturating_add(self.spec.cloth.as_ref().map_or(0, |c| {
+                sizes::cloth_spring_count(c.nx, c.ny).unwrap_or(usize::MAX)
+            }))
+    }
+
+    /// The up-front estimate of the bytes this scene needs (see [`sizes`]).
+    pub fn size_estimate(&self) -> SizeEstimate {
+        sizes::estimate_bytes(
+            self.particle_count(),
+            self.spring_count(),
+            self.spec.solver.kind,
+            self.spec.solver.preconditioner,
+        )
+    }
+
+    /// The sizes against the caps, with checked arithmetic: before anything else, so no later
+    /// product (ids, counts, buffers) can overflow.
+    fn validate_sizes(&self) -> Result<(), (String, String)> {
+        let s = &self.spec;
+        let listed = s.particles.len();
+        let mut cloth_n = 0;
+        if let Some(c) = &s.cloth {
+            for (f, v) in [("cloth.nx", c.nx), ("cloth.ny", c.ny)] {
+                if v > MAX_PARTICLES {
+                    return Err((
+                        f.into(),
+                        format!("{v} exceeds the cap of {MAX_PARTICLES} particles"),
+                    ));
+                }
+            }
+            cloth_n = match c.nx.checked_mul(c.ny) {
+                Some(n) if n <= MAX_PARTICLES => n,
+                _ => {
+                    return Err((
+                        "cloth".into(),
+                        format!(
+                            "cloth.nx x cloth.ny = {} x {} exceeds the cap of {MAX_PARTICLES} \
+                             particles",
+                            c.nx, c.ny
+                        ),
+                    ))
+                }
+            };
+        }
+        match listed.checked_add(cloth_n) {
+            Some(n) if n <= MAX_PARTICLES => {}
+            _ => {
+                return Err((
+                    "particles".into(),
+                    format!(
+                        "{listed} listed particles and {cloth_n} cloth particles exceed the cap \
+                         of {MAX_PARTICLES} particles"
+                    ),
+                ))
+            }
+        }
+        let cloth_springs = match &s.cloth {
+            Some(c) if c.nx >= 2 && c.ny >= 2 => sizes::cloth_spring_count(c.nx, c.ny),
+            _ => Some(0),
+        };
+        let listed_springs = s.effects.springs.len();
+        match cloth_springs.and_then(|c| c.checked_add(listed_springs)) {
+            Some(n) if n <= MAX_SPRINGS => Ok(()),
+            _ => Err((
+                "effects.springs".into(),
+                format!(
+                    "{listed_springs} listed springs and the cloth's {} exceed the cap of \
+                     {MAX_SPRINGS} springs",
+                    cloth_springs.map_or("too many".to_string(), |c| c.to_string())
+                ),
+            )),
+        }
     }
 
     fn validate(&self) -> Result<(), (String, String)> {
+        self.validate_sizes()?;
         let s = &self.spec;
         let n = self.particle_count();
         let bad = |f: &str, m: &str| Err((f.to_string(), m.to_string()));
@@ -478,9 +569,6 @@ impl Scene {
         if let Some(c) = &s.cloth {
             if c.nx < 2 || c.ny < 2 {
                 return bad("cloth", "nx and ny must be >= 2");
-            }
-            if c.nx * c.ny > 4_000_000 {
-                return bad("cloth", "more than 4 million particles");
             }
             for (f, v) in [
                 ("width", c.width),
@@ -612,36 +700,44 @@ impl Scene {
     }
 
     /// The initial state: listed particles first, then the cloth grid (row-major, i fastest).
+    /// Panics if the memory cannot be had; [`Scene::try_initial_state`] reports it instead.
     pub fn initial_state(&self) -> State {
+        self.try_initial_state().unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// The initial state, allocated fallibly: an error names the bytes asked for.
+    pub fn try_initial_state(&self) -> Result<State, String> {
+        let n = self.particle_count();
         let mut s = State {
-            x: Vec::new(),
-            v: Vec::new(),
-            mass: Vec::new(),
+            x: try_filled(n, Vec3::zeros(), "the positions")?,
+            v: try_filled(n, Vec3::zeros(), "the velocities")?,
+            mass: try_filled(n, 0.0, "the masses")?,
         };
-        for p in &self.spec.particles {
-            s.x.push(p.position.into());
-            s.v.push(p.velocity.into());
-            s.mass.push(p.mass);
+        for (k, p) in self.spec.particles.iter().enumerate() {
+            s.x[k] = p.position.into();
+            s.v[k] = p.velocity.into();
+            s.mass[k] = p.mass;
         }
         if let Some(c) = &self.spec.cloth {
             let (dx, dz) = (c.width / (c.nx - 1) as f64, c.height / (c.ny - 1) as f64);
             let m = c.total_mass / (c.nx * c.ny) as f64;
             let o = Vec3::from(c.origin);
+            let base = self.spec.particles.len();
             for j in 0..c.ny {
                 for i in 0..c.nx {
-                    s.x.push(o + Vec3::new(i as f64 * dx, 0.0, j as f64 * dz));
-                    s.v.push(Vec3::zeros());
-                    s.mass.push(m);
+                    let k = base + j * c.nx + i;
+                    s.x[k] = o + Vec3::new(i as f64 * dx, 0.0, j as f64 * dz);
+                    s.mass[k] = m;
                 }
             }
         }
-        s
+        Ok(s)
     }
 
-    /// The cloth's springs (structural, shear, bend), with particle offset `base`.
-    fn cloth_springs(c: &ClothSpec, base: usize, x: &[Vec3]) -> Vec<Spring> {
+    /// Appends the cloth's springs (structural, shear, bend), with particle offset `base`, to
+    /// `out` (which has room reserved for them).
+    fn cloth_springs(c: &ClothSpec, base: usize, x: &[Vec3], out: &mut Vec<Spring>) {
         let id = |i: usize, j: usize| base + j * c.nx + i;
-        let mut out = Vec::new();
         let mut add = |a: usize, b: usize, k: f64| {
             out.push(Spring {
                 i: a,
@@ -671,11 +767,16 @@ impl Scene {
                 }
             }
         }
-        out
     }
 
-    /// The effects the scene lists, and nothing else.
+    /// The effects the scene lists, and nothing else. Panics if the memory cannot be had;
+    /// [`Scene::try_effects`] reports it instead.
     pub fn effects(&self, s: &State) -> Vec<Box<dyn Effect>> {
+        self.try_effects(s).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// The effects, the springs' buffer allocated fallibly.
+    pub fn try_effects(&self, s: &State) -> Result<Vec<Box<dyn Effect>>, String> {
         let e = &self.spec.effects;
         let mut out: Vec<Box<dyn Effect>> = Vec::new();
         if let Some(g) = &e.gravity {
@@ -696,22 +797,29 @@ impl Scene {
                 .collect();
             out.push(Box::new(AnchorSprings { anchors }));
         }
-        let mut springs: Vec<Spring> = e
-            .springs
-            .iter()
-            .map(|sp| {
-                let [i, j] = sp.between;
-                Spring {
-                    i,
-                    j,
-                    k: sp.k,
-                    damping: sp.damping,
-                    rest: sp.rest_length.unwrap_or_else(|| (s.x[i] - s.x[j]).norm()),
-                }
-            })
-            .collect();
+        let mut springs: Vec<Spring> = Vec::new();
+        springs
+            .try_reserve_exact(self.spring_count())
+            .map_err(|_| {
+                format!(
+                    "out of memory: {} springs need {} bytes",
+                    self.spring_count(),
+                    self.spring_count()
+                        .saturating_mul(std::mem::size_of::<Spring>())
+                )
+            })?;
+        springs.extend(e.springs.iter().map(|sp| {
+            let [i, j] = sp.between;
+            Spring {
+                i,
+                j,
+                k: sp.k,
+                damping: sp.damping,
+                rest: sp.rest_length.unwrap_or_else(|| (s.x[i] - s.x[j]).norm()),
+            }
+        }));
         if let Some(c) = &self.spec.cloth {
-            springs.extend(Self::cloth_springs(c, self.spec.particles.len(), &s.x));
+            Self::cloth_springs(c, self.spec.particles.len(), &s.x, &mut springs);
         }
         if !springs.is_empty() {
             out.push(Box::new(Springs::new(springs)));
@@ -760,7 +868,7 @@ impl Scene {
                 damping: g.damping,
             }));
         }
-        out
+        Ok(out)
     }
 
     /// The hard constraints, the cloth's pins included.

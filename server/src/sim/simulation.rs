@@ -49,20 +49,31 @@ pub struct Simulation {
 impl Simulation {
     pub fn new(scene: Scene) -> Result<Self, SceneError> {
         let spec = &scene.spec;
-        let mut state = scene.initial_state();
-        let constraints = Constraints::new(state.len(), &scene.constraints());
-        // Initial velocities obey the constraints.
-        constraints.filter(&mut state.v);
-        let mut effects = EffectSet::new(scene.effects(&state));
-        effects.drag_forces.forces.reserve(MAX_DRAGS);
-        effects.drag_springs.springs.reserve(MAX_DRAGS);
-        let matrix = BlockMatrix::from_couplings(state.len(), &effects.couplings());
-        effects.bind(&matrix);
         let scene_error = |field: &str, message: String| SceneError {
             origin: scene.origin.clone(),
             field: field.into(),
             message,
         };
+        // Out of memory is an error, never an abort: the estimate first (with overcommit a
+        // try_reserve beyond the RAM succeeds), then every big buffer allocated fallibly.
+        super::sizes::check_memory(&scene.size_estimate(), super::sizes::available_memory())
+            .map_err(|m| scene_error("", m))?;
+        let mut state = scene
+            .try_initial_state()
+            .map_err(|m| scene_error("particles", m))?;
+        let constraints = Constraints::new(state.len(), &scene.constraints());
+        // Initial velocities obey the constraints.
+        constraints.filter(&mut state.v);
+        let mut effects = EffectSet::new(
+            scene
+                .try_effects(&state)
+                .map_err(|m| scene_error("effects", m))?,
+        );
+        effects.drag_forces.forces.reserve(MAX_DRAGS);
+        effects.drag_springs.springs.reserve(MAX_DRAGS);
+        let matrix = BlockMatrix::try_from_couplings(state.len(), &effects.couplings())
+            .map_err(|m| scene_error("particles", m))?;
+        effects.bind(&matrix);
         let (tol, cap) = (spec.solver.tolerance, spec.solver.max_iterations);
         let mut solver = match (spec.solver.kind, scene.preconditioner()) {
             (SolverKind::Pcg, Preconditioner::Multigrid) => {
@@ -73,17 +84,19 @@ impl Simulation {
                     )
                 })?;
                 // A grid too small to coarsen is solved as well by block-Jacobi.
-                match Multigrid::new(&matrix, grid, &state.mass) {
-                    Some(mg) => LinearSolver::Pcg(Pcg::with_multigrid(state.len(), tol, cap, mg)),
-                    None => LinearSolver::Pcg(Pcg::new(
-                        state.len(),
-                        tol,
-                        cap,
-                        Preconditioner::BlockJacobi,
-                    )),
-                }
+                let mg = Multigrid::new(&matrix, grid, &state.mass)
+                    .map_err(|m| scene_error("solver.preconditioner", m))?;
+                LinearSolver::Pcg(
+                    match mg {
+                        Some(mg) => Pcg::try_with_multigrid(state.len(), tol, cap, mg),
+                        None => Pcg::try_new(state.len(), tol, cap, Preconditioner::BlockJacobi),
+                    }
+                    .map_err(|m| scene_error("solver", m))?,
+                )
             }
-            (SolverKind::Pcg, pc) => LinearSolver::Pcg(Pcg::new(state.len(), tol, cap, pc)),
+            (SolverKind::Pcg, pc) => LinearSolver::Pcg(
+                Pcg::try_new(state.len(), tol, cap, pc).map_err(|m| scene_error("solver", m))?,
+            ),
             (SolverKind::Cholesky, _) => LinearSolver::Cholesky(Box::new(
                 Cholesky::new(&matrix, tol).map_err(|m| scene_error("solver.kind", m))?,
             )),
@@ -125,20 +138,28 @@ impl Simulation {
                 ),
             });
         }
+        let copy = |what: &str| {
+            state
+                .try_clone(what)
+                .map_err(|m| scene_error("particles", m))
+        };
+        let (initial, last_good) = (copy("the initial state")?, copy("the last good state")?);
+        let watch_origin = super::state::try_copy(&state.x, "the energy watch's positions")
+            .map_err(|m| scene_error("particles", m))?;
         Ok(Simulation {
             guard: spec.guard.clone(),
             watch,
             fallback: None,
             stall: None,
-            watch_origin: state.x.clone(),
+            watch_origin,
             spare_forces: Vec::with_capacity(MAX_DRAGS),
             spare_springs: Vec::with_capacity(MAX_DRAGS),
             inertia_share: inertia_shares(&state, &effects.couplings()),
             dt: spec.integrator.dt,
             substeps: spec.integrator.substeps,
             warm_start: spec.solver.warm_start,
-            initial: state.clone(),
-            last_good: state.clone(),
+            initial,
+            last_good,
             state,
             effects,
             constraints,

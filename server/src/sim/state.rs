@@ -32,6 +32,15 @@ impl State {
         all_finite(&self.x) && all_finite(&self.v)
     }
 
+    /// A copy, allocated fallibly (see [`try_zeros`]).
+    pub fn try_clone(&self, what: &str) -> Result<State, String> {
+        Ok(State {
+            x: try_copy(&self.x, what)?,
+            v: try_copy(&self.v, what)?,
+            mass: try_copy(&self.mass, what)?,
+        })
+    }
+
     /// Copies positions and velocities from `other` (same size) without allocating.
     pub fn copy_motion_from(&mut self, other: &State) {
         self.x.copy_from_slice(&other.x);
@@ -60,6 +69,20 @@ pub fn try_zeros(n: usize, what: &str) -> Result<Vec<Vec3>, String> {
 
 /// `n` copies of `value`, allocated fallibly (see [`try_zeros`]).
 pub fn try_filled<T: Clone>(n: usize, value: T, what: &str) -> Result<Vec<T>, String> {
+    let mut v = try_with_capacity(n, what)?;
+    v.resize(n, value);
+    Ok(v)
+}
+
+/// A copy of `xs`, allocated fallibly (see [`try_zeros`]).
+pub fn try_copy<T: Clone>(xs: &[T], what: &str) -> Result<Vec<T>, String> {
+    let mut v = try_with_capacity(xs.len(), what)?;
+    v.extend_from_slice(xs);
+    Ok(v)
+}
+
+/// An empty vector with room for `n`, allocated fallibly (see [`try_zeros`]).
+pub fn try_with_capacity<T>(n: usize, what: &str) -> Result<Vec<T>, String> {
     let mut v = Vec::new();
     v.try_reserve_exact(n).map_err(|_| {
         format!(
@@ -68,6 +91,5 @@ pub fn try_filled<T: Clone>(n: usize, value: T, what: &str) -> Result<Vec<T>, St
             std::mem::size_of::<T>()
         )
     })?;
-    v.resize(n, value);
     Ok(v)
 }

@@ -8,6 +8,8 @@
 use super::SolveStats;
 use crate::sim::constraints::Constraints;
 use crate::sim::matrix::BlockMatrix;
+use crate::sim::sizes::check_allocation;
+use crate::sim::state::{try_filled, try_zeros};
 use crate::sim::{Mat3, Vec3};
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::linalg::cholesky::llt::factor::LltRegularization;
@@ -34,10 +36,14 @@ pub struct Cholesky {
 const NONE: u32 = u32::MAX;
 
 impl Cholesky {
+    /// The pattern and symbolic analysis of `a`'s filtered system. Every buffer is allocated
+    /// fallibly, and the factor's size, known after the symbolic analysis, is checked against
+    /// the memory available before it is allocated: an error names the bytes asked for.
     pub fn new(a: &BlockMatrix, tolerance: f64) -> Result<Self, String> {
         let n = 3 * a.dim();
+        let what = |part: &str| format!("the Cholesky's {part} ({} particles)", a.dim());
         // Lower-triangle scalar entries, by column.
-        let mut col_count = vec![0usize; n + 1];
+        let mut col_count = try_filled(n + 1, 0usize, &what("pattern"))?;
         let each_entry = |f: &mut dyn FnMut(usize, usize, usize, usize)| {
             for i in 0..a.dim() {
                 let (s, e) = (a.row_start()[i] as usize, a.row_start()[i + 1] as usize);
@@ -58,11 +64,12 @@ impl Cholesky {
         for c in 0..n {
             col_count[c + 1] += col_count[c];
         }
-        let col_ptr = col_count.clone();
+        let col_ptr = col_count;
         let nnz = col_ptr[n];
-        let mut fill = col_ptr.clone();
-        let mut row_idx = vec![0usize; nnz];
-        let mut map = vec![NONE; 9 * a.block_count()];
+        let mut fill = try_filled(n + 1, 0usize, &what("pattern"))?;
+        fill.copy_from_slice(&col_ptr);
+        let mut row_idx = try_filled(nnz, 0usize, &what("pattern"))?;
+        let mut map = try_filled(9 * a.block_count(), NONE, &what("value map"))?;
         // Rows come in increasing order per column because block rows are visited in order.
         each_entry(&mut |k, e, row, col| {
             let at = fill[col];
@@ -82,16 +89,36 @@ impl Cholesky {
             symbolic.factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default()),
             symbolic.solve_in_place_scratch::<f64>(1, Par::Seq),
         ]);
+        // The factor and the scratch, whose size only the symbolic analysis tells: checked
+        // against the memory available (overcommit would let a try_reserve of them succeed).
+        let factor_bytes = (symbolic.len_val() as u64)
+            .saturating_mul(8)
+            .saturating_add(req.size_bytes() as u64);
+        check_allocation(
+            factor_bytes,
+            &format!(
+                "the Cholesky factor of {} particles ({} nonzeros)",
+                a.dim(),
+                symbolic.len_val()
+            ),
+        )?;
+        let scratch = MemBuffer::try_new(req).map_err(|_| {
+            format!(
+                "out of memory: {} needs {} bytes",
+                what("scratch"),
+                req.size_bytes()
+            )
+        })?;
         Ok(Cholesky {
             tolerance,
-            l_values: vec![0.0; symbolic.len_val()],
-            values: vec![0.0; nnz],
+            l_values: try_filled(symbolic.len_val(), 0.0, &what("factor"))?,
+            values: try_filled(nnz, 0.0, &what("values"))?,
             map,
             symbolic,
             pattern,
-            scratch: MemBuffer::new(req),
-            rhs: vec![0.0; n],
-            residual_scratch: vec![Vec3::zeros(); a.dim()],
+            scratch,
+            rhs: try_filled(n, 0.0, &what("right-hand side"))?,
+            residual_scratch: try_zeros(a.dim(), &what("residual"))?,
         })
     }
 

@@ -1,6 +1,8 @@
 //! Geometric multigrid V-cycle as a PCG preconditioner, for grid scenes (the cloth).
 //!
-//! Levels coarsen the nx x ny grid by two in each direction (keeping both edges), with
+//! Levels coarsen the nx x ny grid by two in each direction that still has three nodes or
+//! more (keeping both edges; a thin grid goes on coarsening along its long side alone) until a
+//! level has at most [`BOTTOM_NODES`] nodes, with
 //! bilinear prolongation P (scalar weights times I3) and Galerkin coarse operators
 //! A_c = P^T A_f P. Level 0 is a copy of the filtered system A_f = S A S + (I - S), so pins
 //! and other constraints are seen by every level and no sweep needs to filter. Smoothing is
@@ -21,6 +23,7 @@ use wide::{f32x4, f64x4};
 
 use crate::sim::constraints::Constraints;
 use crate::sim::matrix::BlockMatrix;
+use crate::sim::state::{try_filled, try_with_capacity};
 use crate::sim::{Mat3, Vec3};
 
 /// Where the grid is among the particles: particle `offset + j nx + i` is node (i, j).
@@ -31,8 +34,9 @@ pub struct GridHint {
     pub offset: usize,
 }
 
-/// Stop coarsening at this many nodes; solve the bottom densely.
-const BOTTOM_NODES: usize = 40;
+/// Stop coarsening at this many nodes; solve the bottom densely. The dense bottom is never
+/// larger than this: a grid that cannot coarsen below it gets no hierarchy (block-Jacobi).
+pub const BOTTOM_NODES: usize = 40;
 
 /// Largest trace(A_ii) / m_i kept in f32. Rounding the operator to f32 perturbs it by about
 /// 6e-8 of its size; at this ratio that stays a few percent of the mass term, so every level
@@ -188,19 +192,25 @@ struct Csr {
 }
 
 impl Csr {
-    fn of(m: &BlockMatrix) -> Self {
-        let rows = m.row_start().to_vec();
+    fn of(m: &BlockMatrix) -> Result<Self, String> {
+        let what = format!("a multigrid level's structure ({} nodes)", m.dim());
+        let mut rows = try_with_capacity(m.row_start().len(), &what)?;
+        rows.extend_from_slice(m.row_start());
         let reach = (0..m.dim())
             .filter(|&i| rows[i + 1] > rows[i])
             .map(|i| (m.cols()[rows[i + 1] as usize - 1] as usize).saturating_sub(i))
             .max()
             .unwrap_or(0);
-        Csr {
+        let mut cols = try_with_capacity(m.cols().len(), &what)?;
+        cols.extend_from_slice(m.cols());
+        let mut diag = try_with_capacity(m.dim(), &what)?;
+        diag.extend((0..m.dim()).map(|i| m.diag_slot(i) as u32));
+        Ok(Csr {
             rows,
-            cols: m.cols().to_vec(),
-            diag: (0..m.dim()).map(|i| m.diag_slot(i) as u32).collect(),
+            cols,
+            diag,
             reach,
-        }
+        })
     }
 
     fn row(&self, i: usize) -> std::ops::Range<usize> {
@@ -257,6 +267,8 @@ enum Hierarchy {
 
 pub struct Multigrid {
     hierarchy: Hierarchy,
+    /// Set when the f64 rebuild could not be had (out of memory): the f32 hierarchy stays.
+    f64_refused: bool,
     grid: GridHint,
     /// Level 0's masses, to tell when the system is too stiff for f32.
     mass: Vec<f64>,
@@ -264,14 +276,21 @@ pub struct Multigrid {
 
 impl Multigrid {
     /// Builds the hierarchy for the system matrix `a` over a grid (in f32 until a setup finds
-    /// the system too stiff for it). None when the grid is too small to coarsen.
-    pub fn new(a: &BlockMatrix, grid: GridHint, mass: &[f64]) -> Option<Self> {
-        let levels = Levels::<f32>::new(a, grid)?;
-        Some(Multigrid {
+    /// the system too stiff for it). None when the grid is too small to coarsen (or cannot be
+    /// coarsened to [`BOTTOM_NODES`]); an error when its buffers cannot be allocated (naming
+    /// the level's size and the bytes asked for).
+    pub fn new(a: &BlockMatrix, grid: GridHint, mass: &[f64]) -> Result<Option<Self>, String> {
+        let Some(levels) = Levels::<f32>::new(a, grid)? else {
+            return Ok(None);
+        };
+        let mut m = try_with_capacity(mass.len(), "the multigrid's masses")?;
+        m.extend_from_slice(mass);
+        Ok(Some(Multigrid {
             hierarchy: Hierarchy::Single(levels),
+            f64_refused: false,
             grid,
-            mass: mass.to_vec(),
-        })
+            mass: m,
+        }))
     }
 
     pub fn level_count(&self) -> usize {
@@ -305,13 +324,19 @@ impl Multigrid {
     /// inverses, bottom factor.
     pub fn setup(&mut self, a: &BlockMatrix, c: &Constraints) {
         if let Hierarchy::Single(h) = &mut self.hierarchy {
-            if h.setup(a, c, &self.mass) <= F32_STIFFNESS_LIMIT {
+            if h.setup(a, c, &self.mass) <= F32_STIFFNESS_LIMIT || self.f64_refused {
                 return;
             }
             // Too stiff for f32: rebuild in f64, once (this allocates; it is not the steady
-            // state).
-            let double = Levels::<f64>::new(a, self.grid).expect("the grid coarsened before");
-            self.hierarchy = Hierarchy::Double(double);
+            // state). If the memory cannot be had, the f32 hierarchy stays (a weaker
+            // preconditioner, not an abort).
+            match Levels::<f64>::new(a, self.grid) {
+                Ok(Some(double)) => self.hierarchy = Hierarchy::Double(double),
+                _ => {
+                    self.f64_refused = true;
+                    return;
+                }
+            }
         }
         if let Hierarchy::Double(h) = &mut self.hierarchy {
             h.setup(a, c, &self.mass);
@@ -329,36 +354,49 @@ impl Multigrid {
 }
 
 impl<T: Real> Levels<T> {
-    fn new(a: &BlockMatrix, grid: GridHint) -> Option<Self> {
+    fn new(a: &BlockMatrix, grid: GridHint) -> Result<Option<Self>, String> {
         let n = a.dim();
-        if grid.offset + grid.nx * grid.ny > n || grid.nx * grid.ny <= BOTTOM_NODES {
-            return None;
+        let nodes = grid.nx.checked_mul(grid.ny).unwrap_or(usize::MAX);
+        if grid.offset.saturating_add(nodes) > n || nodes <= BOTTOM_NODES {
+            return Ok(None);
         }
         let mut levels = Vec::new();
-        let mut csr = Csr::of(a);
+        let mut csr = Csr::of(a)?;
         let (mut nx, mut ny, mut fine_n) = (grid.nx, grid.ny, n);
         loop {
-            let zeros = vec![V4::default(); fine_n];
-            let blocks = csr.cols.len();
+            let (depth, blocks) = (levels.len(), csr.cols.len());
+            let what = |part: &str| {
+                format!("multigrid level {depth} ({fine_n} nodes, {blocks} blocks): {part}")
+            };
+            let zeros = || try_filled(fine_n, V4::default(), &what("vectors"));
             let mut level = Level {
                 n: fine_n,
+                a: try_filled(blocks, Block::default(), &what("blocks"))?,
+                dinv: try_filled(fine_n, Block::default(), &what("inverse diagonal"))?,
+                x: zeros()?,
+                b: zeros()?,
+                r: zeros()?,
                 csr,
-                a: vec![Block::default(); blocks],
-                dinv: vec![Block::default(); fine_n],
-                x: zeros.clone(),
-                b: zeros.clone(),
-                r: zeros,
                 down: None,
             };
-            if nx * ny <= BOTTOM_NODES || nx < 3 || ny < 3 {
+            // Level 0 always coarsens (it has more than BOTTOM_NODES grid nodes); a coarser
+            // level is all grid.
+            if !levels.is_empty() && fine_n <= BOTTOM_NODES {
                 levels.push(level);
                 break;
             }
+            // An axis of fewer than 3 nodes keeps them all (coarse_positions is the identity).
             let (cx, cy) = (coarse_positions(nx), coarse_positions(ny));
             let (cnx, cny) = (cx.len(), cy.len());
+            let coarse_n = cnx * cny;
+            if coarse_n >= nx * ny {
+                // Cannot coarsen (only for grids of at most 2 x 2, never above BOTTOM_NODES).
+                return Ok(None);
+            }
             // Level 0 maps grid nodes through the offset; off-grid nodes have no parents.
             let offset = if levels.is_empty() { grid.offset } else { 0 };
-            let mut node_parents: Vec<Vec<(u32, f64)>> = vec![Vec::new(); fine_n];
+            let mut node_parents: Vec<Vec<(u32, f64)>> =
+                try_filled(fine_n, Vec::new(), &what("prolongation"))?;
             for j in 0..ny {
                 let wy = weights_1d(&cy, j);
                 for i in 0..nx {
@@ -370,8 +408,10 @@ impl<T: Real> Levels<T> {
                     }
                 }
             }
-            let coarse_n = cnx * cny;
-            let (transfer, coarse) = Transfer::plan(&level.csr, &node_parents, coarse_n)?;
+            let Some((transfer, coarse)) = Transfer::plan(&level.csr, &node_parents, coarse_n)?
+            else {
+                return Ok(None);
+            };
             level.down = Some(transfer);
             levels.push(level);
             csr = coarse;
@@ -379,12 +419,17 @@ impl<T: Real> Levels<T> {
             nx = cnx;
             ny = cny;
         }
-        let dense_n = 3 * levels.last().unwrap().n;
-        Some(Levels {
+        let bottom = levels.last().unwrap().n;
+        debug_assert!(bottom <= BOTTOM_NODES);
+        if bottom > BOTTOM_NODES {
+            return Ok(None);
+        }
+        let dense_n = 3 * bottom;
+        Ok(Some(Levels {
             levels,
-            dense: vec![0.0; dense_n * dense_n],
+            dense: try_filled(dense_n * dense_n, 0.0, "the multigrid's dense bottom")?,
             dense_n,
-        })
+        }))
     }
 
     fn cycle_bytes(&self) -> usize {
@@ -538,15 +583,31 @@ impl<T: Real> Levels<T> {
 
 impl<T: Real> Transfer<T> {
     /// The Galerkin plan of one level, and the coarse level's structure. None if a fine row
-    /// reaches more coarse columns than a u16 counts.
-    fn plan(fine: &Csr, node_parents: &[Vec<(u32, f64)>], coarse_n: usize) -> Option<(Self, Csr)> {
-        let mut parent_start = vec![0u32];
-        let mut parents = Vec::new();
+    /// reaches more coarse columns than a u16 counts; an error if the memory cannot be had.
+    fn plan(
+        fine: &Csr,
+        node_parents: &[Vec<(u32, f64)>],
+        coarse_n: usize,
+    ) -> Result<Option<(Self, Csr)>, String> {
+        let what = format!(
+            "the multigrid transfer of {} nodes to {coarse_n}",
+            node_parents.len()
+        );
+        let total_parents: usize = node_parents.iter().map(Vec::len).sum();
+        let mut parent_start = try_with_capacity(node_parents.len() + 1, &what)?;
+        parent_start.push(0u32);
+        let mut parents = try_with_capacity(total_parents, &what)?;
         for ps in node_parents {
             parents.extend(ps.iter().map(|&(p, w)| (p, T::of(w))));
             parent_start.push(parents.len() as u32);
         }
-        let (mut local_start, mut gather, mut pairs) = (vec![0u32], Vec::new(), Vec::new());
+        let mut local_start = try_with_capacity(node_parents.len() + 1, &what)?;
+        local_start.push(0u32);
+        // About parents-per-column gathers per block and parents^2 pairs per row: reserved
+        // up front (they grow, fallibly, if the guess is short).
+        let mut gather: Vec<u16> = try_with_capacity(fine.cols.len().saturating_mul(4), &what)?;
+        let mut pairs: Vec<(u32, u32)> =
+            try_with_capacity(node_parents.len().saturating_mul(16), &what)?;
         let mut max_local = 0;
         for (i, row_parents) in node_parents.iter().enumerate() {
             let mut local: Vec<u32> = Vec::new();
@@ -557,9 +618,20 @@ impl<T: Real> Transfer<T> {
                             local.push(jc);
                             local.len() - 1
                         });
-                        gather.push(u16::try_from(at).ok()?);
+                        let Ok(at) = u16::try_from(at) else {
+                            return Ok(None);
+                        };
+                        if gather.len() == gather.capacity() {
+                            gather
+                                .try_reserve(gather.len().max(64))
+                                .map_err(|_| format!("out of memory: {what}"))?;
+                        }
+                        gather.push(at);
                     }
                 }
+                pairs
+                    .try_reserve(local.len() * row_parents.len())
+                    .map_err(|_| format!("out of memory: {what}"))?;
                 for &jc in &local {
                     for &(ic, _) in row_parents {
                         pairs.push((ic, jc));
@@ -569,20 +641,22 @@ impl<T: Real> Transfer<T> {
             max_local = max_local.max(local.len());
             local_start.push(local_start.last().unwrap() + local.len() as u32);
         }
-        let coarse = BlockMatrix::from_couplings(coarse_n, &pairs);
-        let scatter = pairs
-            .iter()
-            .map(|&(ic, jc)| coarse.slot(ic, jc).expect("declared") as u32)
-            .collect();
+        let coarse = BlockMatrix::try_from_couplings(coarse_n, &pairs)?;
+        let mut scatter = try_with_capacity(pairs.len(), &what)?;
+        scatter.extend(
+            pairs
+                .iter()
+                .map(|&(ic, jc)| coarse.slot(ic, jc).expect("declared") as u32),
+        );
         let transfer = Transfer {
             parent_start,
             parents,
             local_start,
             gather,
             scatter,
-            acc: vec![Block::default(); max_local],
+            acc: try_filled(max_local, Block::default(), &what)?,
         };
-        Some((transfer, Csr::of(&coarse)))
+        Ok(Some((transfer, Csr::of(&coarse)?)))
     }
 }
 

@@ -14,7 +14,7 @@ use super::multigrid::Multigrid;
 use super::SolveStats;
 use crate::sim::constraints::Constraints;
 use crate::sim::matrix::BlockMatrix;
-use crate::sim::state::dot;
+use crate::sim::state::{dot, try_filled, try_zeros};
 use crate::sim::{Mat3, Vec3};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -45,28 +45,56 @@ pub struct Pcg {
 }
 
 impl Pcg {
+    /// Panics if the memory cannot be had; [`Pcg::try_new`] reports it instead.
     pub fn new(n: usize, tolerance: f64, max_iterations: u32, pc: Preconditioner) -> Self {
-        let zeros = vec![Vec3::zeros(); n];
-        Pcg {
+        Self::try_new(n, tolerance, max_iterations, pc).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// A PCG for `n` particles, its vectors allocated fallibly: an error names the size and
+    /// the bytes asked for.
+    pub fn try_new(
+        n: usize,
+        tolerance: f64,
+        max_iterations: u32,
+        pc: Preconditioner,
+    ) -> Result<Self, String> {
+        let what = format!("PCG's vectors ({n} particles)");
+        let zeros = || try_zeros(n, &what);
+        Ok(Pcg {
             tolerance,
             max_iterations,
             preconditioner: pc,
             multigrid: None,
             helper: None,
-            inv_diag: vec![Mat3::identity(); n],
+            inv_diag: try_filled(
+                n,
+                Mat3::identity(),
+                &format!("PCG's inverse diagonal blocks ({n} particles)"),
+            )?,
             diag_max: 0.0,
-            r: zeros.clone(),
-            z: zeros.clone(),
-            p: zeros.clone(),
-            q: zeros,
-        }
+            r: zeros()?,
+            z: zeros()?,
+            p: zeros()?,
+            q: zeros()?,
+        })
     }
 
-    /// A PCG preconditioned by the given multigrid hierarchy.
+    /// A PCG preconditioned by the given multigrid hierarchy. Panics if the memory cannot be
+    /// had; [`Pcg::try_with_multigrid`] reports it instead.
     pub fn with_multigrid(n: usize, tolerance: f64, max_iterations: u32, mg: Multigrid) -> Self {
-        let mut p = Pcg::new(n, tolerance, max_iterations, Preconditioner::Multigrid);
+        Self::try_with_multigrid(n, tolerance, max_iterations, mg).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// [`Pcg::with_multigrid`], allocated fallibly.
+    pub fn try_with_multigrid(
+        n: usize,
+        tolerance: f64,
+        max_iterations: u32,
+        mg: Multigrid,
+    ) -> Result<Self, String> {
+        let mut p = Pcg::try_new(n, tolerance, max_iterations, Preconditioner::Multigrid)?;
         p.multigrid = Some(Box::new(mg));
-        p
+        Ok(p)
     }
 
     /// Computes the products A p on two threads (this one and a helper) from now on.
