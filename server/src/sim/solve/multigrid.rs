@@ -300,6 +300,14 @@ impl Multigrid {
         }
     }
 
+    /// The node count of each level, finest first (level 0 counts every particle).
+    pub fn level_sizes(&self) -> Vec<usize> {
+        match &self.hierarchy {
+            Hierarchy::Single(h) => h.levels.iter().map(|l| l.n).collect(),
+            Hierarchy::Double(h) => h.levels.iter().map(|l| l.n).collect(),
+        }
+    }
+
     /// "f32" or "f64": the precision the hierarchy is in now.
     pub fn precision(&self) -> &'static str {
         match &self.hierarchy {

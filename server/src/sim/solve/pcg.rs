@@ -103,6 +103,11 @@ impl Pcg {
         Ok(())
     }
 
+    /// The multigrid hierarchy, if this PCG uses one.
+    pub fn multigrid(&self) -> Option<&Multigrid> {
+        self.multigrid.as_deref()
+    }
+
     pub fn multigrid_levels(&self) -> usize {
         self.multigrid.as_ref().map_or(0, |m| m.level_count())
     }
