@@ -119,6 +119,13 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), String> {
     write_record(&mut out, args.format, &sim, &initial).map_err(io_err)?;
     for k in 1..=steps {
         let report = sim.step();
+        if let Some(stall) = sim.stall() {
+            // The run cannot advance: the refused step's record (the last good state), then
+            // the reason, as the error the process exits with.
+            write_record(&mut out, args.format, &sim, &report).map_err(io_err)?;
+            out.flush().map_err(io_err)?;
+            return Err(stall.to_string());
+        }
         if k % args.every == 0 || k == steps {
             write_record(&mut out, args.format, &sim, &report).map_err(io_err)?;
         }
@@ -158,6 +165,7 @@ fn write_record(
                     "residual": r.residual,
                     "converged": r.converged,
                     "at_rounding_floor": r.at_rounding_floor,
+                    "line_search_cuts": r.line_search_cuts,
                     "assemble_ms": r.assemble_seconds * 1e3,
                     "solve_ms": r.solve_seconds * 1e3,
                     "setup_ms": r.setup_seconds * 1e3,
@@ -169,6 +177,7 @@ fn write_record(
                     "unconverged": r.unconverged,
                     "speed_clamps": r.speed_clamps,
                     "over_stability_limit": r.over_stability_limit,
+                    "stalled": r.stalled,
                 },
             });
             writeln!(out, "{v}")
