@@ -120,15 +120,40 @@ pub struct Stats {
     pub real_time_factor: f64,
     pub rate_hz: f64,
     pub active_drags: u32,
-    pub _reserved: u32,
+    /// 1 while the simulation is stalled: a step failed every fallback, the state is the last
+    /// good one and no step is taken until a drag, `set`, `load` or `reset` changes the scene
+    /// (the slot was `_reserved` padding: the layout is unchanged up to `rejected_steps`).
+    pub stalled: u32,
     /// Drag commands refused (bad index, non-finite, over the clamp, unknown, too many drags).
     pub rejected_drags: u64,
     /// Control requests answered with an error.
     pub rejected_controls: u64,
     /// Drags ended by their lease or by the death of their client.
     pub expired_drags: u64,
-    /// Steps the core refused because they produced a non-finite state.
+    /// Steps refused after every fallback (a non-finite state or an energy blow-up; each such
+    /// refusal stalls the simulation), plus states the server refused to publish because they
+    /// were not finite (should stay 0). The ticks of a stall that take no step do not count.
     pub rejected_steps: u64,
+    /// Stall events since start: times the simulation entered the stalled state (not ticks
+    /// spent stalled).
+    pub stalls: u64,
+}
+
+#[cfg(test)]
+mod layout {
+    use super::Stats;
+    use std::mem::{offset_of, size_of};
+
+    /// Other languages map these offsets (docs/protocol.md); they must not move.
+    #[test]
+    fn stats_layout() {
+        assert_eq!(offset_of!(Stats, active_drags), 128);
+        assert_eq!(offset_of!(Stats, stalled), 132);
+        assert_eq!(offset_of!(Stats, rejected_drags), 136);
+        assert_eq!(offset_of!(Stats, rejected_steps), 160);
+        assert_eq!(offset_of!(Stats, stalls), 168);
+        assert_eq!(size_of::<Stats>(), 176);
+    }
 }
 
 // ---- control ------------------------------------------------------------------------------

@@ -42,6 +42,8 @@ pub fn stats(s: &Stats) -> Value {
         "rejected_controls": s.rejected_controls,
         "expired_drags": s.expired_drags,
         "rejected_steps": s.rejected_steps,
+        "stalled": s.stalled != 0,
+        "stalls": s.stalls,
     })
 }
 

@@ -237,6 +237,19 @@ impl ViewerApp {
                 None => row("", "no stats yet".into()),
             }
         });
+        if let Some(s) = stats.filter(|s| s.stalled != 0) {
+            // Loud, outside the grid: the run is frozen until the scene changes.
+            ui.colored_label(
+                Color32::from_rgb(255, 90, 90),
+                format!(
+                    "stalled at step {} (t = {:.3} s): a step failed every fallback; \
+                     drag, set, load or reset to go on ({} stall(s) so far)",
+                    s.steps + 1,
+                    s.sim_time,
+                    s.stalls
+                ),
+            );
+        }
         ui.separator();
 
         ui.strong("Control");

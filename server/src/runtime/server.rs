@@ -39,6 +39,8 @@ pub struct Runtime {
     pub tick: u64,
     pub rejected_controls: u64,
     rejected_steps: u64,
+    /// Times the simulation entered the stalled state (see [`Runtime::stalled`]).
+    stalls: u64,
     last_report: StepReport,
     last_step_seconds: f64,
     last_tick_seconds: f64,
@@ -48,6 +50,13 @@ pub struct Runtime {
 }
 
 impl Runtime {
+    /// The simulation is stalled: a step failed every fallback and the core takes no step
+    /// (the last good state is kept and republished) until a drag, `set`, `load` or `reset`
+    /// changes the scene; the core clears the stall itself on each of those.
+    pub fn stalled(&self) -> bool {
+        self.sim.stall().is_some()
+    }
+
     pub fn has_pending_step(&self) -> bool {
         self.steps_left > 0
     }
@@ -108,10 +117,22 @@ impl Runtime {
         if !self.paused || self.steps_left > 0 {
             let t0 = Instant::now();
             let steps_before = self.sim.steps();
+            // After the drags went to the core: a changed drag has already cleared a stall.
+            let was_stalled = self.stalled();
             self.last_report = self.sim.tick();
             self.last_step_seconds = t0.elapsed().as_secs_f64();
-            if self.last_report.rejected {
-                self.rejected_steps += 1;
+            if !was_stalled {
+                if let Some(stall) = self.sim.stall() {
+                    // A new stall event (a refused step always stalls): counted and logged
+                    // once; the ticks it lasts take no step and count nothing.
+                    self.stalls += 1;
+                    self.rejected_steps += 1;
+                    eprintln!(
+                        "keel-server: tick {}: stalled: {stall}; the last good state is kept \
+                         until a drag, set, load or reset changes the scene",
+                        self.tick
+                    );
+                }
             }
             sim_seconds = (self.sim.steps() - steps_before) as f64 * self.sim.dt();
             self.steps_left = self.steps_left.saturating_sub(1);
@@ -162,11 +183,12 @@ impl Runtime {
             real_time_factor: self.ticker.real_time_factor,
             rate_hz: self.ticker.rate_hz(),
             active_drags: self.drags.len() as u32,
-            _reserved: 0,
+            stalled: self.stalled() as u32,
             rejected_drags: self.drags.rejected,
             rejected_controls: self.rejected_controls,
             expired_drags: self.drags.expired,
             rejected_steps: self.rejected_steps + self.publisher.refused_states,
+            stalls: self.stalls,
         }
     }
 
@@ -248,6 +270,7 @@ pub fn serve(
         tick: 0,
         rejected_controls: 0,
         rejected_steps: 0,
+        stalls: 0,
         last_report: StepReport::default(),
         last_step_seconds: 0.0,
         last_tick_seconds: 0.0,
