@@ -364,7 +364,7 @@ impl Multigrid {
 impl<T: Real> Levels<T> {
     fn new(a: &BlockMatrix, grid: GridHint) -> Result<Option<Self>, String> {
         let n = a.dim();
-        let nodes = grid.nx.checked_mul(grid.ny).unwrap_or(usize::MAX);
+        let nodes = grid.nx.saturating_mul(grid.ny);
         if grid.offset.saturating_add(nodes) > n || nodes <= BOTTOM_NODES {
             return Ok(None);
         }
