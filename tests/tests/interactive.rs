@@ -467,3 +467,106 @@ fn a_script_runs_its_timed_commands_and_names_the_line_that_fails() {
         "the script stopped at the failing line"
     );
 }
+
+/// decay-1d (v' = -10 v) under explicit Euler at h = 100 s: unstable at h and at every substep
+/// of the guards' retries (h / 64 = 1.6 s > 0.2 s), so the first step fails every fallback.
+const STALLING: [&str; 4] = [
+    "--set",
+    "integrator.method=\"explicit-euler\"",
+    "--set",
+    "integrator.dt=100",
+];
+
+#[test]
+fn a_step_that_fails_every_fallback_stalls_the_server_once_until_the_scene_changes() {
+    let decay = scene("decay-1d.toml");
+    let mut args = vec!["--scene", decay.to_str().unwrap(), "--lease-ms", "60000"];
+    args.extend_from_slice(&STALLING);
+    let (server, log) = Server::start_logged("stall", &args);
+    let mut c = server.client();
+    c.subscribe_state().unwrap();
+
+    // Stalled at the first step: one event, however many ticks it lasts.
+    let first = c.wait_stats_where(WAIT, |s| s.stalled == 1).unwrap();
+    assert_eq!(first.stalls, 1, "{first:?}");
+    let later = c
+        .wait_stats_where(WAIT, |s| s.tick >= first.tick + 40)
+        .unwrap();
+    assert_eq!(later.stalled, 1, "still stalled: {later:?}");
+    assert_eq!(later.stalls, 1, "one event, not one per tick: {later:?}");
+    assert_eq!(later.rejected_steps, 1, "{later:?}");
+    assert_eq!((later.steps, later.sim_time), (0, 0.0), "{later:?}");
+    assert!(later.energy.is_finite() && (later.energy - 0.5).abs() < 1e-12);
+    // The last good state (the initial one) is still published every tick, unchanged.
+    let s = c
+        .wait_state_where(WAIT, |s| s.header.tick >= later.tick)
+        .unwrap();
+    assert_eq!(s.header.steps, 0);
+    assert_eq!(s.particles[0].position, [0.0; 3]);
+    assert_eq!(s.particles[0].velocity, [1.0, 0.0, 0.0]);
+    let t = s.header.tick;
+    let s = c.wait_state_where(WAIT, |s| s.header.tick > t).unwrap();
+    assert_eq!(s.particles[0].velocity, [1.0, 0.0, 0.0]);
+
+    // A drag changes the scene: the core clears the stall and retries, which stalls again
+    // (a new event); so does its release, and a reset.
+    let drag = c.drag_force(0, [1.0, 0.0, 0.0]).unwrap();
+    let st = c
+        .wait_stats_where(WAIT, |s| s.active_drags == 1 && s.stalls == 2)
+        .unwrap();
+    assert_eq!(st.stalled, 1);
+    c.release(drag).unwrap();
+    c.wait_stats_where(WAIT, |s| s.active_drags == 0 && s.stalls == 3)
+        .unwrap();
+    c.reset().unwrap();
+    let st = c.wait_stats_where(WAIT, |s| s.stalls == 4).unwrap();
+    assert_eq!((st.stalled, st.steps), (1, 0), "{st:?}");
+
+    // A stable h (h k = 0.5): `set` rebuilds the simulation, which steps again.
+    let set = c.set("integrator.dt=0.05").unwrap();
+    let st = c
+        .wait_stats_where(WAIT, |s| s.stalled == 0 && s.steps >= 10)
+        .unwrap();
+    assert_eq!(st.stalls, 4, "{st:?}");
+    assert_eq!(st.rejected_steps, 4, "{st:?}");
+    let s = c
+        .wait_state_where(WAIT, |s| {
+            s.header.generation == set.generation && s.header.steps >= 10
+        })
+        .unwrap();
+    let v = s.particles[0].velocity[0];
+    let exact = (1.0f64 - 0.05 * 10.0).powi(s.header.steps as i32);
+    assert!(
+        (v - exact).abs() <= 1e-12,
+        "v = {v}, explicit Euler gives {exact}"
+    );
+
+    // Unstable again: a fifth event; then a load of the stable scene runs.
+    c.set("integrator.dt=100").unwrap();
+    let st = c
+        .wait_stats_where(WAIT, |s| s.stalled == 1 && s.stalls == 5)
+        .unwrap();
+    let frozen = st.steps;
+    let loaded = c.load_path(decay.to_str().unwrap()).unwrap();
+    let st = c
+        .wait_stats_where(WAIT, |s| {
+            s.generation == loaded.generation && s.stalled == 0 && s.steps >= 10
+        })
+        .unwrap();
+    assert_eq!(st.stalls, 5, "{st:?}");
+    assert!(frozen >= 10, "the stall kept the steps it had: {frozen}");
+
+    // One line on stderr per stall event, with the core's message.
+    drop(c);
+    drop(server);
+    let text = std::fs::read_to_string(&log).unwrap();
+    let lines: Vec<_> = text.lines().filter(|l| l.contains("stalled:")).collect();
+    assert_eq!(lines.len(), 5, "one line per stall event:\n{text}");
+    for l in &lines {
+        assert!(
+            l.contains("step ") && l.contains("t = ") && l.contains("energy rise check failed"),
+            "{l}"
+        );
+    }
+    let _ = std::fs::remove_file(&log);
+}

@@ -109,10 +109,24 @@ impl Server {
     }
 
     pub fn start_in(ns: &str, args: &[&str]) -> Server {
+        Self::start_with_stderr(ns, args, Stdio::inherit())
+    }
+
+    /// As [`Server::start`], with the server's stderr written to a file (returned), for tests
+    /// that check what the server logs.
+    pub fn start_logged(tag: &str, args: &[&str]) -> (Server, PathBuf) {
+        let ns = namespace(tag);
+        let log = std::env::temp_dir().join(format!("keel-test-{ns}.stderr"));
+        let file = std::fs::File::create(&log).expect("creating the server's log file");
+        (Self::start_with_stderr(&ns, args, Stdio::from(file)), log)
+    }
+
+    fn start_with_stderr(ns: &str, args: &[&str], stderr: Stdio) -> Server {
         let child = Command::new(server_bin())
             .args(["run", "--namespace", ns])
             .args(args)
             .stdin(Stdio::null())
+            .stderr(stderr)
             .spawn()
             .expect("starting keel-server");
         let s = Server {
