@@ -166,6 +166,7 @@ fn write_record(
                     "converged": r.converged,
                     "at_rounding_floor": r.at_rounding_floor,
                     "line_search_cuts": r.line_search_cuts,
+                    "projected": r.projected,
                     "assemble_ms": r.assemble_seconds * 1e3,
                     "solve_ms": r.solve_seconds * 1e3,
                     "setup_ms": r.setup_seconds * 1e3,

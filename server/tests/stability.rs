@@ -32,9 +32,6 @@ thread_local! {
     static DONE: std::cell::RefCell<Vec<Row>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-/// The suite's Newton iteration cap (the core's default is 8).
-const NEWTON_CAP: &str = "30";
-
 /// One row of the report.
 #[derive(Clone, Debug, Default)]
 struct Row {
@@ -89,20 +86,6 @@ fn load(text: &str, origin: &str, sets: &[&str]) -> Scene {
 
 impl Harness {
     fn new(name: &str, scene: Scene) -> Harness {
-        // Newton on these scenes converges linearly (the Jacobian leaves out the damping's
-        // dependence on x and clamps compressed springs): give it room, unless a case caps it.
-        let capped = scene
-            .table
-            .get("integrator")
-            .and_then(|t| t.get("newton_max_iterations"))
-            .is_some();
-        let scene = if capped {
-            scene
-        } else {
-            scene
-                .with_value("integrator.newton_max_iterations", NEWTON_CAP)
-                .unwrap()
-        };
         let sim = scene.build().unwrap_or_else(|e| panic!("{name}: {e}"));
         let initial = scene.initial_state();
         let n = initial.len();
@@ -814,6 +797,11 @@ fn stiffness_sweep(m: &str) -> Row {
     sweep(m, &[2, 4, 6, 8], "1e2..1e8")
 }
 
+/// bdf2 below its known limit at k = 1e8 (see KNOWN_BUGS).
+fn stiffness_sweep_low(m: &str) -> Row {
+    sweep(m, &[2, 4, 6], "1e2..1e6")
+}
+
 /// The top of the sweep, k = 1e10 and 1e12 N/m (h^2 k/m up to 3.6e13 on the cloth at
 /// h = 1 s, 1e21 on the chain's 1e-9 kg masses): every step advances, finite and within the
 /// budget, but Newton misses its tolerance on a few steps (a known limit, docs/stability.md).
@@ -856,11 +844,9 @@ fn sweep(m: &str, exponents: &[i32], label: &str) -> Row {
                 for n in 0..steps {
                     let r = c.step();
                     assert!(!r.rejected && !r.stalled, "{name}: step {n} refused: {r:?}");
-                    // Converged, or stopped at the rounding floor of E (mass ratio 1e9).
-                    if !(r.converged || r.at_rounding_floor) {
-                        unconverged.push(format!("{name} step {n}"));
+                    if !r.converged {
+                        unconverged.push(format!("{name} step {n}: {r:?}"));
                     }
-                    row.floor += (!r.converged && r.at_rounding_floor) as usize;
                 }
                 let t = c.sim.time();
                 let want = steps as f64 * c.sim.dt();
@@ -985,6 +971,11 @@ const CASES: &[Case] = &[
         run: stiffness_sweep,
     },
     Case {
+        name: "stiffness sweep to 1e6",
+        variants: &["bdf2"],
+        run: stiffness_sweep_low,
+    },
+    Case {
         name: "stiffness 1e10..1e12",
         variants: IMPLICIT,
         run: stiffness_top,
@@ -1080,6 +1071,11 @@ const CASES: &[Case] = &[
 /// `cargo test` stays green until the core is fixed; `-- --ignored` shows them failing.
 const KNOWN_BUGS: &[(&str, &str, &str)] = &[
     (
+        "stiffness sweep",
+        "bdf2",
+        "bdf2 at k = 1e8 N/m, h = 1 s: every step advances, but Newton misses its tolerance on 2 steps (cloth step 1, chain step 2) after every retry",
+    ),
+    (
         "stiffness 1e10..1e12",
         "implicit-euler",
         "k = 1e10..1e12 N/m at h = 1 s: steps advance, finite and within budget, but Newton (the retry) does not reach its tolerance on some",
@@ -1127,8 +1123,19 @@ fn stiffness_1e2_to_1e8_h_1e_6_to_1_mass_ratio_1e9() {
 }
 
 #[test]
+fn stiffness_1e2_to_1e6_bdf2() {
+    run_case("stiffness sweep to 1e6", false);
+}
+
+#[test]
+#[ignore = "known core limit: bdf2's Newton unconverged on 2 steps at k = 1e8, h = 1 s (docs/stability.md)"]
+fn bug_bdf2_unconverged_at_k_1e8_h_1() {
+    run_case("stiffness sweep", true);
+}
+
+#[test]
 #[ignore = "known core limit: Newton unconverged on some steps at k >= 1e10 (docs/stability.md)"]
-fn stiffness_1e10_to_1e12_h_1e_6_to_1() {
+fn bug_newton_unconverged_at_k_1e10_to_1e12() {
     run_case("stiffness 1e10..1e12", true);
 }
 

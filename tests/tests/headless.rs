@@ -2,28 +2,27 @@
 
 mod common;
 
-use std::process::Command;
+use std::process::{Command, Output};
 
 use common::*;
+
+/// `keel-server simulate` on decay-1d under explicit Euler at h = `dt`, 50 steps.
+fn simulate_decay_explicit(dt: &str) -> Output {
+    Command::new(server_bin())
+        .args(["simulate", "--scene"])
+        .arg(scene("decay-1d.toml"))
+        .args(["--set", "integrator.method=\"explicit-euler\"", "--dt", dt])
+        .args(["--steps", "50"])
+        .env("RUST_BACKTRACE", "1")
+        .output()
+        .expect("running keel-server simulate")
+}
 
 #[test]
 fn a_stalled_headless_run_exits_non_zero_naming_the_step_the_time_and_the_check() {
     // decay-1d (v' = -10 v) under explicit Euler at h = 100 s: unstable at every substep of
     // the guards' retries (h / 64 = 1.6 s > 0.2 s), so step 1 fails every fallback.
-    let out = Command::new(server_bin())
-        .args(["simulate", "--scene"])
-        .arg(scene("decay-1d.toml"))
-        .args([
-            "--set",
-            "integrator.method=\"explicit-euler\"",
-            "--dt",
-            "100",
-            "--steps",
-            "50",
-        ])
-        .env("RUST_BACKTRACE", "1")
-        .output()
-        .expect("running keel-server simulate");
+    let out = simulate_decay_explicit("100");
     let err = stderr(&out);
     assert_eq!(out.status.code(), Some(1), "{err}");
     let last = err.lines().last().unwrap_or_default();
@@ -55,19 +54,7 @@ fn a_stalled_headless_run_exits_non_zero_naming_the_step_the_time_and_the_check(
     assert!(r["solver"]["line_search_cuts"].is_u64(), "{r}");
 
     // A stable h runs to its end, exit 0.
-    let ok = Command::new(server_bin())
-        .args(["simulate", "--scene"])
-        .arg(scene("decay-1d.toml"))
-        .args([
-            "--set",
-            "integrator.method=\"explicit-euler\"",
-            "--dt",
-            "0.05",
-            "--steps",
-            "50",
-        ])
-        .output()
-        .unwrap();
+    let ok = simulate_decay_explicit("0.05");
     assert!(ok.status.success(), "{}", stderr(&ok));
     assert_eq!(String::from_utf8(ok.stdout).unwrap().lines().count(), 51);
 }

@@ -38,8 +38,8 @@ pub struct Runtime {
     pub generation: u64,
     pub tick: u64,
     pub rejected_controls: u64,
-    rejected_steps: u64,
-    /// Times the simulation entered the stalled state (see [`Runtime::stalled`]).
+    /// Times the simulation entered the stalled state (see [`Runtime::stalled`]); a refused
+    /// step always stalls, so this is also the count of refused steps.
     stalls: u64,
     last_report: StepReport,
     last_step_seconds: f64,
@@ -126,7 +126,6 @@ impl Runtime {
                     // A new stall event (a refused step always stalls): counted and logged
                     // once; the ticks it lasts take no step and count nothing.
                     self.stalls += 1;
-                    self.rejected_steps += 1;
                     eprintln!(
                         "keel-server: tick {}: stalled: {stall}; the last good state is kept \
                          until a drag, set, load or reset changes the scene",
@@ -187,7 +186,7 @@ impl Runtime {
             rejected_drags: self.drags.rejected,
             rejected_controls: self.rejected_controls,
             expired_drags: self.drags.expired,
-            rejected_steps: self.rejected_steps + self.publisher.refused_states,
+            rejected_steps: self.stalls + self.publisher.refused_states,
             stalls: self.stalls,
         }
     }
@@ -269,7 +268,6 @@ pub fn serve(
         generation,
         tick: 0,
         rejected_controls: 0,
-        rejected_steps: 0,
         stalls: 0,
         last_report: StepReport::default(),
         last_step_seconds: 0.0,

@@ -464,8 +464,10 @@ impl Integrator {
             }
             let Some((e_new, mag_new)) = accepted else {
                 // No decrease along delta: E is at its rounding floor (the decrease Newton
-                // predicts is within a few orders of it), or delta is wrong.
-                report.at_rounding_floor = 0.5 * lambda2 <= 1e6 * e_floor;
+                // predicts is within a few times it: converged as far as E can tell, as at
+                // the floor of g above), or delta is wrong (unconverged).
+                converged = 0.5 * lambda2 <= 4.0 * e_floor;
+                report.at_rounding_floor = converged;
                 break;
             };
             for i in 0..s.len() {

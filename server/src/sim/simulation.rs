@@ -46,6 +46,9 @@ pub struct Simulation {
     inertia_share: Vec<f64>,
     /// The energy the current step started from (the guards' per-step check).
     step_start: StepStart,
+    /// The energy of the current state when known (the last step's), so that the next step
+    /// does not evaluate it again; cleared when the state or the drags change from outside.
+    known_energy: Option<f64>,
 }
 
 impl Simulation {
@@ -158,6 +161,7 @@ impl Simulation {
             spare_springs: Vec::with_capacity(MAX_DRAGS),
             inertia_share: inertia_shares(&state, &effects.couplings()),
             step_start: StepStart::default(),
+            known_energy: None,
             dt: spec.integrator.dt,
             substeps: spec.integrator.substeps,
             warm_start: spec.solver.warm_start,
@@ -188,7 +192,7 @@ impl Simulation {
             return StepReport {
                 rejected: true,
                 stalled: true,
-                energy: self.energy(),
+                energy: self.known_energy.unwrap_or_else(|| self.energy()),
                 over_stability_limit: self
                     .explicit_step_limit()
                     .is_some_and(|limit| self.dt > limit),
@@ -198,7 +202,7 @@ impl Simulation {
         self.last_good.copy_motion_from(&self.state);
         self.step_start = StepStart {
             judged: true,
-            energy: self.energy(),
+            energy: self.known_energy.unwrap_or_else(|| self.energy()),
             kinetic: self.state.kinetic_energy(),
             work: 0.0,
         };
@@ -259,12 +263,13 @@ impl Simulation {
             report.rejected = true;
             report.stalled = true;
             report.converged = false;
-            energy = self.energy();
+            energy = self.step_start.energy;
         } else {
             self.time += self.dt;
             self.steps += 1;
         }
         report.energy = energy;
+        self.known_energy = Some(energy);
         report
     }
 
@@ -481,6 +486,7 @@ impl Simulation {
         self.watch = start_watch(&self.effects, &self.state, self.rates);
         self.watch_origin.copy_from_slice(&self.state.x);
         self.stall = None;
+        self.known_energy = None;
     }
 
     /// The guards' energy bookkeeping (budget and scale).
@@ -550,6 +556,7 @@ impl Simulation {
         let work = self.drag_potential() - before;
         self.watch.budget += work;
         self.stall = None;
+        self.known_energy = None;
     }
 
     fn drag_potential(&self) -> f64 {
