@@ -4,10 +4,13 @@
 //! streaming read of the same bytes, measured in the same run.
 //! Also: what a scene does not list costs nothing (particle-on-line vs. cloth machinery), and
 //! (`newton`) what implicit-newton and bdf2 cost against implicit-euler, on the cloths and on
-//! the stiff cases of sim/tests/stability.rs: ms/step, steps/s, Newton and CG iterations.
+//! the stiff cases of sim/tests/stability.rs: ms/step, steps/s, Newton and CG iterations;
+//! (`rosenbrock`) what a stage of ros34pw2 and rodas4 costs beyond the first.
 //!
-//! cargo bench -p keel-sim --bench step [-- FILTER]   (FILTER matches a row's label;
-//! `strain` runs the correctness check against h/10)
+//! cargo bench -p keel-sim --bench step [-- FILTER]   (FILTER matches a row's label, its end
+//! if it ends in '$';
+//! `strain` runs the correctness check against h/10; KEEL_BENCH_STEPS=N measures exactly N
+//! steps per row, e.g. for `valgrind --tool=callgrind`)
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -104,6 +107,15 @@ fn label(c: &Case) -> String {
 
 fn bench_cloth(c: &Case) -> Row {
     let (n, solver, warm, measure, budget) = (c.n, c.solver, c.warm, c.measure, c.budget);
+    // KEEL_BENCH_STEPS=N: exactly N measured steps whatever they take (for instruction
+    // counts under valgrind, where the time budget would cut the run short).
+    let (measure, budget) = match std::env::var("KEEL_BENCH_STEPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+    {
+        Some(steps) => (steps, Duration::MAX),
+        None => (measure, budget),
+    };
     let sets = sets(n, solver, c.preconditioner, c.tolerance, c.threads);
     let mut sim = scene("cloth-100", &sets).build().unwrap();
     for _ in 0..warm {
@@ -320,9 +332,76 @@ fn newton_table(want: &dyn Fn(&str) -> bool) {
     }
 }
 
+/// The Rosenbrock methods against the one-stage implicit Euler on cloth-100 (warm start,
+/// after a warm-up, multigrid at the scene's tolerance): ms/step, the assembly, setup and
+/// solve parts, CG iterations and setups per step, and what each stage beyond the first costs
+/// as a share of the one-stage step ((ms - ms_euler) / (stages - 1) / ms_euler).
+fn rosenbrock_table(want: &dyn Fn(&str) -> bool) {
+    if !want("rosenbrock") {
+        return;
+    }
+    println!();
+    println!("## Rosenbrock: a stage beyond the first against a one-stage implicit-Euler step (cloth-100, multigrid, tol 1e-2, median ms/step after 30 warm-up steps)");
+    println!("| case | integrator | stages | ms/step | assembly ms | solve ms | of which setup ms | CG iterations/step | setups/step | per extra stage / one-stage step |");
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    for n in [32usize, 100] {
+        let mut euler_ms = f64::NAN;
+        for (method, stages) in [("implicit-euler", 1usize), ("ros34pw2", 4), ("rodas4", 6)] {
+            let sets = vec![
+                format!("cloth.nx={n}"),
+                format!("cloth.ny={n}"),
+                format!("integrator.method={method}"),
+            ];
+            let mut sim = scene("cloth-100", &sets).build().unwrap();
+            for _ in 0..30 {
+                sim.step();
+            }
+            let setups0 = sim.solver().setups();
+            let steps = if n == 32 { 200 } else { 40 };
+            let (mut ms, mut asm, mut sol, mut setup, mut its) =
+                (Vec::new(), Vec::new(), Vec::new(), Vec::new(), 0u64);
+            for _ in 0..steps {
+                let t = Instant::now();
+                let r = black_box(sim.step());
+                ms.push(t.elapsed().as_secs_f64() * 1e3);
+                asm.push(r.assemble_seconds * 1e3);
+                sol.push(r.solve_seconds * 1e3);
+                setup.push(r.setup_seconds * 1e3);
+                its += r.iterations as u64;
+            }
+            let setups = (sim.solver().setups() - setups0) as f64 / steps as f64;
+            let m = median(&mut ms);
+            if stages == 1 {
+                euler_ms = m;
+            }
+            let extra = if stages > 1 {
+                format!(
+                    "{:.0}%",
+                    100.0 * (m - euler_ms) / (stages - 1) as f64 / euler_ms
+                )
+            } else {
+                "-".to_string()
+            };
+            println!(
+                "| cloth-100 at {n}x{n} | {method} | {stages} | {m:.2} | {:.2} | {:.2} | {:.2} | {:.1} | {setups:.2} | {extra} |",
+                median(&mut asm),
+                median(&mut sol),
+                median(&mut setup),
+                its as f64 / steps as f64,
+            );
+        }
+    }
+}
+
 fn main() {
     let filter: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with('-'));
-    let want = |label: &str| filter.as_ref().is_none_or(|f| label.contains(f.as_str()));
+    // A FILTER ending in '$' must match the end of the label (one row of a pair of twins).
+    let want = |label: &str| {
+        filter.as_ref().is_none_or(|f| match f.strip_suffix('$') {
+            Some(end) => label.ends_with(end),
+            None => label.contains(f.as_str()),
+        })
+    };
 
     println!("## What a scene does not list costs nothing (ns/step, best of 5)");
     println!("| scene | ns/step |");
@@ -428,6 +507,7 @@ fn main() {
     }
 
     newton_table(&want);
+    rosenbrock_table(&want);
 
     if want("strain") {
         println!();
