@@ -342,8 +342,8 @@ fn rosenbrock_table(want: &dyn Fn(&str) -> bool) {
     }
     println!();
     println!("## Rosenbrock: a stage beyond the first against a one-stage implicit-Euler step (cloth-100, multigrid, tol 1e-2, median ms/step after 30 warm-up steps)");
-    println!("| case | integrator | stages | ms/step | assembly ms | solve ms | of which setup ms | CG iterations/step | setups/step | per extra stage / one-stage step |");
-    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    println!("| case | integrator | stages | ms/step | assembly ms | solve ms | of which setup ms | CG iterations/step | setups/step | retries | per extra stage / one-stage step |");
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for n in [32usize, 100] {
         let mut euler_ms = f64::NAN;
         for (method, stages) in [("implicit-euler", 1usize), ("ros34pw2", 4), ("rodas4", 6)] {
@@ -360,6 +360,7 @@ fn rosenbrock_table(want: &dyn Fn(&str) -> bool) {
             let steps = if n == 32 { 200 } else { 40 };
             let (mut ms, mut asm, mut sol, mut setup, mut its) =
                 (Vec::new(), Vec::new(), Vec::new(), Vec::new(), 0u64);
+            let mut retries = 0;
             for _ in 0..steps {
                 let t = Instant::now();
                 let r = black_box(sim.step());
@@ -368,6 +369,7 @@ fn rosenbrock_table(want: &dyn Fn(&str) -> bool) {
                 sol.push(r.solve_seconds * 1e3);
                 setup.push(r.setup_seconds * 1e3);
                 its += r.iterations as u64;
+                retries += r.retries;
             }
             let setups = (sim.solver().setups() - setups0) as f64 / steps as f64;
             let m = median(&mut ms);
@@ -383,7 +385,7 @@ fn rosenbrock_table(want: &dyn Fn(&str) -> bool) {
                 "-".to_string()
             };
             println!(
-                "| cloth-100 at {n}x{n} | {method} | {stages} | {m:.2} | {:.2} | {:.2} | {:.2} | {:.1} | {setups:.2} | {extra} |",
+                "| cloth-100 at {n}x{n} | {method} | {stages} | {m:.2} | {:.2} | {:.2} | {:.2} | {:.1} | {setups:.2} | {retries} | {extra} |",
                 median(&mut asm),
                 median(&mut sol),
                 median(&mut setup),

@@ -175,6 +175,41 @@ impl Linearization<'_> {
         }
     }
 
+    /// A pair interaction along a unit axis u: df/dx = kt I + ku u u^T (as k in `pair_x`),
+    /// df/dv = dv u u^T. The block is built from the six products u_r u_c, so it is exactly
+    /// symmetric, and (df/dx) w takes one dot product.
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    pub fn pair_axis(
+        &mut self,
+        i: usize,
+        j: usize,
+        slots: &PairSlots,
+        u: &Vec3,
+        kt: f64,
+        ku: f64,
+        dv: f64,
+    ) {
+        if !self.products_only {
+            let (a, b) = (kt * self.cx, ku * self.cx + dv * self.cv);
+            let (xx, yy, zz) = (u.x * u.x * b + a, u.y * u.y * b + a, u.z * u.z * b + a);
+            let (xy, xz, yz) = (u.x * u.y * b, u.x * u.z * b, u.y * u.z * b);
+            #[rustfmt::skip]
+            let m = Mat3::new(
+                xx, xy, xz,
+                xy, yy, yz,
+                xz, yz, zz,
+            );
+            self.pair(slots, &m);
+        }
+        if let Some(w) = self.w {
+            let dw = w[i] - w[j];
+            let kw = dw * kt + u * (ku * u.dot(&dw));
+            self.dfdx_w[i] += kw;
+            self.dfdx_w[j] -= kw;
+        }
+    }
+
     #[inline]
     fn pair(&mut self, slots: &PairSlots, b: &Mat3) {
         *self.matrix.block_mut(slots.ii as usize) += b;

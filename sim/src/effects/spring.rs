@@ -141,6 +141,21 @@ impl Springs {
         }
     }
 
+    /// The transverse stiffness of a spring of length l as a fraction of k (its exact value
+    /// 1 - L/l, negative under compression, as the projection keeps it).
+    #[inline]
+    fn transverse(&self, s: &Spring, l: f64, lin: &Linearization) -> f64 {
+        // Under compression the exact Hessian's transverse eigenvalue k (1 - L/l) is
+        // negative. Projected to 0 it keeps the system matrix SPD; with an inertia share it
+        // is kept as far as the ends' inertia allows.
+        let exact = 1.0 - s.rest / l;
+        match lin.projection {
+            Projection::Clamp => exact.max(0.0),
+            Projection::Share(share) => exact.max(-keepable(share[s.i], share[s.j], -lin.cx, s.k)),
+            Projection::Exact => exact,
+        }
+    }
+
     /// Force on particle i (f_j is its negative).
     fn force(s: &Spring, st: &State) -> Vec3 {
         let (d, l, u) = direction(s, &st.x);
@@ -175,6 +190,31 @@ impl Effect for Springs {
     fn linearize(&self, st: &State, lin: &mut Linearization) {
         for (s, slots) in self.springs.iter().zip(&self.slots) {
             let (d, l, u) = direction(s, &st.x);
+            if let (Some(u), None) = (u, lin.frame) {
+                // The common case, damping along the spring's own direction: both blocks are
+                // a I + b u u^T, so the pair's block is too, written from six products.
+                let transverse = self.transverse(s, l, lin);
+                let dv = st.v[s.i] - st.v[s.j];
+                let fe = if s.rest == 0.0 {
+                    -d * s.k
+                } else {
+                    -u * (s.k * (l - s.rest))
+                };
+                let fi = fe - u * (s.damping * dv.dot(&u));
+                lin.f[s.i] += fi;
+                lin.f[s.j] -= fi;
+                // kx = -k ((1 - t) u u^T + t I), dvv = -c u u^T.
+                lin.pair_axis(
+                    s.i,
+                    s.j,
+                    slots,
+                    &u,
+                    -s.k * transverse,
+                    -s.k * (1.0 - transverse),
+                    -s.damping,
+                );
+                continue;
+            }
             // The damping's direction: at the frame when one is given (Linearization::frame).
             let ud = match lin.frame {
                 Some(frame) => direction(s, frame).2,
@@ -186,14 +226,7 @@ impl Effect for Springs {
                     // Under compression the exact Hessian's transverse eigenvalue k (1 - L/l)
                     // is negative. Projected to 0 it keeps the system matrix SPD; with an
                     // inertia share it is kept as far as the ends' inertia allows.
-                    let exact = 1.0 - s.rest / l;
-                    let transverse = match lin.projection {
-                        Projection::Clamp => exact.max(0.0),
-                        Projection::Share(share) => {
-                            exact.max(-keepable(share[s.i], share[s.j], -lin.cx, s.k))
-                        }
-                        Projection::Exact => exact,
-                    };
+                    let transverse = self.transverse(s, l, lin);
                     let kx = -(uu + (Mat3::identity() - uu) * transverse) * s.k;
                     let f = if s.rest == 0.0 {
                         -d * s.k
