@@ -151,8 +151,9 @@ impl BlockMatrix {
         for (i, yi) in (first..).zip(y.iter_mut()) {
             let (a, b) = (self.row_start[i] as usize, self.row_start[i + 1] as usize);
             let mut acc = Vec3::zeros();
-            for k in a..b {
-                acc += self.blocks[k] * x[self.cols[k] as usize];
+            // Zipped slices: only the gather from x is bounds-checked.
+            for (blk, &j) in self.blocks[a..b].iter().zip(&self.cols[a..b]) {
+                acc += blk * x[j as usize];
             }
             *yi = acc;
         }

@@ -743,28 +743,36 @@ fn galerkin_row<T: Real>(
 fn presmooth_and_residual<T: Real>(f: &mut Level<T>) {
     let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
     let (b, x, r) = (&f.b, &mut f.x, &mut f.r);
-    let residual = |i: usize, x: &[V4<T>]| {
-        let mut s = V4::default();
-        for k in csr.diag[i] as usize + 1..csr.rows[i + 1] as usize {
-            s = a[k].sub_mul(&s, &x[csr.cols[k] as usize]);
-        }
-        s
-    };
     let lag = csr.reach;
     for i in 0..f.n {
-        let mut s = b[i];
-        for k in csr.rows[i] as usize..csr.diag[i] as usize {
-            s = a[k].sub_mul(&s, &x[csr.cols[k] as usize]);
-        }
-        x[i] = dinv[i].mul(&s);
+        let (r0, d) = (csr.rows[i] as usize, csr.diag[i] as usize);
+        x[i] = dinv[i].mul(&row_sub(b[i], &a[r0..d], &csr.cols[r0..d], x));
         if i >= lag {
-            r[i - lag] = residual(i - lag, x);
+            r[i - lag] = upper_residual(csr, a, i - lag, x);
         }
     }
     let tail = f.n.saturating_sub(lag);
     for (i, ri) in r.iter_mut().enumerate().skip(tail) {
-        *ri = residual(i, x);
+        *ri = upper_residual(csr, a, i, x);
     }
+}
+
+/// s - sum_k blocks[k] x[cols[k]]: a row's part of a sweep (the blocks and their columns as
+/// zipped slices, so only the gather from x is bounds-checked).
+#[inline(always)]
+fn row_sub<T: Real>(s: V4<T>, blocks: &[Block<T>], cols: &[u32], x: &[V4<T>]) -> V4<T> {
+    let mut s = s;
+    for (blk, &j) in blocks.iter().zip(cols) {
+        s = blk.sub_mul(&s, &x[j as usize]);
+    }
+    s
+}
+
+/// -sum_{j > i} A_ij x_j: row i's residual after a forward sweep from zero.
+#[inline(always)]
+fn upper_residual<T: Real>(csr: &Csr, a: &[Block<T>], i: usize, x: &[V4<T>]) -> V4<T> {
+    let (d, r1) = (csr.diag[i] as usize + 1, csr.rows[i + 1] as usize);
+    row_sub(V4::default(), &a[d..r1], &csr.cols[d..r1], x)
 }
 
 /// A backward block Gauss-Seidel sweep, x_i = D_i^-1 (b_i - sum_{j != i} A_ij x_j) for i from
@@ -773,13 +781,13 @@ fn backward_gauss_seidel<T: Real>(f: &mut Level<T>) {
     let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
     let (b, x) = (&f.b, &mut f.x);
     for i in (0..f.n).rev() {
-        let mut s = b[i];
-        for k in csr.rows[i] as usize..csr.diag[i] as usize {
-            s = a[k].sub_mul(&s, &x[csr.cols[k] as usize]);
-        }
-        for k in csr.diag[i] as usize + 1..csr.rows[i + 1] as usize {
-            s = a[k].sub_mul(&s, &x[csr.cols[k] as usize]);
-        }
+        let (r0, d, r1) = (
+            csr.rows[i] as usize,
+            csr.diag[i] as usize,
+            csr.rows[i + 1] as usize,
+        );
+        let s = row_sub(b[i], &a[r0..d], &csr.cols[r0..d], x);
+        let s = row_sub(s, &a[d + 1..r1], &csr.cols[d + 1..r1], x);
         x[i] = dinv[i].mul(&s);
     }
 }
