@@ -152,6 +152,12 @@ impl<T: Real> Block<T> {
         V4(s.0 - self.mul(x).0)
     }
 
+    fn transpose(&self) -> Self {
+        let c = self.0.map(T::lanes);
+        let col = |r: usize| T::pack([c[0][r], c[1][r], c[2][r], T::default()]);
+        Block([col(0), col(1), col(2)])
+    }
+
     #[inline(always)]
     fn add_scaled(&mut self, w: T, b: &Block<T>) {
         let w = T::splat(w);
@@ -222,7 +228,9 @@ impl Csr {
 ///
 /// A_c = P^T A P is computed a fine row at a time: row i of A P gathers into a few local
 /// accumulators (one per coarse column it reaches), which are then scattered, weighted, into
-/// the coarse rows of i's parents. A P never goes to memory.
+/// the coarse rows of i's parents. A P never goes to memory. A_c is symmetric: only its upper
+/// triangle is accumulated, and each block below the diagonal is then the transpose of its
+/// mirror (half the scatter, and A_c exactly symmetric).
 struct Transfer<T: Real> {
     /// The parents of fine node i are `parents[parent_start[i]..parent_start[i + 1]]`.
     parent_start: Vec<u32>,
@@ -231,8 +239,13 @@ struct Transfer<T: Real> {
     local_start: Vec<u32>,
     /// For each fine block k and each parent of its column, in order: the local accumulator.
     gather: Vec<u16>,
-    /// For each fine row, each local accumulator, each parent of the row: the coarse slot.
-    scatter: Vec<u32>,
+    /// Row i's scatter is `scatter[scatter_start[i]..scatter_start[i + 1]]`: (local
+    /// accumulator, index among the row's parents, coarse slot), for the coarse blocks on and
+    /// above the diagonal only.
+    scatter_start: Vec<u32>,
+    scatter: Vec<(u16, u16, u32)>,
+    /// (slot below the diagonal, slot of its transpose above it) of every coarse block below.
+    mirror: Vec<(u32, u32)>,
     acc: Vec<Block<T>>,
 }
 
@@ -475,7 +488,7 @@ impl<T: Real> Levels<T> {
             if let Some(coarse) = coarse.as_deref_mut() {
                 coarse.fill(Block::default());
             }
-            let (mut g, mut s) = (0usize, 0usize);
+            let mut g = 0usize;
             for i in 0..level.n {
                 if l == 0 {
                     let m = mass.get(i).copied().unwrap_or(0.0);
@@ -484,7 +497,12 @@ impl<T: Real> Levels<T> {
                 let d = level.a[level.csr.diag[i] as usize].get();
                 level.dinv[i] = Block::of(&d.try_inverse().unwrap_or_else(Mat3::identity));
                 if let (Some(t), Some(coarse)) = (level.down.as_mut(), coarse.as_deref_mut()) {
-                    galerkin_row(t, &level.csr, &level.a, coarse, i, (&mut g, &mut s));
+                    galerkin_row(t, &level.csr, &level.a, coarse, i, &mut g);
+                }
+            }
+            if let (Some(t), Some(coarse)) = (level.down.as_ref(), coarse) {
+                for &(below, above) in &t.mirror {
+                    coarse[below as usize] = coarse[above as usize].transpose();
                 }
             }
         }
@@ -650,18 +668,55 @@ impl<T: Real> Transfer<T> {
             local_start.push(local_start.last().unwrap() + local.len() as u32);
         }
         let coarse = BlockMatrix::try_from_couplings(coarse_n, &pairs)?;
-        let mut scatter = try_with_capacity(pairs.len(), &what)?;
-        scatter.extend(
-            pairs
-                .iter()
-                .map(|&(ic, jc)| coarse.slot(ic, jc).expect("declared") as u32),
-        );
+        // The scatter of the upper triangle, row by row in the order `pairs` was made (each
+        // local accumulator, each parent of the row).
+        let mut scatter_start = try_with_capacity(node_parents.len() + 1, &what)?;
+        scatter_start.push(0u32);
+        let mut scatter = try_with_capacity(pairs.len() / 2 + node_parents.len(), &what)?;
+        let mut at = 0;
+        for (i, row_parents) in node_parents.iter().enumerate() {
+            let locals = (local_start[i + 1] - local_start[i]) as usize;
+            let count = if row_parents.is_empty() { 0 } else { locals };
+            for l in 0..count {
+                for p in 0..row_parents.len() {
+                    let (ic, jc) = pairs[at];
+                    at += 1;
+                    if ic <= jc {
+                        let slot = coarse.slot(ic, jc).expect("declared") as u32;
+                        if scatter.len() == scatter.capacity() {
+                            scatter
+                                .try_reserve(scatter.len().max(64))
+                                .map_err(|_| format!("out of memory: {what}"))?;
+                        }
+                        scatter.push((l as u16, p as u16, slot));
+                    }
+                }
+            }
+            scatter_start.push(scatter.len() as u32);
+        }
+        debug_assert_eq!(at, pairs.len());
+        let mut mirror = try_with_capacity(coarse.block_count() / 2, &what)?;
+        for r in 0..coarse_n {
+            let (a, b) = (
+                coarse.row_start()[r] as usize,
+                coarse.row_start()[r + 1] as usize,
+            );
+            for k in a..b {
+                let c = coarse.cols()[k];
+                if (c as usize) < r {
+                    let above = coarse.slot(c, r as u32).expect("symmetric structure") as u32;
+                    mirror.push((k as u32, above));
+                }
+            }
+        }
         let transfer = Transfer {
             parent_start,
             parents,
             local_start,
             gather,
+            scatter_start,
             scatter,
+            mirror,
             acc: try_filled(max_local, Block::default(), &what)?,
         };
         Ok(Some((transfer, Csr::of(&coarse)?)))
@@ -700,36 +755,40 @@ fn fill_row<T: Real>(
 }
 
 /// Row i's part of A_c = P^T A P: row i of A P into the local accumulators, then each,
-/// weighted, into the coarse rows of i's parents. `cursor` walks the gather and scatter plans.
+/// weighted, into the coarse rows of i's parents (on and above the diagonal). `g` walks the
+/// gather plan.
 fn galerkin_row<T: Real>(
     t: &mut Transfer<T>,
     csr: &Csr,
     a: &[Block<T>],
     coarse: &mut [Block<T>],
     i: usize,
-    cursor: (&mut usize, &mut usize),
+    g: &mut usize,
 ) {
-    let (g, s) = cursor;
     let (l0, l1) = (t.local_start[i] as usize, t.local_start[i + 1] as usize);
     if l0 == l1 {
         return;
     }
     let acc = &mut t.acc[..l1 - l0];
     acc.fill(Block::default());
-    for k in csr.row(i) {
-        let j = csr.cols[k] as usize;
-        let (p0, p1) = (t.parent_start[j] as usize, t.parent_start[j + 1] as usize);
+    let mut gather = t.gather[*g..].iter();
+    let row = csr.row(i);
+    for (blk, &j) in a[row.clone()].iter().zip(&csr.cols[row]) {
+        let (p0, p1) = (
+            t.parent_start[j as usize] as usize,
+            t.parent_start[j as usize + 1] as usize,
+        );
         for &(_, w) in &t.parents[p0..p1] {
-            acc[t.gather[*g] as usize].add_scaled(w, &a[k]);
+            let Some(&at) = gather.next() else { break };
+            acc[at as usize].add_scaled(w, blk);
             *g += 1;
         }
     }
     let (p0, p1) = (t.parent_start[i] as usize, t.parent_start[i + 1] as usize);
-    for blk in acc.iter() {
-        for &(_, w) in &t.parents[p0..p1] {
-            coarse[t.scatter[*s] as usize].add_scaled(w, blk);
-            *s += 1;
-        }
+    let parents = &t.parents[p0..p1];
+    let (s0, s1) = (t.scatter_start[i] as usize, t.scatter_start[i + 1] as usize);
+    for &(l, p, slot) in &t.scatter[s0..s1] {
+        coarse[slot as usize].add_scaled(parents[p as usize].1, &acc[l as usize]);
     }
 }
 
