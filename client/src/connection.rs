@@ -472,6 +472,18 @@ impl Client {
         self.simple(op::RESET)
     }
 
+    /// The server starts recording the session to `path` (a file on the server's side; MCAP,
+    /// docs/record.md).
+    pub fn record_start(&mut self, path: &str) -> Result<Status, Error> {
+        let r = ControlRequest::with_text(op::RECORD_START, path).map_err(Error::Invalid)?;
+        self.request(r, CONTROL_TIMEOUT)
+    }
+
+    /// Ends the server's recording.
+    pub fn record_stop(&mut self) -> Result<Status, Error> {
+        self.simple(op::RECORD_STOP)
+    }
+
     pub fn shutdown(&mut self) -> Result<Status, Error> {
         self.simple(op::SHUTDOWN)
     }

@@ -301,6 +301,10 @@ pub mod op {
     /// `text` is `PATH=VALUE`, a scene value by dotted path.
     pub const SET_VALUE: u32 = 9;
     pub const SHUTDOWN: u32 = 10;
+    /// `text` is a file the server starts recording the session to (MCAP, docs/record.md).
+    pub const RECORD_START: u32 = 11;
+    /// Ends the recording the server is writing.
+    pub const RECORD_STOP: u32 = 12;
 }
 
 /// Scene text (or a path) in a control request; bigger scenes load by path.

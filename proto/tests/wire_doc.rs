@@ -188,6 +188,8 @@ fn constants() -> BTreeMap<String, u64> {
         ("op::SET_RATE", op::SET_RATE as u64),
         ("op::SET_VALUE", op::SET_VALUE as u64),
         ("op::SHUTDOWN", op::SHUTDOWN as u64),
+        ("op::RECORD_START", op::RECORD_START as u64),
+        ("op::RECORD_STOP", op::RECORD_STOP as u64),
         ("action::START", action::START as u64),
         ("action::UPDATE", action::UPDATE as u64),
         ("action::END", action::END as u64),

@@ -608,6 +608,14 @@ class Client:
     def load_text(self, toml: str) -> Status:
         return self.request(wire.OP_LOAD_TEXT, text=toml)
 
+    def record_start(self, path: str) -> Status:
+        """The server records the session to `path` (MCAP, docs/record.md), made absolute here."""
+        return self.request(wire.OP_RECORD_START, text=os.path.abspath(path))
+
+    def record_stop(self) -> Status:
+        """Ends the server's recording."""
+        return self.request(wire.OP_RECORD_STOP)
+
     def load_path(self, path: str) -> Status:
         """A scene file the server reads itself (made absolute here)."""
         return self.request(wire.OP_LOAD_PATH, text=os.path.abspath(path))

@@ -57,18 +57,31 @@ pub enum Command {
     Status,
     /// Ask the server to shut down.
     Shutdown,
-    /// Write the states to a file as JSON lines.
+    /// Write the states to a file as JSON lines (`--out FILE`), or have the server record
+    /// the session for a bit-exact replay (`record start FILE`, `record stop`).
+    #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
     Record {
-        #[arg(long)]
-        out: String,
+        #[arg(long, required = true)]
+        out: Option<String>,
         /// Stop after this long (e.g. 2s); default: until Ctrl-C.
         #[arg(long)]
         duration: Option<String>,
+        #[command(subcommand)]
+        server: Option<ServerRecord>,
     },
     /// Run a timed list of commands (see docs/script.md).
     Script {
         file: String,
     },
+}
+
+/// The server's own recording (docs/record.md).
+#[derive(Debug, Subcommand)]
+pub enum ServerRecord {
+    /// The server records the session to FILE (a path on the server's machine; MCAP).
+    Start { file: String },
+    /// The server ends its recording.
+    Stop,
 }
 
 #[derive(Debug, Clone, Args)]

@@ -37,9 +37,36 @@ pub fn execute(c: &mut Client, cmd: &Command) -> Result<(), Error> {
         Command::Rate { hz } => print_status(c.set_rate(*hz)?),
         Command::Shutdown => print_status(c.shutdown()?),
         Command::Watch { stats, count } => watch(c, *stats, *count),
-        Command::Record { out, duration } => record(c, out, duration.as_deref()),
+        Command::Record {
+            server: Some(args::ServerRecord::Start { file }),
+            ..
+        } => print_status(c.record_start(&absolute(file))?),
+        Command::Record {
+            server: Some(args::ServerRecord::Stop),
+            ..
+        } => print_status(c.record_stop()?),
+        Command::Record {
+            out: Some(out),
+            duration,
+            ..
+        } => record(c, out, duration.as_deref()),
+        Command::Record { .. } => Err(Error::Invalid(
+            "record needs --out FILE, or `start FILE` / `stop`".into(),
+        )),
         Command::Drag(d) => drag(c, d),
         Command::Script { file } => script::run_file(c, file),
+    }
+}
+
+/// A relative path made absolute against this client's directory (the server's may differ).
+fn absolute(file: &str) -> String {
+    let p = std::path::Path::new(file);
+    if p.is_absolute() {
+        return file.to_string();
+    }
+    match std::env::current_dir() {
+        Ok(d) => d.join(p).to_string_lossy().into_owned(),
+        Err(_) => file.to_string(),
     }
 }
 

@@ -52,10 +52,12 @@ pub fn parse(text: &str) -> Result<Vec<Line>, String> {
         })?;
         if matches!(
             cli.command,
-            Command::Watch { .. } | Command::Record { .. } | Command::Script { .. }
+            Command::Watch { .. }
+                | Command::Record { server: None, .. }
+                | Command::Script { .. }
         ) {
             return Err(format!(
-                "line {number}: watch, record and script cannot run inside a script"
+                "line {number}: watch, record --out and script cannot run inside a script"
             ));
         }
         if let Command::Drag(d) = &cli.command {

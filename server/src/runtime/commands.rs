@@ -45,6 +45,9 @@ pub enum Control {
         value: String,
     },
     Shutdown,
+    /// Start recording the session to this file (docs/record.md).
+    RecordStart(String),
+    RecordStop,
 }
 
 /// What a request asks of the loop beyond its answer.
@@ -102,6 +105,14 @@ impl Control {
                 }
             }
             op::SHUTDOWN => Control::Shutdown,
+            op::RECORD_START => {
+                let path = text()?;
+                if path.trim().is_empty() {
+                    return Err("record start needs a file to write".into());
+                }
+                Control::RecordStart(path)
+            }
+            op::RECORD_STOP => Control::RecordStop,
             other => return Err(format!("unknown control operation {other}")),
         })
     }
@@ -129,6 +140,8 @@ impl Control {
                 ControlRequest::with_text(op::SET_VALUE, &format!("{path}={value}"))?
             }
             Control::Shutdown => ControlRequest::new(op::SHUTDOWN),
+            Control::RecordStart(p) => ControlRequest::with_text(op::RECORD_START, p)?,
+            Control::RecordStop => ControlRequest::new(op::RECORD_STOP),
         })
     }
 
@@ -145,6 +158,8 @@ impl Control {
             Control::SetRate { .. } => "set rate",
             Control::SetValue { .. } => "set value",
             Control::Shutdown => "shutdown",
+            Control::RecordStart(_) => "record start",
+            Control::RecordStop => "record stop",
         }
     }
 }
@@ -220,6 +235,7 @@ mod tests {
             refused(r, "rate must be between");
         }
         refused(with_text(op::SET_VALUE, "no equals sign"), "PATH=VALUE");
+        refused(with_text(op::RECORD_START, " "), "needs a file");
         refused(
             with_text(op::SET_VALUE, " = 3"),
             "PATH of PATH=VALUE is empty",
@@ -249,6 +265,8 @@ mod tests {
                 value: "[0.0, -1.0, 0.0]".into(),
             },
             Control::Shutdown,
+            Control::RecordStart("/tmp/session.mcap".into()),
+            Control::RecordStop,
         ];
         for c in all {
             let r = c.to_request().unwrap();

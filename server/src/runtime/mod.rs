@@ -68,6 +68,13 @@ pub struct RunArgs {
     /// Pin the tick thread to this CPU (an error if the process may not run on it).
     #[arg(long, value_name = "N")]
     pub cpu: Option<usize>,
+    /// Record the session to FILE from the first tick (MCAP; `keel-server replay FILE`
+    /// re-runs it bit for bit; docs/record.md).
+    #[arg(long, value_name = "FILE")]
+    pub record: Option<String>,
+    /// A recording's full state every K ticks (for seeking).
+    #[arg(long, value_name = "K", default_value_t = crate::record::DEFAULT_EVERY)]
+    pub record_every: u64,
 }
 
 /// The limits a drag command must respect.
@@ -124,5 +131,9 @@ pub fn run(args: &RunArgs) -> Result<(), String> {
     };
     let scene = load_scene(args.scene.as_deref(), &args.sets, None, None)?;
     let sim = Simulation::new(scene).map_err(|e| e.to_string())?;
-    server::serve(&ns, sim, rate, args.paused, limits, sched)
+    let record = server::RecordOptions {
+        file: args.record.clone(),
+        every: args.record_every,
+    };
+    server::serve(&ns, sim, rate, args.paused, limits, sched, record)
 }

@@ -20,6 +20,8 @@ use super::publish::{Counters, Publisher};
 use super::ticker::{Ticker, Wait};
 use super::topology::{topology, Announce, Topology};
 use super::DragLimits;
+use crate::record::format::Command as Logged;
+use crate::record::Recorder;
 use keel_sim::{Scene, Simulation, StepReport};
 
 type S = ipc::Service;
@@ -71,7 +73,14 @@ pub struct Runtime {
     dead: Vec<u128>,
     liveness: Liveness,
     server_node: [u64; 2],
+    /// The session recording being written, if any (docs/record.md).
+    recorder: Option<Recorder>,
+    /// A recording's full state every this many ticks.
+    record_every: u64,
 }
+
+/// How long `record stop` waits for the writer to finish the file.
+const RECORD_STOP_WAIT: Duration = Duration::from_secs(2);
 
 impl Runtime {
     /// The simulation is stalled: a step failed every fallback and the core takes no step
@@ -93,8 +102,26 @@ impl Runtime {
         }
     }
 
-    /// Carries out one control request; an error changes nothing.
+    /// Carries out one control request; an error changes nothing. A change of the core is
+    /// recorded (when recording) as effective before the next tick's step.
     pub fn apply(&mut self, c: Control, now: Instant) -> Result<Outcome, String> {
+        let logged = match &c {
+            Control::Pause => Some(Logged::Pause),
+            Control::Resume => Some(Logged::Resume),
+            Control::Step { ticks } => Some(Logged::Step { ticks: *ticks }),
+            Control::Reset => Some(Logged::Reset),
+            Control::SetRate { hz } => Some(Logged::Rate { hz: *hz }),
+            // Loads and sets are recorded when swapped in (`swap_in`).
+            _ => None,
+        };
+        let outcome = self.carry_out(c, now)?;
+        if let (Some(r), Some(l)) = (&mut self.recorder, logged) {
+            r.command(self.tick + 1, l);
+        }
+        Ok(outcome)
+    }
+
+    fn carry_out(&mut self, c: Control, now: Instant) -> Result<Outcome, String> {
         match c {
             Control::Ping => Ok(Outcome::Done("pong".into())),
             Control::Pause => {
@@ -140,6 +167,45 @@ impl Runtime {
                 self.interrupt_step("shutdown");
                 Ok(Outcome::Shutdown)
             }
+            Control::RecordStart(path) => self.start_recording(&path).map(Outcome::Done),
+            Control::RecordStop => self.stop_recording().map(Outcome::Done),
+        }
+    }
+
+    /// Starts recording to `path` from the next tick on: the simulation is rebased on its own
+    /// state (`record::rebase`: integrator history and warm start forgotten), as the replay
+    /// will be, and the drags it holds are the recording's first.
+    pub fn start_recording(&mut self, path: &str) -> Result<String, String> {
+        if let Some(r) = &self.recorder {
+            return Err(format!(
+                "already recording to {} (record stop first)",
+                r.path()
+            ));
+        }
+        let rec = Recorder::start(
+            path,
+            self.record_every,
+            &self.sim,
+            self.tick + 1,
+            self.paused,
+            self.steps_left,
+            self.ticker.rate_hz(),
+        )?;
+        let state = self.sim.state().clone();
+        let (time, steps) = (self.sim.time(), self.sim.steps());
+        crate::record::rebase(&mut self.sim, &state, time, steps)?;
+        self.recorder = Some(rec);
+        Ok(format!(
+            "recording to {path} from tick {} (a full state every {} ticks)",
+            self.tick + 1,
+            self.record_every
+        ))
+    }
+
+    pub fn stop_recording(&mut self) -> Result<String, String> {
+        match self.recorder.take() {
+            Some(r) => r.stop(RECORD_STOP_WAIT),
+            None => Err("not recording (record start FILE first)".into()),
         }
     }
 
@@ -200,6 +266,17 @@ impl Runtime {
 
     /// Carries out a built load or `set`; the answer's message.
     fn swap_in(&mut self, built: Built) -> Result<String, String> {
+        let set = built.set.clone();
+        let msg = self.swap(built)?;
+        if let Some(r) = &mut self.recorder {
+            // The scene first, then the drags it kept (a replay gives them to the new one).
+            r.scene(self.tick + 1, set, Arc::clone(&self.scene));
+            r.drags(self.tick + 1, self.drags.forces(), self.drags.springs());
+        }
+        Ok(msg)
+    }
+
+    fn swap(&mut self, built: Built) -> Result<String, String> {
         match (built.sim, built.set) {
             (None, Some((path, value))) => {
                 self.set_dt(built.scene)?;
@@ -287,11 +364,15 @@ impl Runtime {
         }
     }
 
-    /// Hands the drags to the core when they changed (or `force`d after a reload).
+    /// Hands the drags to the core when they changed (or `force`d after a reload, which
+    /// `swap_in` records).
     fn drags_to_core(&mut self, force: bool) {
         if self.drags.take_changed() || force {
             self.sim
                 .set_drags(self.drags.forces(), self.drags.springs());
+            if let (Some(r), false) = (&mut self.recorder, force) {
+                r.drags(self.tick, self.drags.forces(), self.drags.springs());
+            }
         }
     }
 
@@ -325,15 +406,38 @@ impl Runtime {
             self.drags
                 .apply(origin.value(), sender_node, sample.payload(), n, now);
         }
+        let (expired, held) = (self.drags.expired, self.drags.len());
         self.drags.expire(now);
+        let expired = self.drags.expired - expired;
         self.liveness.take_dead(&mut self.dead);
         if !self.dead.is_empty() {
             self.drags.remove_nodes(&self.dead);
         }
+        if let Some(r) = &mut self.recorder {
+            let dead = (held - expired as usize).saturating_sub(self.drags.len()) as u64;
+            r.ended(expired, dead);
+        }
         self.liveness.set_wanted(!self.drags.is_empty());
         self.drags_to_core(false);
 
-        // Step.
+        let (stepping, sim_seconds) = self.advance();
+        if let Some(r) = &mut self.recorder {
+            r.tick(self.tick, stepping, self.paused, &self.sim);
+        }
+
+        self.publish_changes(ports);
+        let stats = self.stats();
+        self.publisher.stats(ports, &stats);
+
+        let end = Instant::now();
+        self.last_tick_seconds = end.duration_since(now).as_secs_f64();
+        self.ticker.finish(now, end, stepping, sim_seconds);
+    }
+
+    /// The core's part of a tick, the drags already handed over: one simulation tick unless
+    /// paused (or a `step` request's tick while paused). The replay runs ticks through this
+    /// too. Returns whether it stepped and the simulated seconds it advanced.
+    fn advance(&mut self) -> (bool, f64) {
         let mut sim_seconds = 0.0;
         let stepping = !self.paused || self.steps_left > 0;
         if stepping {
@@ -362,14 +466,7 @@ impl Runtime {
             self.last_report = StepReport::default();
             self.last_step_seconds = 0.0;
         }
-
-        self.publish_changes(ports);
-        let stats = self.stats();
-        self.publisher.stats(ports, &stats);
-
-        let end = Instant::now();
-        self.last_tick_seconds = end.duration_since(now).as_secs_f64();
-        self.ticker.finish(now, end, stepping, sim_seconds);
+        (stepping, sim_seconds)
     }
 
     /// Publishes the topology if it changed, then the state if it changed: the topology
@@ -486,6 +583,141 @@ fn termination_requested(ports: &Ports) -> bool {
     )
 }
 
+impl Runtime {
+    /// A runtime for `sim` at generation 1, tick 0 (the serve loop's and a replay's).
+    pub(crate) fn new(
+        sim: Simulation,
+        topo: Topology,
+        drags: Drags,
+        rate: f64,
+        paused: bool,
+        liveness: Liveness,
+        server_node: [u64; 2],
+    ) -> Result<Runtime, String> {
+        Ok(Runtime {
+            ticker: Ticker::new(rate, Instant::now()),
+            drags,
+            senders: Senders::new(),
+            scene: Arc::new(sim.scene().clone()),
+            loading: None,
+            loader: Loader::start()?,
+            publisher: Publisher::new(),
+            topology: topo,
+            scene_stale: true,
+            paused,
+            steps_left: 0,
+            step_total: 0,
+            step_interrupted: None,
+            generation: 1,
+            tick: 0,
+            rejected_controls: 0,
+            stalls: 0,
+            last_report: StepReport::default(),
+            last_step_seconds: 0.0,
+            last_tick_seconds: 0.0,
+            dead: Vec::with_capacity(64),
+            liveness,
+            server_node,
+            recorder: None,
+            record_every: crate::record::DEFAULT_EVERY,
+            sim,
+        })
+    }
+
+    /// The topology of `sim` at generation 1 with the drags' defaults.
+    pub(crate) fn first_topology(sim: &Simulation, drags: &Drags) -> Topology {
+        topology(
+            sim,
+            Announce {
+                name: &sim.scene().spec.name,
+                generation: 1,
+                drag_stiffness: drags.default_stiffness(),
+                drag_max_force: drags.default_max_force(),
+            },
+        )
+    }
+}
+
+/// The replay's way in (`record::replay`): the same `apply`, load swap and `advance` as
+/// the serve loop, with the recorded drags handed to the core as the tick hands them.
+impl Runtime {
+    /// Starts from a recording's first state (`record::rebase`, as the recording server did).
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn replay_begin(
+        &mut self,
+        tick_before: u64,
+        paused: bool,
+        steps_left: u64,
+        forces: &[crate::record::format::ForceRec],
+        springs: &[crate::record::format::SpringRec],
+        state: &keel_sim::State,
+        time: f64,
+        steps: u64,
+    ) -> Result<(), String> {
+        self.tick = tick_before;
+        self.paused = paused;
+        self.steps_left = steps_left;
+        self.sim
+            .set_drags(crate::record::forces(forces), crate::record::springs(springs));
+        crate::record::rebase(&mut self.sim, state, time, steps)
+    }
+
+    /// Carries out one recorded change, as the server did; a load or `set` is built on the
+    /// loader thread and swapped in as soon as it is done.
+    pub(crate) fn replay_command(&mut self, c: &Logged) -> Result<(), String> {
+        let control = match c {
+            Logged::Drags { forces, springs, .. } => {
+                self.sim
+                    .set_drags(crate::record::forces(forces), crate::record::springs(springs));
+                return Ok(());
+            }
+            Logged::Pause => Control::Pause,
+            Logged::Resume => Control::Resume,
+            Logged::Step { ticks } => Control::Step { ticks: *ticks },
+            Logged::Reset => Control::Reset,
+            Logged::Rate { hz } => Control::SetRate { hz: *hz },
+            Logged::Load { scene } => Control::LoadText(scene.clone()),
+            Logged::Set { path, value, .. } => Control::SetValue {
+                path: path.clone(),
+                value: value.clone(),
+            },
+        };
+        if let Outcome::Loading = self.apply(control, Instant::now())? {
+            let loading = self.loading.take().ok_or("no load was started")?;
+            let built = loading
+                .result
+                .recv()
+                .map_err(|_| "the loader thread ended without a result".to_string())??;
+            self.swap_in(built)?;
+        }
+        Ok(())
+    }
+
+    /// One tick of the core: the counter, then `advance`. Whether it stepped.
+    pub(crate) fn replay_tick(&mut self) -> bool {
+        self.tick += 1;
+        self.advance().0
+    }
+
+    pub(crate) fn sim(&self) -> &Simulation {
+        &self.sim
+    }
+
+    pub(crate) fn scene(&self) -> &Scene {
+        &self.scene
+    }
+
+    pub(crate) fn is_paused(&self) -> bool {
+        self.paused
+    }
+}
+
+/// What `serve` records (`run --record FILE --record-every K`).
+pub struct RecordOptions {
+    pub file: Option<String>,
+    pub every: u64,
+}
+
 pub fn serve(
     ns: &Namespace,
     sim: Simulation,
@@ -493,18 +725,10 @@ pub fn serve(
     paused: bool,
     limits: DragLimits,
     sched: super::realtime::Options,
+    record: RecordOptions,
 ) -> Result<(), String> {
-    let generation = 1;
     let drags = Drags::new(limits);
-    let topo = topology(
-        &sim,
-        Announce {
-            name: &sim.scene().spec.name,
-            generation,
-            drag_stiffness: drags.default_stiffness(),
-            drag_max_force: drags.default_max_force(),
-        },
-    );
+    let topo = Runtime::first_topology(&sim, &drags);
     let ports = Ports::create(ns, sim.state().len(), topo.items.len())?;
     let waitset = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
@@ -514,33 +738,17 @@ pub fn serve(
         .attach_notification(&ports.control_request)
         .map_err(|e| format!("cannot attach to the WaitSet: {e:?}"))?;
 
-    let now = Instant::now();
-    let mut rt = Runtime {
-        ticker: Ticker::new(rate, now),
-        drags,
-        senders: Senders::new(),
-        scene: Arc::new(sim.scene().clone()),
-        loading: None,
-        loader: Loader::start()?,
-        publisher: Publisher::new(),
-        topology: topo,
-        scene_stale: true,
-        paused,
-        steps_left: 0,
-        step_total: 0,
-        step_interrupted: None,
-        generation,
-        tick: 0,
-        rejected_controls: 0,
-        stalls: 0,
-        last_report: StepReport::default(),
-        last_step_seconds: 0.0,
-        last_tick_seconds: 0.0,
-        dead: Vec::with_capacity(64),
-        liveness: Liveness::start(ports.config.clone()),
-        server_node: split_id(ports.node.id().value()),
-        sim,
-    };
+    let liveness = Liveness::start(ports.config.clone());
+    let server_node = split_id(ports.node.id().value());
+    let mut rt = Runtime::new(sim, topo, drags, rate, paused, liveness, server_node)?;
+    if record.every == 0 {
+        return Err("--record-every must be at least 1".into());
+    }
+    rt.record_every = record.every;
+    if let Some(file) = &record.file {
+        let msg = rt.start_recording(file)?;
+        eprintln!("keel-server: {msg}");
+    }
     eprintln!(
         "keel-server: `{}` ({} particles) at {rate} Hz in namespace `{ns}`{}",
         rt.scene.spec.name,
@@ -617,6 +825,12 @@ pub fn serve(
     if let Some(req) = rt.loading.take().and_then(|l| l.request) {
         let a = rt.status(false, "the server shut down before the load was done");
         let _ = req.send_copy(a);
+    }
+    if rt.recorder.is_some() {
+        match rt.stop_recording() {
+            Ok(msg) => eprintln!("keel-server: {msg}"),
+            Err(msg) => eprintln!("keel-server: {msg}"),
+        }
     }
     rt.publisher.bye(&ports);
     if let Some(summary) = rt.drags.refusal_summary() {

@@ -1,0 +1,353 @@
+//! `keel-server replay FILE`: re-runs a recording headless, as fast as it goes, through the
+//! server's own `Runtime` (`apply`, the load swap, `advance`: no second stepping loop), and
+//! compares every tick's state hash with the recorded one. Identical, or the first tick that
+//! differs, with the largest difference at the first full state from there.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use keel_sim::{Scene, Simulation};
+
+use super::format::{
+    Build, CommandMsg, End, FullState, Session, TickHash, CH_COMMANDS, CH_HASHES, CH_SESSION,
+    CH_STATES,
+};
+use super::{settings, state_hash, this_build};
+use crate::runtime::drags::Drags;
+use crate::runtime::liveness::Liveness;
+use crate::runtime::server::Runtime;
+use crate::runtime::DragLimits;
+
+#[derive(Debug, clap::Args)]
+pub struct ReplayArgs {
+    /// The recording (`run --record FILE` or `keel record start FILE`).
+    pub file: PathBuf,
+    /// Replay a recording made by another build, CPU or arithmetic settings, and report how
+    /// they differ (bit-equality is then not promised).
+    #[arg(long)]
+    pub allow_drift: bool,
+}
+
+/// A recording, read whole.
+pub struct Recording {
+    pub session: Session,
+    pub end: Option<End>,
+    pub commands: Vec<CommandMsg>,
+    pub hashes: Vec<TickHash>,
+    pub states: BTreeMap<u64, FullState>,
+    /// Every channel's topic, in the order met.
+    pub topics: Vec<String>,
+}
+
+impl Recording {
+    pub fn read(path: &std::path::Path) -> Result<Recording, String> {
+        let name = path.display();
+        let bytes = std::fs::read(path).map_err(|e| format!("{name}: cannot read: {e}"))?;
+        let broken = |e: &dyn std::fmt::Display| {
+            format!("{name}: not a complete keel recording (truncated or corrupt?): {e}")
+        };
+        let stream = mcap::MessageStream::new(&bytes).map_err(|e| broken(&e))?;
+        let mut session = None;
+        let mut end = None;
+        let mut commands = Vec::new();
+        let mut hashes = Vec::new();
+        let mut states = BTreeMap::new();
+        let mut topics: Vec<String> = Vec::new();
+        for m in stream {
+            let m = m.map_err(|e| broken(&e))?;
+            let topic = m.channel.topic.as_str();
+            if !topics.iter().any(|t| t == topic) {
+                topics.push(topic.to_string());
+            }
+            let data = &m.data[..];
+            match topic {
+                CH_SESSION if session.is_none() => {
+                    session = Some(
+                        serde_json::from_slice::<Session>(data)
+                            .map_err(|e| broken(&format!("its session record: {e}")))?,
+                    )
+                }
+                CH_SESSION => {
+                    end = Some(
+                        serde_json::from_slice::<End>(data)
+                            .map_err(|e| broken(&format!("its end record: {e}")))?,
+                    )
+                }
+                CH_COMMANDS => commands.push(serde_json::from_slice::<CommandMsg>(data).map_err(
+                    |e| broken(&format!("command {}: {e}", m.sequence)),
+                )?),
+                CH_HASHES => hashes.push(TickHash::decode(data).map_err(|e| broken(&e))?),
+                CH_STATES => {
+                    let s = FullState::decode(data).map_err(|e| broken(&e))?;
+                    states.insert(s.tick, s);
+                }
+                _ => {}
+            }
+        }
+        let session = session.ok_or_else(|| broken(&"it has no session record"))?;
+        if session.format != super::format::FORMAT {
+            return Err(format!(
+                "{name}: recording format {} (this build reads {})",
+                session.format,
+                super::format::FORMAT
+            ));
+        }
+        Ok(Recording {
+            session,
+            end,
+            commands,
+            hashes,
+            states,
+            topics,
+        })
+    }
+}
+
+/// What differs between the recording's build and this one.
+fn build_drift(rec: &Build, now: &Build) -> Vec<String> {
+    let mut d = Vec::new();
+    if rec.version != now.version {
+        d.push(format!("version {} here {}", rec.version, now.version));
+    }
+    if rec.executable_xxh3 != now.executable_xxh3 {
+        d.push(format!(
+            "executable xxh3 {} here {} (another build)",
+            rec.executable_xxh3, now.executable_xxh3
+        ));
+    }
+    if rec.target != now.target {
+        d.push(format!("target {} here {}", rec.target, now.target));
+    }
+    if rec.cpu_features != now.cpu_features {
+        d.push(format!(
+            "CPU features [{}] here [{}]",
+            rec.cpu_features.join(","),
+            now.cpu_features.join(",")
+        ));
+    }
+    d
+}
+
+/// The outcome of a replay.
+pub enum Verdict {
+    Identical { ticks: u64 },
+    Diverged { tick: u64, report: String },
+}
+
+/// Runs `keel-server replay`; Ok(true) when identical.
+pub fn run(args: &ReplayArgs) -> Result<bool, String> {
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+    let rec = Recording::read(&args.file)?;
+    let name = args.file.display().to_string();
+    match replay(&rec, &name, args.allow_drift)? {
+        Verdict::Identical { ticks } => {
+            println!("identical: {ticks} ticks");
+            Ok(true)
+        }
+        Verdict::Diverged { report, .. } => {
+            println!("{report}");
+            Ok(false)
+        }
+    }
+}
+
+pub fn replay(rec: &Recording, name: &str, allow_drift: bool) -> Result<Verdict, String> {
+    let s = &rec.session;
+    let end = rec.end.as_ref().ok_or_else(|| {
+        format!(
+            "{name}: the recording has no end record (truncated, or the server died while \
+             recording)"
+        )
+    })?;
+    if end.dropped > 0 {
+        return Err(format!(
+            "{name}: the recording is incomplete: {} record(s) were dropped from tick {} on \
+             (the writer fell behind); it cannot be replayed",
+            end.dropped,
+            end.first_dropped_tick.unwrap_or(0)
+        ));
+    }
+    let scene = Scene::from_text(&s.scene, name).map_err(|e| e.to_string())?;
+    let sim = Simulation::new(scene).map_err(|e| e.to_string())?;
+    let mut drift = build_drift(&s.build, &this_build());
+    let here = settings(&sim);
+    if here != s.settings {
+        drift.push(format!(
+            "arithmetic settings {:?} here {:?}",
+            s.settings, here
+        ));
+    }
+    if !drift.is_empty() {
+        if !allow_drift {
+            return Err(format!(
+                "{name} was recorded under other conditions than this replay's: {}; bit-equality \
+                 holds only on the same build, CPU features and settings (--allow-drift replays \
+                 it anyway and reports the drift)",
+                drift.join("; ")
+            ));
+        }
+        for d in &drift {
+            println!("drift: {d}");
+        }
+    }
+
+    let limits = DragLimits {
+        lease: std::time::Duration::from_millis(keel_proto::DEFAULT_DRAG_LEASE_MS),
+        max_force: f64::INFINITY,
+        max_stiffness: f64::INFINITY,
+        max_distance: f64::INFINITY,
+    };
+    let drags = Drags::new(limits);
+    let topo = Runtime::first_topology(&sim, &drags);
+    let liveness = Liveness::start(iceoryx2::config::Config::global_config().clone());
+    let mut rt = Runtime::new(sim, topo, drags, s.rate_hz, s.paused, liveness, [0, 0])?;
+
+    let first = s.start_tick;
+    let initial = rec.states.get(&first.saturating_sub(1)).ok_or_else(|| {
+        format!(
+            "{name}: the recording has no initial state (tick {})",
+            first.saturating_sub(1)
+        )
+    })?;
+    let mut state = rt.sim().state().clone();
+    if initial.particles() != state.len() {
+        return Err(format!(
+            "{name}: the initial state has {} particles, its scene {}",
+            initial.particles(),
+            state.len()
+        ));
+    }
+    unpack(initial, &mut state);
+    rt.replay_begin(
+        first.saturating_sub(1),
+        s.paused,
+        s.steps_left,
+        &s.forces,
+        &s.springs,
+        &state,
+        initial.time,
+        initial.steps,
+    )?;
+
+    let mut commands = rec.commands.iter().peekable();
+    let mut diverged: Option<(u64, String)> = None;
+    let mut ticks = 0;
+    for h in &rec.hashes {
+        let tick = rt_tick_next(&mut ticks, first);
+        if h.tick != tick {
+            return Err(format!(
+                "{name}: the hash of tick {tick} is missing (the next is tick {})",
+                h.tick
+            ));
+        }
+        while let Some(c) = commands.next_if(|c| c.tick <= tick) {
+            if c.tick < tick {
+                return Err(format!(
+                    "{name}: a command of tick {} is out of order (at tick {tick})",
+                    c.tick
+                ));
+            }
+            rt.replay_command(&c.command)
+                .map_err(|e| format!("tick {tick}: replaying {:?}: {e}", op_name(c)))?;
+            if let super::format::Command::Set { scene, path, .. } = &c.command {
+                if super::scene_toml(rt.scene())? != *scene && diverged.is_none() {
+                    println!("drift: tick {tick}: `set {path}` gave another scene than recorded");
+                }
+            }
+        }
+        let stepped = rt.replay_tick();
+        let got = state_hash(rt.sim().state());
+        if diverged.is_none() {
+            let flags_differ = (h.flags & super::format::STEPPED != 0) != stepped;
+            if got != h.hash || flags_differ {
+                let why = if got != h.hash {
+                    format!("hash recorded {:016x}, replayed {got:016x}", h.hash)
+                } else {
+                    format!(
+                        "it {} step in the recording, {} here",
+                        if stepped { "did not" } else { "did" },
+                        if stepped { "did" } else { "did not" }
+                    )
+                };
+                diverged = Some((tick, why));
+            }
+        }
+        if let Some((at, why)) = &diverged {
+            if let Some(full) = rec.states.get(&tick) {
+                let diff = largest_difference(full, rt.sim().state());
+                return Ok(Verdict::Diverged {
+                    tick: *at,
+                    report: format!(
+                        "diverged at tick {at} ({why}); largest difference at tick {tick} (the \
+                         first full state from there): {diff}"
+                    ),
+                });
+            }
+        }
+    }
+    let _ = rt.is_paused();
+    if let Some((at, why)) = diverged {
+        return Ok(Verdict::Diverged {
+            tick: at,
+            report: format!(
+                "diverged at tick {at} ({why}); no full state recorded after it to measure the \
+                 difference"
+            ),
+        });
+    }
+    if ticks == 0 {
+        return Err(format!("{name}: the recording holds no tick"));
+    }
+    Ok(Verdict::Identical { ticks })
+}
+
+fn rt_tick_next(ticks: &mut u64, first: u64) -> u64 {
+    let t = first + *ticks;
+    *ticks += 1;
+    t
+}
+
+fn op_name(c: &CommandMsg) -> String {
+    serde_json::to_value(&c.command)
+        .ok()
+        .and_then(|v| v.get("op").and_then(|o| o.as_str()).map(String::from))
+        .unwrap_or_default()
+}
+
+fn unpack(full: &FullState, state: &mut keel_sim::State) {
+    let n = full.particles();
+    let (x, v) = full.xv.split_at(3 * n);
+    for (i, p) in state.x.iter_mut().enumerate() {
+        *p = keel_sim::Vec3::new(x[3 * i], x[3 * i + 1], x[3 * i + 2]);
+    }
+    for (i, p) in state.v.iter_mut().enumerate() {
+        *p = keel_sim::Vec3::new(v[3 * i], v[3 * i + 1], v[3 * i + 2]);
+    }
+}
+
+/// The largest component difference of positions and of velocities, and where.
+fn largest_difference(full: &FullState, s: &keel_sim::State) -> String {
+    if full.particles() != s.len() {
+        return format!(
+            "the recorded state has {} particles, the replay {}",
+            full.particles(),
+            s.len()
+        );
+    }
+    let n = s.len();
+    let worst = |recorded: &[f64], here: &[keel_sim::Vec3]| {
+        let mut best = (0.0f64, 0usize);
+        for (i, p) in here.iter().enumerate() {
+            for k in 0..3 {
+                let d = (recorded[3 * i + k] - p[k]).abs();
+                if d > best.0 || d.is_nan() {
+                    best = (d, i);
+                }
+            }
+        }
+        best
+    };
+    let (dx, ix) = worst(&full.xv[..3 * n], &s.x);
+    let (dv, iv) = worst(&full.xv[3 * n..], &s.v);
+    format!("position {dx:e} m (particle {ix}), velocity {dv:e} m/s (particle {iv})")
+}
