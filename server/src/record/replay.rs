@@ -46,7 +46,10 @@ impl Recording {
         let broken = |e: &dyn std::fmt::Display| {
             format!("{name}: not a complete keel recording (truncated or corrupt?): {e}")
         };
-        let stream = mcap::MessageStream::new(&bytes).map_err(|e| broken(&e))?;
+        // Chunk CRCs checked: a flipped byte anywhere in the data is found.
+        let stream =
+            mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::ValidateChunkCrcs.into())
+                .map_err(|e| broken(&e))?;
         let mut session = None;
         let mut end = None;
         let mut commands = Vec::new();
@@ -85,6 +88,16 @@ impl Recording {
             }
         }
         let session = session.ok_or_else(|| broken(&"it has no session record"))?;
+        // Each full state must be the state its tick's hash was taken of.
+        let by_tick: BTreeMap<u64, u64> = hashes.iter().map(|h| (h.tick, h.hash)).collect();
+        for (tick, s) in &states {
+            let h = xxhash_rust::xxh3::xxh3_64(bytemuck::cast_slice(&s.xv));
+            if by_tick.get(tick).is_some_and(|&want| want != h) {
+                return Err(broken(&format!(
+                    "the full state of tick {tick} does not match its hash"
+                )));
+            }
+        }
         if session.format != super::format::FORMAT {
             return Err(format!(
                 "{name}: recording format {} (this build reads {})",

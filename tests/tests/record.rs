@@ -1,0 +1,353 @@
+//! Session recording and bit-exact replay (docs/record.md), with the real server over real
+//! iceoryx2: a scripted session (two dragging clients, pause, step 7, a stiffness set, a
+//! reset, a load, a lease running out) recorded by `keel-server run --record` replays
+//! identical at every tick, with one solver thread and with two; a log whose one drag force
+//! was changed by one ulp replays to a divergence at that tick; a truncated or corrupted file
+//! is a clear error; `record start` / `record stop` record a running session; the Python
+//! `mcap` reader lists the channels.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::Duration;
+
+use keel_server::record::format::{Command as Logged, CommandMsg, CH_COMMANDS};
+use keel_server::record::replay::Recording;
+use keel_tests::{namespace, scene, server_bin, stderr, Server, TIMEOUT};
+
+fn file(tag: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("keel-test-{}.mcap", namespace(tag)))
+}
+
+fn replay(path: &Path, extra: &[&str]) -> Output {
+    Command::new(server_bin())
+        .arg("replay")
+        .arg(path)
+        .args(extra)
+        .output()
+        .expect("running keel-server replay")
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// Refreshes (or moves) the drags for `ms` milliseconds, every 40 ms.
+fn hold(
+    c: &mut keel_client::Client,
+    d: &mut keel_client::Drag,
+    ms: u64,
+    mut next: impl FnMut(u64) -> Option<[f64; 3]>,
+) {
+    for i in 0..ms / 40 {
+        std::thread::sleep(Duration::from_millis(40));
+        match next(i) {
+            Some(v) => c.update_drag(d, v).expect("moving the drag"),
+            None => c.refresh(d).expect("refreshing the drag"),
+        }
+    }
+}
+
+/// The issue's session, recorded by the server from its first tick; returns the file.
+fn record_session(tag: &str, extra: &[&str]) -> PathBuf {
+    let path = file(tag);
+    let p = path.to_str().expect("UTF-8");
+    let mut args = vec!["--record", p, "--record-every", "30"];
+    args.extend_from_slice(extra);
+    let mut server = Server::with_scene(tag, &scene("cloth.toml"), &args);
+    let mut a = server.client();
+    let mut b = server.client();
+    a.wait_state_where(TIMEOUT, |s| s.header.steps >= 3)
+        .expect("running");
+    // Two clients drag: a constant force, moved on, and a mouse spring, moved on.
+    let mut fa = a.drag_force(1000, [3.0, 1.0, 0.0]).expect("drag a");
+    let mut sb = b.drag_to(990, [0.2, 0.3, 0.1], Some(300.0)).expect("drag b");
+    for i in 0..8 {
+        std::thread::sleep(Duration::from_millis(40));
+        a.update_drag(&mut fa, [3.0 + 0.1 * i as f64, 1.0, 0.0])
+            .expect("move a");
+        b.update_drag(&mut sb, [0.2, 0.3 + 0.01 * i as f64, 0.1])
+            .expect("move b");
+    }
+    a.pause().expect("pause");
+    a.step(7).expect("step 7");
+    a.set("cloth.stretch=150.0").expect("a stiffness set");
+    a.resume().expect("resume");
+    // b stops refreshing: its lease (500 ms) runs out while a holds on.
+    hold(&mut a, &mut fa, 800, |_| None);
+    a.reset().expect("reset");
+    hold(&mut a, &mut fa, 200, |i| Some([2.0, 0.5 * i as f64, 0.0]));
+    a.release(fa).expect("release");
+    let chain = scene("spring-chain.toml");
+    a.load_path(chain.to_str().expect("UTF-8"))
+        .expect("a load");
+    let t = a.wait_stats(TIMEOUT).expect("stats").tick;
+    a.wait_stats_where(TIMEOUT, |s| s.tick >= t + 20)
+        .expect("the loaded scene runs");
+    a.shutdown().expect("shutdown");
+    assert!(server.wait_exit().success(), "the server exits cleanly");
+    drop(b);
+    path
+}
+
+fn commands(path: &Path) -> Vec<CommandMsg> {
+    Recording::read(path).expect("a readable recording").commands
+}
+
+fn identical(path: &Path) -> u64 {
+    let out = replay(path, &[]);
+    let text = stdout(&out);
+    assert!(
+        out.status.success(),
+        "replay failed: {text}{}",
+        stderr(&out)
+    );
+    let n: u64 = text
+        .trim()
+        .strip_prefix("identical: ")
+        .and_then(|r| r.strip_suffix(" ticks"))
+        .unwrap_or_else(|| panic!("`identical: N ticks`, got `{text}`"))
+        .parse()
+        .expect("a tick count");
+    n
+}
+
+fn check_session_replays_identical(tag: &str, extra: &[&str]) {
+    let path = record_session(tag, extra);
+    let cmds = commands(&path);
+    let ops: Vec<&str> = cmds
+        .iter()
+        .map(|c| match &c.command {
+            Logged::Pause => "pause",
+            Logged::Resume => "resume",
+            Logged::Step { .. } => "step",
+            Logged::Reset => "reset",
+            Logged::Rate { .. } => "rate",
+            Logged::Load { .. } => "load",
+            Logged::Set { .. } => "set",
+            Logged::Drags { .. } => "drags",
+        })
+        .collect();
+    for want in ["pause", "step", "set", "resume", "reset", "load", "drags"] {
+        assert!(ops.contains(&want), "no `{want}` recorded: {ops:?}");
+    }
+    assert!(
+        cmds.iter().any(|c| matches!(&c.command,
+            Logged::Drags { forces, springs, .. } if !forces.is_empty() && !springs.is_empty())),
+        "both clients' drags are recorded together"
+    );
+    assert!(
+        cmds.iter()
+            .any(|c| matches!(&c.command, Logged::Drags { expired, .. } if *expired == 1)),
+        "the lease expiry is recorded"
+    );
+    let n = identical(&path);
+    let rec = Recording::read(&path).expect("readable");
+    assert_eq!(n, rec.hashes.len() as u64, "every recorded tick compared");
+    assert!(n > 60, "a real session: {n} ticks");
+    let _ = std::fs::remove_file(&path);
+}
+
+#[test]
+fn a_scripted_session_replays_identical_at_every_tick() {
+    check_session_replays_identical("rec1", &[]);
+}
+
+#[test]
+fn a_scripted_session_with_two_solver_threads_replays_identical() {
+    check_session_replays_identical("rec2", &["--set", "solver.threads=2"]);
+}
+
+/// Copies the recording with `edit` applied to each command (the rest as it was).
+fn rewrite(from: &Path, to: &Path, mut edit: impl FnMut(&mut CommandMsg) -> bool) {
+    let bytes = std::fs::read(from).expect("read");
+    let mut w = mcap::Writer::new(std::io::BufWriter::new(
+        std::fs::File::create(to).expect("create"),
+    ))
+    .expect("writer");
+    let mut ids = BTreeMap::new();
+    let mut edited = false;
+    for m in mcap::MessageStream::new(&bytes).expect("stream") {
+        let m = m.expect("message");
+        let id = *ids.entry(m.channel.id).or_insert_with(|| {
+            let schema = m.channel.schema.as_ref().map_or(0, |s| {
+                w.add_schema(&s.name, &s.encoding, &s.data).expect("schema")
+            });
+            w.add_channel(
+                schema,
+                &m.channel.topic,
+                &m.channel.message_encoding,
+                &m.channel.metadata,
+            )
+            .expect("channel")
+        });
+        let mut data = m.data.to_vec();
+        if m.channel.topic == CH_COMMANDS && !edited {
+            let mut c: CommandMsg = serde_json::from_slice(&data).expect("a command");
+            if edit(&mut c) {
+                edited = true;
+                data = serde_json::to_vec(&c).expect("json");
+            }
+        }
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: id,
+                sequence: m.sequence,
+                log_time: m.log_time,
+                publish_time: m.publish_time,
+            },
+            &data,
+        )
+        .expect("write");
+    }
+    w.finish().expect("finish");
+    assert!(edited, "the edit found its command");
+}
+
+#[test]
+fn a_drag_force_changed_by_one_ulp_diverges_at_its_tick_and_bad_files_are_clear_errors() {
+    let path = record_session("rec3", &[]);
+    // The first drag record with a force while running: its x component one ulp up.
+    let mut at = None;
+    let edited = file("rec3-ulp");
+    rewrite(&path, &edited, |c| match &mut c.command {
+        Logged::Drags { forces, .. } if !forces.is_empty() => {
+            let f = &mut forces[0].force[0];
+            *f = f64::from_bits(f.to_bits() + 1);
+            at = Some(c.tick);
+            true
+        }
+        _ => false,
+    });
+    let at = at.expect("a drag force in the log");
+    assert_eq!(identical(&path), Recording::read(&path).unwrap().hashes.len() as u64);
+    let out = replay(&edited, &[]);
+    let text = stdout(&out);
+    assert_eq!(out.status.code(), Some(1), "exit 1 on a divergence: {text}");
+    assert!(
+        text.contains(&format!("diverged at tick {at} ")),
+        "the divergence at the edited tick {at}: {text}"
+    );
+    assert!(text.contains("largest difference"), "{text}");
+
+    // Truncated: half the file.
+    let bytes = std::fs::read(&path).expect("read");
+    let cut = file("rec3-cut");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).expect("write");
+    let out = replay(&cut, &[]);
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("not a complete keel recording") || err.contains("no end record"),
+        "a clear error: {err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    // Corrupted: bytes in the middle overwritten.
+    let mut bad = bytes.clone();
+    let mid = bad.len() / 2;
+    for b in &mut bad[mid..mid + 64] {
+        *b ^= 0x5a;
+    }
+    let broken = file("rec3-bad");
+    std::fs::write(&broken, &bad).expect("write");
+    let out = replay(&broken, &[]);
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("keel-server: "), "a clear error: {err}");
+    assert!(!err.contains("panicked"), "{err}");
+    // Not a recording at all.
+    let out = replay(&scene("cloth.toml"), &[]);
+    assert!(
+        stderr(&out).contains("not a complete keel recording"),
+        "{}",
+        stderr(&out)
+    );
+    for p in [&path, &edited, &cut, &broken] {
+        let _ = std::fs::remove_file(p);
+    }
+}
+
+#[test]
+fn record_start_and_stop_record_a_running_session_that_replays_identical() {
+    let server = Server::with_scene("rec4", &scene("spring-chain.toml"), &[]);
+    let path = file("rec4");
+    let p = path.to_str().expect("UTF-8");
+    let mut c = server.client();
+    c.wait_state_where(TIMEOUT, |s| s.header.steps >= 10)
+        .expect("running");
+    let mut d = c.drag_force(3, [0.0, 2.0, 0.5]).expect("drag");
+    let out = server.keel(&["record", "start", p]);
+    assert!(out.status.success(), "record start: {}", stderr(&out));
+    // A second start is refused while recording, naming the file.
+    let again = server.keel(&["record", "start", p]);
+    assert!(!again.status.success());
+    assert!(stderr(&again).contains("already recording"), "{}", stderr(&again));
+    hold(&mut c, &mut d, 400, |i| Some([0.0, 2.0, 0.1 * i as f64]));
+    c.pause().expect("pause");
+    c.step(7).expect("step");
+    c.resume().expect("resume");
+    hold(&mut c, &mut d, 200, |_| None);
+    let out = server.keel(&["record", "stop"]);
+    assert!(out.status.success(), "record stop: {}", stderr(&out));
+    assert!(stdout(&out).contains("recorded"), "{}", stdout(&out));
+    let out = server.keel(&["record", "stop"]);
+    assert!(stderr(&out).contains("not recording"), "{}", stderr(&out));
+    // A file the server cannot create is a clear refusal; the session goes on.
+    let out = server.keel(&["record", "start", "/nonexistent-dir/x.mcap"]);
+    assert!(stderr(&out).contains("cannot create"), "{}", stderr(&out));
+    c.release(d).expect("release");
+    let n = identical(&path);
+    assert!(n > 20, "{n} ticks");
+    let rec = Recording::read(&path).expect("readable");
+    assert!(rec.session.start_tick > 10, "started mid-run");
+    assert!(!rec.session.forces.is_empty(), "the drag held at the start");
+    let _ = std::fs::remove_file(&path);
+}
+
+#[test]
+fn python_mcap_reader_lists_the_channels() {
+    let py = match std::env::var_os("KEEL_PYTHON") {
+        Some(p) if Path::new(&p).exists() => PathBuf::from(p),
+        _ => {
+            assert!(
+                std::env::var("CI").ok().as_deref() != Some("true"),
+                "KEEL_PYTHON unset or missing: in CI the Python tests must run (.ci/run \
+                 makes the venv)"
+            );
+            eprintln!("SKIPPED: KEEL_PYTHON is not set (a venv with client/python[record])");
+            return;
+        }
+    };
+    let path = file("rec5");
+    let p = path.to_str().expect("UTF-8");
+    let mut server = Server::with_scene("rec5", &scene("spring-chain.toml"), &["--record", p]);
+    let mut c = server.client();
+    c.wait_state_where(TIMEOUT, |s| s.header.steps >= 70)
+        .expect("running");
+    c.shutdown().expect("shutdown");
+    assert!(server.wait_exit().success());
+    let script = r#"
+import sys
+from mcap.reader import make_reader
+with open(sys.argv[1], "rb") as f:
+    r = make_reader(f)
+    s = r.get_summary()
+    for ch in sorted(s.channels.values(), key=lambda c: c.topic):
+        print(ch.topic, ch.message_encoding, s.statistics.channel_message_counts.get(ch.id, 0))
+"#;
+    let out = Command::new(&py)
+        .args(["-c", script, p])
+        .output()
+        .expect("running python");
+    let text = stdout(&out);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 4, "{text}");
+    assert!(lines[0].starts_with("/keel/commands json"), "{text}");
+    assert!(lines[1].starts_with("/keel/hashes keel.tick_hash.v1 "), "{text}");
+    assert!(lines[2].starts_with("/keel/session json 2"), "{text}");
+    assert!(lines[3].starts_with("/keel/states keel.full_state.v1 "), "{text}");
+    let hashes: u64 = lines[1].rsplit(' ').next().unwrap().parse().unwrap();
+    assert!(hashes >= 70, "{text}");
+    let _ = std::fs::remove_file(&path);
+}
