@@ -31,7 +31,7 @@ pub const DEFAULT_EVERY: u64 = 60;
 /// Records the writer may be behind by before the tick drops one.
 pub const QUEUE: usize = 256;
 /// Full-state buffers in flight (the pool the tick takes from).
-pub const STATE_BUFFERS: usize = 4;
+pub const STATE_BUFFERS: usize = 8;
 
 /// XXH3-64 over the positions' bytes then the velocities' (the f64 values as the core holds
 /// them, native little-endian). XXH3: fast (GB/s, a few microseconds for 10k particles) and
@@ -76,18 +76,25 @@ impl<T: serde::Serialize> WireName for T {
     }
 }
 
-/// This executable's build: version, a hash of its bytes, target, CPU features.
+/// This executable's build: version, a hash of its bytes, target, CPU features. Read once
+/// (the executable's bytes are hashed on the first call: `run` makes it at start-up, so that
+/// a recording's writer does not spend its first ticks on it) and kept.
 pub fn this_build() -> Build {
-    let exe = std::env::current_exe()
-        .and_then(std::fs::read)
-        .map(|b| format!("{:016x}", xxhash_rust::xxh3::xxh3_64(&b)))
-        .unwrap_or_else(|e| format!("unknown ({e})"));
-    Build {
-        version: env!("CARGO_PKG_VERSION").to_string(),
-        executable_xxh3: exe,
-        target: format!("{}-{}", std::env::consts::ARCH, std::env::consts::OS),
-        cpu_features: cpu_features(),
-    }
+    static BUILD: std::sync::OnceLock<Build> = std::sync::OnceLock::new();
+    BUILD
+        .get_or_init(|| {
+            let exe = std::env::current_exe()
+                .and_then(std::fs::read)
+                .map(|b| format!("{:016x}", xxhash_rust::xxh3::xxh3_64(&b)))
+                .unwrap_or_else(|e| format!("unknown ({e})"));
+            Build {
+                version: env!("CARGO_PKG_VERSION").to_string(),
+                executable_xxh3: exe,
+                target: format!("{}-{}", std::env::consts::ARCH, std::env::consts::OS),
+                cpu_features: cpu_features(),
+            }
+        })
+        .clone()
 }
 
 fn cpu_features() -> Vec<String> {

@@ -131,6 +131,8 @@ pub fn run(args: &RunArgs) -> Result<(), String> {
     };
     let scene = load_scene(args.scene.as_deref(), &args.sets, None, None)?;
     let sim = Simulation::new(scene).map_err(|e| e.to_string())?;
+    // The build's identity (a hash of this executable) is read now, off any tick.
+    let _ = crate::record::this_build();
     let record = server::RecordOptions {
         file: args.record.clone(),
         every: args.record_every,
