@@ -351,3 +351,46 @@ with open(sys.argv[1], "rb") as f:
     assert!(hashes >= 70, "{text}");
     let _ = std::fs::remove_file(&path);
 }
+
+#[test]
+fn replay_publish_serves_the_recorded_session_at_its_rate_to_keel_watch() {
+    let path = file("rec6");
+    let p = path.to_str().expect("UTF-8");
+    let mut server = Server::with_scene("rec6", &scene("spring-chain.toml"), &["--record", p]);
+    let mut c = server.client();
+    c.wait_state_where(TIMEOUT, |s| s.header.steps >= 150)
+        .expect("running");
+    c.shutdown().expect("shutdown");
+    assert!(server.wait_exit().success());
+    let ns = namespace("rec6-replay");
+    let _guard = keel_tests::NamespaceGuard::new(&ns);
+    let started = std::time::Instant::now();
+    let replayer = Command::new(server_bin())
+        .args(["replay", p, "--publish", &ns])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("starting the replay");
+    let watch = Command::new(keel_tests::keel_bin())
+        .args(["--namespace", &ns, "--timeout", "20s", "watch", "--count", "3"])
+        .output()
+        .expect("keel watch");
+    assert!(watch.status.success(), "keel watch: {}", stderr(&watch));
+    let lines: Vec<serde_json::Value> = stdout(&watch)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a JSON state"))
+        .collect();
+    assert_eq!(lines.len(), 3);
+    let ticks: Vec<u64> = lines.iter().map(|l| l["tick"].as_u64().unwrap()).collect();
+    assert!(ticks.windows(2).all(|w| w[1] > w[0]), "replayed ticks in order: {ticks:?}");
+    let out = replayer.wait_with_output().expect("the replay ends");
+    assert!(out.status.success(), "{}", stdout(&out));
+    assert!(stdout(&out).starts_with("identical: "), "{}", stdout(&out));
+    let n: f64 = Recording::read(&path).unwrap().hashes.len() as f64;
+    // At the recorded 60 Hz, not as fast as it goes: at least most of n / 60 seconds.
+    assert!(
+        started.elapsed().as_secs_f64() > 0.8 * n / 60.0,
+        "{n} ticks replayed in {:?}",
+        started.elapsed()
+    );
+    let _ = std::fs::remove_file(&path);
+}

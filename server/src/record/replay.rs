@@ -5,6 +5,10 @@
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use iceoryx2::node::NodeWaitFailure;
+use keel_proto::Namespace;
 
 use keel_sim::{Scene, Simulation};
 
@@ -15,6 +19,7 @@ use super::format::{
 use super::{settings, state_hash, this_build};
 use crate::runtime::drags::Drags;
 use crate::runtime::liveness::Liveness;
+use crate::runtime::ports::Ports;
 use crate::runtime::server::Runtime;
 use crate::runtime::DragLimits;
 
@@ -26,6 +31,11 @@ pub struct ReplayArgs {
     /// they differ (bit-equality is then not promised).
     #[arg(long)]
     pub allow_drift: bool,
+    /// Replay at the recorded rate and publish every replayed tick's state, stats and scene
+    /// under this namespace, as a server does: `keel watch`, the viewer and the Python
+    /// subscriber can watch the recorded session (drags and control requests are not taken).
+    #[arg(long, value_name = "NAMESPACE")]
+    pub publish: Option<String>,
 }
 
 /// A recording, read whole.
@@ -152,7 +162,11 @@ pub fn run(args: &ReplayArgs) -> Result<bool, String> {
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
     let rec = Recording::read(&args.file)?;
     let name = args.file.display().to_string();
-    match replay(&rec, &name, args.allow_drift)? {
+    let publish = match &args.publish {
+        Some(ns) => Some(Namespace::new(ns).map_err(|e| format!("--publish: {e}"))?),
+        None => None,
+    };
+    match replay(&rec, &name, args.allow_drift, publish.as_ref())? {
         Verdict::Identical { ticks } => {
             println!("identical: {ticks} ticks");
             Ok(true)
@@ -164,7 +178,29 @@ pub fn run(args: &ReplayArgs) -> Result<bool, String> {
     }
 }
 
-pub fn replay(rec: &Recording, name: &str, allow_drift: bool) -> Result<Verdict, String> {
+/// Replays `rec`; with `publish`, at the recorded rate under that namespace.
+pub fn replay(
+    rec: &Recording,
+    name: &str,
+    allow_drift: bool,
+    publish: Option<&Namespace>,
+) -> Result<Verdict, String> {
+    let mut ports = None;
+    let verdict = run_ticks(rec, name, allow_drift, publish, &mut ports);
+    if let (Some(ns), Some(p)) = (publish, ports) {
+        drop(p);
+        crate::runtime::ports::remove_leftovers(ns);
+    }
+    verdict
+}
+
+fn run_ticks(
+    rec: &Recording,
+    name: &str,
+    allow_drift: bool,
+    publish: Option<&Namespace>,
+    ports_out: &mut Option<Ports>,
+) -> Result<Verdict, String> {
     let s = &rec.session;
     let end = rec.end.as_ref().ok_or_else(|| {
         format!(
@@ -242,6 +278,12 @@ pub fn replay(rec: &Recording, name: &str, allow_drift: bool) -> Result<Verdict,
         initial.steps,
     )?;
 
+    if let Some(ns) = publish {
+        *ports_out = Some(Ports::create(ns, rt.sim().state().len(), rt.topology_items())?);
+        eprintln!("keel-server: replaying {name} at {} Hz in namespace `{ns}`", s.rate_hz);
+    }
+    let ports = ports_out.as_ref();
+    let mut due = Instant::now();
     let mut commands = rec.commands.iter().peekable();
     let mut diverged: Option<(u64, String)> = None;
     let mut ticks = 0;
@@ -270,6 +312,16 @@ pub fn replay(rec: &Recording, name: &str, allow_drift: bool) -> Result<Verdict,
         }
         let stepped = rt.replay_tick();
         let got = state_hash(rt.sim().state());
+        if let Some(p) = ports {
+            rt.replay_publish(p);
+            // On the recorded rate's grid; SIGINT or SIGTERM ends the replay.
+            due += Duration::from_secs_f64(1.0 / rt.rate_hz());
+            let left = due.saturating_duration_since(Instant::now());
+            if let Err(NodeWaitFailure::TerminationRequest) = p.node.wait(left) {
+                rt.bye(p);
+                return Err(format!("{name}: replay interrupted at tick {tick}"));
+            }
+        }
         if diverged.is_none() {
             let flags_differ = (h.flags & super::format::STEPPED != 0) != stepped;
             if got != h.hash || flags_differ {
@@ -299,6 +351,9 @@ pub fn replay(rec: &Recording, name: &str, allow_drift: bool) -> Result<Verdict,
         }
     }
     let _ = rt.is_paused();
+    if let Some(p) = ports {
+        rt.bye(p);
+    }
     if let Some((at, why)) = diverged {
         return Ok(Verdict::Diverged {
             tick: at,

@@ -699,6 +699,46 @@ impl Runtime {
         self.advance().0
     }
 
+    /// `replay --publish`: the scene (when it changed), the state and the stats of the tick
+    /// just replayed, as the serve loop publishes them.
+    /// Control requests are answered (a ping, so that clients connect; anything else is
+    /// refused): a replay follows its recording only.
+    pub(crate) fn replay_publish(&mut self, ports: &Ports) {
+        self.publisher.update_connections(ports);
+        self.publish_changes(ports);
+        let stats = self.stats();
+        self.publisher.stats(ports, &stats);
+        let mut answered = false;
+        while let Ok(Some(req)) = ports.control.receive() {
+            let a = match Control::parse(req.payload()) {
+                Ok(Control::Ping) => self.status(true, "pong (a replay)"),
+                Ok(c) => self.status(
+                    false,
+                    &format!("{}: a replay takes no control requests", c.name()),
+                ),
+                Err(m) => self.status(false, &m),
+            };
+            let _ = req.send_copy(a);
+            answered = true;
+        }
+        if answered {
+            let _ = ports.control_reply.notify();
+        }
+    }
+
+    /// The replayed tick rate (the recorded one, changed by recorded `rate` commands).
+    pub(crate) fn rate_hz(&self) -> f64 {
+        self.ticker.rate_hz()
+    }
+
+    pub(crate) fn topology_items(&self) -> usize {
+        self.topology.items.len()
+    }
+
+    pub(crate) fn bye(&self, ports: &Ports) {
+        self.publisher.bye(ports);
+    }
+
     pub(crate) fn sim(&self) -> &Simulation {
         &self.sim
     }
