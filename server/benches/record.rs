@@ -40,8 +40,7 @@ fn main() {
             .unwrap();
         let mut sim = Simulation::new(scene).unwrap();
         let path = std::env::temp_dir().join(format!("keel-bench-record-{n}.mcap"));
-        let mut rec =
-            Recorder::start(path.to_str().unwrap(), 60, &sim, 1, false, 0, 60.0).unwrap();
+        let mut rec = Recorder::start(path.to_str().unwrap(), 60, &sim, 1, false, 0, 60.0).unwrap();
         let drag = |t: u64| {
             std::iter::once(ConstantForce {
                 particle: n * n - 1,

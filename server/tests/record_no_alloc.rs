@@ -45,7 +45,8 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn a_recorded_tick_allocates_nothing_on_the_tick_thread() {
-    let path = std::env::temp_dir().join(format!("keel-record-no-alloc-{}.mcap", std::process::id()));
+    let path =
+        std::env::temp_dir().join(format!("keel-record-no-alloc-{}.mcap", std::process::id()));
     let scene = Scene::default_scene()
         .with_overrides(&["cloth.nx=8".into(), "cloth.ny=8".into()])
         .unwrap();
@@ -91,8 +92,13 @@ fn a_recorded_tick_allocates_nothing_on_the_tick_thread() {
     COUNTING.with(|c| c.set(false));
     let allocs = ALLOCS.with(|a| a.get());
     assert_eq!(rec.dropped(), 0, "the writer kept up");
-    let msg = rec.stop(std::time::Duration::from_secs(10)).expect("a complete recording");
+    let msg = rec
+        .stop(std::time::Duration::from_secs(10))
+        .expect("a complete recording");
     assert!(msg.contains("recorded 90 tick(s)"), "{msg}");
     let _ = std::fs::remove_file(&path);
-    assert_eq!(allocs, 0, "allocations on the tick thread over 60 recorded ticks");
+    assert_eq!(
+        allocs, 0,
+        "allocations on the tick thread over 60 recorded ticks"
+    );
 }

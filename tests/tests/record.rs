@@ -61,7 +61,9 @@ fn record_session(tag: &str, extra: &[&str]) -> PathBuf {
         .expect("running");
     // Two clients drag: a constant force, moved on, and a mouse spring, moved on.
     let mut fa = a.drag_force(1000, [3.0, 1.0, 0.0]).expect("drag a");
-    let mut sb = b.drag_to(990, [0.2, 0.3, 0.1], Some(300.0)).expect("drag b");
+    let mut sb = b
+        .drag_to(990, [0.2, 0.3, 0.1], Some(300.0))
+        .expect("drag b");
     for i in 0..8 {
         std::thread::sleep(Duration::from_millis(40));
         a.update_drag(&mut fa, [3.0 + 0.1 * i as f64, 1.0, 0.0])
@@ -79,8 +81,7 @@ fn record_session(tag: &str, extra: &[&str]) -> PathBuf {
     hold(&mut a, &mut fa, 200, |i| Some([2.0, 0.5 * i as f64, 0.0]));
     a.release(fa).expect("release");
     let chain = scene("spring-chain.toml");
-    a.load_path(chain.to_str().expect("UTF-8"))
-        .expect("a load");
+    a.load_path(chain.to_str().expect("UTF-8")).expect("a load");
     let t = a.wait_stats(TIMEOUT).expect("stats").tick;
     a.wait_stats_where(TIMEOUT, |s| s.tick >= t + 20)
         .expect("the loaded scene runs");
@@ -91,7 +92,9 @@ fn record_session(tag: &str, extra: &[&str]) -> PathBuf {
 }
 
 fn commands(path: &Path) -> Vec<CommandMsg> {
-    Recording::read(path).expect("a readable recording").commands
+    Recording::read(path)
+        .expect("a readable recording")
+        .commands
 }
 
 fn identical(path: &Path) -> u64 {
@@ -220,7 +223,10 @@ fn a_drag_force_changed_by_one_ulp_diverges_at_its_tick_and_bad_files_are_clear_
         _ => false,
     });
     let at = at.expect("a drag force in the log");
-    assert_eq!(identical(&path), Recording::read(&path).unwrap().hashes.len() as u64);
+    assert_eq!(
+        identical(&path),
+        Recording::read(&path).unwrap().hashes.len() as u64
+    );
     let out = replay(&edited, &[]);
     let text = stdout(&out);
     assert_eq!(out.status.code(), Some(1), "exit 1 on a divergence: {text}");
@@ -281,7 +287,11 @@ fn record_start_and_stop_record_a_running_session_that_replays_identical() {
     // A second start is refused while recording, naming the file.
     let again = server.keel(&["record", "start", p]);
     assert!(!again.status.success());
-    assert!(stderr(&again).contains("already recording"), "{}", stderr(&again));
+    assert!(
+        stderr(&again).contains("already recording"),
+        "{}",
+        stderr(&again)
+    );
     hold(&mut c, &mut d, 400, |i| Some([0.0, 2.0, 0.1 * i as f64]));
     c.pause().expect("pause");
     c.step(7).expect("step");
@@ -344,9 +354,15 @@ with open(sys.argv[1], "rb") as f:
     let lines: Vec<&str> = text.lines().collect();
     assert_eq!(lines.len(), 4, "{text}");
     assert!(lines[0].starts_with("/keel/commands json"), "{text}");
-    assert!(lines[1].starts_with("/keel/hashes keel.tick_hash.v1 "), "{text}");
+    assert!(
+        lines[1].starts_with("/keel/hashes keel.tick_hash.v1 "),
+        "{text}"
+    );
     assert!(lines[2].starts_with("/keel/session json 2"), "{text}");
-    assert!(lines[3].starts_with("/keel/states keel.full_state.v1 "), "{text}");
+    assert!(
+        lines[3].starts_with("/keel/states keel.full_state.v1 "),
+        "{text}"
+    );
     let hashes: u64 = lines[1].rsplit(' ').next().unwrap().parse().unwrap();
     assert!(hashes >= 70, "{text}");
     let _ = std::fs::remove_file(&path);
@@ -371,7 +387,15 @@ fn replay_publish_serves_the_recorded_session_at_its_rate_to_keel_watch() {
         .spawn()
         .expect("starting the replay");
     let watch = Command::new(keel_tests::keel_bin())
-        .args(["--namespace", &ns, "--timeout", "20s", "watch", "--count", "3"])
+        .args([
+            "--namespace",
+            &ns,
+            "--timeout",
+            "20s",
+            "watch",
+            "--count",
+            "3",
+        ])
         .output()
         .expect("keel watch");
     assert!(watch.status.success(), "keel watch: {}", stderr(&watch));
@@ -381,7 +405,10 @@ fn replay_publish_serves_the_recorded_session_at_its_rate_to_keel_watch() {
         .collect();
     assert_eq!(lines.len(), 3);
     let ticks: Vec<u64> = lines.iter().map(|l| l["tick"].as_u64().unwrap()).collect();
-    assert!(ticks.windows(2).all(|w| w[1] > w[0]), "replayed ticks in order: {ticks:?}");
+    assert!(
+        ticks.windows(2).all(|w| w[1] > w[0]),
+        "replayed ticks in order: {ticks:?}"
+    );
     let out = replayer.wait_with_output().expect("the replay ends");
     assert!(out.status.success(), "{}", stdout(&out));
     assert!(stdout(&out).starts_with("identical: "), "{}", stdout(&out));

@@ -52,9 +52,7 @@ pub fn parse(text: &str) -> Result<Vec<Line>, String> {
         })?;
         if matches!(
             cli.command,
-            Command::Watch { .. }
-                | Command::Record { server: None, .. }
-                | Command::Script { .. }
+            Command::Watch { .. } | Command::Record { server: None, .. } | Command::Script { .. }
         ) {
             return Err(format!(
                 "line {number}: watch, record --out and script cannot run inside a script"

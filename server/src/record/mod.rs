@@ -47,7 +47,7 @@ pub fn state_hash(s: &State) -> u64 {
 /// The arithmetic settings of a running simulation.
 pub fn settings(sim: &Simulation) -> Settings {
     let spec = &sim.scene().spec;
-        Settings {
+    Settings {
         integrator: sim.integrator().name().to_string(),
         solver: spec.solver.kind.wire_name(),
         preconditioner: spec.solver.preconditioner.wire_name(),
@@ -181,7 +181,10 @@ pub struct RawDrag {
     pub max_force: f64,
 }
 
-/// What the tick thread hands to the writer.
+/// What the tick thread hands to the writer. The drag list is inline (a few kB): boxing it
+/// would allocate on every tick that changes a drag, and the channel's slots are allocated
+/// once, when the recording begins.
+#[allow(clippy::large_enum_variant)]
 pub enum Record {
     Command {
         tick: u64,
@@ -256,7 +259,8 @@ impl Recorder {
         if every == 0 {
             return Err("--record-every must be at least 1".into());
         }
-        let file = std::fs::File::create(path).map_err(|e| format!("{path}: cannot create: {e}"))?;
+        let file =
+            std::fs::File::create(path).map_err(|e| format!("{path}: cannot create: {e}"))?;
         let (forces, springs) = core_drags(sim);
         let session = Session {
             format: format::FORMAT,
@@ -412,9 +416,16 @@ impl Recorder {
     pub fn tick(&mut self, tick: u64, stepped: bool, paused: bool, sim: &Simulation) {
         self.last_tick = tick;
         let s = sim.state();
-        let flags = (stepped as u32) * format::STEPPED
-            | (paused as u32) * format::PAUSED
-            | (sim.stall().is_some() as u32) * format::STALLED;
+        let mut flags = 0;
+        for (on, bit) in [
+            (stepped, format::STEPPED),
+            (paused, format::PAUSED),
+            (sim.stall().is_some(), format::STALLED),
+        ] {
+            if on {
+                flags |= bit;
+            }
+        }
         let wall = wall_ns();
         self.send(
             tick,
@@ -429,7 +440,7 @@ impl Recorder {
                 },
             },
         );
-        if tick % self.every == 0 && self.dropped == 0 {
+        if tick.is_multiple_of(self.every) && self.dropped == 0 {
             match self.pool.try_recv() {
                 Ok(mut xv) => {
                     fill(&mut xv, s);

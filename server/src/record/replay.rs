@@ -57,9 +57,11 @@ impl Recording {
             format!("{name}: not a complete keel recording (truncated or corrupt?): {e}")
         };
         // Chunk CRCs checked: a flipped byte anywhere in the data is found.
-        let stream =
-            mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::ValidateChunkCrcs.into())
-                .map_err(|e| broken(&e))?;
+        let stream = mcap::MessageStream::new_with_options(
+            &bytes,
+            mcap::read::Options::ValidateChunkCrcs.into(),
+        )
+        .map_err(|e| broken(&e))?;
         let mut session = None;
         let mut end = None;
         let mut commands = Vec::new();
@@ -86,9 +88,10 @@ impl Recording {
                             .map_err(|e| broken(&format!("its end record: {e}")))?,
                     )
                 }
-                CH_COMMANDS => commands.push(serde_json::from_slice::<CommandMsg>(data).map_err(
-                    |e| broken(&format!("command {}: {e}", m.sequence)),
-                )?),
+                CH_COMMANDS => commands.push(
+                    serde_json::from_slice::<CommandMsg>(data)
+                        .map_err(|e| broken(&format!("command {}: {e}", m.sequence)))?,
+                ),
                 CH_HASHES => hashes.push(TickHash::decode(data).map_err(|e| broken(&e))?),
                 CH_STATES => {
                     let s = FullState::decode(data).map_err(|e| broken(&e))?;
@@ -279,8 +282,15 @@ fn run_ticks(
     )?;
 
     if let Some(ns) = publish {
-        *ports_out = Some(Ports::create(ns, rt.sim().state().len(), rt.topology_items())?);
-        eprintln!("keel-server: replaying {name} at {} Hz in namespace `{ns}`", s.rate_hz);
+        *ports_out = Some(Ports::create(
+            ns,
+            rt.sim().state().len(),
+            rt.topology_items(),
+        )?);
+        eprintln!(
+            "keel-server: replaying {name} at {} Hz in namespace `{ns}`",
+            s.rate_hz
+        );
     }
     let ports = ports_out.as_ref();
     let mut due = Instant::now();

@@ -116,8 +116,14 @@ fn write_all(
             session.build.executable_xxh3.clone(),
         ),
         ("target".to_string(), session.build.target.clone()),
-        ("cpu_features".to_string(), session.build.cpu_features.join(",")),
-        ("integrator".to_string(), session.settings.integrator.clone()),
+        (
+            "cpu_features".to_string(),
+            session.build.cpu_features.join(","),
+        ),
+        (
+            "integrator".to_string(),
+            session.settings.integrator.clone(),
+        ),
         ("solver".to_string(), session.settings.solver.clone()),
         ("threads".to_string(), session.settings.threads.to_string()),
         ("start_tick".to_string(), session.start_tick.to_string()),

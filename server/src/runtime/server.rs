@@ -657,8 +657,10 @@ impl Runtime {
         self.tick = tick_before;
         self.paused = paused;
         self.steps_left = steps_left;
-        self.sim
-            .set_drags(crate::record::forces(forces), crate::record::springs(springs));
+        self.sim.set_drags(
+            crate::record::forces(forces),
+            crate::record::springs(springs),
+        );
         crate::record::rebase(&mut self.sim, state, time, steps)
     }
 
@@ -666,9 +668,13 @@ impl Runtime {
     /// loader thread and swapped in as soon as it is done.
     pub(crate) fn replay_command(&mut self, c: &Logged) -> Result<(), String> {
         let control = match c {
-            Logged::Drags { forces, springs, .. } => {
-                self.sim
-                    .set_drags(crate::record::forces(forces), crate::record::springs(springs));
+            Logged::Drags {
+                forces, springs, ..
+            } => {
+                self.sim.set_drags(
+                    crate::record::forces(forces),
+                    crate::record::springs(springs),
+                );
                 return Ok(());
             }
             Logged::Pause => Control::Pause,
