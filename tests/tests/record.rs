@@ -3,8 +3,9 @@
 //! reset, a load, a lease running out) recorded by `keel-server run --record` replays
 //! identical at every tick, with one solver thread and with two; a log whose one drag force
 //! was changed by one ulp replays to a divergence at that tick; a truncated or corrupted file
-//! is a clear error; `record start` / `record stop` record a running session; the Python
-//! `mcap` reader lists the channels.
+//! is a clear error; `record start` / `record stop` (from `keel` and from the Python client)
+//! record a running session that replays identical; the Python `mcap` reader lists the
+//! channels; `replay --publish` serves the recorded session to `keel watch` at its rate.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -330,15 +331,23 @@ fn python_mcap_reader_lists_the_channels() {
     };
     let path = file("rec5");
     let p = path.to_str().expect("UTF-8");
-    let mut server = Server::with_scene("rec5", &scene("spring-chain.toml"), &["--record", p]);
-    let mut c = server.client();
-    c.wait_state_where(TIMEOUT, |s| s.header.steps >= 70)
-        .expect("running");
-    c.shutdown().expect("shutdown");
-    assert!(server.wait_exit().success());
+    let server = Server::with_scene("rec5", &scene("spring-chain.toml"), &[]);
+    // The Python client starts and stops the recording (op::RECORD_START / RECORD_STOP),
+    // then the mcap package reads it.
     let script = r#"
-import sys
+import sys, time
+import keel
 from mcap.reader import make_reader
+with keel.Client(sys.argv[2]) as c:
+    st = c.record_start(sys.argv[1])
+    assert "recording to" in st.message, st.message
+    try:
+        c.record_start(sys.argv[1])
+        raise SystemExit("a second record_start was not refused")
+    except keel.Refused as e:
+        assert "already recording" in str(e), e
+    time.sleep(1.5)
+    print("stop:", c.record_stop().message)
 with open(sys.argv[1], "rb") as f:
     r = make_reader(f)
     s = r.get_summary()
@@ -346,12 +355,14 @@ with open(sys.argv[1], "rb") as f:
         print(ch.topic, ch.message_encoding, s.statistics.channel_message_counts.get(ch.id, 0))
 "#;
     let out = Command::new(&py)
-        .args(["-c", script, p])
+        .current_dir(std::env::temp_dir())
+        .args(["-c", script, p, &server.ns])
         .output()
         .expect("running python");
     let text = stdout(&out);
     assert!(out.status.success(), "{}", stderr(&out));
-    let lines: Vec<&str> = text.lines().collect();
+    assert!(text.starts_with("stop: recorded "), "{text}");
+    let lines: Vec<&str> = text.lines().skip(1).collect();
     assert_eq!(lines.len(), 4, "{text}");
     assert!(lines[0].starts_with("/keel/commands json"), "{text}");
     assert!(
@@ -364,7 +375,8 @@ with open(sys.argv[1], "rb") as f:
         "{text}"
     );
     let hashes: u64 = lines[1].rsplit(' ').next().unwrap().parse().unwrap();
-    assert!(hashes >= 70, "{text}");
+    assert!(hashes >= 30, "1.5 s at 60 Hz: {text}");
+    assert_eq!(identical(&path), hashes, "the Python-started recording replays");
     let _ = std::fs::remove_file(&path);
 }
 
