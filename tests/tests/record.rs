@@ -164,6 +164,17 @@ fn a_scripted_session_with_two_solver_threads_replays_identical() {
 
 /// Copies the recording with `edit` applied to each command (the rest as it was).
 fn rewrite(from: &Path, to: &Path, mut edit: impl FnMut(&mut CommandMsg) -> bool) {
+    rewrite_messages(from, to, |topic, data| {
+        if topic != CH_COMMANDS {
+            return None;
+        }
+        let mut c: CommandMsg = serde_json::from_slice(data).expect("a command");
+        edit(&mut c).then(|| serde_json::to_vec(&c).expect("json"))
+    })
+}
+
+/// Copies the recording, the first message for which `edit` gives new bytes replaced.
+fn rewrite_messages(from: &Path, to: &Path, mut edit: impl FnMut(&str, &[u8]) -> Option<Vec<u8>>) {
     let bytes = std::fs::read(from).expect("read");
     let mut w = mcap::Writer::new(std::io::BufWriter::new(
         std::fs::File::create(to).expect("create"),
@@ -186,11 +197,10 @@ fn rewrite(from: &Path, to: &Path, mut edit: impl FnMut(&mut CommandMsg) -> bool
             .expect("channel")
         });
         let mut data = m.data.to_vec();
-        if m.channel.topic == CH_COMMANDS && !edited {
-            let mut c: CommandMsg = serde_json::from_slice(&data).expect("a command");
-            if edit(&mut c) {
+        if !edited {
+            if let Some(new) = edit(&m.channel.topic, &data) {
                 edited = true;
-                data = serde_json::to_vec(&c).expect("json");
+                data = new;
             }
         }
         w.write_to_known_channel(
@@ -209,7 +219,7 @@ fn rewrite(from: &Path, to: &Path, mut edit: impl FnMut(&mut CommandMsg) -> bool
 }
 
 #[test]
-fn a_drag_force_changed_by_one_ulp_diverges_at_its_tick_and_bad_files_are_clear_errors() {
+fn one_ulp_diverges_at_its_tick_another_build_is_refused_and_bad_files_are_clear_errors() {
     let path = record_session("rec3", &[]);
     // The first drag record with a force while running: its x component one ulp up.
     let mut at = None;
@@ -236,6 +246,32 @@ fn a_drag_force_changed_by_one_ulp_diverges_at_its_tick_and_bad_files_are_clear_
         "the divergence at the edited tick {at}: {text}"
     );
     assert!(text.contains("largest difference"), "{text}");
+
+    // Another build: refused, naming it; with --allow-drift replayed and the drift reported.
+    let other = file("rec3-build");
+    rewrite_messages(&path, &other, |topic, data| {
+        if topic != keel_server::record::format::CH_SESSION {
+            return None;
+        }
+        let mut v: serde_json::Value = serde_json::from_slice(data).ok()?;
+        v.get_mut("build")?["executable_xxh3"] = "0123456789abcdef".into();
+        Some(serde_json::to_vec(&v).unwrap())
+    });
+    let out = replay(&other, &[]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(
+        stderr(&out).contains("another build") && stderr(&out).contains("--allow-drift"),
+        "{}",
+        stderr(&out)
+    );
+    let out = replay(&other, &["--allow-drift"]);
+    let text = stdout(&out);
+    assert!(out.status.success(), "{text}{}", stderr(&out));
+    assert!(
+        text.contains("drift: executable xxh3 0123456789abcdef"),
+        "{text}"
+    );
+    assert!(text.contains("identical: "), "{text}");
 
     // Truncated: half the file.
     let bytes = std::fs::read(&path).expect("read");
@@ -269,7 +305,7 @@ fn a_drag_force_changed_by_one_ulp_diverges_at_its_tick_and_bad_files_are_clear_
         "{}",
         stderr(&out)
     );
-    for p in [&path, &edited, &cut, &broken] {
+    for p in [&path, &edited, &other, &cut, &broken] {
         let _ = std::fs::remove_file(p);
     }
 }
@@ -376,7 +412,11 @@ with open(sys.argv[1], "rb") as f:
     );
     let hashes: u64 = lines[1].rsplit(' ').next().unwrap().parse().unwrap();
     assert!(hashes >= 30, "1.5 s at 60 Hz: {text}");
-    assert_eq!(identical(&path), hashes, "the Python-started recording replays");
+    assert_eq!(
+        identical(&path),
+        hashes,
+        "the Python-started recording replays"
+    );
     let _ = std::fs::remove_file(&path);
 }
 
