@@ -1,6 +1,6 @@
 //! `keel script FILE`: the scripted client. Each line is `TIME COMMAND [ARGS]`, TIME being
 //! absolute from the start (`1.5s`) or after the previous line (`+500ms`); COMMAND is any
-//! `keel` command but watch, record and script. Drags run alongside later lines. The format
+//! `keel` command but watch, record --out and script. Drags run alongside later lines. The format
 //! is documented in docs/script.md.
 
 use std::time::{Duration, Instant};
@@ -198,5 +198,34 @@ mod tests {
         assert!(parse("0s drag --particle 0")
             .unwrap_err()
             .contains("--force"));
+        assert!(parse("0s record --out x.jsonl")
+            .unwrap_err()
+            .contains("record --out"));
+    }
+
+    #[test]
+    fn the_servers_recording_can_be_started_and_stopped_in_a_script() {
+        let s = parse(
+            "0s record start /tmp/s.mcap
++1s record stop
+",
+        )
+        .unwrap();
+        assert!(matches!(
+            &s[0].command,
+            Command::Record { server: Some(crate::cli::args::ServerRecord::Start { file }), .. }
+                if file == "/tmp/s.mcap"
+        ));
+        assert!(matches!(
+            &s[1].command,
+            Command::Record {
+                server: Some(crate::cli::args::ServerRecord::Stop),
+                ..
+            }
+        ));
+        // On the command line, `record` alone is refused by clap (it needs --out or a
+        // subcommand).
+        assert!(Cli::try_parse_from(["keel", "record"]).is_err());
+        assert!(Cli::try_parse_from(["keel", "record", "--out", "f", "stop"]).is_err());
     }
 }
