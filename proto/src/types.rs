@@ -34,6 +34,17 @@ pub struct StateHeader {
     pub sent_unix_ns: u64,
     /// 1 while paused.
     pub paused: u32,
+    /// Simulation substeps this tick took to reach the state (the scene's `substeps`, or the
+    /// accepted adaptive substeps of a budgeted tick; 0 for a tick that took no step). The
+    /// slot was `_reserved` padding: the fields before it did not move.
+    pub substeps: u32,
+    /// The step's achieved embedded error estimate, normed with the scene's
+    /// `integrator.atol`/`rtol` (<= 1: within tolerance); for a budgeted tick the largest of
+    /// its substeps'. 0 for the initial state and a tick that took no step.
+    pub error_estimate: f64,
+    /// 1 when the step budget, not the target, set the accuracy: a budgeted tick took a
+    /// substep above its tolerance because no smaller step fitted the budget.
+    pub budget_limited: u32,
     pub _reserved: u32,
 }
 
@@ -173,6 +184,27 @@ pub struct Stats {
     /// [`refusal`] (slot 0 and the slots after the last code stay 0, room for new reasons).
     /// They add up to `rejected_drags`.
     pub rejected_drags_by: [u64; DRAG_REFUSAL_SLOTS],
+    /// The last tick's achieved error estimate (as [`StateHeader::error_estimate`]).
+    pub error_estimate: f64,
+    /// The largest error estimate of the ticks of the last 0.5 to 1 s of running (the windows
+    /// of `real_time_factor`).
+    pub max_error_estimate: f64,
+    /// Substeps of the last tick (as [`StateHeader::substeps`]).
+    pub substeps: u32,
+    /// 1 when the last tick was budget-limited (as [`StateHeader::budget_limited`]).
+    pub budget_limited: u32,
+    /// Budget-limited ticks since start.
+    pub budget_limited_ticks: u64,
+    /// The most substep attempts the budget allowed the last tick (0 without a budget).
+    pub substep_limit: u32,
+    /// Attempts of the last tick rejected for accuracy and retaken with a smaller h.
+    pub error_rejections: u32,
+    /// The share of the tick period the stepping may use (`runtime.step_budget`; 0: none,
+    /// one step of the scene's substeps a tick).
+    pub step_budget: f64,
+    /// The running estimate of wall seconds per substep attempt the budget is planned with
+    /// (0 without a budget).
+    pub substep_seconds: f64,
 }
 
 /// Slots of [`Stats::rejected_drags_by`].
@@ -248,7 +280,7 @@ pub mod refusal {
 
 #[cfg(test)]
 mod layout {
-    use super::{SceneHeader, SceneItem, Stats};
+    use super::{SceneHeader, SceneItem, StateHeader, Stats};
     use std::mem::{offset_of, size_of};
 
     /// docs/protocol.md gives these offsets for other languages.
@@ -266,6 +298,16 @@ mod layout {
         assert_eq!(size_of::<SceneHeader>(), 104);
     }
 
+    /// The error fields sit in the old padding and after it: the first 52 bytes are as before.
+    #[test]
+    fn state_header_layout() {
+        assert_eq!(offset_of!(StateHeader, paused), 48);
+        assert_eq!(offset_of!(StateHeader, substeps), 52);
+        assert_eq!(offset_of!(StateHeader, error_estimate), 56);
+        assert_eq!(offset_of!(StateHeader, budget_limited), 64);
+        assert_eq!(size_of::<StateHeader>(), 72);
+    }
+
     /// Other languages map these offsets (docs/protocol.md); they must not move.
     #[test]
     fn stats_layout() {
@@ -277,7 +319,10 @@ mod layout {
         assert_eq!(offset_of!(Stats, missed_ticks), 176);
         assert_eq!(offset_of!(Stats, max_tick_gap_seconds), 184);
         assert_eq!(offset_of!(Stats, rejected_drags_by), 192);
-        assert_eq!(size_of::<Stats>(), 320);
+        assert_eq!(offset_of!(Stats, error_estimate), 320);
+        assert_eq!(offset_of!(Stats, substeps), 336);
+        assert_eq!(offset_of!(Stats, substep_seconds), 368);
+        assert_eq!(size_of::<Stats>(), 376);
     }
 }
 

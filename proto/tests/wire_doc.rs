@@ -76,6 +76,9 @@ fn layouts() -> Vec<Layout> {
                 particle_count,
                 sent_unix_ns,
                 paused,
+                substeps,
+                error_estimate,
+                budget_limited,
                 _reserved
             ]
         ),
@@ -126,7 +129,16 @@ fn layouts() -> Vec<Layout> {
                 stalls,
                 missed_ticks,
                 max_tick_gap_seconds,
-                rejected_drags_by
+                rejected_drags_by,
+                error_estimate,
+                max_error_estimate,
+                substeps,
+                budget_limited,
+                budget_limited_ticks,
+                substep_limit,
+                error_rejections,
+                step_budget,
+                substep_seconds
             ]
         ),
         layout!(ControlRequest, [op, text_len, count, value, text]),

@@ -41,6 +41,10 @@ pub struct StepReport {
     /// Adaptive stepping: the step was accepted above the tolerance at the controller's
     /// smallest h (`adapt::MIN_DT_RATIO` times the first h).
     pub at_min_dt: bool,
+    /// A budgeted tick ([`super::Simulation::tick_budgeted`]) accepted a substep above the
+    /// tolerance because its substep budget allowed no smaller one: the budget, not the
+    /// target, set the accuracy.
+    pub budget_limited: bool,
     /// Guard: the step was refused and the last good state kept.
     pub rejected: bool,
     /// Guard: retries of the step, with substeps or with the direct solver.
@@ -76,6 +80,7 @@ impl StepReport {
         self.error_estimate += o.error_estimate;
         self.error_rejections += o.error_rejections;
         self.at_min_dt |= o.at_min_dt;
+        self.budget_limited |= o.budget_limited;
         self.rejected |= o.rejected;
         self.retries += o.retries;
         self.blow_ups += o.blow_ups;

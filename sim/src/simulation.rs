@@ -411,17 +411,13 @@ impl Simulation {
         let mut spent = StepReport::default();
         loop {
             let h = controller.h().min(max_h);
-            self.dt = h;
-            let mut report = self.step();
+            let (mut report, done) = self.adaptive_attempt(controller, h, false);
             if report.rejected || report.stalled {
                 report.error_rejections = rejections;
                 return report;
             }
-            let floor = controller.at_floor(h);
-            if report.error_estimate <= 1.0 || floor {
-                controller.accept(report.error_estimate, h);
+            if done {
                 report.error_rejections = rejections;
-                report.at_min_dt = floor && report.error_estimate > 1.0;
                 report.iterations += spent.iterations;
                 report.newton_iterations += spent.newton_iterations;
                 report.assemble_seconds += spent.assemble_seconds;
@@ -429,20 +425,122 @@ impl Simulation {
                 report.setup_seconds += spent.setup_seconds;
                 return report;
             }
-            // Rejected for accuracy: back to the step's start, a smaller h.
+            // Rejected for accuracy: a smaller h.
             rejections += 1;
             spent.iterations += report.iterations;
             spent.newton_iterations += report.newton_iterations;
             spent.assemble_seconds += report.assemble_seconds;
             spent.solve_seconds += report.solve_seconds;
             spent.setup_seconds += report.setup_seconds;
-            self.state.copy_motion_from(&self.last_good);
-            self.time -= h;
-            self.steps -= 1;
-            self.known_energy = Some(self.step_start.energy);
-            self.integrator.forget();
-            controller.reject(report.error_estimate, h);
         }
+    }
+
+    /// One attempt of an adaptive step of `h` (the building block of
+    /// [`Simulation::step_adaptive`] and [`Simulation::tick_budgeted`]). Returns its report
+    /// and whether the attempt is final: true when it is accepted (estimate <= 1, h at the
+    /// controller's floor, or `accept_any`: the controller then takes its estimate for the
+    /// next h; `at_min_dt` flags one accepted at the floor above the tolerance) or the guards
+    /// refused it (a stall, as in [`Simulation::step`]); false when it was rejected for
+    /// accuracy: the state, time and step count are back at the step's start and the
+    /// controller's h is smaller. [`Simulation::dt`] is `h` afterwards.
+    pub fn adaptive_attempt(
+        &mut self,
+        controller: &mut Controller,
+        h: f64,
+        accept_any: bool,
+    ) -> (StepReport, bool) {
+        self.dt = h;
+        let mut report = self.step();
+        if report.rejected || report.stalled {
+            return (report, true);
+        }
+        let floor = controller.at_floor(h);
+        if report.error_estimate <= 1.0 || floor || accept_any {
+            controller.accept(report.error_estimate, h);
+            report.at_min_dt = floor && report.error_estimate > 1.0;
+            return (report, true);
+        }
+        // Rejected for accuracy: back to the step's start.
+        self.state.copy_motion_from(&self.last_good);
+        self.time -= h;
+        self.steps -= 1;
+        self.known_energy = Some(self.step_start.energy);
+        self.integrator.forget();
+        controller.reject(report.error_estimate, h);
+        (report, false)
+    }
+
+    /// One budgeted server tick (`runtime.step_budget`): covers the tick's span, the scene's
+    /// `substeps` x `dt`, with adaptive substeps of `controller` at the scene's tolerances,
+    /// in at most `max_attempts` attempts (accepted or rejected; at least 1). Each attempt
+    /// takes the controller's h (cut to what is left of the span), unless that would leave
+    /// more of the span than the attempts left can cover at it: then it takes the rest over
+    /// the attempts left and keeps it whatever its estimate, flagged `budget_limited` when
+    /// the estimate is above 1. So the tick always advances the whole span (the run never
+    /// falls behind real time for accuracy), and in no more attempts than the budget. The
+    /// report sums the substeps' work; its `error_estimate` is the largest of the accepted
+    /// substeps' (each one's local error against the tolerance: <= 1 when the target was
+    /// met), `error_rejections` the attempts rejected. A stall ends the tick early, as in
+    /// [`Simulation::step`]. [`Simulation::dt`] is the tick's h again afterwards. No clock
+    /// is read: the same `max_attempts` give the same states.
+    pub fn tick_budgeted(&mut self, controller: &mut Controller, max_attempts: u32) -> StepReport {
+        let h0 = self.dt;
+        let span = h0 * f64::from(self.substeps);
+        let end = self.time + span;
+        let max_attempts = max_attempts.max(1);
+        let mut total = StepReport {
+            converged: true,
+            ..Default::default()
+        };
+        let mut largest: f64 = 0.0;
+        let mut attempts = 0;
+        let mut stalled = false;
+        loop {
+            let rest = end - self.time;
+            if rest <= 1e-12 * span {
+                break;
+            }
+            let left = max_attempts - attempts;
+            // The h that covers the rest in the attempts left.
+            let needed = rest / f64::from(left);
+            let wanted = controller.h().min(rest);
+            let (h, forced) = if left == 1 {
+                (rest, true)
+            } else if wanted < needed {
+                (needed, true)
+            } else {
+                (wanted, false)
+            };
+            let (mut r, done) = self.adaptive_attempt(controller, h, forced);
+            attempts += 1;
+            if r.rejected || r.stalled {
+                total.absorb(&r);
+                stalled = true;
+                break;
+            }
+            if done {
+                r.budget_limited = forced && r.error_estimate > 1.0;
+                largest = largest.max(r.error_estimate);
+                total.absorb(&r);
+            } else {
+                total.error_rejections += 1;
+                total.iterations += r.iterations;
+                total.newton_iterations += r.newton_iterations;
+                total.assemble_seconds += r.assemble_seconds;
+                total.solve_seconds += r.solve_seconds;
+                total.setup_seconds += r.setup_seconds;
+            }
+            if attempts >= max_attempts {
+                break;
+            }
+        }
+        if !stalled {
+            // The sum of the substeps' h is the span to rounding: the tick ends on it.
+            self.time = end;
+            total.error_estimate = largest;
+        }
+        self.dt = h0;
+        total
     }
 
     /// Gives BDF2 one step of history: `prev`, the state `h_prev` before the current one

@@ -468,3 +468,95 @@ fn on_a_stiff_chain_the_rosenbrock_methods_take_far_fewer_adaptive_steps_than_rk
         }
     }
 }
+
+/// One budgeted tick (`Simulation::tick_budgeted`, the server's `runtime.step_budget`) of the
+/// oscillator's span 1/30 s with `attempts` at most, at tolerance `tol`: its report, the
+/// accepted substeps and the time it advanced.
+fn budgeted_tick(
+    sim: &mut Simulation,
+    c: &mut Controller,
+    attempts: u32,
+) -> (keel_sim::StepReport, u64, f64) {
+    let (t0, n0) = (sim.time(), sim.steps());
+    let r = sim.tick_budgeted(c, attempts);
+    (r, sim.steps() - n0, sim.time() - t0)
+}
+
+/// The budgeted tick never takes more attempts than its budget, always covers its whole
+/// span, keeps the tick's h, meets a loose target in one substep and a reachable one within
+/// the tolerance, and says when the budget, not the target, set the accuracy.
+#[test]
+fn the_budgeted_tick_covers_its_span_within_its_attempts_and_says_when_the_budget_limits_it() {
+    let span = 1.0 / 30.0;
+    for kind in IntegratorKind::ALL {
+        let run = |tol: f64, attempts: u32, ticks: usize| {
+            let r = format!("integrator.rtol={tol:?}");
+            let a = format!("integrator.atol={tol:?}");
+            let mut sim = Problem::Oscillator.sim(kind, span, &[&r, &a]);
+            let mut c = Controller::new(kind, span);
+            let mut out = Vec::new();
+            for _ in 0..ticks {
+                let (rep, substeps, advanced) = budgeted_tick(&mut sim, &mut c, attempts);
+                assert!(!rep.stalled, "{kind:?}: {rep:?}");
+                assert!(
+                    (advanced - span).abs() <= 1e-12,
+                    "{kind:?} tol {tol}: advanced {advanced}"
+                );
+                assert!(
+                    substeps + u64::from(rep.error_rejections) <= u64::from(attempts),
+                    "{kind:?} tol {tol}: {substeps} substeps, {} rejections, budget {attempts}",
+                    rep.error_rejections
+                );
+                assert_eq!(sim.dt(), span, "the tick's h is kept");
+                out.push((rep, substeps));
+            }
+            (out, sim)
+        };
+        // Loose: one substep, within the tolerance.
+        let (ticks, _) = run(10.0, 50, 10);
+        for (rep, substeps) in &ticks[1..] {
+            assert_eq!(*substeps, 1, "{kind:?} loose: {rep:?}");
+            assert!(
+                !rep.budget_limited && rep.error_estimate <= 1.0,
+                "{kind:?}: {rep:?}"
+            );
+        }
+        // Tight with one attempt: one substep of the whole span, above it, budget-limited.
+        let (ticks, _) = run(1e-9, 1, 5);
+        for (rep, substeps) in &ticks {
+            assert_eq!(*substeps, 1);
+            assert!(
+                rep.budget_limited && rep.error_estimate > 1.0,
+                "{kind:?}: {rep:?}"
+            );
+        }
+        // Tight with 6 attempts: more substeps, each at most the budget, still limited.
+        let (ticks, _) = run(1e-9, 6, 5);
+        for (rep, substeps) in &ticks {
+            assert!(*substeps > 1, "{kind:?}: {substeps}");
+            assert!(
+                rep.budget_limited && rep.error_estimate > 1.0,
+                "{kind:?}: {rep:?}"
+            );
+        }
+    }
+    // A target the budget allows: every tick (after the controller's first) within it, more
+    // than one substep, not budget-limited; and the same attempts give the same states.
+    let tol = 1e-5;
+    let r = format!("integrator.rtol={tol:?}");
+    let a = format!("integrator.atol={tol:?}");
+    let mut states = Vec::new();
+    for _ in 0..2 {
+        let mut sim = Problem::Oscillator.sim(IntegratorKind::Rodas4, span, &[&r, &a]);
+        let mut c = Controller::new(IntegratorKind::Rodas4, span);
+        for k in 0..30 {
+            let (rep, substeps, _) = budgeted_tick(&mut sim, &mut c, 200);
+            if k > 0 {
+                assert!(substeps > 1, "{rep:?}");
+                assert!(!rep.budget_limited && rep.error_estimate <= 1.0, "{rep:?}");
+            }
+        }
+        states.push((sim.state().x[0].x.to_bits(), sim.state().v[0].x.to_bits()));
+    }
+    assert_eq!(states[0], states[1]);
+}

@@ -198,5 +198,20 @@ fn steady_state_steps_do_not_allocate() {
             fewest, 0,
             "adaptive {kind:?} ({rejected} rejections): {fewest} allocations in 20 steps"
         );
+        // The server's budgeted tick (runtime.step_budget): adaptive substeps within a count
+        // of attempts, some forced by it.
+        let mut c = Controller::new(kind, sim.dt());
+        let mut fewest = usize::MAX;
+        for _ in 0..3 {
+            let before = ALLOCS.load(Ordering::Relaxed);
+            for _ in 0..10 {
+                sim.tick_budgeted(&mut c, 8);
+            }
+            fewest = fewest.min(ALLOCS.load(Ordering::Relaxed) - before);
+        }
+        assert_eq!(
+            fewest, 0,
+            "budgeted tick {kind:?}: {fewest} allocations in 10 ticks"
+        );
     }
 }

@@ -201,6 +201,9 @@ class State:
         self.particle_count = int(h.particle_count)
         self.sent_unix_ns = int(h.sent_unix_ns)
         self.paused = bool(h.paused)
+        self.substeps = int(h.substeps)
+        self.error_estimate = float(h.error_estimate)
+        self.budget_limited = bool(h.budget_limited)
         n = self.particle_count
         wire.slice_bytes(n, int(sample.payload().len()), Particle, "state sample")
         if n == 0:

@@ -40,6 +40,9 @@ class StateHeader(ctypes.Structure):
         ("particle_count", c_u64),
         ("sent_unix_ns", c_u64),
         ("paused", c_u32),
+        ("substeps", c_u32),
+        ("error_estimate", c_f64),
+        ("budget_limited", c_u32),
         ("_reserved", c_u32),
     ]
 
@@ -111,6 +114,15 @@ class Stats(ctypes.Structure):
         ("missed_ticks", c_u64),
         ("max_tick_gap_seconds", c_f64),
         ("rejected_drags_by", c_u64 * DRAG_REFUSAL_SLOTS),
+        ("error_estimate", c_f64),
+        ("max_error_estimate", c_f64),
+        ("substeps", c_u32),
+        ("budget_limited", c_u32),
+        ("budget_limited_ticks", c_u64),
+        ("substep_limit", c_u32),
+        ("error_rejections", c_u32),
+        ("step_budget", c_f64),
+        ("substep_seconds", c_f64),
     ]
 
     def rejected_by(self) -> dict:
@@ -191,10 +203,10 @@ STRUCTS = [
 # docs/protocol.md gives these sizes; a struct that does not match cannot open its service.
 for _t, _size in [
     (Particle, 48),
-    (StateHeader, 56),
+    (StateHeader, 72),
     (SceneHeader, 104),
     (SceneItem, 72),
-    (Stats, 320),
+    (Stats, 376),
     (ControlRequest, 65560),
     (ControlResponse, 1096),
     (DragCommand, 88),

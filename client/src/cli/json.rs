@@ -12,6 +12,9 @@ pub fn state(s: &StateSample) -> Value {
         "t": h.sim_time,
         "generation": h.generation,
         "paused": h.paused != 0,
+        "substeps": h.substeps,
+        "error_estimate": h.error_estimate,
+        "budget_limited": h.budget_limited != 0,
         "positions": s.particles.iter().map(|p| p.position).collect::<Vec<_>>(),
         "velocities": s.particles.iter().map(|p| p.velocity).collect::<Vec<_>>(),
     })
@@ -47,6 +50,15 @@ pub fn stats(s: &Stats) -> Value {
         "stalled": s.stalled != 0,
         "stalls": s.stalls,
         "rejected_drags_by": rejected_drags_by(s),
+        "error_estimate": s.error_estimate,
+        "max_error_estimate": s.max_error_estimate,
+        "substeps": s.substeps,
+        "budget_limited": s.budget_limited != 0,
+        "budget_limited_ticks": s.budget_limited_ticks,
+        "substep_limit": s.substep_limit,
+        "error_rejections": s.error_rejections,
+        "step_budget": s.step_budget,
+        "substep_ms": s.substep_seconds * 1e3,
     })
 }
 

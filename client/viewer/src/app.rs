@@ -219,6 +219,35 @@ impl ViewerApp {
                         format!("{} (newton {})", s.iterations, s.newton_iterations),
                     );
                     row("residual", fmt_sci(s.residual));
+                    row(
+                        "error estimate",
+                        format!(
+                            "{} (max {} over 1 s)",
+                            fmt_sci(s.error_estimate),
+                            fmt_sci(s.max_error_estimate)
+                        ),
+                    );
+                    row(
+                        "substeps / tick",
+                        if s.step_budget > 0.0 {
+                            format!(
+                                "{} (budget {:.0}%: at most {})",
+                                s.substeps,
+                                s.step_budget * 100.0,
+                                s.substep_limit
+                            )
+                        } else {
+                            s.substeps.to_string()
+                        },
+                    );
+                    row(
+                        "budget-limited",
+                        format!(
+                            "{} ({} ticks)",
+                            if s.budget_limited != 0 { "yes" } else { "no" },
+                            s.budget_limited_ticks
+                        ),
+                    );
                     row("converged", (s.converged != 0).to_string());
                     row(
                         "overruns",

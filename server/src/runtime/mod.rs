@@ -6,11 +6,13 @@
 //! iceoryx2 WaitSet (woken early by control requests, answered by [`commands`]) ->
 //! [`drags`] drains the drag commands, keeps the latest per client, ends expired or orphaned
 //! drags (dead clients are spotted by [`liveness`] on its own thread) and hands them to the
-//! core -> the core steps (`Simulation::tick`) -> [`publish`]
+//! core -> the core steps (`Simulation::tick`, or with a `runtime.step_budget` the
+//! budgeted tick of [`budget`]) -> [`publish`]
 //! writes the state, the stats (and the scene after a load) and notifies the subscribers ->
 //! [`ticker`] schedules the next tick and counts overruns. [`ports`] creates the iceoryx2
 //! node and services (with the settings of `keel-proto`) and cleans up after crashed runs.
 
+pub mod budget;
 pub mod commands;
 pub mod drags;
 pub mod liveness;

@@ -11,6 +11,7 @@ use iceoryx2::prelude::*;
 use keel_proto::services::update;
 use keel_proto::{Particle, StateHeader, Stats};
 
+use super::budget::Accuracy;
 use super::ports::Ports;
 use super::topology::Topology;
 use keel_sim::Simulation;
@@ -21,6 +22,8 @@ pub struct Counters {
     pub tick: u64,
     pub generation: u64,
     pub paused: bool,
+    /// What the step that made the state achieved.
+    pub accuracy: Accuracy,
 }
 
 pub struct Publisher {
@@ -67,6 +70,9 @@ impl Publisher {
             particle_count: n as u64,
             sent_unix_ns: unix_ns(),
             paused: c.paused as u32,
+            substeps: c.accuracy.substeps,
+            error_estimate: c.accuracy.error_estimate,
+            budget_limited: c.accuracy.budget_limited as u32,
             _reserved: 0,
         };
         // The core already refuses non-finite steps; this is the last line before the wire,

@@ -11,6 +11,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use keel_proto::{split_id, ControlRequest, ControlResponse, Namespace, Stats};
 
+use super::budget::Budget;
 use super::commands::{Control, Outcome};
 use super::drags::{Drags, Senders};
 use super::liveness::Liveness;
@@ -66,6 +67,8 @@ pub struct Runtime {
     /// step always stalls, so this is also the count of refused steps.
     stalls: u64,
     last_report: StepReport,
+    /// The budgeted tick (`runtime.step_budget`) and the accuracy each tick achieved.
+    budget: Budget,
     last_step_seconds: f64,
     last_tick_seconds: f64,
     dead: Vec<u128>,
@@ -122,6 +125,7 @@ impl Runtime {
             Control::Reset => {
                 self.interrupt_step("reset");
                 self.sim.reset();
+                self.budget.clear();
                 self.publisher.state_stale = true;
                 Ok(Outcome::Done("reset".into()))
             }
@@ -275,6 +279,7 @@ impl Runtime {
             None => topology(&self.sim, self.announce()),
         };
         self.scene_stale = true;
+        self.budget.clear();
         self.publisher.state_stale = true;
     }
 
@@ -338,10 +343,13 @@ impl Runtime {
         let stepping = !self.paused || self.steps_left > 0;
         if stepping {
             let t0 = Instant::now();
-            let steps_before = self.sim.steps();
+            let time_before = self.sim.time();
             // After the drags went to the core: a changed drag has already cleared a stall.
             let was_stalled = self.stalled();
-            self.last_report = self.sim.tick();
+            let period = self.ticker.period();
+            self.last_report = self
+                .budget
+                .tick(&mut self.sim, self.generation, period, now);
             self.last_step_seconds = t0.elapsed().as_secs_f64();
             if !was_stalled {
                 if let Some(stall) = self.sim.stall() {
@@ -355,11 +363,12 @@ impl Runtime {
                     );
                 }
             }
-            sim_seconds = (self.sim.steps() - steps_before) as f64 * self.sim.dt();
+            sim_seconds = self.sim.time() - time_before;
             self.steps_left = self.steps_left.saturating_sub(1);
             self.publisher.state_stale = true;
         } else {
             self.last_report = StepReport::default();
+            self.budget.idle(now);
             self.last_step_seconds = 0.0;
         }
 
@@ -386,6 +395,7 @@ impl Runtime {
             tick: self.tick,
             generation: self.generation,
             paused: self.paused,
+            accuracy: self.budget.state,
         };
         self.publisher.state(ports, &self.sim, counters);
     }
@@ -421,6 +431,15 @@ impl Runtime {
             missed_ticks: self.ticker.missed_ticks,
             max_tick_gap_seconds: self.ticker.max_tick_gap.as_secs_f64(),
             rejected_drags_by: self.drags.rejected_by_code(),
+            error_estimate: self.budget.last.error_estimate,
+            max_error_estimate: self.budget.max_error_estimate(),
+            substeps: self.budget.last.substeps,
+            budget_limited: self.budget.last.budget_limited as u32,
+            budget_limited_ticks: self.budget.limited_ticks,
+            substep_limit: self.budget.last.substep_limit,
+            error_rejections: self.budget.last.error_rejections,
+            step_budget: self.budget.share(),
+            substep_seconds: self.budget.cost(),
         }
     }
 
@@ -534,6 +553,7 @@ pub fn serve(
         rejected_controls: 0,
         stalls: 0,
         last_report: StepReport::default(),
+        budget: Budget::new(),
         last_step_seconds: 0.0,
         last_tick_seconds: 0.0,
         dead: Vec::with_capacity(64),

@@ -55,6 +55,28 @@ pub struct SceneSpec {
     /// The runtime guards (default on).
     #[serde(default)]
     pub guard: GuardSpec,
+    /// The server's `run` (default: one step of `integrator.substeps` a tick).
+    #[serde(default, skip_serializing_if = "RuntimeSpec::is_default")]
+    pub runtime: RuntimeSpec,
+}
+
+/// `[runtime]`: what `keel-server run` does with the scene each tick.
+#[derive(Clone, Debug, Default, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RuntimeSpec {
+    /// The share of the tick period the stepping may use (default 0: no budget, each tick
+    /// takes `integrator.substeps` steps of `dt`; else in (0, 1]): each tick covers its span,
+    /// `substeps` x `dt`, with adaptive substeps (the PI controller of `integrator.adaptive`)
+    /// at the target `integrator.rtol`/`atol`, but no more of them than the server's running
+    /// cost estimate says fit this share of the period; when the target needs more, the
+    /// tick takes the substeps that fit, above the tolerance, and says it is budget-limited.
+    pub step_budget: f64,
+}
+
+impl RuntimeSpec {
+    pub fn is_default(&self) -> bool {
+        *self == RuntimeSpec::default()
+    }
 }
 
 /// `[integrator]`.

@@ -109,6 +109,13 @@ pub fn validate(s: &SceneSpec) -> Result<(), Refusal> {
     if s.integrator.rtol < 0.0 {
         return bad("integrator.rtol", "the relative tolerance must be >= 0");
     }
+    if !(0.0..=1.0).contains(&s.runtime.step_budget) {
+        return bad(
+            "runtime.step_budget",
+            "the share of the tick period the stepping may use must be in (0, 1], or 0 for \
+             no budget",
+        );
+    }
     if s.guard.max_speed <= 0.0 {
         return bad("guard.max_speed", "must be > 0");
     }
