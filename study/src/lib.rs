@@ -6,6 +6,7 @@
 //! ESDIRK34) -> [`report`] (orders, limits, cheapest methods; results.csv, report.md) and
 //! [`plot`] (work-precision.svg).
 
+pub mod estimator;
 pub mod peer;
 pub mod plot;
 pub mod problems;
@@ -101,7 +102,15 @@ fn probe_profile(p: &Problem) -> Result<references::Profile, String> {
             &p.scene.initial_state(),
         )),
         Reference::Computed { method, steps } => {
-            references::run_profile(&p.scene, method, 16.0 * p.end_time / steps as f64, horizon)
+            // 16 reference steps, but within h w <= 1 of the stiffest rate (a stiff problem's
+            // reference step is only 16x inside RK4's limit).
+            let h = match p.rate {
+                problems::Rate::Oscillation { omega, .. } if omega > 0.0 => {
+                    (16.0 * p.end_time / steps as f64).min(1.0 / omega)
+                }
+                _ => 16.0 * p.end_time / steps as f64,
+            };
+            references::run_profile(&p.scene, method, h, horizon)
         }
     }
 }
@@ -112,6 +121,8 @@ pub struct Summary {
     pub probes: Vec<ProbeInfo>,
     pub references: Vec<ReferenceInfo>,
     pub analysis: report::Analysis,
+    /// The estimator check, per method (see [`estimator`]).
+    pub estimator: Vec<estimator::Check>,
     pub quick: bool,
     pub guards_off: bool,
     pub seconds: f64,
@@ -119,6 +130,8 @@ pub struct Summary {
 
 struct Plan {
     tolerances: Vec<f64>,
+    /// rtol = atol of the adaptive runs.
+    adaptive: Vec<f64>,
     peer_tolerances: Vec<f64>,
     timing: Timing,
 }
@@ -128,12 +141,14 @@ impl Plan {
         if quick {
             Plan {
                 tolerances: vec![1e-2, 1e-5, 1e-8],
+                adaptive: vec![1e-3, 1e-6],
                 peer_tolerances: vec![1e-3, 1e-6, 1e-9],
                 timing: Timing::ONCE,
             }
         } else {
             Plan {
                 tolerances: vec![1e-1, 1e-2, 1e-3, 1e-4, 1e-6, 1e-8, 1e-10],
+                adaptive: vec![1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8],
                 peer_tolerances: (2..=10).map(|e| 10f64.powi(-e)).collect(),
                 timing: Timing {
                     min_time: 0.05,
@@ -158,6 +173,7 @@ impl Plan {
                     0
                 };
                 1 + IntegratorKind::ALL.len() * p.steps.len()
+                    + IntegratorKind::ALL.len() * self.adaptive.len()
                     + implicit * self.tolerances.len()
                     + explicit
                     + peer
@@ -219,6 +235,19 @@ pub fn accuracy(opts: &Options) -> Result<Summary, String> {
                 bar.inc(1);
             }
         }
+        for method in IntegratorKind::ALL {
+            bar.set_message(format!("{}: {} adaptive", p.name, method.name()));
+            for &tol in &plan.adaptive {
+                rows.push(sweep::adaptive_row(
+                    p,
+                    method,
+                    tol,
+                    &reference,
+                    plan.timing,
+                )?);
+                bar.inc(1);
+            }
+        }
         bar.set_message(format!("{}: stability probe reference", p.name));
         let profile = probe_profile(p)?;
         for method in IntegratorKind::ALL.into_iter().filter(|k| k.is_explicit()) {
@@ -272,6 +301,8 @@ pub fn accuracy(opts: &Options) -> Result<Summary, String> {
             peer_agreement: agreement,
         });
     }
+    bar.set_message("the estimator check");
+    let estimator = estimator::check(&problems)?;
     bar.finish_and_clear();
     let analysis = report::analyse(&problems, &rows, &refs);
     let summary = Summary {
@@ -279,6 +310,7 @@ pub fn accuracy(opts: &Options) -> Result<Summary, String> {
         probes,
         references: refs,
         analysis,
+        estimator,
         quick: opts.quick,
         guards_off,
         seconds: start.elapsed().as_secs_f64(),

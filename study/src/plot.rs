@@ -127,6 +127,21 @@ fn draw(path: &Path, problems: &[Problem], rows: &[Row]) -> Result<(), Box<dyn s
                 .map(|r| clamp(r))
                 .collect();
             chart.draw_series(tol.iter().map(|&pt| Cross::new(pt, 5, c.stroke_width(2))))?;
+            // Keel's adaptive runs: a dotted line over the tolerance, square markers.
+            let mut ad: Vec<&Row> = mine
+                .iter()
+                .copied()
+                .filter(|r| r.method == m.name() && r.sweep == Sweep::Adaptive)
+                .collect();
+            ad.sort_by(|a, b| b.tolerance.total_cmp(&a.tolerance));
+            let ad: Vec<(f64, f64)> = ad.iter().map(|r| clamp(r)).collect();
+            if !ad.is_empty() {
+                chart.draw_series(DashedLineSeries::new(ad.clone(), 3, 3, c.stroke_width(1)))?;
+                chart.draw_series(
+                    ad.iter()
+                        .map(|&(x, y)| Rectangle::new([(x, y), (x, y)], c.stroke_width(5))),
+                )?;
+            }
         }
         for m in PEERS {
             let c = colour(m);

@@ -142,6 +142,20 @@ fn line_exact(t: f64) -> (Vec<Vec3>, Vec<Vec3>) {
     )
 }
 
+/// The seed's own penalty, k = 1e9 N/m: stiff (w = 31623 rad/s), the explicit methods are
+/// held to h < 2.8 / w by stability, not accuracy.
+pub const STIFF_LINE_K: f64 = 1e9;
+
+fn stiff_line_exact(t: f64) -> (Vec<Vec3>, Vec<Vec3>) {
+    let (fx, fy) = (8000.0, 6000.0);
+    let w = STIFF_LINE_K.sqrt();
+    let a = fy / STIFF_LINE_K;
+    one(
+        Vec3::new(0.5 * fx * t * t, a * (1.0 - (w * t).cos()), 0.0),
+        Vec3::new(fx * t, a * w * (w * t).sin(), 0.0),
+    )
+}
+
 /// The state of a closed form, with the scene's masses.
 pub fn exact_state(f: ExactFn, t: f64, template: &State) -> State {
     let (x, v) = f(t);
@@ -150,6 +164,48 @@ pub fn exact_state(f: ExactFn, t: f64, template: &State) -> State {
         v,
         mass: template.mass.clone(),
     }
+}
+
+/// The spring chain with its stiff spring at `k` (N/m): the soft chain's motion, with the
+/// explicit methods held to h < 2.8 / sqrt(2 k) by the stiff spring alone.
+fn stiff_chain(k: f64, quick: bool) -> Result<Problem, String> {
+    let name: &'static str = if k >= 1e9 {
+        "spring-chain-k1e9"
+    } else {
+        "spring-chain-k1e6"
+    };
+    Ok(Problem {
+        name,
+        description: if k >= 1e9 {
+            "stiff: the spring chain with its stiff spring at k = 1e9 N/m"
+        } else {
+            "stiff: the spring chain with its stiff spring at k = 1e6 N/m"
+        },
+        scene: scene(
+            SPRING_CHAIN,
+            "scenes/spring-chain.toml",
+            &[format!("effects.springs.2.k={k:?}")],
+        )?,
+        end_time: 0.5,
+        // RK4 far inside its stability limit (h w <= 0.1); the stiff mode's amplitude (about
+        // m g / k) is far below the error levels.
+        reference: Reference::Computed {
+            method: IntegratorKind::Rk4,
+            steps: if quick { 1 << 15 } else { 1 << 18 },
+        },
+        rate: Rate::Oscillation {
+            omega: (2.0 * k).sqrt(),
+            decay: 0.0,
+        },
+        steps: if quick {
+            powers_of_two(3, 12)
+        } else {
+            powers_of_two(0, 16)
+        },
+        tolerance_steps: 32,
+        smooth: false,
+        peer: false,
+    })
 }
 
 /// All problems; `quick` shrinks the sweeps (and the cloth) to run in seconds.
@@ -253,6 +309,27 @@ pub fn problems(quick: bool) -> Result<Vec<Problem>, String> {
             smooth: false,
             peer: true,
         },
+        Problem {
+            name: "particle-on-line-k1e9",
+            description: "stiff: the seed's particle-on-line as shipped, penalty k = 1e9 N/m, constant drag [8000, 6000] N",
+            scene: scene(PARTICLE_ON_LINE, "scenes/particle-on-line.toml", &[])?,
+            end_time: 0.25,
+            reference: Reference::Exact(stiff_line_exact),
+            rate: Rate::Oscillation {
+                omega: STIFF_LINE_K.sqrt(),
+                decay: 0.0,
+            },
+            steps: if quick {
+                powers_of_two(2, 14)
+            } else {
+                powers_of_two(0, 16)
+            },
+            tolerance_steps: 16,
+            smooth: false,
+            peer: false,
+        },
+        stiff_chain(1e6, quick)?,
+        stiff_chain(1e9, quick)?,
         Problem {
             name: "cloth",
             description: if quick {

@@ -153,6 +153,7 @@ fn setting(r: &Row) -> String {
         Sweep::Step => format!("h = {}", sci(r.h)),
         Sweep::Tolerance => format!("h = {}, tol = {:.0e}", sci(r.h), r.tolerance),
         Sweep::Peer => format!("tol = {:.0e} ({} steps)", r.tolerance, r.steps),
+        Sweep::Adaptive => format!("adaptive, tol = {:.0e} ({} steps)", r.tolerance, r.steps),
     }
 }
 
@@ -272,6 +273,7 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
     );
     let _ = writeln!(o, "![work-precision](work-precision.svg)\n");
     findings(&mut o, problems, s);
+    targets(&mut o, problems, s);
     let _ = writeln!(o, "## Method\n");
     let _ = writeln!(
         o,
@@ -285,7 +287,11 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
          problem and solver.\n\
          - h sweep: h = T/n for n = powers of 2; solver and Newton tolerance {:.0e}. \
          Tolerance sweep: the implicit methods at one frame-sized h, with `solver.tolerance` and \
-         `integrator.newton_tolerance` both set to the tolerance.\n\
+         `integrator.newton_tolerance` both set to the tolerance. Adaptive sweep: every method \
+         with `Simulation::step_adaptive` (the PI controller of sim/src/adapt.rs on its embedded \
+         estimate) from h = T / (the tolerance sweep's n) to T, `integrator.rtol` = `atol` = the \
+         tolerance, the solver 100 times tighter (at most 1e-10); such a run also counts as \
+         unstable when a step was accepted at the controller's smallest h.\n\
          - Unstable: a step refused or retried, or (explicit methods) an end state grown out of \
          the reference motion: a coordinate past twice its largest reference magnitude plus 1% \
          of the motion's size (wrong phase or too much damping stay inside; growth does not); \
@@ -665,6 +671,9 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
     if !any {
         let _ = writeln!(o, "| - | - | 0 | - |");
     }
+    adaptive_section(&mut o, problems, s);
+    stiff_section(&mut o, problems, s);
+    estimator_section(&mut o, s);
     let _ = writeln!(o, "\n## Regenerate\n");
     let _ = writeln!(
         o,
@@ -672,4 +681,288 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
          for a reduced sweep, `--out DIR` to write elsewhere)."
     );
     std::fs::write(path, o).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// The cheapest stable run of `problem` reaching `level` among the rows `keep` lets through.
+fn cheapest<'a>(
+    s: &'a Summary,
+    problem: &str,
+    level: f64,
+    keep: &dyn Fn(&Row) -> bool,
+) -> Option<&'a Row> {
+    s.rows
+        .iter()
+        .filter(|r| r.problem == problem && r.stable && r.error <= level && keep(r))
+        .min_by(|a, b| a.cpu_per_sim_second.total_cmp(&b.cpu_per_sim_second))
+}
+
+fn is_implicit(r: &Row) -> bool {
+    r.sweep != Sweep::Peer && IntegratorKind::parse(&r.method).is_some_and(|k| !k.is_explicit())
+}
+
+fn is_explicit(r: &Row) -> bool {
+    r.sweep != Sweep::Peer && IntegratorKind::parse(&r.method).is_some_and(|k| k.is_explicit())
+}
+
+/// The stiff problems: names that say so.
+fn stiff(p: &Problem) -> bool {
+    p.description.starts_with("stiff")
+}
+
+/// The issue's targets, each stated as met or not, by how much, from the tables below.
+fn targets(o: &mut String, problems: &[Problem], s: &Summary) {
+    let _ = writeln!(o, "## Targets (issue 13), from this run\n");
+    // Against diffsol: <= 1x at 1e-2, <= 2x at 1e-4, <= 3x at 1e-6.
+    let goals = [(1e-2, 1.0), (1e-4, 2.0), (1e-6, 3.0)];
+    for p in problems.iter().filter(|p| p.peer) {
+        let mut parts = Vec::new();
+        for (l, goal) in goals {
+            let keel = cheapest(s, p.name, l, &is_implicit);
+            let peer = cheapest(s, p.name, l, &|r| r.sweep == Sweep::Peer);
+            parts.push(match (keel, peer) {
+                (Some(k), Some(d)) => {
+                    let x = k.cpu_per_sim_second / d.cpu_per_sim_second;
+                    format!(
+                        "{x:.1}x at {l:.0e} (goal <= {goal}x: {}; {} {})",
+                        if x <= goal { "met" } else { "not met" },
+                        k.method,
+                        setting(k)
+                    )
+                }
+                (None, _) => format!("at {l:.0e} Keel's implicit runs do not reach it (not met)"),
+                (_, None) => format!("at {l:.0e} diffsol does not reach it"),
+            });
+        }
+        let _ = writeln!(
+            o,
+            "- {}: Keel's best implicit run (fixed h or adaptive) over diffsol's best: {}.",
+            p.name,
+            parts.join("; ")
+        );
+    }
+    for p in problems.iter().filter(|p| stiff(p)) {
+        let mut parts = Vec::new();
+        for l in [1e-2, 1e-4] {
+            let imp = cheapest(s, p.name, l, &is_implicit);
+            let exp = cheapest(s, p.name, l, &is_explicit);
+            parts.push(match (imp, exp) {
+                (Some(i), Some(e)) => {
+                    let x = e.cpu_per_sim_second / i.cpu_per_sim_second;
+                    format!(
+                        "at {l:.0e} the best explicit run costs {x:.1}x the best implicit one ({}: {} {} against {} {}; {})",
+                        if x > 1.0 { "met" } else { "not met" },
+                        i.method,
+                        setting(i),
+                        e.method,
+                        setting(e),
+                        if x > 1.0 { "implicit cheaper" } else { "explicit cheaper" }
+                    )
+                }
+                (Some(i), None) => format!(
+                    "at {l:.0e} no explicit run reaches it, the best implicit does ({} {}: met)",
+                    i.method,
+                    setting(i)
+                ),
+                (None, Some(e)) => format!(
+                    "at {l:.0e} no implicit run reaches it, {} {} does (not met)",
+                    e.method,
+                    setting(e)
+                ),
+                (None, None) => format!("at {l:.0e} no run reaches it"),
+            });
+        }
+        let _ = writeln!(o, "- {} (stiff): {}.", p.name, parts.join("; "));
+    }
+    // Orders of the new methods within 10% of theory on the closed-form problems.
+    for (m, theory) in [
+        (IntegratorKind::Ros34pw2, 3.0),
+        (IntegratorKind::Rodas4, 4.0),
+    ] {
+        let orders: Vec<(String, f64)> = problems
+            .iter()
+            .filter(|p| p.smooth)
+            .filter_map(|p| {
+                s.analysis
+                    .order(p.name, m.name())
+                    .map(|q| (p.name.to_string(), q))
+            })
+            .collect();
+        if orders.is_empty() {
+            let _ = writeln!(
+                o,
+                "- {} observed order: no problem had 3 usable points.",
+                m.name()
+            );
+            continue;
+        }
+        let off: Vec<String> = orders
+            .iter()
+            .filter(|(_, q)| (q - theory).abs() > 0.1 * theory)
+            .map(|(p, q)| format!("{p} {q:.2}"))
+            .collect();
+        let _ = writeln!(
+            o,
+            "- {} observed order (theory {theory}): {} ({}).",
+            m.name(),
+            orders
+                .iter()
+                .map(|(p, q)| format!("{p} {q:.2}"))
+                .collect::<Vec<_>>()
+                .join(", "),
+            if off.is_empty() {
+                "within 10% everywhere: met".to_string()
+            } else {
+                format!("not within 10% on {}: not met", off.join(", "))
+            }
+        );
+    }
+    let within: Vec<String> = s
+        .estimator
+        .iter()
+        .map(|c| {
+            let ok = c.median.is_finite() && c.median <= 3.0 && c.median >= 1.0 / 3.0;
+            format!(
+                "{} {:.2} ({})",
+                c.method.name(),
+                c.median,
+                if ok { "met" } else { "not met" }
+            )
+        })
+        .collect();
+    let _ = writeln!(
+        o,
+        "- The estimate within 3x of the true local error for the median sample (estimated / true): {}.",
+        within.join(", ")
+    );
+    let _ = writeln!(
+        o,
+        "- Not measured here: the cloth at 32 x 32 with stretch 1e4 N/m (not among the problems yet), the budgeted tick's figure (achieved estimate against step budget on scenes/cloth.toml at 60 Hz) and its 60 s no-overrun run.\n"
+    );
+}
+
+/// Keel's adaptive runs: for each problem and method, the error and the steps at each
+/// tolerance.
+fn adaptive_section(o: &mut String, problems: &[Problem], s: &Summary) {
+    let tols: Vec<f64> = {
+        let mut t: Vec<f64> = s
+            .rows
+            .iter()
+            .filter(|r| r.sweep == Sweep::Adaptive)
+            .map(|r| r.tolerance)
+            .collect();
+        t.sort_by(|a, b| b.total_cmp(a));
+        t.dedup();
+        t
+    };
+    if tols.is_empty() {
+        return;
+    }
+    let _ = writeln!(o, "## Adaptive runs\n");
+    let _ = writeln!(
+        o,
+        "Every method with `simulate --adaptive`'s controller at rtol = atol = tol: the error at T (relative, as above) and the accepted steps; `unstable` as defined under Method.\n"
+    );
+    let head: Vec<String> = tols.iter().map(|t| format!("tol {t:.0e}")).collect();
+    let _ = writeln!(
+        o,
+        "| problem | method | {} |\n|---|---|{}",
+        head.join(" | "),
+        "---|".repeat(tols.len())
+    );
+    for p in problems {
+        for m in IntegratorKind::ALL {
+            let cells: Vec<String> = tols
+                .iter()
+                .map(|t| {
+                    s.rows
+                        .iter()
+                        .find(|r| {
+                            r.problem == p.name
+                                && r.method == m.name()
+                                && r.sweep == Sweep::Adaptive
+                                && r.tolerance == *t
+                        })
+                        .map_or("-".to_string(), |r| {
+                            if r.stable {
+                                format!("{} ({})", sci(r.error), r.steps)
+                            } else {
+                                format!("unstable ({})", r.steps)
+                            }
+                        })
+                })
+                .collect();
+            let _ = writeln!(o, "| {} | {} | {} |", p.name, m.name(), cells.join(" | "));
+        }
+    }
+    let _ = writeln!(o);
+}
+
+/// The stiff problems: the cheapest implicit and explicit runs at each level.
+fn stiff_section(o: &mut String, problems: &[Problem], s: &Summary) {
+    let _ = writeln!(o, "## Stiff problems\n");
+    let _ = writeln!(
+        o,
+        "The cheapest stable run (fixed h or adaptive) reaching each error level, implicit and explicit, in time per simulated second; the explicit methods pay for stability there, not for accuracy.\n"
+    );
+    let _ = writeln!(
+        o,
+        "| problem | error <= | best implicit | best explicit | explicit / implicit |\n|---|---|---|---|---|"
+    );
+    for p in problems.iter().filter(|p| stiff(p)) {
+        for l in LEVELS {
+            let imp = cheapest(s, p.name, l, &is_implicit);
+            let exp = cheapest(s, p.name, l, &is_explicit);
+            let cell = |r: Option<&Row>| {
+                r.map_or("not reached".to_string(), |r| {
+                    format!(
+                        "{} ({}): {}",
+                        r.method,
+                        setting(r),
+                        sci(r.cpu_per_sim_second)
+                    )
+                })
+            };
+            let ratio = match (imp, exp) {
+                (Some(i), Some(e)) => {
+                    format!("{:.1}x", e.cpu_per_sim_second / i.cpu_per_sim_second)
+                }
+                _ => "-".to_string(),
+            };
+            let _ = writeln!(
+                o,
+                "| {} | {l:.0e} | {} | {} | {ratio} |",
+                p.name,
+                cell(imp),
+                cell(exp)
+            );
+        }
+    }
+    let _ = writeln!(o);
+}
+
+/// The estimator check's table.
+fn estimator_section(o: &mut String, s: &Summary) {
+    let _ = writeln!(o, "## The estimator check\n");
+    let _ = writeln!(
+        o,
+        "One step of h = T/n (n = {:?}) from the exact state at {} times t0 in [h, T - h] on each problem with a closed form (decay-1d, the two oscillators, particle-on-line; bdf2 given the exact state at t0 - h as its history): the step's `error_estimate` over the weighted RMS norm of its true local error y1 - y(t0 + h), both with atol = 1e-6, rtol = 1e-3 (study/src/estimator.rs); samples whose true error norm is under {:.0e} (rounding) left out. Target: the median within 3x.\n",
+        super::estimator::STEPS,
+        super::estimator::STARTS,
+        super::estimator::FLOOR
+    );
+    let _ = writeln!(
+        o,
+        "| method | samples | median | 5% | 95% |\n|---|---|---|---|---|"
+    );
+    for c in &s.estimator {
+        let _ = writeln!(
+            o,
+            "| {} | {} | {:.3} | {:.3} | {:.3} |",
+            c.method.name(),
+            c.samples,
+            c.median,
+            c.p05,
+            c.p95
+        );
+    }
 }

@@ -16,6 +16,9 @@ pub enum Sweep {
     Tolerance,
     /// diffsol, adaptive, its tolerance varies.
     Peer,
+    /// Keel's own adaptive stepping (`Simulation::step_adaptive`, the PI controller on each
+    /// method's embedded estimate), `integrator.rtol` = `atol` = the tolerance.
+    Adaptive,
 }
 
 impl Sweep {
@@ -24,6 +27,7 @@ impl Sweep {
             Sweep::Step => "h",
             Sweep::Tolerance => "tolerance",
             Sweep::Peer => "peer",
+            Sweep::Adaptive => "adaptive",
         }
     }
 }
@@ -81,7 +85,7 @@ pub struct Measured {
     pub over_core_limit: bool,
 }
 
-fn configured(
+pub fn configured(
     scene: &Scene,
     method: IntegratorKind,
     h: f64,
@@ -262,4 +266,80 @@ pub fn probe(p: &Problem, method: IntegratorKind, profile: &Profile) -> Result<P
         smallest_unstable_h: Some(hi),
         core_estimate: core,
     })
+}
+
+/// A row of the adaptive sweep: `method` with adaptive steps from a first h of
+/// T / `p.tolerance_steps` to the end time, at rtol = atol = `tol` (solver and Newton at
+/// TIGHT, or 100 times tighter than `tol` when that is tighter). Unstable: a step refused or
+/// retried, one accepted at the controller's smallest h above the tolerance, or (explicit) an
+/// end state out of the reference motion.
+pub fn adaptive_row(
+    p: &Problem,
+    method: IntegratorKind,
+    tol: f64,
+    reference: &RefState,
+    timing: Timing,
+) -> Result<Row, String> {
+    use keel_sim::adapt::Controller;
+    let h0 = p.end_time / p.tolerance_steps as f64;
+    let scene = configured(&p.scene, method, h0, TIGHT.min(tol * 1e-2))?
+        .with_overrides(&[
+            format!("integrator.rtol={tol:?}"),
+            format!("integrator.atol={tol:?}"),
+            "integrator.adaptive=true".to_string(),
+        ])
+        .map_err(|e| e.to_string())?;
+    let mut total = 0.0;
+    let mut fastest = f64::INFINITY;
+    let mut reps = 0u32;
+    loop {
+        let mut sim = Simulation::new(scene.clone()).map_err(|e| e.to_string())?;
+        let mut c = Controller::new(method, h0);
+        let (mut newton, mut linear, mut unconverged) = (0u64, 0u64, 0u64);
+        let mut refused = false;
+        let mut over = false;
+        let t = Instant::now();
+        // At most 10^7 steps: an explicit method on a stiff problem pays for stability.
+        let mut steps = 0u64;
+        while sim.time() < p.end_time * (1.0 - 1e-12) && steps < 10_000_000 {
+            let r = sim.step_adaptive(&mut c, p.end_time - sim.time());
+            steps += 1;
+            newton += u64::from(r.newton_iterations);
+            linear += u64::from(r.iterations);
+            unconverged += u64::from(!r.converged);
+            over |= r.over_stability_limit;
+            if r.rejected || r.retries > 0 || r.at_min_dt {
+                refused = true;
+                break;
+            }
+        }
+        let elapsed = t.elapsed().as_secs_f64();
+        total += elapsed;
+        fastest = fastest.min(elapsed);
+        reps += 1;
+        let state = sim.state().clone();
+        let blown = method.is_explicit() && reference.bound.exceeded_by(&state);
+        let stable =
+            !refused && state.is_finite() && !blown && sim.time() >= p.end_time * (1.0 - 1e-9);
+        if !stable || (total >= timing.min_time && reps >= timing.min_reps) || reps >= 10_000 {
+            let energy = super::references::energy_of(&p.scene, &state).unwrap_or(f64::NAN);
+            let per_step = |n: u64| n as f64 / steps.max(1) as f64;
+            return Ok(Row {
+                problem: p.name,
+                method: method.name().to_string(),
+                sweep: Sweep::Adaptive,
+                h: p.end_time / steps.max(1) as f64,
+                steps,
+                tolerance: tol,
+                stable,
+                error: relative_error(&state, &reference.state, reference.bound.scale),
+                energy_error: ((energy - reference.energy) / reference.energy_scale).abs(),
+                cpu_per_sim_second: fastest / p.end_time,
+                newton_per_step: per_step(newton),
+                linear_per_step: per_step(linear),
+                unconverged_steps: unconverged,
+                over_core_limit: over,
+            });
+        }
+    }
 }

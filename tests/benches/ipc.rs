@@ -165,6 +165,7 @@ fn publish() {
             tick: 0,
             generation: 1,
             paused: false,
+            accuracy: Default::default(),
         };
         let src: Vec<Particle> = (0..n)
             .map(|i| Particle {

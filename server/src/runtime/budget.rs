@@ -182,7 +182,7 @@ impl Default for Budget {
 /// The attempts that fit `budget` seconds at `cost` seconds each: at least 1 (also before
 /// anything is measured), at most [`MAX_ATTEMPTS`].
 pub fn attempts_within(budget: f64, cost: f64) -> u32 {
-    if !(cost > 0.0) {
+    if cost.is_nan() || cost <= 0.0 {
         return 1;
     }
     let n = (budget / cost).floor();
