@@ -836,7 +836,7 @@ fn targets(o: &mut String, problems: &[Problem], s: &Summary) {
     );
     let _ = writeln!(
         o,
-        "- Not measured here: the cloth at 32 x 32 with stretch 1e4 N/m (not among the problems yet), the budgeted tick's figure (achieved estimate against step budget on scenes/cloth.toml at 60 Hz) and its 60 s no-overrun run.\n"
+        "- Not measured here: the cloth at 32 x 32 with stretch 1e4 N/m (not among the problems yet); the budgeted tick (achieved estimate against step budget on scenes/cloth.toml at 60 Hz) is measured apart, with the real server: [budget.md](budget.md) (`sh docs/accuracy/budget.sh`); its 60 s no-overrun run is not done.\n"
     );
 }
 
