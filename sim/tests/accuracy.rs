@@ -560,3 +560,37 @@ fn the_budgeted_tick_covers_its_span_within_its_attempts_and_says_when_the_budge
     }
     assert_eq!(states[0], states[1]);
 }
+
+/// Why the estimate of rk4 and the Rosenbrock methods overstates their local error (issue 13
+/// asks for 3x): it is the error of the embedded lower-order solution, while the step keeps
+/// the higher-order one, so estimated over true grows as h shrinks (like h^(q - p), 1/h for
+/// an embedded order one below). One step from the exact oscillator state at t0 = 0.3 s;
+/// printed with `cargo test -p keel-sim --test accuracy estimate_over_true -- --nocapture`.
+#[test]
+fn estimate_over_true_grows_as_h_shrinks_for_rk4_and_the_rosenbrock_methods() {
+    for kind in [
+        IntegratorKind::Rk4,
+        IntegratorKind::Ros34pw2,
+        IntegratorKind::Rodas4,
+    ] {
+        let ratio = |n: u32| {
+            let h = 1.0 / f64::from(n);
+            let p = Problem::Oscillator;
+            let mut sim = p.sim(kind, h, &["integrator.rtol=0.0", "integrator.atol=1.0"]);
+            let t0 = 0.3;
+            let s = p.state_at(&sim, t0);
+            sim.set_motion(&s).unwrap();
+            let r = sim.step();
+            let (x, v) = p.exact(t0 + h);
+            let (ex, ev) = (sim.state().x[0].x - x, sim.state().v[0].x - v);
+            let truth = ((ex * ex + ev * ev) / 2.0).sqrt();
+            r.error_estimate / truth
+        };
+        let all: Vec<(u32, f64)> = [16, 32, 64, 128, 256].map(|n| (n, ratio(n))).to_vec();
+        println!("{kind:?}: estimated / true local error by n = 1/h: {all:.2?}");
+        assert!(
+            all[4].1 > 2.0 * all[0].1,
+            "{kind:?}: the ratio does not grow as h shrinks: {all:?}"
+        );
+    }
+}

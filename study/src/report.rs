@@ -965,4 +965,8 @@ fn estimator_section(o: &mut String, s: &Summary) {
             c.p95
         );
     }
+    let _ = writeln!(
+        o,
+        "\nWhy rk4, ros34pw2 and rodas4 miss it: their estimate is the error of the embedded lower-order solution, while the step keeps the higher-order one, so estimated / true grows as h shrinks (like h^(q - p)); the spread of the 5-95% range is that growth over the three h. The estimate stays an upper bound (the controller takes smaller steps than it needs, never larger); within 3x would take an estimate of the kept solution's own error (e.g. step doubling, about three times the work), not done. The ratio by h on the oscillator: `cargo test -p keel-sim --test accuracy estimate_over_true -- --nocapture`."
+    );
 }
