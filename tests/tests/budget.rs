@@ -157,6 +157,20 @@ fn a_budgeted_tick_meets_a_loose_target_in_one_substep_and_says_when_the_budget_
     assert_eq!(st.header.budget_limited, 1);
     assert!(st.header.substeps > 1 && st.header.error_estimate > 1.0);
 
+    // keel watch says the same: the state's and the stats' accuracy fields.
+    let out = server.keel(&["watch", "--stats", "--count", "1"]);
+    let line: serde_json::Value =
+        serde_json::from_slice(&out.stdout).expect("one JSON line of stats");
+    assert_eq!(line["budget_limited"], true, "{line}");
+    assert!(line["substeps"].as_u64().unwrap() > 1, "{line}");
+    assert!(line["error_estimate"].as_f64().unwrap() > 1.0, "{line}");
+    assert_eq!(line["step_budget"], 0.25, "{line}");
+    let out = server.keel(&["watch", "--count", "1"]);
+    let line: serde_json::Value =
+        serde_json::from_slice(&out.stdout).expect("one JSON line of state");
+    assert_eq!(line["budget_limited"], true, "{line}");
+    assert!(line["substeps"].as_u64().unwrap() > 1, "{line}");
+
     // A bad budget is refused naming the key, and the running scene goes on as it was.
     let err = c.set("runtime.step_budget=1.5").unwrap_err().to_string();
     assert!(err.contains("runtime.step_budget"), "{err}");

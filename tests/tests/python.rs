@@ -310,6 +310,9 @@ assert s.positions.ctypes.data == s._sample.payload_ptr
 assert s.velocities.ctypes.data == s._sample.payload_ptr + 24
 n = c.wait_new_state(5.0)
 assert n.tick > s.tick or n.steps > s.steps
+# the accuracy of the step that made it: one step a tick (no budget), within no budget
+assert n.substeps == 1 and not n.budget_limited, n.__dict__
+assert n.error_estimate >= 0.0 and np.isfinite(n.error_estimate), n.__dict__
 
 # scene and stats
 sc = c.scene(5.0)
@@ -317,6 +320,7 @@ assert sc.name == "free" and sc.particle_count == 3 and len(sc.items) == 0, sc
 assert sc.drag_stiffness == 400.0 and sc.drag_max_force == 1e4
 stats = c.wait_stats(5.0)
 assert stats.particle_count == 3 and stats.rate_hz == 60.0
+assert stats.step_budget == 0.0 and stats.substep_limit == 0 and stats.budget_limited == 0
 
 # control: pause, a wait while paused returns the current state at once, lockstep
 p = c.pause()
@@ -336,7 +340,9 @@ for k in range(1, 4):
     assert s.paused
 r = c.reset()
 assert r.steps == 0
-assert c.wait_state(1.0).steps == 0
+z = c.wait_state(1.0)
+# no step made the reset state
+assert z.steps == 0 and z.substeps == 0 and z.error_estimate == 0.0, z.__dict__
 assert c.set_rate(120).rate_hz == 120.0
 g = c.set("integrator.dt=0.01")
 assert c.wait_scene_after(g.generation - 1, 5.0).tick_seconds == 0.01
