@@ -63,7 +63,7 @@ fn main() {
                     sim.tick();
                     let t1 = Instant::now();
                     if with {
-                        rec.tick(t, true, false, &sim);
+                        rec.tick(t, true, false, 0, &sim);
                     }
                     let t2 = Instant::now();
                     let total = t2.duration_since(t0).as_secs_f64();
@@ -76,7 +76,7 @@ fn main() {
                         let h0 = Instant::now();
                         std::hint::black_box(state_hash(sim.state()));
                         hash.push(h0.elapsed().as_secs_f64());
-                        rec.tick(t, true, false, &sim);
+                        rec.tick(t, true, false, 0, &sim);
                     }
                 }
             }

@@ -75,7 +75,7 @@ fn a_recorded_tick_allocates_nothing_on_the_tick_thread() {
         rec.ended(0, 0);
         rec.drags(t, forces(t), springs(t));
         sim.tick();
-        rec.tick(t, true, false, sim);
+        rec.tick(t, true, false, 0, sim);
     };
     for t in 1..=30 {
         tick(&mut sim, &mut rec, t);

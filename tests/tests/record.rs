@@ -473,3 +473,55 @@ fn replay_publish_serves_the_recorded_session_at_its_rate_to_keel_watch() {
     );
     let _ = std::fs::remove_file(&path);
 }
+
+/// A budgeted tick (`runtime.step_budget`) takes as many substeps as the measured cost per
+/// substep lets it: a count from the wall clock. The recording keeps each tick's count, and
+/// the replay takes it from there, so a budgeted session started mid-run (the controller's
+/// history forgotten at `record start`, as the replay starts without one) replays identical.
+#[test]
+fn a_budgeted_session_started_mid_run_replays_identical() {
+    let server = Server::with_scene(
+        "rec6",
+        &scene("spring-chain.toml"),
+        &[
+            "--set",
+            "runtime.step_budget=0.5",
+            "--set",
+            "integrator.atol=1e-9",
+            "--set",
+            "integrator.rtol=1e-9",
+        ],
+    );
+    let path = file("rec6");
+    let p = path.to_str().expect("UTF-8");
+    let mut c = server.client();
+    c.wait_stats_where(TIMEOUT, |s| s.tick >= 20 && s.substeps > 1)
+        .expect("budgeted ticks of several substeps");
+    let mut d = c.drag_force(3, [0.0, 2.0, 0.5]).expect("drag");
+    let out = server.keel(&["record", "start", p]);
+    assert!(out.status.success(), "record start: {}", stderr(&out));
+    hold(&mut c, &mut d, 400, |i| Some([0.0, 2.0, 0.1 * i as f64]));
+    c.release(d).expect("release");
+    hold_ticks(&mut c, 20);
+    let out = server.keel(&["record", "stop"]);
+    assert!(out.status.success(), "record stop: {}", stderr(&out));
+    let rec = Recording::read(&path).expect("readable");
+    let limits: Vec<u32> = rec.hashes.iter().map(|h| h.substep_limit).collect();
+    assert!(
+        limits.iter().all(|&l| l >= 1),
+        "every budgeted tick records its limit: {limits:?}"
+    );
+    assert!(
+        limits.iter().any(|&l| l > 1),
+        "the budget allowed more than one substep: {limits:?}"
+    );
+    let n = identical(&path);
+    assert_eq!(n, rec.hashes.len() as u64, "every recorded tick compared");
+    let _ = std::fs::remove_file(&path);
+}
+
+fn hold_ticks(c: &mut keel_client::Client, ticks: u64) {
+    let t = c.wait_stats(TIMEOUT).expect("stats").tick;
+    c.wait_stats_where(TIMEOUT, |s| s.tick >= t + ticks)
+        .expect("the server ticks");
+}

@@ -136,7 +136,9 @@ pub struct CommandMsg {
 }
 
 /// `/keel/hashes`: tick u64, steps u64, time f64, hash u64, flags u32 (bit 0 stepped,
-/// bit 1 paused, bit 2 stalled), 4 bytes zero.
+/// bit 1 paused, bit 2 stalled), substep_limit u32 (the attempts a budgeted tick was allowed,
+/// `runtime.step_budget`; 0 without a budget): the one input of a tick that comes from the
+/// wall clock, so the replay takes it from here.
 pub const HASH_BYTES: usize = 40;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -146,6 +148,7 @@ pub struct TickHash {
     pub time: f64,
     pub hash: u64,
     pub flags: u32,
+    pub substep_limit: u32,
 }
 
 pub const STEPPED: u32 = 1;
@@ -160,6 +163,7 @@ impl TickHash {
         b[16..24].copy_from_slice(&self.time.to_le_bytes());
         b[24..32].copy_from_slice(&self.hash.to_le_bytes());
         b[32..36].copy_from_slice(&self.flags.to_le_bytes());
+        b[36..40].copy_from_slice(&self.substep_limit.to_le_bytes());
         b
     }
 
@@ -176,6 +180,7 @@ impl TickHash {
             time: f64::from_bits(u64_at(b, 16)),
             hash: u64_at(b, 24),
             flags: u32::from_le_bytes(b[32..36].try_into().unwrap_or_default()),
+            substep_limit: u32::from_le_bytes(b[36..40].try_into().unwrap_or_default()),
         })
     }
 }
@@ -282,6 +287,7 @@ mod tests {
             time: 0.125,
             hash: u64::MAX - 3,
             flags: STEPPED | STALLED,
+            substep_limit: 3,
         };
         assert_eq!(TickHash::decode(&h.encode()), Ok(h));
         assert!(TickHash::decode(&[0; 39]).unwrap_err().contains("40 bytes"));

@@ -413,7 +413,14 @@ impl Recorder {
     }
 
     /// After the tick: its hash, and the full state every K ticks.
-    pub fn tick(&mut self, tick: u64, stepped: bool, paused: bool, sim: &Simulation) {
+    pub fn tick(
+        &mut self,
+        tick: u64,
+        stepped: bool,
+        paused: bool,
+        substep_limit: u32,
+        sim: &Simulation,
+    ) {
         self.last_tick = tick;
         let s = sim.state();
         let mut flags = 0;
@@ -437,6 +444,7 @@ impl Recorder {
                     time: sim.time(),
                     hash: state_hash(s),
                     flags,
+                    substep_limit,
                 },
             },
         );

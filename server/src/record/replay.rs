@@ -320,7 +320,7 @@ fn run_ticks(
                 }
             }
         }
-        let stepped = rt.replay_tick();
+        let stepped = rt.replay_tick(h.substep_limit);
         let got = state_hash(rt.sim().state());
         if let Some(p) = ports {
             rt.replay_publish(p);

@@ -91,7 +91,7 @@ fn write_all(
                 "keel.tick_hash.v1",
                 &layout(
                     "little-endian: tick u64, steps u64, time f64, xxh3_64 of positions then \
-                     velocities u64, flags u32 (1 stepped, 2 paused, 4 stalled), 4 zero bytes",
+                     velocities u64, flags u32 (1 stepped, 2 paused, 4 stalled), substep_limit u32",
                 ),
             )
             .map_err(err)?,

@@ -11,6 +11,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use keel_proto::{split_id, ControlRequest, ControlResponse, Namespace, Stats};
 
+use super::budget::Budget;
 use super::commands::{Control, Outcome};
 use super::drags::{Drags, Senders};
 use super::liveness::Liveness;
@@ -68,6 +69,8 @@ pub struct Runtime {
     /// step always stalls, so this is also the count of refused steps.
     stalls: u64,
     last_report: StepReport,
+    /// The budgeted tick (`runtime.step_budget`) and the accuracy each tick achieved.
+    budget: Budget,
     last_step_seconds: f64,
     last_tick_seconds: f64,
     dead: Vec<u128>,
@@ -149,6 +152,7 @@ impl Runtime {
             Control::Reset => {
                 self.interrupt_step("reset");
                 self.sim.reset();
+                self.budget.clear();
                 self.publisher.state_stale = true;
                 Ok(Outcome::Done("reset".into()))
             }
@@ -194,6 +198,7 @@ impl Runtime {
         let state = self.sim.state().clone();
         let (time, steps) = (self.sim.time(), self.sim.steps());
         crate::record::rebase(&mut self.sim, &state, time, steps)?;
+        self.budget.restart();
         self.recorder = Some(rec);
         Ok(format!(
             "recording to {path} from tick {} (a full state every {} ticks)",
@@ -352,6 +357,7 @@ impl Runtime {
             None => topology(&self.sim, self.announce()),
         };
         self.scene_stale = true;
+        self.budget.clear();
         self.publisher.state_stale = true;
     }
 
@@ -420,9 +426,10 @@ impl Runtime {
         self.liveness.set_wanted(!self.drags.is_empty());
         self.drags_to_core(false);
 
-        let (stepping, sim_seconds) = self.advance();
+        let (stepping, sim_seconds) = self.advance(now, None);
         if let Some(r) = &mut self.recorder {
-            r.tick(self.tick, stepping, self.paused, &self.sim);
+            let limit = self.budget.last.substep_limit;
+            r.tick(self.tick, stepping, self.paused, limit, &self.sim);
         }
 
         self.publish_changes(ports);
@@ -436,16 +443,20 @@ impl Runtime {
 
     /// The core's part of a tick, the drags already handed over: one simulation tick unless
     /// paused (or a `step` request's tick while paused). The replay runs ticks through this
-    /// too. Returns whether it stepped and the simulated seconds it advanced.
-    fn advance(&mut self) -> (bool, f64) {
+    /// too, with the recorded substep limit of a budgeted tick as `forced` (`budget.rs`).
+    /// Returns whether it stepped and the simulated seconds it advanced.
+    fn advance(&mut self, now: Instant, forced: Option<u32>) -> (bool, f64) {
         let mut sim_seconds = 0.0;
         let stepping = !self.paused || self.steps_left > 0;
         if stepping {
             let t0 = Instant::now();
-            let steps_before = self.sim.steps();
+            let time_before = self.sim.time();
             // After the drags went to the core: a changed drag has already cleared a stall.
             let was_stalled = self.stalled();
-            self.last_report = self.sim.tick();
+            let period = self.ticker.period();
+            self.last_report =
+                self.budget
+                    .tick(&mut self.sim, self.generation, period, now, forced);
             self.last_step_seconds = t0.elapsed().as_secs_f64();
             if !was_stalled {
                 if let Some(stall) = self.sim.stall() {
@@ -459,11 +470,12 @@ impl Runtime {
                     );
                 }
             }
-            sim_seconds = (self.sim.steps() - steps_before) as f64 * self.sim.dt();
+            sim_seconds = self.sim.time() - time_before;
             self.steps_left = self.steps_left.saturating_sub(1);
             self.publisher.state_stale = true;
         } else {
             self.last_report = StepReport::default();
+            self.budget.idle(now);
             self.last_step_seconds = 0.0;
         }
         (stepping, sim_seconds)
@@ -483,6 +495,7 @@ impl Runtime {
             tick: self.tick,
             generation: self.generation,
             paused: self.paused,
+            accuracy: self.budget.state,
         };
         self.publisher.state(ports, &self.sim, counters);
     }
@@ -518,6 +531,15 @@ impl Runtime {
             missed_ticks: self.ticker.missed_ticks,
             max_tick_gap_seconds: self.ticker.max_tick_gap.as_secs_f64(),
             rejected_drags_by: self.drags.rejected_by_code(),
+            error_estimate: self.budget.last.error_estimate,
+            max_error_estimate: self.budget.max_error_estimate(),
+            substeps: self.budget.last.substeps,
+            budget_limited: self.budget.last.budget_limited as u32,
+            budget_limited_ticks: self.budget.limited_ticks,
+            substep_limit: self.budget.last.substep_limit,
+            error_rejections: self.budget.last.error_rejections,
+            step_budget: self.budget.share(),
+            substep_seconds: self.budget.cost(),
         }
     }
 
@@ -613,6 +635,7 @@ impl Runtime {
             rejected_controls: 0,
             stalls: 0,
             last_report: StepReport::default(),
+            budget: Budget::new(),
             last_step_seconds: 0.0,
             last_tick_seconds: 0.0,
             dead: Vec::with_capacity(64),
@@ -699,10 +722,11 @@ impl Runtime {
         Ok(())
     }
 
-    /// One tick of the core: the counter, then `advance`. Whether it stepped.
-    pub(crate) fn replay_tick(&mut self) -> bool {
+    /// One tick of the core: the counter, then `advance` with the substep limit the
+    /// recording server's budget allowed that tick. Whether it stepped.
+    pub(crate) fn replay_tick(&mut self, substep_limit: u32) -> bool {
         self.tick += 1;
-        self.advance().0
+        self.advance(Instant::now(), Some(substep_limit)).0
     }
 
     /// `replay --publish`: the scene (when it changed), the state and the stats of the tick
