@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -72,9 +73,11 @@ class NoServer(RuntimeError):
 
 def _config(namespace: str) -> Any:
     # keel-proto's Namespace::config: each namespace has its own file prefix, so a server in
-    # another namespace is invisible.
+    # another namespace (or $KEEL_DOMAIN) is invisible.
     cfg = iox2.config.default()
-    cfg.global_cfg.prefix = iox2.FileName.new(f"keel.{namespace}.")
+    domain = os.environ.get("KEEL_DOMAIN", "")
+    prefix = f"keel-{domain}.{namespace}." if domain else f"keel.{namespace}."
+    cfg.global_cfg.prefix = iox2.FileName.new(prefix)
     return cfg
 
 

@@ -73,8 +73,43 @@ pub const CONTROL_TIMEOUT: Duration = Duration::from_secs(5);
 
 // ---- namespace ------------------------------------------------------------------------------
 
+/// The environment variable naming this process's iceoryx2 domain (empty or unset: the
+/// default domain). Processes of different domains never see each other's nodes or services,
+/// even in the same namespace on the same host: `keel-bridge` carries a namespace between
+/// domains (and hosts), and tests play two hosts on one machine with two domains.
+pub const DOMAIN_ENV: &str = "KEEL_DOMAIN";
+
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Namespace(String);
+pub struct Namespace {
+    name: String,
+    /// From [`DOMAIN_ENV`]; None for the default domain.
+    domain: Option<String>,
+}
+
+/// 1 to 48 characters of [A-Za-z0-9_-]: a namespace or a domain becomes part of file names.
+fn valid_name(name: &str) -> bool {
+    !name.is_empty()
+        && name.len() <= 48
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+}
+
+/// The domain named by [`DOMAIN_ENV`]: None when unset or empty, an error naming the
+/// variable when it is not 1 to 48 characters of A-Z, a-z, 0-9, _ and -.
+pub fn domain_from_env() -> Result<Option<String>, NamespaceError> {
+    match std::env::var(DOMAIN_ENV) {
+        Ok(d) if d.is_empty() => Ok(None),
+        Ok(d) if valid_name(&d) => Ok(Some(d)),
+        Ok(d) => Err(NamespaceError(format!(
+            "{DOMAIN_ENV}=`{d}`: use 1 to 48 characters of A-Z, a-z, 0-9, _ and -"
+        ))),
+        Err(std::env::VarError::NotPresent) => Ok(None),
+        Err(std::env::VarError::NotUnicode(_)) => Err(NamespaceError(format!(
+            "{DOMAIN_ENV} is not UTF-8: use 1 to 48 characters of A-Z, a-z, 0-9, _ and -"
+        ))),
+    }
+}
 
 #[derive(Debug)]
 pub struct NamespaceError(pub String);
@@ -88,24 +123,38 @@ impl fmt::Display for NamespaceError {
 impl std::error::Error for NamespaceError {}
 
 impl Namespace {
-    /// 1 to 48 characters of [A-Za-z0-9_-]: it becomes part of file names.
+    /// 1 to 48 characters of [A-Za-z0-9_-]: it becomes part of file names. In the domain
+    /// named by [`DOMAIN_ENV`] (fails when that variable is not a valid name).
     pub fn new(name: &str) -> Result<Self, NamespaceError> {
-        let ok = !name.is_empty()
-            && name.len() <= 48
-            && name
-                .bytes()
-                .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
-        if ok {
-            Ok(Namespace(name.to_string()))
-        } else {
-            Err(NamespaceError(format!(
+        Self::in_domain(name, domain_from_env()?.as_deref())
+    }
+
+    /// As [`Namespace::new`] in the given domain (None: the default one), whatever the
+    /// environment says.
+    pub fn in_domain(name: &str, domain: Option<&str>) -> Result<Self, NamespaceError> {
+        if !valid_name(name) {
+            return Err(NamespaceError(format!(
                 "namespace `{name}`: use 1 to 48 characters of A-Z, a-z, 0-9, _ and -"
-            )))
+            )));
         }
+        if let Some(d) = domain.filter(|d| !valid_name(d)) {
+            return Err(NamespaceError(format!(
+                "domain `{d}`: use 1 to 48 characters of A-Z, a-z, 0-9, _ and -"
+            )));
+        }
+        Ok(Namespace {
+            name: name.to_string(),
+            domain: domain.map(str::to_string),
+        })
     }
 
     pub fn as_str(&self) -> &str {
-        &self.0
+        &self.name
+    }
+
+    /// The iceoryx2 domain ([`DOMAIN_ENV`]); None for the default one.
+    pub fn domain(&self) -> Option<&str> {
+        self.domain.as_deref()
     }
 
     /// The iceoryx2 config of this namespace: its own file prefix, so servers and clients of
@@ -117,15 +166,19 @@ impl Namespace {
         cfg
     }
 
-    /// `keel.NAMESPACE.`: the start of every file iceoryx2 creates for this namespace. A
-    /// namespace has no dots, so no namespace's prefix starts another's.
+    /// `keel.NAMESPACE.` (`keel-DOMAIN.NAMESPACE.` in a domain other than the default): the
+    /// start of every file iceoryx2 creates for this namespace. Namespaces and domains have
+    /// no dots, so no namespace's prefix starts another's, in any domain.
     pub fn file_prefix(&self) -> String {
-        format!("keel.{}.", self.0)
+        match &self.domain {
+            None => format!("keel.{}.", self.name),
+            Some(d) => format!("keel-{d}.{}.", self.name),
+        }
     }
 
     /// `NAMESPACE/what`.
     pub fn service_name(&self, what: &str) -> ServiceName {
-        ServiceName::new(&format!("{}/{what}", self.0))
+        ServiceName::new(&format!("{}/{what}", self.name))
             .expect("a validated namespace makes a valid service name")
     }
 }
@@ -156,13 +209,16 @@ pub fn remove_node_counter(ns: &Namespace, own: usize) {
 
 impl Default for Namespace {
     fn default() -> Self {
-        Namespace(DEFAULT_NAMESPACE.to_string())
+        Namespace {
+            name: DEFAULT_NAMESPACE.to_string(),
+            domain: None,
+        }
     }
 }
 
 impl fmt::Display for Namespace {
     fn fmt(&self, f: &mut fmt::Formatter) -> fmt::Result {
-        f.write_str(&self.0)
+        f.write_str(&self.name)
     }
 }
 
@@ -277,4 +333,26 @@ pub fn control_reply<S: Service>(node: &Node<S>, ns: &Namespace) -> event::Build
         .max_listeners(MAX_NODES)
         .max_nodes(MAX_NODES)
         .event_id_max_value(8)
+}
+
+#[cfg(test)]
+mod domain {
+    use super::Namespace;
+
+    #[test]
+    fn a_domain_gets_its_own_file_prefix_and_bad_names_are_named() {
+        let a = Namespace::in_domain("demo", None).unwrap();
+        let b = Namespace::in_domain("demo", Some("hostb")).unwrap();
+        assert_eq!(a.file_prefix(), "keel.demo.");
+        assert_eq!(b.file_prefix(), "keel-hostb.demo.");
+        assert_eq!(b.domain(), Some("hostb"));
+        assert_ne!(a, b);
+        // Neither prefix starts the other, nor another namespace's in any domain.
+        let c = Namespace::in_domain("demo-x", Some("hostb")).unwrap();
+        assert!(!c.file_prefix().starts_with(&b.file_prefix()));
+        let e = Namespace::in_domain("demo", Some("host.b")).unwrap_err();
+        assert!(e.to_string().contains("domain `host.b`"), "{e}");
+        let e = Namespace::in_domain("", Some("b")).unwrap_err();
+        assert!(e.to_string().contains("namespace ``"), "{e}");
+    }
 }

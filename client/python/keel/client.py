@@ -71,9 +71,10 @@ class Timeout(KeelError, TimeoutError):
 
 
 def config(namespace: str) -> Any:
-    """keel-proto's Namespace::config: the file prefix `keel.NS.` isolates the namespace."""
+    """keel-proto's Namespace::config: the file prefix `keel.NS.` (`keel-DOMAIN.NS.` with
+    $KEEL_DOMAIN set) isolates the namespace."""
     cfg = iox2.config.default()
-    cfg.global_cfg.prefix = iox2.FileName.new(f"keel.{wire.check_namespace(namespace)}.")
+    cfg.global_cfg.prefix = iox2.FileName.new(wire.file_prefix(namespace))
     return cfg
 
 
@@ -434,7 +435,7 @@ class Client:
             node.delete()
         del node
         if others <= 0:
-            for f in glob.glob(f"/dev/shm/keel.{self.namespace}.*.global_mgmt"):
+            for f in glob.glob(f"/dev/shm/{wire.file_prefix(self.namespace)}*.global_mgmt"):
                 try:
                     os.remove(f)
                 except OSError:

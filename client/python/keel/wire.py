@@ -10,6 +10,7 @@ with docs/protocol.md's tables.
 from __future__ import annotations
 
 import ctypes
+import os
 import re
 
 c_u32 = ctypes.c_uint32
@@ -263,6 +264,24 @@ def check_namespace(ns: str) -> str:
     if not isinstance(ns, str) or not _NAMESPACE.match(ns):
         raise ValueError(f"namespace `{ns}`: use 1 to 48 characters of A-Z, a-z, 0-9, _ and -")
     return ns
+
+
+#: keel-proto's DOMAIN_ENV: the iceoryx2 domain of this process (unset or empty: the default).
+DOMAIN_ENV = "KEEL_DOMAIN"
+
+
+def file_prefix(ns: str) -> str:
+    """keel-proto's Namespace::file_prefix: `keel.NS.`, or `keel-DOMAIN.NS.` in the domain
+    named by $KEEL_DOMAIN (docs/remote.md)."""
+    check_namespace(ns)
+    domain = os.environ.get(DOMAIN_ENV, "")
+    if not domain:
+        return f"keel.{ns}."
+    if not _NAMESPACE.match(domain):
+        raise ValueError(
+            f"{DOMAIN_ENV}=`{domain}`: use 1 to 48 characters of A-Z, a-z, 0-9, _ and -"
+        )
+    return f"keel-{domain}.{ns}."
 
 
 def slice_bytes(count: int, slice_len: int, element: type, what: str) -> int:

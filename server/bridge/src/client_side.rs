@@ -1,0 +1,507 @@
+//! The bridge on a client's host: it creates the server's services in its own iceoryx2
+//! domain, with keel_proto's builders, and mirrors them. Three threads, each with its own
+//! node:
+//! - `mirror`: publishes on `state`, `scene` and `stats` what arrives over Zenoh, in order,
+//!   and notifies `updates` as the server does (BYE included). When the server's bridge
+//!   appears it first asks it for the latest scene, stats and state, so a late joiner here
+//!   gets them at once.
+//! - `control`: serves the `control` service by querying Zenoh; the answer names this
+//!   bridge's node as the server's, so the clients here watch a node they can see.
+//! - `drag`: forwards the drag commands of the clients here, after the server's identity
+//!   check (docs/protocol.md, "Identity") done here, where the senders' nodes are visible,
+//!   and ends the drags of a client whose node dies here.
+
+use std::collections::{HashMap, HashSet};
+use std::sync::mpsc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use keel_proto::services::{self, update};
+use keel_proto::{action, join_id, split_id, ControlRequest, ControlResponse, DragCommand};
+use keel_proto::{Namespace, Particle, SceneHeader, SceneItem, StateHeader, Stats};
+use zenoh::bytes::ZBytes;
+use zenoh::qos::CongestionControl;
+use zenoh::sample::SampleKind;
+use zenoh::{Session, Wait};
+
+use crate::server_side::spawn;
+use crate::{key, node, stopping, wire};
+
+type S = ipc::Service;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Kind {
+    State,
+    Scene,
+    Stats,
+}
+
+enum Msg {
+    /// A sample as the server's bridge put it.
+    Live(Kind, ZBytes),
+    /// The server is gone (its BYE, or its bridge left).
+    Bye,
+    /// The server's bridge is there (again): ask it for the latest samples.
+    Joined,
+}
+
+pub fn start(ns: &Namespace, session: &Session) -> Result<Vec<JoinHandle<()>>, String> {
+    let zerr = |what: &'static str| move |e: zenoh::Error| format!("zenoh {what}: {e}");
+    let (tx, rx) = mpsc::channel::<Msg>();
+    let mut subs = Vec::new();
+    for (what, kind) in [
+        ("state", Kind::State),
+        ("scene", Kind::Scene),
+        ("stats", Kind::Stats),
+    ] {
+        let tx = tx.clone();
+        subs.push(
+            session
+                .declare_subscriber(key(ns, what))
+                .callback(move |s| {
+                    let _ = tx.send(Msg::Live(kind, s.payload().clone()));
+                })
+                .wait()
+                .map_err(zerr("subscriber"))?,
+        );
+    }
+    let t = tx.clone();
+    subs.push(
+        session
+            .declare_subscriber(key(ns, "bye"))
+            .callback(move |_| {
+                let _ = t.send(Msg::Bye);
+            })
+            .wait()
+            .map_err(zerr("bye subscriber"))?,
+    );
+    let t = tx;
+    let alive = session
+        .liveliness()
+        .declare_subscriber(key(ns, "bridge/server"))
+        .history(true)
+        .callback(move |s| {
+            let _ = t.send(match s.kind() {
+                SampleKind::Put => Msg::Joined,
+                SampleKind::Delete => Msg::Bye,
+            });
+        })
+        .wait()
+        .map_err(zerr("liveliness subscriber"))?;
+    let drag_pub = session
+        .declare_publisher(key(ns, "drag"))
+        .congestion_control(CongestionControl::Block)
+        .express(true)
+        .wait()
+        .map_err(zerr("drag publisher"))?;
+
+    let mut threads = Vec::new();
+    let (n, s) = (ns.clone(), session.clone());
+    threads.push(spawn("mirror", move || {
+        let _keep = (subs, alive);
+        mirror(&n, &s, rx)
+    })?);
+    let (n, s) = (ns.clone(), session.clone());
+    threads.push(spawn("control", move || control(&n, &s))?);
+    let n = ns.clone();
+    threads.push(spawn("drag", move || drag(&n, &drag_pub))?);
+    Ok(threads)
+}
+
+fn ipc<E: std::fmt::Debug>(what: &'static str) -> impl Fn(E) -> String {
+    move |e| format!("{what}: {e:?}")
+}
+
+struct Mirror {
+    state: Option<Publisher<S, [Particle], StateHeader>>,
+    scene: Option<Publisher<S, [SceneItem], SceneHeader>>,
+    stats: Publisher<S, Stats, ()>,
+    updates: iceoryx2::port::notifier::Notifier<S>,
+    state_svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+        S,
+        [Particle],
+        StateHeader,
+    >,
+    scene_svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+        S,
+        [SceneItem],
+        SceneHeader,
+    >,
+    /// (generation, tick) of the last state published since the server (re)appeared: a
+    /// "latest" answer no newer than that is not published (it would go back in time).
+    last_state: Option<(u64, u64)>,
+    bad_payloads: u64,
+}
+
+impl Mirror {
+    fn notify(&self, id: usize) {
+        let _ = self.updates.notify_with_custom_event_id(EventId::new(id));
+    }
+
+    fn bad(&mut self, kind: Kind, len: usize) {
+        self.bad_payloads += 1;
+        if self.bad_payloads == 1 {
+            eprintln!(
+                "keel-bridge: dropped a {kind:?} payload of {len} bytes (not a sample of this \
+                 bridge's keel-proto: build both bridges from the same version)"
+            );
+        }
+    }
+
+    fn publish(&mut self, kind: Kind, z: &ZBytes, latest: bool) -> Result<(), String> {
+        let b = z.to_bytes();
+        match kind {
+            Kind::State => {
+                let Some(f) = wire::unframe::<StateHeader, Particle>(&b) else {
+                    self.bad(kind, b.len());
+                    return Ok(());
+                };
+                let at = (f.header.generation, f.header.tick);
+                if latest && self.last_state.is_some_and(|l| l >= at) {
+                    return Ok(());
+                }
+                self.last_state = Some(at);
+                if self.state.is_none() {
+                    self.state = Some(
+                        self.state_svc
+                            .publisher_builder()
+                            .initial_max_slice_len(f.count.max(1))
+                            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                            .create()
+                            .map_err(ipc("state publisher"))?,
+                    );
+                }
+                let p = self.state.as_ref().expect("just created");
+                let mut s = p
+                    .loan_slice_uninit(f.count)
+                    .map_err(ipc("loaning a state sample"))?;
+                *s.user_header_mut() = f.header;
+                wire::fill(s.payload_mut(), f.items);
+                // SAFETY: `fill` wrote every element.
+                let s = unsafe { s.assume_init() };
+                s.send().map_err(ipc("sending a state sample"))?;
+                self.notify(update::STATE);
+            }
+            Kind::Scene => {
+                let Some(f) = wire::unframe::<SceneHeader, SceneItem>(&b) else {
+                    self.bad(kind, b.len());
+                    return Ok(());
+                };
+                if self.scene.is_none() {
+                    self.scene = Some(
+                        self.scene_svc
+                            .publisher_builder()
+                            .initial_max_slice_len(f.count.max(1))
+                            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                            .create()
+                            .map_err(ipc("scene publisher"))?,
+                    );
+                }
+                let p = self.scene.as_ref().expect("just created");
+                let mut s = p
+                    .loan_slice_uninit(f.count)
+                    .map_err(ipc("loaning a scene sample"))?;
+                *s.user_header_mut() = f.header;
+                wire::fill(s.payload_mut(), f.items);
+                // SAFETY: `fill` wrote every element.
+                let s = unsafe { s.assume_init() };
+                s.send().map_err(ipc("sending a scene sample"))?;
+                self.notify(update::SCENE);
+            }
+            Kind::Stats => {
+                let Some(st) = wire::read::<Stats>(&b) else {
+                    self.bad(kind, b.len());
+                    return Ok(());
+                };
+                self.stats
+                    .send_copy(st)
+                    .map_err(ipc("sending a stats sample"))?;
+                self.notify(update::STATS);
+            }
+        }
+        Ok(())
+    }
+
+    fn update_connections(&self) {
+        if let Some(p) = &self.state {
+            let _ = p.update_connections();
+        }
+        if let Some(p) = &self.scene {
+            let _ = p.update_connections();
+        }
+        let _ = self.stats.update_connections();
+    }
+}
+
+fn mirror(ns: &Namespace, session: &Session, rx: mpsc::Receiver<Msg>) -> Result<(), String> {
+    let node = node(ns)?;
+    let state_svc = services::state(&node, ns)
+        .open_or_create()
+        .map_err(ipc("state service"))?;
+    let scene_svc = services::scene(&node, ns)
+        .open_or_create()
+        .map_err(ipc("scene service"))?;
+    let stats_svc = services::stats(&node, ns)
+        .open_or_create()
+        .map_err(ipc("stats service"))?;
+    let updates_svc = services::updates(&node, ns)
+        .open_or_create()
+        .map_err(ipc("updates service"))?;
+    let mut m = Mirror {
+        state: None,
+        scene: None,
+        stats: stats_svc
+            .publisher_builder()
+            .create()
+            .map_err(ipc("stats publisher"))?,
+        updates: updates_svc
+            .notifier_builder()
+            .create()
+            .map_err(ipc("updates notifier"))?,
+        state_svc,
+        scene_svc,
+        last_state: None,
+        bad_payloads: 0,
+    };
+    let latest_key = key(ns, "latest/*");
+    let mut last_update = Instant::now();
+    while !stopping() {
+        match rx.recv_timeout(Duration::from_millis(50)) {
+            Ok(Msg::Live(kind, z)) => m.publish(kind, &z, false)?,
+            Ok(Msg::Bye) => {
+                m.last_state = None;
+                m.notify(update::BYE);
+            }
+            Ok(Msg::Joined) => {
+                m.last_state = None;
+                let replies = session
+                    .get(&latest_key)
+                    .consolidation(zenoh::query::ConsolidationMode::None)
+                    .timeout(Duration::from_secs(5))
+                    .wait()
+                    .map_err(|e| format!("zenoh get {latest_key}: {e}"))?;
+                let mut got = Vec::new();
+                while let Ok(r) = replies.recv() {
+                    if let Ok(s) = r.result() {
+                        let kind = match s.key_expr().as_str().rsplit('/').next() {
+                            Some("scene") => Kind::Scene,
+                            Some("stats") => Kind::Stats,
+                            Some("state") => Kind::State,
+                            _ => continue,
+                        };
+                        got.push((kind, s.payload().clone()));
+                    }
+                }
+                // The scene first: a state is read against its scene.
+                got.sort_by_key(|(k, _)| *k != Kind::Scene);
+                for (kind, z) in got {
+                    m.publish(kind, &z, true)?;
+                }
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+        // New subscribers here get the history even while nothing arrives (paused).
+        if last_update.elapsed() >= Duration::from_millis(50) {
+            last_update = Instant::now();
+            m.update_connections();
+        }
+    }
+    Ok(())
+}
+
+/// Longest a request waits for the server's bridge to answer (clients give up earlier).
+const QUERY_TIMEOUT: Duration = Duration::from_secs(130);
+
+fn control(ns: &Namespace, session: &Session) -> Result<(), String> {
+    let node = node(ns)?;
+    let own = split_id(node.id().value());
+    let control_svc = services::control(&node, ns)
+        .open_or_create()
+        .map_err(ipc("control service"))?;
+    let request_svc = services::control_request(&node, ns)
+        .open_or_create()
+        .map_err(ipc("control-request service"))?;
+    let reply_svc = services::control_reply(&node, ns)
+        .open_or_create()
+        .map_err(ipc("control-reply service"))?;
+    let requests = request_svc
+        .listener_builder()
+        .create()
+        .map_err(ipc("control-request listener"))?;
+    let replied = reply_svc
+        .notifier_builder()
+        .create()
+        .map_err(ipc("control-reply notifier"))?;
+    // Last, as the server does: clients take an answer as "the server is ready".
+    let server = control_svc
+        .server_builder()
+        .create()
+        .map_err(ipc("control server"))?;
+    let k = key(ns, "control");
+    let mut unanswered_logged = false;
+    while !stopping() {
+        let _ = requests.timed_wait(|_| {}, Duration::from_millis(100));
+        let _ = requests.try_wait(|_| {});
+        while let Ok(Some(active)) = server.receive() {
+            let req: ControlRequest = *active.payload();
+            let mut answer = None;
+            let mut error = String::from("no server's bridge answered");
+            match session
+                .get(&k)
+                .payload(ZBytes::from(wire::bytes_of(&req).to_vec()))
+                .timeout(QUERY_TIMEOUT)
+                .wait()
+            {
+                Ok(replies) => {
+                    while let Ok(r) = replies.recv() {
+                        match r.result() {
+                            Ok(s) => {
+                                answer = wire::read::<ControlResponse>(&s.payload().to_bytes());
+                                if answer.is_none() {
+                                    error = format!(
+                                        "an answer of {} bytes (not this bridge's keel-proto)",
+                                        s.payload().len()
+                                    );
+                                }
+                            }
+                            Err(e) => {
+                                error = String::from_utf8_lossy(&e.payload().to_bytes()).into()
+                            }
+                        }
+                        if answer.is_some() {
+                            break;
+                        }
+                    }
+                }
+                Err(e) => error = format!("zenoh get: {e}"),
+            }
+            match answer {
+                Some(mut resp) => {
+                    // The clients here watch the server's liveness through this node.
+                    resp.server_node = own;
+                    let _ = active.send_copy(resp);
+                    let _ = replied.notify();
+                }
+                None => {
+                    // No answer, as from a namespace whose server is gone: the client times
+                    // out ("its services exist but nobody answers").
+                    if !unanswered_logged {
+                        eprintln!("keel-bridge: a control request went unanswered: {error}");
+                        unanswered_logged = true;
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// How often the drag subscriber is read: commands wait at most this long here.
+const DRAG_POLL: Duration = Duration::from_millis(1);
+/// How often the nodes of clients holding drags are checked, as the server does.
+const LIVENESS_CHECK: Duration = Duration::from_millis(100);
+/// Publishers remembered after they are no longer listed (as the server: its last 64).
+const SEEN_MAX: usize = 64;
+
+/// The drags a local client holds, by the publisher that sent them.
+struct Holder {
+    node: u128,
+    handles: HashSet<u32>,
+}
+
+fn drag(ns: &Namespace, out: &zenoh::pubsub::Publisher<'_>) -> Result<(), String> {
+    let node = node(ns)?;
+    let origin = node.id().value();
+    let config = ns.config();
+    let svc = services::drag(&node, ns)
+        .open_or_create()
+        .map_err(ipc("drag service"))?;
+    let sub = svc
+        .subscriber_builder()
+        .create()
+        .map_err(ipc("drag subscriber"))?;
+    let mut seen: HashMap<u128, u128> = HashMap::new();
+    let mut holders: HashMap<u128, Holder> = HashMap::new();
+    let mut last_check = Instant::now();
+    let send = |publisher: u128, cmd: &DragCommand| {
+        let _ = out
+            .put(ZBytes::from(wire::drag_frame(origin, publisher, cmd)))
+            .wait();
+    };
+    while !stopping() {
+        std::thread::sleep(DRAG_POLL);
+        while let Ok(Some(s)) = sub.receive() {
+            let publisher = s.origin();
+            let pid = publisher.value();
+            let mut cmd = *s.payload();
+            // The sender's node as the drag service registers its publisher.
+            let mut sender = None;
+            svc.dynamic_config().list_publishers(|d| {
+                if d.publisher_id == publisher {
+                    sender = Some(d.node_id.value());
+                    CallbackProgression::Stop
+                } else {
+                    CallbackProgression::Continue
+                }
+            });
+            if let Some(n) = sender {
+                if seen.len() >= SEEN_MAX && !seen.contains_key(&pid) {
+                    seen.clear();
+                }
+                seen.insert(pid, n);
+            }
+            let sender = sender.or_else(|| seen.get(&pid).copied());
+            let claimed = join_id(cmd.client_node);
+            let genuine = sender == Some(claimed) && claimed != 0;
+            if cmd.action != action::END {
+                if genuine {
+                    let h = holders.entry(pid).or_insert_with(|| Holder {
+                        node: claimed,
+                        handles: HashSet::new(),
+                    });
+                    h.handles.insert(cmd.handle);
+                } else {
+                    // The server refuses and counts a command naming no node.
+                    cmd.client_node = [0; 2];
+                }
+            } else if let Some(h) = holders.get_mut(&pid) {
+                h.handles.remove(&cmd.handle);
+            }
+            send(pid, &cmd);
+        }
+        holders.retain(|_, h| !h.handles.is_empty());
+        if !holders.is_empty() && last_check.elapsed() >= LIVENESS_CHECK {
+            last_check = Instant::now();
+            let mut alive = HashSet::new();
+            let listed = Node::<S>::list(&config, |state| {
+                if let NodeState::Alive(v) = &state {
+                    alive.insert(iceoryx2::node::NodeView::id(v).value());
+                }
+                CallbackProgression::Continue
+            });
+            if listed.is_ok() {
+                holders.retain(|&pid, h| {
+                    if alive.contains(&h.node) {
+                        return true;
+                    }
+                    // Its client died here: end its drags now, not a lease later.
+                    for &handle in &h.handles {
+                        let end = DragCommand {
+                            client_node: split_id(h.node),
+                            handle,
+                            action: action::END,
+                            ..Default::default()
+                        };
+                        send(pid, &end);
+                    }
+                    false
+                });
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,222 @@
+//! keel-bridge: Keel's services across hosts over Zenoh (docs/remote.md).
+//!
+//! One bridge runs beside the server (`--side server`): it subscribes to the server's
+//! `state`, `scene` and `stats` and puts every sample into Zenoh, answers control queries by
+//! forwarding them to the server's `control` service, and republishes the drag commands
+//! that come over Zenoh on the server's `drag` service. One bridge runs on each other host
+//! (`--side client`): it creates the same services (keel_proto's builders) in its own
+//! iceoryx2 domain and mirrors them, so every existing client works there unchanged.
+
+mod client_side;
+mod server_side;
+mod wire;
+
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use clap::{Parser, ValueEnum};
+use iceoryx2::node::NodeWaitFailure;
+use iceoryx2::prelude::*;
+use keel_proto::Namespace;
+use zenoh::Wait;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Side {
+    /// Beside the keel-server: carries its services out.
+    Server,
+    /// On another host: mirrors the server's services for the clients there.
+    Client,
+}
+
+/// Keel's services across hosts: one bridge beside the server (`--side server`), one on
+/// each host of its clients (`--side client`), joined by Zenoh. Multicast scouting is off:
+/// the bridges find each other by `--listen` / `--connect` only.
+#[derive(Parser, Debug)]
+#[command(name = "keel-bridge", version)]
+struct Args {
+    /// The Keel namespace carried (the same on both hosts).
+    #[arg(long, default_value = keel_proto::DEFAULT_NAMESPACE)]
+    namespace: String,
+    /// Which end this bridge is.
+    #[arg(long, value_enum)]
+    side: Side,
+    /// Zenoh endpoint to listen on, e.g. `tls/0.0.0.0:7447` (repeatable).
+    #[arg(long)]
+    listen: Vec<String>,
+    /// Zenoh endpoint of the other bridge, e.g. `tls/server-host:7447` (repeatable).
+    #[arg(long)]
+    connect: Vec<String>,
+    /// A Zenoh config file (JSON5) for everything else (access control, buffers, ...); the
+    /// flags above override its `listen` and `connect`.
+    #[arg(long)]
+    config: Option<std::path::PathBuf>,
+    /// Allow non-TLS endpoints (`tcp/...`): anybody who reaches the port gets the services.
+    #[arg(long)]
+    insecure: bool,
+    /// This host's certificate (PEM), presented to the other bridge (mutual TLS).
+    #[arg(long)]
+    tls_cert: Option<std::path::PathBuf>,
+    /// Its private key (PEM).
+    #[arg(long)]
+    tls_key: Option<std::path::PathBuf>,
+    /// The certificate authority (PEM) whose certificates are let in.
+    #[arg(long)]
+    tls_ca: Option<std::path::PathBuf>,
+}
+
+/// Set on SIGINT / SIGTERM: every thread of the bridge ends its loop.
+pub static STOP: AtomicBool = AtomicBool::new(false);
+
+pub fn stopping() -> bool {
+    STOP.load(Ordering::Relaxed)
+}
+
+/// The Zenoh key of a service of the namespace: `keel/NS/what`.
+pub fn key(ns: &Namespace, what: &str) -> String {
+    format!("keel/{}/{what}", ns.as_str())
+}
+
+/// An iceoryx2 node of the bridge in its domain's namespace. Signals are the main thread's.
+pub fn node(ns: &Namespace) -> Result<Node<ipc::Service>, String> {
+    NodeBuilder::new()
+        .name(&NodeName::new("keel-bridge").map_err(|e| format!("node name: {e:?}"))?)
+        .config(&ns.config())
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| format!("cannot create the iceoryx2 node: {e:?}"))
+}
+
+fn zenoh_config(a: &Args) -> Result<zenoh::Config, String> {
+    let mut cfg = match &a.config {
+        Some(p) => zenoh::Config::from_file(p)
+            .map_err(|e| format!("--config {}: {e}", p.display()))?,
+        None => zenoh::Config::default(),
+    };
+    let set = |cfg: &mut zenoh::Config, k: &str, v: String| {
+        cfg.insert_json5(k, &v)
+            .map_err(|e| format!("zenoh config `{k}` = {v}: {e}"))
+    };
+    set(&mut cfg, "mode", "\"peer\"".into())?;
+    set(&mut cfg, "scouting/multicast/enabled", "false".into())?;
+    let list = |eps: &[String]| -> String {
+        let q: Vec<String> = eps.iter().map(|e| format!("{e:?}")).collect();
+        format!("[{}]", q.join(","))
+    };
+    if !a.listen.is_empty() {
+        set(&mut cfg, "listen/endpoints", list(&a.listen))?;
+    }
+    if !a.connect.is_empty() {
+        set(&mut cfg, "connect/endpoints", list(&a.connect))?;
+    }
+    let endpoints = |k: &str| -> Vec<String> {
+        cfg.get_json(k)
+            .ok()
+            .and_then(|j| serde_json::from_str::<Vec<String>>(&j).ok())
+            .unwrap_or_default()
+    };
+    let listen = endpoints("listen/endpoints");
+    let connect = endpoints("connect/endpoints");
+    if listen.is_empty() && connect.is_empty() {
+        return Err("give --listen ENDPOINT or --connect ENDPOINT (or both), e.g. \
+                    --listen tls/0.0.0.0:7447"
+            .into());
+    }
+    let open: Vec<&String> = listen
+        .iter()
+        .chain(&connect)
+        .filter(|e| !e.starts_with("tls/"))
+        .collect();
+    if !open.is_empty() && !a.insecure {
+        return Err(format!(
+            "refusing the non-TLS endpoint(s) {open:?}: anybody who reaches them would get the \
+             namespace's services and could drive the server; use tls/HOST:PORT with \
+             --tls-cert, --tls-key and --tls-ca, or pass --insecure"
+        ));
+    }
+    let uses_tls = listen.iter().chain(&connect).any(|e| e.starts_with("tls/"));
+    let tls = [
+        ("--tls-cert", &a.tls_cert),
+        ("--tls-key", &a.tls_key),
+        ("--tls-ca", &a.tls_ca),
+    ];
+    if tls.iter().any(|(_, v)| v.is_some()) || (uses_tls && a.config.is_none()) {
+        for (flag, v) in tls {
+            let Some(p) = v else {
+                return Err(format!("a tls/ endpoint needs {flag} (mutual TLS)"));
+            };
+            if !p.is_file() {
+                return Err(format!("{flag} {}: no such file", p.display()));
+            }
+        }
+        let path = |p: &Option<std::path::PathBuf>| format!("{:?}", p.as_ref().unwrap());
+        let t = "transport/link/tls";
+        set(&mut cfg, &format!("{t}/root_ca_certificate"), path(&a.tls_ca))?;
+        set(&mut cfg, &format!("{t}/listen_certificate"), path(&a.tls_cert))?;
+        set(&mut cfg, &format!("{t}/listen_private_key"), path(&a.tls_key))?;
+        set(&mut cfg, &format!("{t}/connect_certificate"), path(&a.tls_cert))?;
+        set(&mut cfg, &format!("{t}/connect_private_key"), path(&a.tls_key))?;
+        set(&mut cfg, &format!("{t}/enable_mtls"), "true".into())?;
+    }
+    Ok(cfg)
+}
+
+fn run(a: Args) -> Result<(), String> {
+    iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
+    let ns = Namespace::new(&a.namespace).map_err(|e| e.to_string())?;
+    let cfg = zenoh_config(&a)?;
+    let session = zenoh::open(cfg)
+        .wait()
+        .map_err(|e| format!("cannot open the zenoh session: {e}"))?;
+    // The main thread's node only watches for SIGINT / SIGTERM.
+    let main_node = NodeBuilder::new()
+        .name(&NodeName::new("keel-bridge").map_err(|e| format!("node name: {e:?}"))?)
+        .config(&ns.config())
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<ipc::Service>()
+        .map_err(|e| format!("cannot create the iceoryx2 node: {e:?}"))?;
+    let domain = ns.domain().map(|d| format!(" (domain `{d}`)")).unwrap_or_default();
+    eprintln!(
+        "keel-bridge: {:?} side of namespace `{ns}`{domain}, zenoh id {}",
+        a.side,
+        session.zid()
+    );
+    let threads = match a.side {
+        Side::Server => server_side::start(&ns, &session)?,
+        Side::Client => client_side::start(&ns, &session)?,
+    };
+    loop {
+        // SIGINT / SIGTERM end the wait with a termination request; other signals do not.
+        if let Err(NodeWaitFailure::TerminationRequest) = main_node.wait(Duration::from_millis(100))
+        {
+            break;
+        }
+        if let Some(t) = threads.iter().find(|t| t.is_finished()) {
+            let name = t.thread().name().unwrap_or("?").to_string();
+            STOP.store(true, Ordering::Relaxed);
+            for t in threads {
+                let _ = t.join();
+            }
+            return Err(format!("its {name} thread ended"));
+        }
+    }
+    STOP.store(true, Ordering::Relaxed);
+    for t in threads {
+        let _ = t.join();
+    }
+    let _ = session.close().wait();
+    drop(main_node);
+    keel_proto::services::remove_node_counter(&ns, 0);
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    match run(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("keel-bridge: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

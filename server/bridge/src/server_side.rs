@@ -1,0 +1,417 @@
+//! The bridge beside the server. Three threads, each with its own iceoryx2 node (ports are
+//! not `Send`):
+//! - `out`: woken by the server's `updates` events, it puts every `state`, `scene` and
+//!   `stats` sample into Zenoh (and keeps the latest of each for bridges that join later);
+//!   when the server goes (its BYE, or its node no longer alive) it puts a BYE.
+//! - `control`: answers the Zenoh control queries by sending them to the server's `control`
+//!   service, one at a time as the server does.
+//! - `drag`: republishes the drag commands that arrive over Zenoh, one `drag` publisher per
+//!   remote client, so that the server keeps them apart as it keeps local clients apart.
+
+use std::collections::HashMap;
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use iceoryx2::node::NodeView;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::prelude::*;
+use keel_proto::services::{self, update, SERVER_NODE_NAME};
+use keel_proto::{split_id, ControlRequest, ControlResponse, DragCommand, Namespace};
+use zenoh::bytes::ZBytes;
+use zenoh::qos::CongestionControl;
+use zenoh::query::Query;
+use zenoh::{Session, Wait};
+
+use crate::{key, node, stopping, wire};
+
+type S = ipc::Service;
+
+/// The latest sample of each stream, for a bridge that joins (or rejoins) later.
+#[derive(Default)]
+struct Latest {
+    scene: Option<ZBytes>,
+    stats: Option<ZBytes>,
+    state: Option<ZBytes>,
+}
+
+pub fn start(ns: &Namespace, session: &Session) -> Result<Vec<JoinHandle<()>>, String> {
+    let latest = Arc::new(Mutex::new(Latest::default()));
+    let zerr = |what: &'static str| move |e: zenoh::Error| format!("zenoh {what}: {e}");
+
+    // Bridges that join later ask for the latest samples.
+    let l = latest.clone();
+    let (k_scene, k_stats, k_state) = (
+        key(ns, "latest/scene"),
+        key(ns, "latest/stats"),
+        key(ns, "latest/state"),
+    );
+    let latest_q = session
+        .declare_queryable(key(ns, "latest/*"))
+        .callback(move |q: Query| {
+            let l = l.lock().expect("latest");
+            for (k, v) in [(&k_scene, &l.scene), (&k_stats, &l.stats), (&k_state, &l.state)] {
+                if let Some(v) = v {
+                    let _ = q.reply(k.as_str(), v.clone()).wait();
+                }
+            }
+        })
+        .wait()
+        .map_err(zerr("latest queryable"))?;
+
+    let (ctl_tx, ctl_rx) = mpsc::channel::<Query>();
+    let control_q = session
+        .declare_queryable(key(ns, "control"))
+        .callback(move |q| {
+            let _ = ctl_tx.send(q);
+        })
+        .wait()
+        .map_err(zerr("control queryable"))?;
+
+    let (drag_tx, drag_rx) = mpsc::channel::<ZBytes>();
+    let drag_sub = session
+        .declare_subscriber(key(ns, "drag"))
+        .callback(move |s| {
+            let _ = drag_tx.send(s.payload().clone());
+        })
+        .wait()
+        .map_err(zerr("drag subscriber"))?;
+
+    // The client bridges follow this token: it comes and goes with this bridge.
+    let token = session
+        .liveliness()
+        .declare_token(key(ns, "bridge/server"))
+        .wait()
+        .map_err(zerr("liveliness token"))?;
+
+    let mut threads = Vec::new();
+    let (n, s) = (ns.clone(), session.clone());
+    threads.push(spawn("out", move || {
+        let _keep = (latest_q, token);
+        out(&n, &s, &latest)
+    })?);
+    let (n, s) = (ns.clone(), session.clone());
+    threads.push(spawn("control", move || {
+        let _keep = (control_q, s);
+        control(&n, ctl_rx)
+    })?);
+    let n = ns.clone();
+    threads.push(spawn("drag", move || {
+        let _keep = drag_sub;
+        drag(&n, drag_rx)
+    })?);
+    Ok(threads)
+}
+
+pub fn spawn(
+    name: &'static str,
+    f: impl FnOnce() -> Result<(), String> + Send + 'static,
+) -> Result<JoinHandle<()>, String> {
+    std::thread::Builder::new()
+        .name(name.into())
+        .spawn(move || {
+            if let Err(e) = f() {
+                eprintln!("keel-bridge: {name}: {e}");
+            }
+        })
+        .map_err(|e| format!("cannot start the {name} thread: {e}"))
+}
+
+fn ipc<E: std::fmt::Debug>(what: &'static str) -> impl Fn(E) -> String {
+    move |e| format!("{what}: {e:?}")
+}
+
+/// Whether a live node of the server's name is in the namespace.
+fn server_alive(config: &iceoryx2::config::Config) -> bool {
+    let mut alive = false;
+    let _ = Node::<S>::list(config, |state| {
+        if let NodeState::Alive(view) = &state {
+            if view
+                .details()
+                .as_ref()
+                .is_some_and(|d| d.name().as_str() == SERVER_NODE_NAME)
+            {
+                alive = true;
+                return CallbackProgression::Stop;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    alive
+}
+
+fn out(ns: &Namespace, session: &Session, latest: &Mutex<Latest>) -> Result<(), String> {
+    let node = node(ns)?;
+    let config = ns.config();
+    let state_svc = services::state(&node, ns)
+        .open_or_create()
+        .map_err(ipc("state service"))?;
+    let scene_svc = services::scene(&node, ns)
+        .open_or_create()
+        .map_err(ipc("scene service"))?;
+    let stats_svc = services::stats(&node, ns)
+        .open_or_create()
+        .map_err(ipc("stats service"))?;
+    let updates_svc = services::updates(&node, ns)
+        .open_or_create()
+        .map_err(ipc("updates service"))?;
+    let state = state_svc
+        .subscriber_builder()
+        .create()
+        .map_err(ipc("state subscriber"))?;
+    let scene = scene_svc
+        .subscriber_builder()
+        .create()
+        .map_err(ipc("scene subscriber"))?;
+    let stats = stats_svc
+        .subscriber_builder()
+        .create()
+        .map_err(ipc("stats subscriber"))?;
+    let updates = updates_svc
+        .listener_builder()
+        .create()
+        .map_err(ipc("updates listener"))?;
+
+    let zerr = |what: &'static str| move |e: zenoh::Error| format!("zenoh {what}: {e}");
+    // State and stats: the latest wins. Under congestion a whole sample is dropped here, in
+    // the bridge, never a part of one; the server never waits for the link (iceoryx2's safe
+    // overflow drops for a slow bridge).
+    let pub_state = session
+        .declare_publisher(key(ns, "state"))
+        .congestion_control(CongestionControl::Drop)
+        .express(true)
+        .wait()
+        .map_err(zerr("state publisher"))?;
+    let pub_stats = session
+        .declare_publisher(key(ns, "stats"))
+        .congestion_control(CongestionControl::Drop)
+        .express(true)
+        .wait()
+        .map_err(zerr("stats publisher"))?;
+    // The scene and the BYE must arrive.
+    let pub_scene = session
+        .declare_publisher(key(ns, "scene"))
+        .congestion_control(CongestionControl::Block)
+        .wait()
+        .map_err(zerr("scene publisher"))?;
+    let pub_bye = session
+        .declare_publisher(key(ns, "bye"))
+        .congestion_control(CongestionControl::Block)
+        .wait()
+        .map_err(zerr("bye publisher"))?;
+
+    let mut server_seen = false;
+    let mut last_alive_check = Instant::now();
+    while !stopping() {
+        let mut bye = false;
+        let _ = updates.timed_wait(
+            |e| bye |= e.id.as_value() == update::BYE,
+            Duration::from_millis(100),
+        );
+        let _ = updates.try_wait(|e| bye |= e.id.as_value() == update::BYE);
+        while let Ok(Some(s)) = scene.receive() {
+            let z = ZBytes::from(wire::frame(s.user_header(), s.payload()));
+            latest.lock().expect("latest").scene = Some(z.clone());
+            let _ = pub_scene.put(z).wait();
+            server_seen = true;
+        }
+        while let Ok(Some(s)) = state.receive() {
+            let z = ZBytes::from(wire::frame(s.user_header(), s.payload()));
+            latest.lock().expect("latest").state = Some(z.clone());
+            let _ = pub_state.put(z).wait();
+            server_seen = true;
+        }
+        while let Ok(Some(s)) = stats.receive() {
+            let z = ZBytes::from(wire::bytes_of(s.payload()).to_vec());
+            latest.lock().expect("latest").stats = Some(z.clone());
+            let _ = pub_stats.put(z).wait();
+            server_seen = true;
+        }
+        // A killed server sends no BYE: its node is found dead instead.
+        if server_seen && !bye && last_alive_check.elapsed() >= Duration::from_millis(100) {
+            last_alive_check = Instant::now();
+            bye = !server_alive(&config);
+        }
+        if bye && server_seen {
+            server_seen = false;
+            *latest.lock().expect("latest") = Latest::default();
+            let _ = pub_bye.put(ZBytes::from(Vec::new())).wait();
+            eprintln!("keel-bridge: the server of `{ns}` is gone");
+        }
+    }
+    Ok(())
+}
+
+/// How long a forwarded request may wait for the server's answer. The remote client has its
+/// own timeout (5 s for most requests, 60 s for a load) and gives up first.
+const ANSWER_TIMEOUT: Duration = Duration::from_secs(130);
+
+fn control(ns: &Namespace, queries: mpsc::Receiver<Query>) -> Result<(), String> {
+    let node = node(ns)?;
+    let config = ns.config();
+    let control_svc = services::control(&node, ns)
+        .open_or_create()
+        .map_err(ipc("control service"))?;
+    let request_svc = services::control_request(&node, ns)
+        .open_or_create()
+        .map_err(ipc("control-request service"))?;
+    let reply_svc = services::control_reply(&node, ns)
+        .open_or_create()
+        .map_err(ipc("control-reply service"))?;
+    let client = control_svc
+        .client_builder()
+        .create()
+        .map_err(ipc("control client"))?;
+    let notify = request_svc
+        .notifier_builder()
+        .create()
+        .map_err(ipc("control-request notifier"))?;
+    let replies = reply_svc
+        .listener_builder()
+        .create()
+        .map_err(ipc("control-reply listener"))?;
+
+    while !stopping() {
+        let q = match queries.recv_timeout(Duration::from_millis(100)) {
+            Ok(q) => q,
+            Err(mpsc::RecvTimeoutError::Timeout) => continue,
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        };
+        let req = q
+            .payload()
+            .and_then(|p| wire::read::<ControlRequest>(&p.to_bytes()));
+        let Some(req) = req else {
+            let _ = q
+                .reply_err(ZBytes::from(format!(
+                    "a control request is {} bytes (this bridge's keel-proto)",
+                    std::mem::size_of::<ControlRequest>()
+                )))
+                .wait();
+            continue;
+        };
+        match forward(&client, &notify, &replies, &config, &req) {
+            Ok(resp) => {
+                let _ = q
+                    .reply(q.key_expr().clone(), ZBytes::from(wire::bytes_of(&resp).to_vec()))
+                    .wait();
+            }
+            Err(e) => {
+                let _ = q.reply_err(ZBytes::from(e)).wait();
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Sends one request to the local server and waits for its answer, as keel-client does.
+fn forward(
+    client: &iceoryx2::port::client::Client<S, ControlRequest, (), ControlResponse, ()>,
+    notify: &iceoryx2::port::notifier::Notifier<S>,
+    replies: &iceoryx2::port::listener::Listener<S>,
+    config: &iceoryx2::config::Config,
+    req: &ControlRequest,
+) -> Result<ControlResponse, String> {
+    let start = Instant::now();
+    let send = || -> Result<_, String> {
+        let p = client
+            .send_copy(*req)
+            .map_err(|e| format!("sending the control request: {e:?}"))?;
+        let _ = notify.notify();
+        Ok(p)
+    };
+    let mut pending = send()?;
+    let mut last_check = Instant::now();
+    loop {
+        if start.elapsed() > ANSWER_TIMEOUT {
+            return Err("no answer from the server".into());
+        }
+        if pending.number_of_server_connections() == 0 {
+            // Sent before the server's port existed: send it again once one does.
+            std::thread::sleep(Duration::from_millis(10));
+            if start.elapsed() > Duration::from_secs(5) {
+                return Err("no server in the namespace".into());
+            }
+            pending = send()?;
+            continue;
+        }
+        if let Ok(Some(r)) = pending.receive() {
+            return Ok(*r.payload());
+        }
+        let _ = replies.timed_wait(|_| {}, Duration::from_millis(50));
+        if last_check.elapsed() > Duration::from_millis(250) {
+            last_check = Instant::now();
+            if !server_alive(config) {
+                return Err("the server died before it answered".into());
+            }
+        }
+    }
+}
+
+/// A remote client's drag publisher, and when it last sent.
+struct RemoteClient {
+    publisher: Publisher<S, DragCommand, ()>,
+    last: Instant,
+}
+
+/// A remote client's publisher that has sent nothing for this long is dropped (its drags
+/// ended with the lease long before).
+const REMOTE_IDLE: Duration = Duration::from_secs(5);
+
+fn drag(ns: &Namespace, commands: mpsc::Receiver<ZBytes>) -> Result<(), String> {
+    let node = node(ns)?;
+    let own = split_id(node.id().value());
+    let svc = services::drag(&node, ns)
+        .open_or_create()
+        .map_err(ipc("drag service"))?;
+    let mut clients: HashMap<(u128, u128), RemoteClient> = HashMap::new();
+    let mut refused_publisher = false;
+    while !stopping() {
+        match commands.recv_timeout(Duration::from_millis(500)) {
+            Ok(z) => {
+                let Some((origin, publisher, mut cmd)) = wire::drag_unframe(&z.to_bytes())
+                else {
+                    eprintln!(
+                        "keel-bridge: dropped a drag payload of {} bytes (not this bridge's \
+                         keel-proto DragCommand)",
+                        z.len()
+                    );
+                    continue;
+                };
+                // The client bridge checked the sender's identity in its domain and sends
+                // the zero node for a command that failed it: the server refuses that one
+                // (not_senders_node) and counts it. Any other becomes this node's own.
+                if cmd.client_node != [0; 2] {
+                    cmd.client_node = own;
+                }
+                let c = match clients.entry((origin, publisher)) {
+                    std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
+                    std::collections::hash_map::Entry::Vacant(v) => {
+                        match svc.publisher_builder().create() {
+                            Ok(p) => v.insert(RemoteClient {
+                                publisher: p,
+                                last: Instant::now(),
+                            }),
+                            Err(e) => {
+                                if !refused_publisher {
+                                    eprintln!(
+                                        "keel-bridge: no drag publisher for a remote client: \
+                                         {e:?}"
+                                    );
+                                    refused_publisher = true;
+                                }
+                                continue;
+                            }
+                        }
+                    }
+                };
+                c.last = Instant::now();
+                let _ = c.publisher.send_copy(cmd);
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+        clients.retain(|_, c| c.last.elapsed() < REMOTE_IDLE);
+    }
+    Ok(())
+}

@@ -1,0 +1,242 @@
+//! Keel across two "hosts" (two iceoryx2 domains on this machine) through two real
+//! keel-bridge processes over real Zenoh on 127.0.0.1: the real server on host A, the real
+//! `keel` CLI on host B. The server's own view (an in-process client on host A) checks what
+//! host B did. Assertions count ticks and steps, never wall time.
+
+mod common;
+
+use std::process::Stdio;
+use std::time::Duration;
+
+use common::*;
+use keel_tests::{free_particles, namespace, scene, scene_file, stderr, Server};
+
+#[test]
+fn host_b_sees_nothing_of_host_a_without_the_bridges() {
+    let server = Server::with_scene("iso", &scene("spring-chain.toml"), &[]);
+    let b = domain("iso");
+    // Same namespace, same machine, the other domain: no server there.
+    let o = keel_in(&b, &server.ns, "1s", &["status"]);
+    assert!(!o.status.success(), "host B reached host A directly");
+    assert!(
+        stderr(&o).contains("no keel server"),
+        "unexpected error: {}",
+        stderr(&o)
+    );
+    // Through the bridges it answers, with the server's own counters.
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    let status = wait_remote_status(&b, &server.ns);
+    assert_eq!(status["particle_count"], 6, "{status}");
+    let local = server.client().ping().expect("local ping");
+    assert!(status["tick"].as_u64().unwrap() <= local.tick);
+}
+
+#[test]
+fn a_remote_drag_pulls_the_particle_on_line_along_x_and_it_stays_near_the_axis() {
+    let server = Server::with_scene(
+        "rline",
+        &scene("particle-on-line.toml"),
+        &["--set", "effects.constant_forces.0.force=[0.0, 0.0, 0.0]"],
+    );
+    let b = domain("rline");
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    wait_remote_status(&b, &server.ns);
+    let mut c = server.client();
+    let mut drag = spawn_keel_in(
+        &b,
+        &server.ns,
+        &["drag", "--particle", "0", "--force", "60,30,0", "--for", "3s"],
+        Stdio::null(),
+    );
+    let s = c
+        .wait_stats_where(WAIT, |s| s.active_drags == 1)
+        .expect("the remote drag reaches the server");
+    assert_eq!(s.rejected_drags, 0, "taken, not refused: {s:?}");
+    let a = c
+        .wait_state_where(WAIT, |st| st.header.tick > s.tick)
+        .unwrap();
+    let later = c
+        .wait_state_where(WAIT, |st| st.header.steps >= a.header.steps + 10)
+        .unwrap();
+    let (p, q) = (a.particles[0], later.particles[0]);
+    assert!(q.velocity[0] > p.velocity[0] + 5.0, "accelerated: {p:?} -> {q:?}");
+    assert!(q.position[0] > p.position[0], "pulled along x: {q:?}");
+    assert!(q.position[1].abs() < 1e-6, "stays near the axis: {q:?}");
+    assert!(q.position[2].abs() < 1e-12, "stays in its plane: {q:?}");
+    assert!(drag.wait().unwrap().success(), "keel drag ends cleanly");
+    let end = c.wait_stats_where(WAIT, |s| s.active_drags == 0).unwrap();
+    assert_eq!(end.expired_drags, 0, "released by its client, not by the lease");
+}
+
+#[test]
+fn remote_pause_step_5_resume_advances_exactly_5_ticks() {
+    let server = Server::with_scene("rstep", &scene("spring-chain.toml"), &[]);
+    let b = domain("rstep");
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    wait_remote_status(&b, &server.ns);
+    let mut c = server.client();
+    let o = keel_in(&b, &server.ns, "20s", &["pause"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let paused: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(paused["paused"], true, "{paused}");
+    let steps = paused["step"].as_u64().unwrap();
+    let o = keel_in(&b, &server.ns, "20s", &["step", "5"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let stepped: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(stepped["step"].as_u64().unwrap(), steps + 5, "{stepped}");
+    // Twenty ticks later, still exactly 5 more, as the server sees it.
+    let t = c.wait_stats(WAIT).unwrap().tick;
+    let st = c.wait_stats_where(WAIT, |s| s.tick >= t + 20).unwrap();
+    assert_eq!(st.steps, steps + 5, "{st:?}");
+    assert_eq!(st.paused, 1);
+    let o = keel_in(&b, &server.ns, "20s", &["resume"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    c.wait_stats_where(WAIT, |s| s.steps > steps + 5 + 5)
+        .expect("running again");
+    // A refused request comes back refused, with the server's message.
+    let o = keel_in(&b, &server.ns, "20s", &["step", "1"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("paused"), "{}", stderr(&o));
+}
+
+#[test]
+fn a_remote_watch_sees_the_cloth_at_the_servers_rate_and_a_late_joiner_gets_it_at_once() {
+    let server = Server::with_scene("rwatch", &scene("cloth.toml"), &[]);
+    let particles = server.client().ping().unwrap().particle_count;
+    let b = domain("rwatch");
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    wait_remote_status(&b, &server.ns);
+    let o = keel_in(&b, &server.ns, "20s", &["watch", "--count", "120"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines = json_lines(&o);
+    assert_eq!(lines.len(), 120);
+    let ticks: Vec<u64> = lines.iter().map(|l| l["tick"].as_u64().unwrap()).collect();
+    assert!(ticks.windows(2).all(|w| w[1] > w[0]), "in order: {ticks:?}");
+    let span = ticks[119] - ticks[0];
+    // Every tick's state, or nearly: a state per tick is the server's rate.
+    assert!(span <= 125, "120 states over {span} ticks: {ticks:?}");
+    for l in &lines {
+        assert_eq!(l["positions"].as_array().unwrap().len() as u64, particles);
+    }
+    let o = keel_in(&b, &server.ns, "20s", &["watch", "--stats", "--count", "30"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let stats = json_lines(&o);
+    let st: Vec<u64> = stats.iter().map(|l| l["tick"].as_u64().unwrap()).collect();
+    assert!(st[29] - st[0] <= 32, "a stats sample per tick: {st:?}");
+
+    // Paused, nothing new is published: a watcher that joins host B now still gets the
+    // server's latest state, and a bridge that joins now gets it too.
+    let paused = server.client().pause().unwrap();
+    let b2 = domain("rwatch2");
+    let (_a2, _bb2) = insecure_pair(&server.ns, &b2);
+    wait_remote_status(&b2, &server.ns);
+    for d in [&b, &b2] {
+        let o = keel_in(d, &server.ns, "20s", &["watch", "--count", "1"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let l = &json_lines(&o)[0];
+        assert_eq!(l["step"].as_u64().unwrap(), paused.steps, "{}", l["step"]);
+        assert_eq!(l["paused"], true);
+    }
+}
+
+#[test]
+fn sigkill_of_the_remote_drag_client_then_of_its_bridge_releases_the_force() {
+    let server = Server::with_scene(
+        "rkill",
+        &scene_file(&namespace("rkill-scene"), &free_particles(1)),
+        &[],
+    );
+    let b = domain("rkill");
+    let (_a, mut bb) = insecure_pair(&server.ns, &b);
+    wait_remote_status(&b, &server.ns);
+    let mut c = server.client();
+    let lease_ticks = 30; // 500 ms at 60 Hz
+
+    // The client dies: its bridge sees its node dead and ends the drag.
+    let mut dragger = spawn_keel_in(
+        &b,
+        &server.ns,
+        &["drag", "--particle", "0", "--force", "20,0,0"],
+        Stdio::null(),
+    );
+    c.wait_stats_where(WAIT, |s| s.active_drags == 1)
+        .expect("the remote drag starts");
+    dragger.kill().unwrap();
+    dragger.wait().unwrap();
+    let killed = c.wait_stats(WAIT).unwrap();
+    let gone = c.wait_stats_where(WAIT, |s| s.active_drags == 0).unwrap();
+    assert!(
+        gone.tick - killed.tick <= lease_ticks + 15,
+        "the drag lasted {} ticks after the kill",
+        gone.tick - killed.tick
+    );
+    let s1 = c
+        .wait_state_where(WAIT, |s| s.header.tick > gone.tick)
+        .unwrap();
+    let s2 = c
+        .wait_state_where(WAIT, |s| s.header.steps >= s1.header.steps + 5)
+        .unwrap();
+    assert_eq!(s1.particles[0].velocity, s2.particles[0].velocity, "no force");
+
+    // The bridge dies under a live client: the server's lease ends the drag.
+    let mut dragger = spawn_keel_in(
+        &b,
+        &server.ns,
+        &["drag", "--particle", "0", "--force", "20,0,0"],
+        Stdio::null(),
+    );
+    c.wait_stats_where(WAIT, |s| s.active_drags == 1)
+        .expect("the second remote drag starts");
+    bb.kill();
+    let killed = c.wait_stats(WAIT).unwrap();
+    let gone = c.wait_stats_where(WAIT, |s| s.active_drags == 0).unwrap();
+    assert!(
+        gone.tick - killed.tick <= lease_ticks + 15,
+        "the drag lasted {} ticks after the bridge's kill",
+        gone.tick - killed.tick
+    );
+    assert_eq!(gone.expired_drags, killed.expired_drags + 1, "by the lease");
+    let _ = dragger.kill();
+    let _ = dragger.wait();
+}
+
+#[test]
+fn a_server_restarted_on_host_a_is_found_again_by_host_b() {
+    let ns = namespace("rrestart");
+    let b = domain("rrestart");
+    let (_a, _bb) = insecure_pair(&ns, &b);
+    let mut first = Server::start_in(&ns, &["--scene", scene("spring-chain.toml").to_str().unwrap()]);
+    let s = wait_remote_status(&b, &ns);
+    assert_eq!(s["particle_count"], 6);
+    first.signal("KILL");
+    first.wait_exit();
+    drop(first);
+    // A remote client now finds nobody answering.
+    let o = keel_in(&b, &ns, "1s", &["status"]);
+    assert!(!o.status.success(), "answered with no server");
+    let _second = Server::start_in(&ns, &["--scene", scene("cloth.toml").to_str().unwrap()]);
+    let s = wait_remote_status(&b, &ns);
+    assert!(s["particle_count"].as_u64().unwrap() > 6, "the new server's scene: {s}");
+    let o = keel_in(&b, &ns, "20s", &["watch", "--count", "3"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let l = json_lines(&o);
+    assert!(l[0]["positions"].as_array().unwrap().len() > 6);
+}
+
+#[test]
+fn a_non_tls_endpoint_is_refused_without_insecure() {
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let mut a = Bridge::start("t-insecure", None, &["--side", "server", "--listen", &ep]);
+    let st = a.wait_exit();
+    assert!(!st.success());
+    let log = a.log();
+    assert!(log.contains("--insecure") && log.contains(&ep), "{log}");
+    // A tls endpoint without its certificates: named.
+    let ep = format!("tls/127.0.0.1:{}", free_port());
+    let mut a = Bridge::start("t-insecure", None, &["--side", "server", "--listen", &ep]);
+    assert!(!a.wait_exit().success());
+    assert!(a.log().contains("--tls-cert"), "{}", a.log());
+}
+
+#[allow(dead_code)]
+const SETTLE: Duration = Duration::from_millis(200);

@@ -1,0 +1,145 @@
+//! Access control: the bridges over Zenoh's TLS transport with mutual authentication,
+//! certificates made here with rcgen. A bridge with a certificate of the right authority gets
+//! the services; one whose certificate another authority signed is refused by the server's
+//! bridge, and the server sees no command from it.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::Duration;
+
+use common::*;
+use keel_tests::{free_particles, namespace, scene_file, stderr, Server};
+use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, DnType, IsCa, KeyPair};
+
+/// A certificate authority's PEM, and a certificate (for `localhost` and 127.0.0.1) with its
+/// key signed by it, written to `dir` as `NAME-ca.pem`, `NAME.pem`, `NAME-key.pem`.
+struct Pki {
+    ca: PathBuf,
+    cert: PathBuf,
+    key: PathBuf,
+}
+
+fn authority(dir: &Path, name: &str) -> (CertifiedIssuer<'static, KeyPair>, PathBuf) {
+    let mut p = CertificateParams::new(Vec::<String>::new()).unwrap();
+    p.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    p.distinguished_name
+        .push(DnType::CommonName, format!("keel test CA {name}"));
+    let ca = CertifiedIssuer::self_signed(p, KeyPair::generate().unwrap()).unwrap();
+    let path = write(dir, &format!("{name}-ca.pem"), &ca.pem());
+    (ca, path)
+}
+
+fn host_cert(
+    dir: &Path,
+    name: &str,
+    ca: &CertifiedIssuer<'static, KeyPair>,
+    ca_path: &Path,
+) -> Pki {
+    let key = KeyPair::generate().unwrap();
+    let mut p = CertificateParams::new(vec!["localhost".to_string(), "127.0.0.1".to_string()])
+        .unwrap();
+    p.distinguished_name
+        .push(DnType::CommonName, format!("keel host {name}"));
+    let cert = p.signed_by(&key, ca).unwrap();
+    Pki {
+        ca: ca_path.to_path_buf(),
+        cert: write(dir, &format!("{name}.pem"), &cert.pem()),
+        key: write(dir, &format!("{name}-key.pem"), &key.serialize_pem()),
+    }
+}
+
+fn tls_args<'a>(side: &'a str, how: &'a str, ep: &'a str, p: &'a Pki) -> Vec<&'a str> {
+    vec![
+        "--side",
+        side,
+        how,
+        ep,
+        "--tls-cert",
+        p.cert.to_str().unwrap(),
+        "--tls-key",
+        p.key.to_str().unwrap(),
+        "--tls-ca",
+        p.ca.to_str().unwrap(),
+    ]
+}
+
+#[test]
+fn mutual_tls_lets_the_right_certificate_in_and_refuses_another() {
+    let server = Server::with_scene(
+        "rtls",
+        &scene_file(&namespace("rtls-scene"), &free_particles(1)),
+        &[],
+    );
+    let dir = std::env::temp_dir().join(format!("keel-test-pki-{}", server.ns));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (ca, ca_path) = authority(&dir, "lab");
+    let (other_ca, other_path) = authority(&dir, "other");
+    let a_pki = host_cert(&dir, "a", &ca, &ca_path);
+    let b_pki = host_cert(&dir, "b", &ca, &ca_path);
+    // An intruder trusts the lab's CA but holds a certificate of another authority.
+    let mut intruder = host_cert(&dir, "intruder", &other_ca, &other_path);
+    intruder.ca = ca_path.clone();
+
+    let port = free_port();
+    let listen = format!("tls/127.0.0.1:{port}");
+    let connect = format!("tls/localhost:{port}");
+    let _a = Bridge::start(
+        &server.ns,
+        None,
+        &tls_args("server", "--listen", &listen, &a_pki),
+    );
+    let b = domain("tlsb");
+    let _bb = Bridge::start(
+        &server.ns,
+        Some(&b),
+        &tls_args("client", "--connect", &connect, &b_pki),
+    );
+    let status = wait_remote_status(&b, &server.ns);
+    assert_eq!(status["particle_count"], 1, "{status}");
+
+    let mut c = server.client();
+    let before = c.wait_stats(WAIT).unwrap();
+    let x = domain("tlsx");
+    let intr = Bridge::start(
+        &server.ns,
+        Some(&x),
+        &tls_args("client", "--connect", &connect, &intruder),
+    );
+    // Its clients find nobody answering, and their drags go nowhere.
+    let o = keel_in(&x, &server.ns, "3s", &["status"]);
+    assert!(!o.status.success(), "the intruder got an answer");
+    let mut drag = spawn_keel_in(
+        &x,
+        &server.ns,
+        &["drag", "--particle", "0", "--force", "50,0,0", "--for", "2s"],
+        Stdio::null(),
+    );
+    std::thread::sleep(Duration::from_secs(2));
+    let _ = drag.kill();
+    let _ = drag.wait();
+    let after = c
+        .wait_stats_where(WAIT, |s| s.tick >= before.tick + 10)
+        .unwrap();
+    assert_eq!(after.active_drags, 0, "{after:?}");
+    assert_eq!(after.rejected_drags, before.rejected_drags, "no command at all");
+    assert_eq!(after.rejected_controls, before.rejected_controls);
+    let s = c.wait_state(WAIT).unwrap();
+    assert_eq!(s.particles[0].velocity, [0.0; 3], "no force reached the server");
+    drop(intr);
+
+    // The lab's host still works, a drag included.
+    let o = keel_in(
+        &b,
+        &server.ns,
+        "20s",
+        &["drag", "--particle", "0", "--force", "50,0,0", "--for", "300ms"],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = c
+        .wait_state_where(WAIT, |s| s.particles[0].velocity[0] > 0.0)
+        .unwrap();
+    assert!(s.particles[0].velocity[0] > 0.0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
