@@ -2,17 +2,21 @@
 //! docs/performance.md, "Across hosts"; not timed tests):
 //!
 //! ```text
-//! cargo build --release -p keel-server -p keel-bridge
-//! cargo bench -p keel-bridge --bench remote -- latency --rate 60 --rounds 300
-//! cargo bench -p keel-bridge --bench remote -- latency --rate 1000 --rounds 1000
-//! cargo bench -p keel-bridge --bench remote -- throughput --side 32 --seconds 10   # 1024
-//! cargo bench -p keel-bridge --bench remote -- throughput --side 100 --seconds 10  # 10k
-//! cargo bench -p keel-bridge --bench remote -- throughput --side 317 --seconds 10  # 100k
+//! cargo build --profile test -p keel-server -p keel-bridge   # the binaries it starts
+//! cargo bench -p keel-bridge --bench remote --profile test -- latency --rate 60 --rounds 200
+//! cargo bench -p keel-bridge --bench remote --profile test -- latency --rate 1000 --rounds 1000
+//! cargo bench -p keel-bridge --bench remote --profile test -- throughput --side 32 --seconds 10
+//! cargo bench -p keel-bridge --bench remote --profile test -- throughput --side 100 --seconds 10
+//! cargo bench -p keel-bridge --bench remote --profile test -- throughput --side 317 --seconds 10
 //! ```
+//!
+//! (`--side` 32, 100, 317: 1024, 10k, 100k particles.) The binaries are taken from the
+//! bench's own profile directory (`target/debug/` for `--profile test`, whose dependencies
+//! are built at opt-level 3; `target/release/` for a plain `cargo bench`).
 //!
 //! Two "hosts" on this machine: the real keel-server and a server-side keel-bridge in the
 //! default iceoryx2 domain, a client-side keel-bridge in another (`KEEL_DOMAIN`), joined by
-//! Zenoh over TCP on 127.0.0.1 (both binaries from target/release/). A local client (domain
+//! Zenoh over TCP on 127.0.0.1 (both binaries from the bench's profile directory). A local client (domain
 //! A) and a remote client (domain B) run at once, in two threads of this process.
 //!
 //! - `latency`: each client drags its own particle with a force that flips sign each round
@@ -79,7 +83,7 @@ struct Hosts {
     _server: Proc,
 }
 
-fn release_bin(name: &str) -> std::path::PathBuf {
+fn profile_bin(name: &str) -> std::path::PathBuf {
     let exe = std::env::current_exe().unwrap();
     exe.parent().unwrap().parent().unwrap().join(name)
 }
@@ -89,14 +93,14 @@ fn hosts(tag: &str, scene_text: &str, rate: f64) -> Hosts {
     let domain = format!("benchb{}", std::process::id());
     let scene = std::env::temp_dir().join(format!("{ns}.toml"));
     std::fs::write(&scene, scene_text).unwrap();
-    let server = Command::new(release_bin("keel-server"))
+    let server = Command::new(profile_bin("keel-server"))
         .args(["run", "--namespace", &ns, "--rate", &rate.to_string()])
         .arg("--scene")
         .arg(&scene)
         .env_remove(DOMAIN_ENV)
         .stderr(Stdio::null())
         .spawn()
-        .expect("target/release/keel-server (cargo build --release -p keel-server)");
+        .expect("keel-server beside the bench (cargo build -p keel-server, same profile)");
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -104,7 +108,7 @@ fn hosts(tag: &str, scene_text: &str, rate: f64) -> Hosts {
         .port();
     let ep = format!("tcp/127.0.0.1:{port}");
     let bridge = |side: &str, how: &str, domain: Option<&str>| {
-        let mut c = Command::new(release_bin("keel-bridge"));
+        let mut c = Command::new(profile_bin("keel-bridge"));
         c.args(["--namespace", &ns, "--side", side, how, &ep, "--insecure"])
             .stderr(Stdio::null());
         match domain {
@@ -113,7 +117,7 @@ fn hosts(tag: &str, scene_text: &str, rate: f64) -> Hosts {
         };
         Proc(
             c.spawn()
-                .expect("target/release/keel-bridge (cargo build --release -p keel-bridge)"),
+                .expect("keel-bridge beside the bench (cargo build -p keel-bridge, same profile)"),
         )
     };
     let a = bridge("server", "--listen", None);

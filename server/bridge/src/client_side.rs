@@ -120,11 +120,8 @@ struct Mirror {
     scene: Option<Publisher<S, [SceneItem], SceneHeader>>,
     stats: Publisher<S, Stats, ()>,
     updates: iceoryx2::port::notifier::Notifier<S>,
-    state_svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<
-        S,
-        [Particle],
-        StateHeader,
-    >,
+    state_svc:
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<S, [Particle], StateHeader>,
     scene_svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<
         S,
         [SceneItem],

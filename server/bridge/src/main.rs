@@ -89,8 +89,9 @@ pub fn node(ns: &Namespace) -> Result<Node<ipc::Service>, String> {
 
 fn zenoh_config(a: &Args) -> Result<zenoh::Config, String> {
     let mut cfg = match &a.config {
-        Some(p) => zenoh::Config::from_file(p)
-            .map_err(|e| format!("--config {}: {e}", p.display()))?,
+        Some(p) => {
+            zenoh::Config::from_file(p).map_err(|e| format!("--config {}: {e}", p.display()))?
+        }
         None => zenoh::Config::default(),
     };
     let set = |cfg: &mut zenoh::Config, k: &str, v: String| {
@@ -118,9 +119,11 @@ fn zenoh_config(a: &Args) -> Result<zenoh::Config, String> {
     let listen = endpoints("listen/endpoints");
     let connect = endpoints("connect/endpoints");
     if listen.is_empty() && connect.is_empty() {
-        return Err("give --listen ENDPOINT or --connect ENDPOINT (or both), e.g. \
+        return Err(
+            "give --listen ENDPOINT or --connect ENDPOINT (or both), e.g. \
                     --listen tls/0.0.0.0:7447"
-            .into());
+                .into(),
+        );
     }
     let open: Vec<&String> = listen
         .iter()
@@ -151,11 +154,31 @@ fn zenoh_config(a: &Args) -> Result<zenoh::Config, String> {
         }
         let path = |p: &Option<std::path::PathBuf>| format!("{:?}", p.as_ref().unwrap());
         let t = "transport/link/tls";
-        set(&mut cfg, &format!("{t}/root_ca_certificate"), path(&a.tls_ca))?;
-        set(&mut cfg, &format!("{t}/listen_certificate"), path(&a.tls_cert))?;
-        set(&mut cfg, &format!("{t}/listen_private_key"), path(&a.tls_key))?;
-        set(&mut cfg, &format!("{t}/connect_certificate"), path(&a.tls_cert))?;
-        set(&mut cfg, &format!("{t}/connect_private_key"), path(&a.tls_key))?;
+        set(
+            &mut cfg,
+            &format!("{t}/root_ca_certificate"),
+            path(&a.tls_ca),
+        )?;
+        set(
+            &mut cfg,
+            &format!("{t}/listen_certificate"),
+            path(&a.tls_cert),
+        )?;
+        set(
+            &mut cfg,
+            &format!("{t}/listen_private_key"),
+            path(&a.tls_key),
+        )?;
+        set(
+            &mut cfg,
+            &format!("{t}/connect_certificate"),
+            path(&a.tls_cert),
+        )?;
+        set(
+            &mut cfg,
+            &format!("{t}/connect_private_key"),
+            path(&a.tls_key),
+        )?;
         set(&mut cfg, &format!("{t}/enable_mtls"), "true".into())?;
     }
     Ok(cfg)
@@ -175,7 +198,10 @@ fn run(a: Args) -> Result<(), String> {
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<ipc::Service>()
         .map_err(|e| format!("cannot create the iceoryx2 node: {e:?}"))?;
-    let domain = ns.domain().map(|d| format!(" (domain `{d}`)")).unwrap_or_default();
+    let domain = ns
+        .domain()
+        .map(|d| format!(" (domain `{d}`)"))
+        .unwrap_or_default();
     eprintln!(
         "keel-bridge: {:?} side of namespace `{ns}`{domain}, zenoh id {}",
         a.side,

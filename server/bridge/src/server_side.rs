@@ -51,7 +51,11 @@ pub fn start(ns: &Namespace, session: &Session) -> Result<Vec<JoinHandle<()>>, S
         .declare_queryable(key(ns, "latest/*"))
         .callback(move |q: Query| {
             let l = l.lock().expect("latest");
-            for (k, v) in [(&k_scene, &l.scene), (&k_stats, &l.stats), (&k_state, &l.state)] {
+            for (k, v) in [
+                (&k_scene, &l.scene),
+                (&k_stats, &l.stats),
+                (&k_state, &l.state),
+            ] {
                 if let Some(v) = v {
                     let _ = q.reply(k.as_str(), v.clone()).wait();
                 }
@@ -293,7 +297,10 @@ fn control(ns: &Namespace, queries: mpsc::Receiver<Query>) -> Result<(), String>
         match forward(&client, &notify, &replies, &config, &req) {
             Ok(resp) => {
                 let _ = q
-                    .reply(q.key_expr().clone(), ZBytes::from(wire::bytes_of(&resp).to_vec()))
+                    .reply(
+                        q.key_expr().clone(),
+                        ZBytes::from(wire::bytes_of(&resp).to_vec()),
+                    )
                     .wait();
             }
             Err(e) => {
@@ -369,8 +376,7 @@ fn drag(ns: &Namespace, commands: mpsc::Receiver<ZBytes>) -> Result<(), String> 
     while !stopping() {
         match commands.recv_timeout(Duration::from_millis(500)) {
             Ok(z) => {
-                let Some((origin, publisher, mut cmd)) = wire::drag_unframe(&z.to_bytes())
-                else {
+                let Some((origin, publisher, mut cmd)) = wire::drag_unframe(&z.to_bytes()) else {
                     eprintln!(
                         "keel-bridge: dropped a drag payload of {} bytes (not this bridge's \
                          keel-proto DragCommand)",

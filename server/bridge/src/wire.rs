@@ -120,7 +120,10 @@ mod tests {
             Particle::default(),
         ];
         let b = frame(&h, &ps);
-        assert_eq!(b.len(), size_of::<StateHeader>() + 2 * size_of::<Particle>());
+        assert_eq!(
+            b.len(),
+            size_of::<StateHeader>() + 2 * size_of::<Particle>()
+        );
         let f = unframe::<StateHeader, Particle>(&b).expect("a whole frame");
         assert_eq!(f.header, h);
         assert_eq!(f.count, 2);

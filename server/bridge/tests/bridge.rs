@@ -6,7 +6,6 @@
 mod common;
 
 use std::process::Stdio;
-use std::time::Duration;
 
 use common::*;
 use keel_tests::{free_particles, namespace, scene, scene_file, stderr, Server};
@@ -45,7 +44,15 @@ fn a_remote_drag_pulls_the_particle_on_line_along_x_and_it_stays_near_the_axis()
     let mut drag = spawn_keel_in(
         &b,
         &server.ns,
-        &["drag", "--particle", "0", "--force", "60,30,0", "--for", "3s"],
+        &[
+            "drag",
+            "--particle",
+            "0",
+            "--force",
+            "60,30,0",
+            "--for",
+            "3s",
+        ],
         Stdio::null(),
     );
     let s = c
@@ -59,13 +66,19 @@ fn a_remote_drag_pulls_the_particle_on_line_along_x_and_it_stays_near_the_axis()
         .wait_state_where(WAIT, |st| st.header.steps >= a.header.steps + 10)
         .unwrap();
     let (p, q) = (a.particles[0], later.particles[0]);
-    assert!(q.velocity[0] > p.velocity[0] + 5.0, "accelerated: {p:?} -> {q:?}");
+    assert!(
+        q.velocity[0] > p.velocity[0] + 5.0,
+        "accelerated: {p:?} -> {q:?}"
+    );
     assert!(q.position[0] > p.position[0], "pulled along x: {q:?}");
     assert!(q.position[1].abs() < 1e-6, "stays near the axis: {q:?}");
     assert!(q.position[2].abs() < 1e-12, "stays in its plane: {q:?}");
     assert!(drag.wait().unwrap().success(), "keel drag ends cleanly");
     let end = c.wait_stats_where(WAIT, |s| s.active_drags == 0).unwrap();
-    assert_eq!(end.expired_drags, 0, "released by its client, not by the lease");
+    assert_eq!(
+        end.expired_drags, 0,
+        "released by its client, not by the lease"
+    );
 }
 
 #[test]
@@ -118,7 +131,12 @@ fn a_remote_watch_sees_the_cloth_at_the_servers_rate_and_a_late_joiner_gets_it_a
     for l in &lines {
         assert_eq!(l["positions"].as_array().unwrap().len() as u64, particles);
     }
-    let o = keel_in(&b, &server.ns, "20s", &["watch", "--stats", "--count", "30"]);
+    let o = keel_in(
+        &b,
+        &server.ns,
+        "20s",
+        &["watch", "--stats", "--count", "30"],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let stats = json_lines(&o);
     let st: Vec<u64> = stats.iter().map(|l| l["tick"].as_u64().unwrap()).collect();
@@ -165,6 +183,10 @@ fn sigkill_of_the_remote_drag_client_then_of_its_bridge_releases_the_force() {
     dragger.wait().unwrap();
     let killed = c.wait_stats(WAIT).unwrap();
     let gone = c.wait_stats_where(WAIT, |s| s.active_drags == 0).unwrap();
+    eprintln!(
+        "remote client SIGKILL: its drag ended {} ticks later",
+        gone.tick - killed.tick
+    );
     assert!(
         gone.tick - killed.tick <= lease_ticks + 15,
         "the drag lasted {} ticks after the kill",
@@ -176,7 +198,10 @@ fn sigkill_of_the_remote_drag_client_then_of_its_bridge_releases_the_force() {
     let s2 = c
         .wait_state_where(WAIT, |s| s.header.steps >= s1.header.steps + 5)
         .unwrap();
-    assert_eq!(s1.particles[0].velocity, s2.particles[0].velocity, "no force");
+    assert_eq!(
+        s1.particles[0].velocity, s2.particles[0].velocity,
+        "no force"
+    );
 
     // The bridge dies under a live client: the server's lease ends the drag.
     let mut dragger = spawn_keel_in(
@@ -190,6 +215,10 @@ fn sigkill_of_the_remote_drag_client_then_of_its_bridge_releases_the_force() {
     bb.kill();
     let killed = c.wait_stats(WAIT).unwrap();
     let gone = c.wait_stats_where(WAIT, |s| s.active_drags == 0).unwrap();
+    eprintln!(
+        "client bridge SIGKILL: the drag ended {} ticks later",
+        gone.tick - killed.tick
+    );
     assert!(
         gone.tick - killed.tick <= lease_ticks + 15,
         "the drag lasted {} ticks after the bridge's kill",
@@ -205,7 +234,10 @@ fn a_server_restarted_on_host_a_is_found_again_by_host_b() {
     let ns = namespace("rrestart");
     let b = domain("rrestart");
     let (_a, _bb) = insecure_pair(&ns, &b);
-    let mut first = Server::start_in(&ns, &["--scene", scene("spring-chain.toml").to_str().unwrap()]);
+    let mut first = Server::start_in(
+        &ns,
+        &["--scene", scene("spring-chain.toml").to_str().unwrap()],
+    );
     let s = wait_remote_status(&b, &ns);
     assert_eq!(s["particle_count"], 6);
     first.signal("KILL");
@@ -216,7 +248,10 @@ fn a_server_restarted_on_host_a_is_found_again_by_host_b() {
     assert!(!o.status.success(), "answered with no server");
     let _second = Server::start_in(&ns, &["--scene", scene("cloth.toml").to_str().unwrap()]);
     let s = wait_remote_status(&b, &ns);
-    assert!(s["particle_count"].as_u64().unwrap() > 6, "the new server's scene: {s}");
+    assert!(
+        s["particle_count"].as_u64().unwrap() > 6,
+        "the new server's scene: {s}"
+    );
     let o = keel_in(&b, &ns, "20s", &["watch", "--count", "3"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let l = json_lines(&o);
@@ -238,5 +273,52 @@ fn a_non_tls_endpoint_is_refused_without_insecure() {
     assert!(a.log().contains("--tls-cert"), "{}", a.log());
 }
 
-#[allow(dead_code)]
-const SETTLE: Duration = Duration::from_millis(200);
+/// The Python package (client/python) on host B, through the bridges: its `keel.Client`
+/// pauses the server and the subscriber script reads the cloth. Needs `KEEL_PYTHON` (a venv
+/// with the package, made by .ci/run); skips without it, except in CI.
+#[test]
+fn the_python_package_works_on_host_b() {
+    let python = match std::env::var_os("KEEL_PYTHON") {
+        Some(p) if std::path::Path::new(&p).exists() => p,
+        _ => {
+            assert!(
+                std::env::var("CI").ok().as_deref() != Some("true"),
+                "KEEL_PYTHON is not set: in CI the Python tests must run"
+            );
+            eprintln!("SKIPPED: KEEL_PYTHON is not set (a venv with client/python installed)");
+            return;
+        }
+    };
+    let server = Server::with_scene("rpy", &scene("cloth.toml"), &[]);
+    let particles = server.client().ping().unwrap().particle_count;
+    let b = domain("rpy");
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    wait_remote_status(&b, &server.ns);
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../client/python");
+    let o = std::process::Command::new(&python)
+        .env(keel_proto::services::DOMAIN_ENV, &b)
+        .arg(dir.join("keel_subscribe.py"))
+        .args(["--namespace", &server.ns, "--count", "5", "--timeout", "20"])
+        .output()
+        .expect("running python");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines = json_lines(&o);
+    assert_eq!(lines.len(), 5);
+    assert_eq!(
+        lines[0]["positions"].as_array().unwrap().len() as u64,
+        particles
+    );
+    let code = format!(
+        "import keel\nc = keel.Client({:?}, timeout=20)\ns = c.pause()\nprint(int(s.paused))\n",
+        server.ns
+    );
+    let o = std::process::Command::new(&python)
+        .env(keel_proto::services::DOMAIN_ENV, &b)
+        .args(["-c", &code])
+        .output()
+        .expect("running python");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(String::from_utf8_lossy(&o.stdout).trim(), "1");
+    let st = server.client().wait_stats(WAIT).unwrap();
+    assert_eq!(st.paused, 1, "paused from host B's Python");
+}

@@ -38,8 +38,8 @@ fn host_cert(
     ca_path: &Path,
 ) -> Pki {
     let key = KeyPair::generate().unwrap();
-    let mut p = CertificateParams::new(vec!["localhost".to_string(), "127.0.0.1".to_string()])
-        .unwrap();
+    let mut p =
+        CertificateParams::new(vec!["localhost".to_string(), "127.0.0.1".to_string()]).unwrap();
     p.distinguished_name
         .push(DnType::CommonName, format!("keel host {name}"));
     let cert = p.signed_by(&key, ca).unwrap();
@@ -102,7 +102,7 @@ fn mutual_tls_lets_the_right_certificate_in_and_refuses_another() {
     let mut c = server.client();
     let before = c.wait_stats(WAIT).unwrap();
     let x = domain("tlsx");
-    let intr = Bridge::start(
+    let mut intr = Bridge::start(
         &server.ns,
         Some(&x),
         &tls_args("client", "--connect", &connect, &intruder),
@@ -113,7 +113,15 @@ fn mutual_tls_lets_the_right_certificate_in_and_refuses_another() {
     let mut drag = spawn_keel_in(
         &x,
         &server.ns,
-        &["drag", "--particle", "0", "--force", "50,0,0", "--for", "2s"],
+        &[
+            "drag",
+            "--particle",
+            "0",
+            "--force",
+            "50,0,0",
+            "--for",
+            "2s",
+        ],
         Stdio::null(),
     );
     std::thread::sleep(Duration::from_secs(2));
@@ -123,10 +131,22 @@ fn mutual_tls_lets_the_right_certificate_in_and_refuses_another() {
         .wait_stats_where(WAIT, |s| s.tick >= before.tick + 10)
         .unwrap();
     assert_eq!(after.active_drags, 0, "{after:?}");
-    assert_eq!(after.rejected_drags, before.rejected_drags, "no command at all");
+    assert_eq!(
+        after.rejected_drags, before.rejected_drags,
+        "no command at all"
+    );
     assert_eq!(after.rejected_controls, before.rejected_controls);
     let s = c.wait_state(WAIT).unwrap();
-    assert_eq!(s.particles[0].velocity, [0.0; 3], "no force reached the server");
+    assert_eq!(
+        s.particles[0].velocity, [0.0; 3],
+        "no force reached the server"
+    );
+    // It kept trying: refused by the handshake, not crashed.
+    assert!(
+        intr.child.as_mut().unwrap().try_wait().unwrap().is_none(),
+        "the intruder's bridge exited: {}",
+        intr.log()
+    );
     drop(intr);
 
     // The lab's host still works, a drag included.
@@ -134,7 +154,15 @@ fn mutual_tls_lets_the_right_certificate_in_and_refuses_another() {
         &b,
         &server.ns,
         "20s",
-        &["drag", "--particle", "0", "--force", "50,0,0", "--for", "300ms"],
+        &[
+            "drag",
+            "--particle",
+            "0",
+            "--force",
+            "50,0,0",
+            "--for",
+            "300ms",
+        ],
     );
     assert!(o.status.success(), "{}", stderr(&o));
     let s = c

@@ -161,7 +161,11 @@ pub fn remove_domain_files(prefix: &str) {
 /// A pair of bridges over plain TCP (`--insecure`): A beside the server, B in `domain`.
 pub fn insecure_pair(ns: &str, domain: &str) -> (Bridge, Bridge) {
     let ep = format!("tcp/127.0.0.1:{}", free_port());
-    let a = Bridge::start(ns, None, &["--side", "server", "--listen", &ep, "--insecure"]);
+    let a = Bridge::start(
+        ns,
+        None,
+        &["--side", "server", "--listen", &ep, "--insecure"],
+    );
     let b = Bridge::start(
         ns,
         Some(domain),
