@@ -63,7 +63,7 @@ pub fn frame<H: Wire, T: Wire>(header: &H, items: &[T]) -> Vec<u8> {
 /// whole number of `T`.
 pub fn unframe<H: Wire, T: Wire>(b: &[u8]) -> Option<Framed<'_, H>> {
     let hs = size_of::<H>();
-    if b.len() < hs || (b.len() - hs) % size_of::<T>() != 0 {
+    if b.len() < hs || !(b.len() - hs).is_multiple_of(size_of::<T>()) {
         return None;
     }
     Some(Framed {
