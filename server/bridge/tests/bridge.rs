@@ -322,3 +322,44 @@ fn the_python_package_works_on_host_b() {
     let st = server.client().wait_stats(WAIT).unwrap();
     assert_eq!(st.paused, 1, "paused from host B's Python");
 }
+
+#[test]
+fn a_stalled_remote_subscriber_slows_neither_the_server_nor_other_remote_clients() {
+    let server = Server::with_scene("rstall", &scene("cloth.toml"), &[]);
+    let b = domain("rstall");
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    wait_remote_status(&b, &server.ns);
+    // Two stalled readers on host B: a `keel watch` whose pipe nobody reads, and one stopped.
+    let mut unread = spawn_keel_in(&b, &server.ns, &["watch"], Stdio::piped());
+    let mut stopped = spawn_keel_in(&b, &server.ns, &["watch"], Stdio::null());
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    keel_tests::signal(stopped.id(), "STOP");
+    let mut c = server.client();
+    let mut last = c.wait_state(WAIT).unwrap().header.tick;
+    let start = last;
+    // 200 states in a row on host A: the server kept its pace.
+    for _ in 0..200 {
+        let s = c
+            .wait_state_where(WAIT, |s| s.header.tick == last + 1)
+            .expect("every tick's state");
+        last = s.header.tick;
+    }
+    // Host B still gets fresh states meanwhile.
+    let o = keel_in(&b, &server.ns, "20s", &["watch", "--count", "2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let ticks: Vec<u64> = json_lines(&o)
+        .iter()
+        .map(|l| l["tick"].as_u64().unwrap())
+        .collect();
+    assert!(
+        ticks[0] >= start + 200,
+        "a fresh state on host B: {ticks:?}"
+    );
+    let stats = c.wait_stats(WAIT).unwrap();
+    assert!(stats.tick_seconds < 0.1, "{stats:?}");
+    keel_tests::signal(stopped.id(), "CONT");
+    for p in [&mut unread, &mut stopped] {
+        let _ = p.kill();
+        let _ = p.wait();
+    }
+}
