@@ -363,3 +363,38 @@ fn a_stalled_remote_subscriber_slows_neither_the_server_nor_other_remote_clients
         let _ = p.wait();
     }
 }
+
+#[test]
+fn remote_load_set_and_reset_reach_the_server_and_bad_input_is_answered() {
+    let server = Server::with_scene("rload", &scene("spring-chain.toml"), &[]);
+    let b = domain("rload");
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    let before = wait_remote_status(&b, &server.ns);
+    let cloth = scene("cloth.toml");
+    let o = keel_in(&b, &server.ns, "20s", &["load", cloth.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let mut c = server.client();
+    let st = c.ping().unwrap();
+    assert!(st.particle_count > 6, "the cloth is loaded: {st:?}");
+    assert!(st.generation > before["generation"].as_u64().unwrap());
+    // The new scene's states reach host B.
+    let o = keel_in(&b, &server.ns, "20s", &["watch", "--count", "1"]);
+    let l = &json_lines(&o)[0];
+    assert_eq!(l["generation"].as_u64().unwrap(), st.generation);
+    assert_eq!(
+        l["positions"].as_array().unwrap().len() as u64,
+        st.particle_count
+    );
+    let o = keel_in(&b, &server.ns, "20s", &["set", "integrator.dt=0.01"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = keel_in(&b, &server.ns, "20s", &["reset"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // A bad value comes back refused with the server's words; the scene keeps running.
+    let o = keel_in(&b, &server.ns, "20s", &["set", "integrator.dt=-1"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("integrator.dt"), "{}", stderr(&o));
+    let after = c.ping().unwrap();
+    assert_eq!(after.particle_count, st.particle_count);
+    c.wait_stats_where(WAIT, |s| s.steps > after.steps + 3)
+        .expect("still running");
+}
