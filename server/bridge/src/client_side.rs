@@ -312,6 +312,9 @@ fn mirror(ns: &Namespace, session: &Session, rx: mpsc::Receiver<Msg>) -> Result<
 
 /// Longest a request waits for the server's bridge to answer (clients give up earlier).
 const QUERY_TIMEOUT: Duration = Duration::from_secs(130);
+/// How long a request that nobody answered is asked again (while its client waits; a
+/// killed client cannot say it stopped waiting, so not longer than this).
+const RETRY_FOR: Duration = Duration::from_secs(20);
 
 fn control(ns: &Namespace, session: &Session) -> Result<(), String> {
     let node = node(ns)?;
@@ -345,36 +348,18 @@ fn control(ns: &Namespace, session: &Session) -> Result<(), String> {
         let _ = requests.try_wait(|_| {});
         while let Ok(Some(active)) = server.receive() {
             let req: ControlRequest = *active.payload();
-            let mut answer = None;
-            let mut error = String::from("no server's bridge answered");
-            match session
-                .get(&k)
-                .payload(ZBytes::from(wire::bytes_of(&req).to_vec()))
-                .timeout(QUERY_TIMEOUT)
-                .wait()
+            let started = Instant::now();
+            let (mut answer, mut error) = ask(session, &k, &req);
+            // No server's bridge reached yet (the link is coming up, the server restarting):
+            // ask again while the client still waits, as a local client resends a request
+            // sent before the server's port existed.
+            while answer.is_none()
+                && active.is_connected()
+                && !stopping()
+                && started.elapsed() < RETRY_FOR
             {
-                Ok(replies) => {
-                    while let Ok(r) = replies.recv() {
-                        match r.result() {
-                            Ok(s) => {
-                                answer = wire::read::<ControlResponse>(&s.payload().to_bytes());
-                                if answer.is_none() {
-                                    error = format!(
-                                        "an answer of {} bytes (not this bridge's keel-proto)",
-                                        s.payload().len()
-                                    );
-                                }
-                            }
-                            Err(e) => {
-                                error = String::from_utf8_lossy(&e.payload().to_bytes()).into()
-                            }
-                        }
-                        if answer.is_some() {
-                            break;
-                        }
-                    }
-                }
-                Err(e) => error = format!("zenoh get: {e}"),
+                std::thread::sleep(Duration::from_millis(200));
+                (answer, error) = ask(session, &k, &req);
             }
             match answer {
                 Some(mut resp) => {
@@ -395,6 +380,40 @@ fn control(ns: &Namespace, session: &Session) -> Result<(), String> {
         }
     }
     Ok(())
+}
+
+/// One control query over Zenoh: the server's answer, or why there is none.
+fn ask(session: &Session, k: &str, req: &ControlRequest) -> (Option<ControlResponse>, String) {
+    let mut answer = None;
+    let mut error = String::from("no server's bridge answered");
+    match session
+        .get(k)
+        .payload(ZBytes::from(wire::bytes_of(req).to_vec()))
+        .timeout(QUERY_TIMEOUT)
+        .wait()
+    {
+        Ok(replies) => {
+            while let Ok(r) = replies.recv() {
+                match r.result() {
+                    Ok(s) => {
+                        answer = wire::read::<ControlResponse>(&s.payload().to_bytes());
+                        if answer.is_none() {
+                            error = format!(
+                                "an answer of {} bytes (not this bridge's keel-proto)",
+                                s.payload().len()
+                            );
+                        }
+                    }
+                    Err(e) => error = String::from_utf8_lossy(&e.payload().to_bytes()).into(),
+                }
+                if answer.is_some() {
+                    break;
+                }
+            }
+        }
+        Err(e) => error = format!("zenoh get: {e}"),
+    }
+    (answer, error)
 }
 
 /// How often the drag subscriber is read: commands wait at most this long here.

@@ -126,9 +126,9 @@ fn ipc<E: std::fmt::Debug>(what: &'static str) -> impl Fn(E) -> String {
     move |e| format!("{what}: {e:?}")
 }
 
-/// Whether a live node of the server's name is in the namespace.
-fn server_alive(config: &iceoryx2::config::Config) -> bool {
-    let mut alive = false;
+/// The id of the live node of the server's name in the namespace, if any.
+fn live_server(config: &iceoryx2::config::Config) -> Option<u128> {
+    let mut alive = None;
     let _ = Node::<S>::list(config, |state| {
         if let NodeState::Alive(view) = &state {
             if view
@@ -136,13 +136,17 @@ fn server_alive(config: &iceoryx2::config::Config) -> bool {
                 .as_ref()
                 .is_some_and(|d| d.name().as_str() == SERVER_NODE_NAME)
             {
-                alive = true;
+                alive = Some(view.id().value());
                 return CallbackProgression::Stop;
             }
         }
         CallbackProgression::Continue
     });
     alive
+}
+
+fn server_alive(config: &iceoryx2::config::Config) -> bool {
+    live_server(config).is_some()
 }
 
 fn out(ns: &Namespace, session: &Session, latest: &Mutex<Latest>) -> Result<(), String> {
@@ -327,6 +331,7 @@ fn forward(
         let _ = notify.notify();
         Ok(p)
     };
+    let mut server = live_server(config);
     let mut pending = send()?;
     let mut last_check = Instant::now();
     loop {
@@ -348,8 +353,15 @@ fn forward(
         let _ = replies.timed_wait(|_| {}, Duration::from_millis(50));
         if last_check.elapsed() > Duration::from_millis(250) {
             last_check = Instant::now();
-            if !server_alive(config) {
-                return Err("the server died before it answered".into());
+            match live_server(config) {
+                None => return Err("the server died before it answered".into()),
+                // Another server than the one sent to (a restart): the request may sit with
+                // the dead one's port; the new one gets it again.
+                now if now != server => {
+                    server = now;
+                    pending = send()?;
+                }
+                _ => {}
             }
         }
     }
