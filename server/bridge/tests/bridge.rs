@@ -321,6 +321,39 @@ fn the_python_package_works_on_host_b() {
     assert_eq!(String::from_utf8_lossy(&o.stdout).trim(), "1");
     let st = server.client().wait_stats(WAIT).unwrap();
     assert_eq!(st.paused, 1, "paused from host B's Python");
+
+    // Drag identity across the link: a host-B client naming no node (or another's) is
+    // refused by the server for that reason and counted; its own node is taken.
+    let code = format!(
+        "import keel, time\nfrom keel.wire import DragCommand\n\
+         c = keel.Client({:?}, timeout=20)\n\
+         other = keel.Client({:?}, timeout=20)\n\
+         for node in ([0, 1], [other.node_id >> 64, other.node_id & (2**64 - 1)]):\n\
+         \x20   d = DragCommand(handle=1, action=1, kind=1, particle=0)\n\
+         \x20   d.vector[0] = 5.0\n\
+         \x20   d.client_node[0], d.client_node[1] = node\n\
+         \x20   c.send_drag_command(d)\n\
+         \x20   time.sleep(0.3)\n",
+        server.ns, server.ns
+    );
+    let before = server.client().wait_stats(WAIT).unwrap();
+    let o = std::process::Command::new(&python)
+        .env(keel_proto::services::DOMAIN_ENV, &b)
+        .args(["-c", &code])
+        .output()
+        .expect("running python");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let code11 = keel_proto::refusal::NOT_SENDERS_NODE as usize;
+    let after = server
+        .client()
+        .wait_stats_where(WAIT, |s| s.rejected_drags >= before.rejected_drags + 2)
+        .expect("both refused and counted");
+    assert_eq!(
+        after.rejected_drags_by[code11],
+        before.rejected_drags_by[code11] + 2,
+        "{after:?}"
+    );
+    assert_eq!(after.active_drags, 0);
 }
 
 #[test]
