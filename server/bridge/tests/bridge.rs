@@ -1,0 +1,433 @@
+//! Keel across two "hosts" (two iceoryx2 domains on this machine) through two real
+//! keel-bridge processes over real Zenoh on 127.0.0.1: the real server on host A, the real
+//! `keel` CLI on host B. The server's own view (an in-process client on host A) checks what
+//! host B did. Assertions count ticks and steps, never wall time.
+
+mod common;
+
+use std::process::Stdio;
+
+use common::*;
+use keel_tests::{free_particles, namespace, scene, scene_file, stderr, Server};
+
+#[test]
+fn host_b_sees_nothing_of_host_a_without_the_bridges() {
+    let server = Server::with_scene("iso", &scene("spring-chain.toml"), &[]);
+    let b = domain("iso");
+    // Same namespace, same machine, the other domain: no server there.
+    let o = keel_in(&b, &server.ns, "1s", &["status"]);
+    assert!(!o.status.success(), "host B reached host A directly");
+    assert!(
+        stderr(&o).contains("no keel server"),
+        "unexpected error: {}",
+        stderr(&o)
+    );
+    // Through the bridges it answers, with the server's own counters.
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    let status = wait_remote_status(&b, &server.ns);
+    assert_eq!(status["particle_count"], 6, "{status}");
+    let local = server.client().ping().expect("local ping");
+    assert!(status["tick"].as_u64().unwrap() <= local.tick);
+}
+
+#[test]
+fn a_remote_drag_pulls_the_particle_on_line_along_x_and_it_stays_near_the_axis() {
+    let server = Server::with_scene(
+        "rline",
+        &scene("particle-on-line.toml"),
+        &["--set", "effects.constant_forces.0.force=[0.0, 0.0, 0.0]"],
+    );
+    let b = domain("rline");
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    wait_remote_status(&b, &server.ns);
+    let mut c = server.client();
+    let mut drag = spawn_keel_in(
+        &b,
+        &server.ns,
+        &[
+            "drag",
+            "--particle",
+            "0",
+            "--force",
+            "60,30,0",
+            "--for",
+            "3s",
+        ],
+        Stdio::null(),
+    );
+    let s = c
+        .wait_stats_where(WAIT, |s| s.active_drags == 1)
+        .expect("the remote drag reaches the server");
+    assert_eq!(s.rejected_drags, 0, "taken, not refused: {s:?}");
+    let a = c
+        .wait_state_where(WAIT, |st| st.header.tick > s.tick)
+        .unwrap();
+    let later = c
+        .wait_state_where(WAIT, |st| st.header.steps >= a.header.steps + 10)
+        .unwrap();
+    let (p, q) = (a.particles[0], later.particles[0]);
+    assert!(
+        q.velocity[0] > p.velocity[0] + 5.0,
+        "accelerated: {p:?} -> {q:?}"
+    );
+    assert!(q.position[0] > p.position[0], "pulled along x: {q:?}");
+    assert!(q.position[1].abs() < 1e-6, "stays near the axis: {q:?}");
+    assert!(q.position[2].abs() < 1e-12, "stays in its plane: {q:?}");
+    assert!(drag.wait().unwrap().success(), "keel drag ends cleanly");
+    let end = c.wait_stats_where(WAIT, |s| s.active_drags == 0).unwrap();
+    assert_eq!(
+        end.expired_drags, 0,
+        "released by its client, not by the lease"
+    );
+}
+
+#[test]
+fn remote_pause_step_5_resume_advances_exactly_5_ticks() {
+    let server = Server::with_scene("rstep", &scene("spring-chain.toml"), &[]);
+    let b = domain("rstep");
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    wait_remote_status(&b, &server.ns);
+    let mut c = server.client();
+    let o = keel_in(&b, &server.ns, "20s", &["pause"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let paused: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(paused["paused"], true, "{paused}");
+    let steps = paused["step"].as_u64().unwrap();
+    let o = keel_in(&b, &server.ns, "20s", &["step", "5"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let stepped: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(stepped["step"].as_u64().unwrap(), steps + 5, "{stepped}");
+    // Twenty ticks later, still exactly 5 more, as the server sees it.
+    let t = c.wait_stats(WAIT).unwrap().tick;
+    let st = c.wait_stats_where(WAIT, |s| s.tick >= t + 20).unwrap();
+    assert_eq!(st.steps, steps + 5, "{st:?}");
+    assert_eq!(st.paused, 1);
+    let o = keel_in(&b, &server.ns, "20s", &["resume"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    c.wait_stats_where(WAIT, |s| s.steps > steps + 5 + 5)
+        .expect("running again");
+    // A refused request comes back refused, with the server's message.
+    let o = keel_in(&b, &server.ns, "20s", &["step", "1"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("paused"), "{}", stderr(&o));
+}
+
+#[test]
+fn a_remote_watch_sees_the_cloth_at_the_servers_rate_and_a_late_joiner_gets_it_at_once() {
+    let server = Server::with_scene("rwatch", &scene("cloth.toml"), &[]);
+    let particles = server.client().ping().unwrap().particle_count;
+    let b = domain("rwatch");
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    wait_remote_status(&b, &server.ns);
+    let o = keel_in(&b, &server.ns, "20s", &["watch", "--count", "120"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines = json_lines(&o);
+    assert_eq!(lines.len(), 120);
+    let ticks: Vec<u64> = lines.iter().map(|l| l["tick"].as_u64().unwrap()).collect();
+    assert!(ticks.windows(2).all(|w| w[1] > w[0]), "in order: {ticks:?}");
+    let span = ticks[119] - ticks[0];
+    // Every tick's state, or nearly: a state per tick is the server's rate.
+    assert!(span <= 125, "120 states over {span} ticks: {ticks:?}");
+    for l in &lines {
+        assert_eq!(l["positions"].as_array().unwrap().len() as u64, particles);
+    }
+    let o = keel_in(
+        &b,
+        &server.ns,
+        "20s",
+        &["watch", "--stats", "--count", "30"],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let stats = json_lines(&o);
+    let st: Vec<u64> = stats.iter().map(|l| l["tick"].as_u64().unwrap()).collect();
+    assert!(st[29] - st[0] <= 32, "a stats sample per tick: {st:?}");
+
+    // Paused, nothing new is published: a watcher that joins host B now still gets the
+    // server's latest state, and a bridge that joins now gets it too.
+    let paused = server.client().pause().unwrap();
+    let b2 = domain("rwatch2");
+    let (_a2, _bb2) = insecure_pair(&server.ns, &b2);
+    wait_remote_status(&b2, &server.ns);
+    for d in [&b, &b2] {
+        let o = keel_in(d, &server.ns, "20s", &["watch", "--count", "1"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let l = &json_lines(&o)[0];
+        assert_eq!(l["step"].as_u64().unwrap(), paused.steps, "{}", l["step"]);
+        assert_eq!(l["paused"], true);
+    }
+}
+
+#[test]
+fn sigkill_of_the_remote_drag_client_then_of_its_bridge_releases_the_force() {
+    let server = Server::with_scene(
+        "rkill",
+        &scene_file(&namespace("rkill-scene"), &free_particles(1)),
+        &[],
+    );
+    let b = domain("rkill");
+    let (_a, mut bb) = insecure_pair(&server.ns, &b);
+    wait_remote_status(&b, &server.ns);
+    let mut c = server.client();
+    let lease_ticks = 30; // 500 ms at 60 Hz
+
+    // The client dies: its bridge sees its node dead and ends the drag.
+    let mut dragger = spawn_keel_in(
+        &b,
+        &server.ns,
+        &["drag", "--particle", "0", "--force", "20,0,0"],
+        Stdio::null(),
+    );
+    c.wait_stats_where(WAIT, |s| s.active_drags == 1)
+        .expect("the remote drag starts");
+    dragger.kill().unwrap();
+    dragger.wait().unwrap();
+    let killed = c.wait_stats(WAIT).unwrap();
+    let gone = c.wait_stats_where(WAIT, |s| s.active_drags == 0).unwrap();
+    eprintln!(
+        "remote client SIGKILL: its drag ended {} ticks later",
+        gone.tick - killed.tick
+    );
+    assert!(
+        gone.tick - killed.tick <= lease_ticks + 15,
+        "the drag lasted {} ticks after the kill",
+        gone.tick - killed.tick
+    );
+    let s1 = c
+        .wait_state_where(WAIT, |s| s.header.tick > gone.tick)
+        .unwrap();
+    let s2 = c
+        .wait_state_where(WAIT, |s| s.header.steps >= s1.header.steps + 5)
+        .unwrap();
+    assert_eq!(
+        s1.particles[0].velocity, s2.particles[0].velocity,
+        "no force"
+    );
+
+    // The bridge dies under a live client: the server's lease ends the drag.
+    let mut dragger = spawn_keel_in(
+        &b,
+        &server.ns,
+        &["drag", "--particle", "0", "--force", "20,0,0"],
+        Stdio::null(),
+    );
+    c.wait_stats_where(WAIT, |s| s.active_drags == 1)
+        .expect("the second remote drag starts");
+    bb.kill();
+    let killed = c.wait_stats(WAIT).unwrap();
+    let gone = c.wait_stats_where(WAIT, |s| s.active_drags == 0).unwrap();
+    eprintln!(
+        "client bridge SIGKILL: the drag ended {} ticks later",
+        gone.tick - killed.tick
+    );
+    assert!(
+        gone.tick - killed.tick <= lease_ticks + 15,
+        "the drag lasted {} ticks after the bridge's kill",
+        gone.tick - killed.tick
+    );
+    assert_eq!(gone.expired_drags, killed.expired_drags + 1, "by the lease");
+    let _ = dragger.kill();
+    let _ = dragger.wait();
+}
+
+#[test]
+fn a_server_restarted_on_host_a_is_found_again_by_host_b() {
+    let ns = namespace("rrestart");
+    let b = domain("rrestart");
+    let (_a, _bb) = insecure_pair(&ns, &b);
+    let mut first = Server::start_in(
+        &ns,
+        &["--scene", scene("spring-chain.toml").to_str().unwrap()],
+    );
+    let s = wait_remote_status(&b, &ns);
+    assert_eq!(s["particle_count"], 6);
+    first.signal("KILL");
+    first.wait_exit();
+    drop(first);
+    // A remote client now finds nobody answering.
+    let o = keel_in(&b, &ns, "1s", &["status"]);
+    assert!(!o.status.success(), "answered with no server");
+    let _second = Server::start_in(&ns, &["--scene", scene("cloth.toml").to_str().unwrap()]);
+    let s = wait_remote_status(&b, &ns);
+    assert!(
+        s["particle_count"].as_u64().unwrap() > 6,
+        "the new server's scene: {s}"
+    );
+    let o = keel_in(&b, &ns, "20s", &["watch", "--count", "3"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let l = json_lines(&o);
+    assert!(l[0]["positions"].as_array().unwrap().len() > 6);
+}
+
+#[test]
+fn a_non_tls_endpoint_is_refused_without_insecure() {
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let mut a = Bridge::start("t-insecure", None, &["--side", "server", "--listen", &ep]);
+    let st = a.wait_exit();
+    assert!(!st.success());
+    let log = a.log();
+    assert!(log.contains("--insecure") && log.contains(&ep), "{log}");
+    // A tls endpoint without its certificates: named.
+    let ep = format!("tls/127.0.0.1:{}", free_port());
+    let mut a = Bridge::start("t-insecure", None, &["--side", "server", "--listen", &ep]);
+    assert!(!a.wait_exit().success());
+    assert!(a.log().contains("--tls-cert"), "{}", a.log());
+}
+
+/// The Python package (client/python) on host B, through the bridges: its `keel.Client`
+/// pauses the server and the subscriber script reads the cloth. Needs `KEEL_PYTHON` (a venv
+/// with the package, made by .ci/run); skips without it, except in CI.
+#[test]
+fn the_python_package_works_on_host_b() {
+    let python = match std::env::var_os("KEEL_PYTHON") {
+        Some(p) if std::path::Path::new(&p).exists() => p,
+        _ => {
+            assert!(
+                std::env::var("CI").ok().as_deref() != Some("true"),
+                "KEEL_PYTHON is not set: in CI the Python tests must run"
+            );
+            eprintln!("SKIPPED: KEEL_PYTHON is not set (a venv with client/python installed)");
+            return;
+        }
+    };
+    let server = Server::with_scene("rpy", &scene("cloth.toml"), &[]);
+    let particles = server.client().ping().unwrap().particle_count;
+    let b = domain("rpy");
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    wait_remote_status(&b, &server.ns);
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../client/python");
+    let o = std::process::Command::new(&python)
+        .env(keel_proto::services::DOMAIN_ENV, &b)
+        .arg(dir.join("keel_subscribe.py"))
+        .args(["--namespace", &server.ns, "--count", "5", "--timeout", "20"])
+        .output()
+        .expect("running python");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines = json_lines(&o);
+    assert_eq!(lines.len(), 5);
+    assert_eq!(
+        lines[0]["positions"].as_array().unwrap().len() as u64,
+        particles
+    );
+    let code = format!(
+        "import keel\nc = keel.Client({:?}, timeout=20)\ns = c.pause()\nprint(int(s.paused))\n",
+        server.ns
+    );
+    let o = std::process::Command::new(&python)
+        .env(keel_proto::services::DOMAIN_ENV, &b)
+        .args(["-c", &code])
+        .output()
+        .expect("running python");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(String::from_utf8_lossy(&o.stdout).trim(), "1");
+    let st = server.client().wait_stats(WAIT).unwrap();
+    assert_eq!(st.paused, 1, "paused from host B's Python");
+
+    // Drag identity across the link: a host-B client naming no node (or another's) is
+    // refused by the server for that reason and counted; its own node is taken.
+    let code = format!(
+        "import keel, time\nfrom keel.wire import DragCommand\n\
+         c = keel.Client({:?}, timeout=20)\n\
+         other = keel.Client({:?}, timeout=20)\n\
+         for node in ([0, 1], [other.node_id >> 64, other.node_id & (2**64 - 1)]):\n\
+         \x20   d = DragCommand(handle=1, action=1, kind=1, particle=0)\n\
+         \x20   d.vector[0] = 5.0\n\
+         \x20   d.client_node[0], d.client_node[1] = node\n\
+         \x20   c.send_drag_command(d)\n\
+         \x20   time.sleep(0.3)\n",
+        server.ns, server.ns
+    );
+    let before = server.client().wait_stats(WAIT).unwrap();
+    let o = std::process::Command::new(&python)
+        .env(keel_proto::services::DOMAIN_ENV, &b)
+        .args(["-c", &code])
+        .output()
+        .expect("running python");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let code11 = keel_proto::refusal::NOT_SENDERS_NODE as usize;
+    let after = server
+        .client()
+        .wait_stats_where(WAIT, |s| s.rejected_drags >= before.rejected_drags + 2)
+        .expect("both refused and counted");
+    assert_eq!(
+        after.rejected_drags_by[code11],
+        before.rejected_drags_by[code11] + 2,
+        "{after:?}"
+    );
+    assert_eq!(after.active_drags, 0);
+}
+
+#[test]
+fn a_stalled_remote_subscriber_slows_neither_the_server_nor_other_remote_clients() {
+    let server = Server::with_scene("rstall", &scene("cloth.toml"), &[]);
+    let b = domain("rstall");
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    wait_remote_status(&b, &server.ns);
+    // Two stalled readers on host B: a `keel watch` whose pipe nobody reads, and one stopped.
+    let mut unread = spawn_keel_in(&b, &server.ns, &["watch"], Stdio::piped());
+    let mut stopped = spawn_keel_in(&b, &server.ns, &["watch"], Stdio::null());
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    keel_tests::signal(stopped.id(), "STOP");
+    let mut c = server.client();
+    let mut last = c.wait_state(WAIT).unwrap().header.tick;
+    let start = last;
+    // 200 states in a row on host A: the server kept its pace.
+    for _ in 0..200 {
+        let s = c
+            .wait_state_where(WAIT, |s| s.header.tick == last + 1)
+            .expect("every tick's state");
+        last = s.header.tick;
+    }
+    // Host B still gets fresh states meanwhile.
+    let o = keel_in(&b, &server.ns, "20s", &["watch", "--count", "2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let ticks: Vec<u64> = json_lines(&o)
+        .iter()
+        .map(|l| l["tick"].as_u64().unwrap())
+        .collect();
+    assert!(
+        ticks[0] >= start + 200,
+        "a fresh state on host B: {ticks:?}"
+    );
+    let stats = c.wait_stats(WAIT).unwrap();
+    assert!(stats.tick_seconds < 0.1, "{stats:?}");
+    keel_tests::signal(stopped.id(), "CONT");
+    for p in [&mut unread, &mut stopped] {
+        let _ = p.kill();
+        let _ = p.wait();
+    }
+}
+
+#[test]
+fn remote_load_set_and_reset_reach_the_server_and_bad_input_is_answered() {
+    let server = Server::with_scene("rload", &scene("spring-chain.toml"), &[]);
+    let b = domain("rload");
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    let before = wait_remote_status(&b, &server.ns);
+    let cloth = scene("cloth.toml");
+    let o = keel_in(&b, &server.ns, "20s", &["load", cloth.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let mut c = server.client();
+    let st = c.ping().unwrap();
+    assert!(st.particle_count > 6, "the cloth is loaded: {st:?}");
+    assert!(st.generation > before["generation"].as_u64().unwrap());
+    // The new scene's states reach host B.
+    let o = keel_in(&b, &server.ns, "20s", &["watch", "--count", "1"]);
+    let l = &json_lines(&o)[0];
+    assert_eq!(l["generation"].as_u64().unwrap(), st.generation);
+    assert_eq!(
+        l["positions"].as_array().unwrap().len() as u64,
+        st.particle_count
+    );
+    let o = keel_in(&b, &server.ns, "20s", &["set", "integrator.dt=0.01"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = keel_in(&b, &server.ns, "20s", &["reset"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // A bad value comes back refused with the server's words; the scene keeps running.
+    let o = keel_in(&b, &server.ns, "20s", &["set", "integrator.dt=-1"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("integrator.dt"), "{}", stderr(&o));
+    let after = c.ping().unwrap();
+    assert_eq!(after.particle_count, st.particle_count);
+    c.wait_stats_where(WAIT, |s| s.steps > after.steps + 3)
+        .expect("still running");
+}
