@@ -481,7 +481,7 @@ fn replay_publish_serves_the_recorded_session_at_its_rate_to_keel_watch() {
 #[test]
 fn a_budgeted_session_started_mid_run_replays_identical() {
     let server = Server::with_scene(
-        "rec6",
+        "rec7",
         &scene("spring-chain.toml"),
         &[
             "--set",
@@ -492,7 +492,7 @@ fn a_budgeted_session_started_mid_run_replays_identical() {
             "integrator.rtol=1e-9",
         ],
     );
-    let path = file("rec6");
+    let path = file("rec7");
     let p = path.to_str().expect("UTF-8");
     let mut c = server.client();
     c.wait_stats_where(TIMEOUT, |s| s.tick >= 20 && s.substeps > 1)
@@ -524,4 +524,71 @@ fn hold_ticks(c: &mut keel_client::Client, ticks: u64) {
     let t = c.wait_stats(TIMEOUT).expect("stats").tick;
     c.wait_stats_where(TIMEOUT, |s| s.tick >= t + ticks)
         .expect("the server ticks");
+}
+
+/// `--from TICK` publishes from that tick on, the ticks before it replayed (and checked) as
+/// fast as they go; a tick outside the recording, or `--from` without `--publish`, is a clear
+/// error.
+#[test]
+fn replay_publish_from_a_tick_starts_the_stream_there() {
+    let path = file("rec8");
+    let p = path.to_str().expect("UTF-8");
+    let mut server = Server::with_scene("rec8", &scene("spring-chain.toml"), &["--record", p]);
+    let mut c = server.client();
+    c.wait_state_where(TIMEOUT, |s| s.header.steps >= 240)
+        .expect("running");
+    c.shutdown().expect("shutdown");
+    assert!(server.wait_exit().success());
+    let rec = Recording::read(&path).expect("readable");
+    let last = rec.hashes.last().expect("ticks").tick;
+    let from = last - 40;
+
+    let out = replay(&path, &["--from", "5"]);
+    assert!(!out.status.success(), "--from needs --publish");
+    assert!(stderr(&out).contains("--publish"), "{}", stderr(&out));
+    let ns = namespace("rec8-replay");
+    let _guard = keel_tests::NamespaceGuard::new(&ns);
+    let beyond = (last + 1).to_string();
+    let out = replay(&path, &["--publish", &ns, "--from", &beyond]);
+    assert!(!out.status.success());
+    assert!(
+        stderr(&out).contains(&format!("--from {beyond}")),
+        "{}",
+        stderr(&out)
+    );
+
+    let replayer = Command::new(server_bin())
+        .args(["replay", p, "--publish", &ns, "--from", &from.to_string()])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("starting the replay");
+    let watch = Command::new(keel_tests::keel_bin())
+        .args([
+            "--namespace",
+            &ns,
+            "--timeout",
+            "20s",
+            "watch",
+            "--count",
+            "2",
+        ])
+        .output()
+        .expect("keel watch");
+    assert!(watch.status.success(), "keel watch: {}", stderr(&watch));
+    let ticks: Vec<u64> = stdout(&watch)
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).expect("a JSON state");
+            v["tick"].as_u64().expect("a tick")
+        })
+        .collect();
+    assert_eq!(ticks.len(), 2);
+    assert!(
+        ticks.iter().all(|&t| t >= from),
+        "nothing published before tick {from}: {ticks:?}"
+    );
+    let out = replayer.wait_with_output().expect("the replay ends");
+    assert!(out.status.success(), "{}", stdout(&out));
+    assert!(stdout(&out).starts_with("identical: "), "{}", stdout(&out));
+    let _ = std::fs::remove_file(&path);
 }

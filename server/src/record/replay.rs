@@ -36,6 +36,12 @@ pub struct ReplayArgs {
     /// subscriber can watch the recorded session (drags and control requests are not taken).
     #[arg(long, value_name = "NAMESPACE")]
     pub publish: Option<String>,
+    /// With --publish: publish from this tick on. The ticks before it are replayed as fast
+    /// as they go (each still checked against its hash): a full state does not hold the
+    /// solver's history (the warm start, BDF2's previous step, the budget controller's), so
+    /// a replay started from one would not be bit-exact.
+    #[arg(long, value_name = "TICK", requires = "publish")]
+    pub from: Option<u64>,
 }
 
 /// A recording, read whole.
@@ -169,6 +175,18 @@ pub fn run(args: &ReplayArgs) -> Result<bool, String> {
         Some(ns) => Some(Namespace::new(ns).map_err(|e| format!("--publish: {e}"))?),
         None => None,
     };
+    if let Some(from) = args.from {
+        let (first, last) = match (rec.hashes.first(), rec.hashes.last()) {
+            (Some(a), Some(b)) => (a.tick, b.tick),
+            _ => return Err(format!("{name}: the recording holds no tick")),
+        };
+        if !(first..=last).contains(&from) {
+            return Err(format!(
+                "--from {from}: {name} holds ticks {first} to {last}"
+            ));
+        }
+    }
+    let publish = publish.map(|ns| (ns, args.from.unwrap_or(0)));
     match replay(&rec, &name, args.allow_drift, publish.as_ref())? {
         Verdict::Identical { ticks } => {
             println!("identical: {ticks} ticks");
@@ -181,16 +199,17 @@ pub fn run(args: &ReplayArgs) -> Result<bool, String> {
     }
 }
 
-/// Replays `rec`; with `publish`, at the recorded rate under that namespace.
+/// Replays `rec`; with `publish` (a namespace and a tick), at the recorded rate under that
+/// namespace from that tick on, as fast as it goes before it.
 pub fn replay(
     rec: &Recording,
     name: &str,
     allow_drift: bool,
-    publish: Option<&Namespace>,
+    publish: Option<&(Namespace, u64)>,
 ) -> Result<Verdict, String> {
     let mut ports = None;
     let verdict = run_ticks(rec, name, allow_drift, publish, &mut ports);
-    if let (Some(ns), Some(p)) = (publish, ports) {
+    if let (Some((ns, _)), Some(p)) = (publish, ports) {
         drop(p);
         crate::runtime::ports::remove_leftovers(ns);
     }
@@ -201,7 +220,7 @@ fn run_ticks(
     rec: &Recording,
     name: &str,
     allow_drift: bool,
-    publish: Option<&Namespace>,
+    publish: Option<&(Namespace, u64)>,
     ports_out: &mut Option<Ports>,
 ) -> Result<Verdict, String> {
     let s = &rec.session;
@@ -281,7 +300,8 @@ fn run_ticks(
         initial.steps,
     )?;
 
-    if let Some(ns) = publish {
+    let from = publish.map_or(0, |(_, from)| *from);
+    if let Some((ns, _)) = publish {
         *ports_out = Some(Ports::create(
             ns,
             rt.sim().state().len(),
@@ -322,7 +342,10 @@ fn run_ticks(
         }
         let stepped = rt.replay_tick(h.substep_limit);
         let got = state_hash(rt.sim().state());
-        if let Some(p) = ports {
+        if let Some(p) = ports.filter(|_| tick >= from) {
+            if tick == from {
+                due = Instant::now();
+            }
             rt.replay_publish(p);
             // On the recorded rate's grid; SIGINT or SIGTERM ends the replay.
             due += Duration::from_secs_f64(1.0 / rt.rate_hz());
