@@ -319,6 +319,9 @@ fn record_start_and_stop_record_a_running_session_that_replays_identical() {
     c.wait_state_where(TIMEOUT, |s| s.header.steps >= 10)
         .expect("running");
     let mut d = c.drag_force(3, [0.0, 2.0, 0.5]).expect("drag");
+    // The drag in the core before the recording starts, so that the session holds it.
+    c.wait_stats_where(TIMEOUT, |s| s.active_drags == 1)
+        .expect("the drag is held");
     let out = server.keel(&["record", "start", p]);
     assert!(out.status.success(), "record start: {}", stderr(&out));
     // A second start is refused while recording, naming the file.
@@ -433,37 +436,12 @@ fn replay_publish_serves_the_recorded_session_at_its_rate_to_keel_watch() {
     let ns = namespace("rec6-replay");
     let _guard = keel_tests::NamespaceGuard::new(&ns);
     let started = std::time::Instant::now();
-    let replayer = Command::new(server_bin())
-        .args(["replay", p, "--publish", &ns])
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .expect("starting the replay");
-    let watch = Command::new(keel_tests::keel_bin())
-        .args([
-            "--namespace",
-            &ns,
-            "--timeout",
-            "20s",
-            "watch",
-            "--count",
-            "3",
-        ])
-        .output()
-        .expect("keel watch");
-    assert!(watch.status.success(), "keel watch: {}", stderr(&watch));
-    let lines: Vec<serde_json::Value> = stdout(&watch)
-        .lines()
-        .map(|l| serde_json::from_str(l).expect("a JSON state"))
-        .collect();
-    assert_eq!(lines.len(), 3);
-    let ticks: Vec<u64> = lines.iter().map(|l| l["tick"].as_u64().unwrap()).collect();
+    let (replayer, ticks) = watch_a_replay(p, &ns, &[], 3);
     assert!(
         ticks.windows(2).all(|w| w[1] > w[0]),
         "replayed ticks in order: {ticks:?}"
     );
-    let out = replayer.wait_with_output().expect("the replay ends");
-    assert!(out.status.success(), "{}", stdout(&out));
-    assert!(stdout(&out).starts_with("identical: "), "{}", stdout(&out));
+    replay_ends_identical(replayer);
     let n: f64 = Recording::read(&path).unwrap().hashes.len() as f64;
     // At the recorded 60 Hz, not as fast as it goes: at least most of n / 60 seconds.
     assert!(
@@ -557,21 +535,32 @@ fn replay_publish_from_a_tick_starts_the_stream_there() {
         stderr(&out)
     );
 
+    let (replayer, ticks) = watch_a_replay(p, &ns, &["--from", &from.to_string()], 2);
+    assert!(
+        ticks.iter().all(|&t| t >= from),
+        "nothing published before tick {from}: {ticks:?}"
+    );
+    replay_ends_identical(replayer);
+    let _ = std::fs::remove_file(&path);
+}
+
+/// Starts `replay FILE --publish NS [extra]` and reads `count` states of it with `keel watch`:
+/// the running replay and the ticks watched.
+fn watch_a_replay(
+    file: &str,
+    ns: &str,
+    extra: &[&str],
+    count: usize,
+) -> (std::process::Child, Vec<u64>) {
     let replayer = Command::new(server_bin())
-        .args(["replay", p, "--publish", &ns, "--from", &from.to_string()])
+        .args(["replay", file, "--publish", ns])
+        .args(extra)
         .stdout(std::process::Stdio::piped())
         .spawn()
         .expect("starting the replay");
     let watch = Command::new(keel_tests::keel_bin())
-        .args([
-            "--namespace",
-            &ns,
-            "--timeout",
-            "20s",
-            "watch",
-            "--count",
-            "2",
-        ])
+        .args(["--namespace", ns, "--timeout", "20s", "watch", "--count"])
+        .arg(count.to_string())
         .output()
         .expect("keel watch");
     assert!(watch.status.success(), "keel watch: {}", stderr(&watch));
@@ -582,13 +571,13 @@ fn replay_publish_from_a_tick_starts_the_stream_there() {
             v["tick"].as_u64().expect("a tick")
         })
         .collect();
-    assert_eq!(ticks.len(), 2);
-    assert!(
-        ticks.iter().all(|&t| t >= from),
-        "nothing published before tick {from}: {ticks:?}"
-    );
+    assert_eq!(ticks.len(), count, "{count} states watched");
+    (replayer, ticks)
+}
+
+/// The replay started by [`watch_a_replay`] ends, every tick identical.
+fn replay_ends_identical(replayer: std::process::Child) {
     let out = replayer.wait_with_output().expect("the replay ends");
     assert!(out.status.success(), "{}", stdout(&out));
     assert!(stdout(&out).starts_with("identical: "), "{}", stdout(&out));
-    let _ = std::fs::remove_file(&path);
 }
