@@ -27,8 +27,8 @@ use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 use zenoh::{Session, Wait};
 
-use crate::server_side::spawn;
-use crate::{key, node, stopping, wire};
+use crate::server_side::{spawn, CONTROL_COMMAND, CONTROL_PING};
+use crate::{key, node, open_services, stopping, wire, PubSub};
 
 type S = ipc::Service;
 
@@ -120,17 +120,16 @@ struct Mirror {
     scene: Option<Publisher<S, [SceneItem], SceneHeader>>,
     stats: Publisher<S, Stats, ()>,
     updates: iceoryx2::port::notifier::Notifier<S>,
-    state_svc:
-        iceoryx2::service::port_factory::publish_subscribe::PortFactory<S, [Particle], StateHeader>,
-    scene_svc: iceoryx2::service::port_factory::publish_subscribe::PortFactory<
-        S,
-        [SceneItem],
-        SceneHeader,
-    >,
+    state_svc: PubSub<[Particle], StateHeader>,
+    scene_svc: PubSub<[SceneItem], SceneHeader>,
     /// (generation, tick) of the last state published since the server (re)appeared: a
     /// "latest" answer no newer than that is not published (it would go back in time).
     last_state: Option<(u64, u64)>,
     bad_payloads: u64,
+    /// Live states received over the link, and the ticks between two of them (of one server
+    /// run) whose states never came: dropped under congestion on the way. Logged at exit.
+    live_states: u64,
+    ticks_missed: u64,
 }
 
 impl Mirror {
@@ -159,6 +158,14 @@ impl Mirror {
                 let at = (f.header.generation, f.header.tick);
                 if latest && self.last_state.is_some_and(|l| l >= at) {
                     return Ok(());
+                }
+                if !latest {
+                    self.live_states += 1;
+                    if let Some((g, t)) = self.last_state {
+                        if g == at.0 && at.1 > t {
+                            self.ticks_missed += at.1 - t - 1;
+                        }
+                    }
                 }
                 self.last_state = Some(at);
                 if self.state.is_none() {
@@ -235,33 +242,26 @@ impl Mirror {
 
 fn mirror(ns: &Namespace, session: &Session, rx: mpsc::Receiver<Msg>) -> Result<(), String> {
     let node = node(ns)?;
-    let state_svc = services::state(&node, ns)
-        .open_or_create()
-        .map_err(ipc("state service"))?;
-    let scene_svc = services::scene(&node, ns)
-        .open_or_create()
-        .map_err(ipc("scene service"))?;
-    let stats_svc = services::stats(&node, ns)
-        .open_or_create()
-        .map_err(ipc("stats service"))?;
-    let updates_svc = services::updates(&node, ns)
-        .open_or_create()
-        .map_err(ipc("updates service"))?;
+    let svc = open_services(&node, ns)?;
     let mut m = Mirror {
         state: None,
         scene: None,
-        stats: stats_svc
+        stats: svc
+            .stats
             .publisher_builder()
             .create()
             .map_err(ipc("stats publisher"))?,
-        updates: updates_svc
+        updates: svc
+            .updates
             .notifier_builder()
             .create()
             .map_err(ipc("updates notifier"))?,
-        state_svc,
-        scene_svc,
+        state_svc: svc.state,
+        scene_svc: svc.scene,
         last_state: None,
         bad_payloads: 0,
+        live_states: 0,
+        ticks_missed: 0,
     };
     let latest_key = key(ns, "latest/*");
     let mut last_update = Instant::now();
@@ -307,6 +307,10 @@ fn mirror(ns: &Namespace, session: &Session, rx: mpsc::Receiver<Msg>) -> Result<
             m.update_connections();
         }
     }
+    eprintln!(
+        "keel-bridge: {} states over the link, {} ticks' states not received",
+        m.live_states, m.ticks_missed
+    );
     Ok(())
 }
 
@@ -341,7 +345,7 @@ fn control(ns: &Namespace, session: &Session) -> Result<(), String> {
         .server_builder()
         .create()
         .map_err(ipc("control server"))?;
-    let k = key(ns, "control");
+    let (k_ping, k_command) = (key(ns, CONTROL_PING), key(ns, CONTROL_COMMAND));
     let mut unanswered_logged = false;
     while !stopping() {
         let _ = requests.timed_wait(|_| {}, Duration::from_millis(100));
@@ -349,7 +353,12 @@ fn control(ns: &Namespace, session: &Session) -> Result<(), String> {
         while let Ok(Some(active)) = server.receive() {
             let req: ControlRequest = *active.payload();
             let started = Instant::now();
-            let (mut answer, mut error) = ask(session, &k, &req);
+            let k = if req.op == keel_proto::op::PING {
+                &k_ping
+            } else {
+                &k_command
+            };
+            let (mut answer, mut error) = ask(session, k, &req);
             // No server's bridge reached yet (the link is coming up, the server restarting):
             // ask again while the client still waits, as a local client resends a request
             // sent before the server's port existed.
@@ -359,7 +368,7 @@ fn control(ns: &Namespace, session: &Session) -> Result<(), String> {
                 && started.elapsed() < RETRY_FOR
             {
                 std::thread::sleep(Duration::from_millis(200));
-                (answer, error) = ask(session, &k, &req);
+                (answer, error) = ask(session, k, &req);
             }
             match answer {
                 Some(mut resp) => {

@@ -63,6 +63,17 @@ struct Args {
     /// The certificate authority (PEM) whose certificates are let in.
     #[arg(long)]
     tls_ca: Option<std::path::PathBuf>,
+    /// Server side: a host whose certificate's common name is CN gets every service
+    /// (watch, drags, control). With --allow or --allow-watch, Zenoh's access control is on
+    /// and denies by default: a host not named gets nothing, even with a certificate of the
+    /// --tls-ca. Repeatable.
+    #[arg(long, value_name = "CN")]
+    allow: Vec<String>,
+    /// Server side: a host whose certificate's common name is CN gets the read side only:
+    /// state, scene and stats (`keel watch`, the viewer's picture, Python subscribers); its
+    /// drags and control requests never reach the server. Repeatable.
+    #[arg(long = "allow-watch", value_name = "CN")]
+    allow_watch: Vec<String>,
 }
 
 /// Set on SIGINT / SIGTERM: every thread of the bridge ends its loop.
@@ -87,6 +98,37 @@ pub fn node(ns: &Namespace) -> Result<Node<ipc::Service>, String> {
         .map_err(|e| format!("cannot create the iceoryx2 node: {e:?}"))
 }
 
+type PubSub<P, H> =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, P, H>;
+
+/// The four services a bridge carries one way or the other, opened (or created, on a host
+/// whose server is not up yet) with keel_proto's builders, so both ends agree with the
+/// server on every setting.
+pub struct Services {
+    pub state: PubSub<[keel_proto::Particle], keel_proto::StateHeader>,
+    pub scene: PubSub<[keel_proto::SceneItem], keel_proto::SceneHeader>,
+    pub stats: PubSub<keel_proto::Stats, ()>,
+    pub updates: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+}
+
+pub fn open_services(node: &Node<ipc::Service>, ns: &Namespace) -> Result<Services, String> {
+    use keel_proto::services;
+    Ok(Services {
+        state: services::state(node, ns)
+            .open_or_create()
+            .map_err(|e| format!("state service: {e:?}"))?,
+        scene: services::scene(node, ns)
+            .open_or_create()
+            .map_err(|e| format!("scene service: {e:?}"))?,
+        stats: services::stats(node, ns)
+            .open_or_create()
+            .map_err(|e| format!("stats service: {e:?}"))?,
+        updates: services::updates(node, ns)
+            .open_or_create()
+            .map_err(|e| format!("updates service: {e:?}"))?,
+    })
+}
+
 fn zenoh_config(a: &Args) -> Result<zenoh::Config, String> {
     let mut cfg = match &a.config {
         Some(p) => {
@@ -100,6 +142,13 @@ fn zenoh_config(a: &Args) -> Result<zenoh::Config, String> {
     };
     set(&mut cfg, "mode", "\"peer\"".into())?;
     set(&mut cfg, "scouting/multicast/enabled", "false".into())?;
+    // A 10k-particle state is 480 kB, eight 64 kB batches: Zenoh's default data queue of two
+    // batches drops one under a short stall (congestion control `Drop`, docs/remote.md). The
+    // largest queue, 16 batches (1 MB), holds two such states; kept if --config sets another.
+    let q = "transport/link/tx/queue/size/data";
+    if cfg.get_json(q).ok().as_deref() == Some("2") {
+        set(&mut cfg, q, "16".into())?;
+    }
     let list = |eps: &[String]| -> String {
         let q: Vec<String> = eps.iter().map(|e| format!("{e:?}")).collect();
         format!("[{}]", q.join(","))
@@ -181,7 +230,98 @@ fn zenoh_config(a: &Args) -> Result<zenoh::Config, String> {
         )?;
         set(&mut cfg, &format!("{t}/enable_mtls"), "true".into())?;
     }
+    if !a.allow.is_empty() || !a.allow_watch.is_empty() {
+        if a.side != Side::Server {
+            return Err(
+                "--allow and --allow-watch are the server side's (the host whose \
+                        services are carried)"
+                    .into(),
+            );
+        }
+        if !open.is_empty() {
+            return Err(format!(
+                "--allow / --allow-watch name hosts by their certificate, and the non-TLS \
+                 endpoint(s) {open:?} carry none: use tls/ endpoints only"
+            ));
+        }
+        let acl = access_control(&key_prefix(&a.namespace), &a.allow, &a.allow_watch)?;
+        set(&mut cfg, "access_control", acl)?;
+    }
     Ok(cfg)
+}
+
+/// The namespace's key prefix, `keel/NS`, for a namespace not yet validated (the caller's
+/// `Namespace::new` reports a bad one first).
+fn key_prefix(ns: &str) -> String {
+    format!("keel/{ns}")
+}
+
+/// Zenoh's access control (docs/remote.md, "Access control"): deny by default; the hosts of
+/// `full` (certificate common names) get every key of the namespace, those of `watch` the
+/// read side only: `state`, `scene`, `stats`, `bye`, `latest/*`, the server bridge's
+/// liveliness token and `control/ping` (PING alone, which every client sends on connecting),
+/// not `control/command` (its queryable is not even declared to them) or `drag`.
+/// Rules are checked on this bridge's links in both directions.
+fn access_control(prefix: &str, full: &[String], watch: &[String]) -> Result<String, String> {
+    for cn in full.iter().chain(watch) {
+        if cn.trim().is_empty() {
+            return Err("--allow / --allow-watch: an empty certificate name".into());
+        }
+    }
+    let messages = serde_json::json!([
+        "put",
+        "delete",
+        "declare_subscriber",
+        "query",
+        "declare_queryable",
+        "reply",
+        "liveliness_token",
+        "declare_liveliness_subscriber",
+        "liveliness_query"
+    ]);
+    let read: Vec<String> = [
+        "state",
+        "scene",
+        "stats",
+        "bye",
+        "latest/*",
+        "bridge/server",
+        server_side::CONTROL_PING,
+    ]
+    .iter()
+    .map(|k| format!("{prefix}/{k}"))
+    .collect();
+    let command: Vec<String> = [server_side::CONTROL_COMMAND, "drag"]
+        .iter()
+        .map(|k| format!("{prefix}/{k}"))
+        .collect();
+    let mut subjects = Vec::new();
+    let mut policies = Vec::new();
+    if !full.is_empty() {
+        subjects.push(serde_json::json!({"id": "full", "cert_common_names": full}));
+        policies.push(serde_json::json!({"rules": ["read", "command"], "subjects": ["full"]}));
+    }
+    if !watch.is_empty() {
+        subjects.push(serde_json::json!({"id": "watch", "cert_common_names": watch}));
+        policies.push(serde_json::json!({"rules": ["read"], "subjects": ["watch"]}));
+    }
+    let rule = |id: &str, keys: &[String]| {
+        serde_json::json!({
+            "id": id,
+            "key_exprs": keys,
+            "messages": messages,
+            "flows": ["ingress", "egress"],
+            "permission": "allow",
+        })
+    };
+    Ok(serde_json::json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": [rule("read", &read), rule("command", &command)],
+        "subjects": subjects,
+        "policies": policies,
+    })
+    .to_string())
 }
 
 fn run(a: Args) -> Result<(), String> {

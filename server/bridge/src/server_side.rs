@@ -24,7 +24,7 @@ use zenoh::qos::CongestionControl;
 use zenoh::query::Query;
 use zenoh::{Session, Wait};
 
-use crate::{key, node, stopping, wire};
+use crate::{key, node, open_services, stopping, wire};
 
 type S = ipc::Service;
 
@@ -64,14 +64,24 @@ pub fn start(ns: &Namespace, session: &Session) -> Result<Vec<JoinHandle<()>>, S
         .wait()
         .map_err(zerr("latest queryable"))?;
 
-    let (ctl_tx, ctl_rx) = mpsc::channel::<Query>();
-    let control_q = session
-        .declare_queryable(key(ns, "control"))
-        .callback(move |q| {
-            let _ = ctl_tx.send(q);
-        })
-        .wait()
-        .map_err(zerr("control queryable"))?;
+    // Two control keys, so that access control can tell them apart by key: `control/ping`
+    // carries PING only (what every client sends on connecting, and a watcher needs),
+    // `control/command` every request (docs/remote.md, "Access control").
+    let (ctl_tx, ctl_rx) = mpsc::channel::<(Query, bool)>();
+    let mut control_q = Vec::new();
+    for (what, ping_only) in [(CONTROL_PING, true), (CONTROL_COMMAND, false)] {
+        let tx = ctl_tx.clone();
+        control_q.push(
+            session
+                .declare_queryable(key(ns, what))
+                .callback(move |q| {
+                    let _ = tx.send((q, ping_only));
+                })
+                .wait()
+                .map_err(zerr("control queryable"))?,
+        );
+    }
+    drop(ctl_tx);
 
     let (drag_tx, drag_rx) = mpsc::channel::<ZBytes>();
     let drag_sub = session
@@ -152,31 +162,24 @@ fn server_alive(config: &iceoryx2::config::Config) -> bool {
 fn out(ns: &Namespace, session: &Session, latest: &Mutex<Latest>) -> Result<(), String> {
     let node = node(ns)?;
     let config = ns.config();
-    let state_svc = services::state(&node, ns)
-        .open_or_create()
-        .map_err(ipc("state service"))?;
-    let scene_svc = services::scene(&node, ns)
-        .open_or_create()
-        .map_err(ipc("scene service"))?;
-    let stats_svc = services::stats(&node, ns)
-        .open_or_create()
-        .map_err(ipc("stats service"))?;
-    let updates_svc = services::updates(&node, ns)
-        .open_or_create()
-        .map_err(ipc("updates service"))?;
-    let state = state_svc
+    let svc = open_services(&node, ns)?;
+    let state = svc
+        .state
         .subscriber_builder()
         .create()
         .map_err(ipc("state subscriber"))?;
-    let scene = scene_svc
+    let scene = svc
+        .scene
         .subscriber_builder()
         .create()
         .map_err(ipc("scene subscriber"))?;
-    let stats = stats_svc
+    let stats = svc
+        .stats
         .subscriber_builder()
         .create()
         .map_err(ipc("stats subscriber"))?;
-    let updates = updates_svc
+    let updates = svc
+        .updates
         .listener_builder()
         .create()
         .map_err(ipc("updates listener"))?;
@@ -255,7 +258,11 @@ fn out(ns: &Namespace, session: &Session, latest: &Mutex<Latest>) -> Result<(), 
 /// own timeout (5 s for most requests, 60 s for a load) and gives up first.
 const ANSWER_TIMEOUT: Duration = Duration::from_secs(130);
 
-fn control(ns: &Namespace, queries: mpsc::Receiver<Query>) -> Result<(), String> {
+/// The control keys under `keel/NS/`: PING alone, and every request.
+pub const CONTROL_PING: &str = "control/ping";
+pub const CONTROL_COMMAND: &str = "control/command";
+
+fn control(ns: &Namespace, queries: mpsc::Receiver<(Query, bool)>) -> Result<(), String> {
     let node = node(ns)?;
     let config = ns.config();
     let control_svc = services::control(&node, ns)
@@ -281,7 +288,7 @@ fn control(ns: &Namespace, queries: mpsc::Receiver<Query>) -> Result<(), String>
         .map_err(ipc("control-reply listener"))?;
 
     while !stopping() {
-        let q = match queries.recv_timeout(Duration::from_millis(100)) {
+        let (q, ping_only) = match queries.recv_timeout(Duration::from_millis(100)) {
             Ok(q) => q,
             Err(mpsc::RecvTimeoutError::Timeout) => continue,
             Err(mpsc::RecvTimeoutError::Disconnected) => break,
@@ -298,6 +305,15 @@ fn control(ns: &Namespace, queries: mpsc::Receiver<Query>) -> Result<(), String>
                 .wait();
             continue;
         };
+        if ping_only && req.op != keel_proto::op::PING {
+            let _ = q
+                .reply_err(ZBytes::from(format!(
+                    "{CONTROL_PING} carries PING only, not op {}",
+                    req.op
+                )))
+                .wait();
+            continue;
+        }
         match forward(&client, &notify, &replies, &config, &req) {
             Ok(resp) => {
                 let _ = q
