@@ -22,6 +22,8 @@ use std::time::{Duration, Instant};
 use iceoryx2::prelude::*;
 use keel_client::Client;
 
+pub mod x11;
+
 /// Generous: the machine may be loaded; tests measure ticks, not wall time.
 pub const TIMEOUT: Duration = Duration::from_secs(30);
 
@@ -53,6 +55,26 @@ fn bin_dir() -> &'static PathBuf {
         );
         dir
     })
+}
+
+/// The `keel-viewer` binary, built as [`bin_dir`] builds the others (once per test process),
+/// for tests of packages other than the viewer's (a viewer on another host, the bridge's).
+pub fn viewer_bin() -> PathBuf {
+    static BUILT: OnceLock<PathBuf> = OnceLock::new();
+    BUILT
+        .get_or_init(|| {
+            let dir = bin_dir();
+            let release = dir.file_name().is_some_and(|n| n == "release");
+            let status = Command::new(option_env!("CARGO").unwrap_or("cargo"))
+                .current_dir(workspace_dir())
+                .args(["build", "--workspace", "--bin", "keel-viewer", "--profile"])
+                .arg(if release { "release" } else { "test" })
+                .status()
+                .expect("running cargo build for keel-viewer");
+            assert!(status.success(), "cargo build of keel-viewer failed");
+            dir.join("keel-viewer")
+        })
+        .clone()
 }
 
 pub fn server_bin() -> PathBuf {

@@ -1,206 +1,18 @@
 //! The viewer's tests: the real `keel-viewer` window under Xvfb against the real server, a
-//! mouse drag made with xdotool, and the result read back from the server's state.
-//!
-//! Needs Xvfb, xdotool and ImageMagick's `import` (.ci/run installs them). Without them the
-//! tests skip with a message, except in CI (CI=true), where that is a failure.
-//!
-//! Where to press: the viewer runs with `--probe FILE` and writes there where it draws each
-//! particle (window coordinates), whether it is connected and what it drags.
+//! mouse drag made with xdotool, and the result read back from the server's state. The X
+//! harness (Xvfb, the viewer and its probe, xdotool) is keel-tests' `x11`.
 
-use std::io::{BufRead, BufReader};
-use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
 use std::time::{Duration, Instant};
 
+use keel_tests::x11::*;
 use keel_tests::*;
 use serde_json::Value;
-
-const WAIT: Duration = TIMEOUT;
-
-fn have(tool: &str) -> bool {
-    Command::new("sh")
-        .args(["-c", &format!("command -v {tool}")])
-        .stdout(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success())
-}
-
-/// None (skip) when the X tools are missing outside CI.
-fn tools() -> Option<()> {
-    let missing: Vec<&str> = ["Xvfb", "xdotool", "import"]
-        .into_iter()
-        .filter(|t| !have(t))
-        .collect();
-    if missing.is_empty() {
-        return Some(());
-    }
-    assert!(
-        std::env::var("CI").ok().as_deref() != Some("true"),
-        "{missing:?} missing: in CI the viewer tests must run (.ci/run installs them)"
-    );
-    eprintln!(
-        "SKIPPED: {missing:?} not installed; `apt-get install xvfb xdotool imagemagick \
-         libgl1-mesa-dri` to run the viewer tests"
-    );
-    None
-}
 
 /// The keel-viewer binary cargo built for this package's tests.
 const VIEWER: &str = env!("CARGO_BIN_EXE_keel-viewer");
 
-/// A private X server; `-displayfd` picks a free display, so tests can run side by side.
-struct Xvfb {
-    child: Child,
-    display: String,
-}
-
-impl Xvfb {
-    fn start() -> Xvfb {
-        let mut child = Command::new("Xvfb")
-            .args([
-                "-screen",
-                "0",
-                "1280x800x24",
-                "-nolisten",
-                "tcp",
-                "-displayfd",
-                "1",
-            ])
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("starting Xvfb");
-        // It prints the display number once it accepts clients (slow on a loaded machine).
-        let mut line = String::new();
-        BufReader::new(child.stdout.take().expect("piped"))
-            .read_line(&mut line)
-            .expect("reading Xvfb's display number");
-        let n = line.trim();
-        assert!(
-            !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()),
-            "Xvfb gave no display number: {line:?}"
-        );
-        Xvfb {
-            child,
-            display: format!(":{n}"),
-        }
-    }
-
-    /// Runs an X tool on this display.
-    fn run(&self, prog: &str, args: &[&str]) -> String {
-        let out = Command::new(prog)
-            .args(args)
-            .env("DISPLAY", &self.display)
-            .stdin(Stdio::null())
-            .output()
-            .unwrap_or_else(|e| panic!("running {prog}: {e}"));
-        assert!(
-            out.status.success(),
-            "{prog} {args:?}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8_lossy(&out.stdout).into_owned()
-    }
-}
-
-impl Drop for Xvfb {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-struct Viewer {
-    child: Child,
-    probe: PathBuf,
-    window: String,
-}
-
-impl Viewer {
-    fn start(x: &Xvfb, ns: &str) -> Viewer {
-        let probe = std::env::temp_dir().join(format!("keel-viewer-probe-{ns}.json"));
-        let _ = std::fs::remove_file(&probe);
-        let child = Command::new(VIEWER)
-            .args(["--namespace", ns, "--size", "1100x720", "--probe"])
-            .arg(&probe)
-            .env("DISPLAY", &x.display)
-            .stdin(Stdio::null())
-            .spawn()
-            .expect("starting keel-viewer");
-        // No window manager: the window sits at the origin, its client area is the window.
-        let title = format!("^keel-viewer: {ns}$");
-        let window = x
-            .run(
-                "xdotool",
-                &["search", "--sync", "--onlyvisible", "--name", &title],
-            )
-            .lines()
-            .next()
-            .expect("the viewer's window id")
-            .to_string();
-        Viewer {
-            child,
-            probe,
-            window,
-        }
-    }
-
-    fn probe(&self) -> Option<Value> {
-        let text = std::fs::read_to_string(&self.probe).ok()?;
-        serde_json::from_str(&text).ok()
-    }
-
-    fn wait_probe(&self, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
-        let start = Instant::now();
-        loop {
-            if let Some(v) = self.probe().filter(|v| pred(v)) {
-                return v;
-            }
-            assert!(
-                start.elapsed() < WAIT,
-                "the viewer never showed {what}; last probe {:?}",
-                self.probe()
-            );
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-
-    /// Where particle `i` is drawn, in window pixels.
-    fn particle_at(&self, i: usize) -> (f64, f64) {
-        let v = self.wait_probe("the particles", |v| {
-            v["conn"] == "connected" && v["screen"].as_array().is_some_and(|s| s.len() > i)
-        });
-        let p = &v["screen"][i];
-        (p[0].as_f64().expect("x"), p[1].as_f64().expect("y"))
-    }
-}
-
-impl Drop for Viewer {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-        let _ = std::fs::remove_file(&self.probe);
-    }
-}
-
-/// Presses at `from` (window pixels), moves to `to` in steps, and leaves the button down. Paced
-/// like a hand (about 0.6 s in all): the probe does not show the pointer, so there is no event
-/// to wait for between the motions.
-fn press_and_move(x: &Xvfb, v: &Viewer, from: (f64, f64), to: (f64, f64)) {
-    let at = |p: (f64, f64)| [format!("{:.0}", p.0), format!("{:.0}", p.1)];
-    let [fx, fy] = at(from);
-    x.run("xdotool", &["mousemove", "--window", &v.window, &fx, &fy]);
-    std::thread::sleep(Duration::from_millis(200));
-    x.run("xdotool", &["mousedown", "1"]);
-    std::thread::sleep(Duration::from_millis(100));
-    for k in 1..=10 {
-        let s = k as f64 / 10.0;
-        let [tx, ty] = at((from.0 + (to.0 - from.0) * s, from.1 + (to.1 - from.1) * s));
-        x.run("xdotool", &["mousemove", "--window", &v.window, &tx, &ty]);
-        std::thread::sleep(Duration::from_millis(30));
-    }
-}
+const WAIT: Duration = TIMEOUT;
 
 fn particle_on_line(tag: &str) -> Server {
     // The scene's own force is switched off: only the mouse moves the particle.
@@ -216,7 +28,7 @@ fn a_mouse_drag_in_the_viewer_pulls_the_particle_along_the_line_and_ends_on_rele
     let Some(()) = tools() else { return };
     let x = Xvfb::start();
     let mut server = particle_on_line("view");
-    let viewer = Viewer::start(&x, &server.ns);
+    let viewer = Viewer::start(&x, Path::new(VIEWER), &server.ns, None);
     let mut c = server.client();
     let s0 = c.wait_state(WAIT).expect("a state");
     assert_eq!(s0.particles[0].position, [0.0; 3], "at rest at the origin");
@@ -292,7 +104,7 @@ fn dragging_the_cloth_with_shift_applies_a_constant_force_and_a_screenshot_shows
     let Some(()) = tools() else { return };
     let x = Xvfb::start();
     let server = Server::with_scene("viewcloth", &scene("cloth.toml"), &[]);
-    let viewer = Viewer::start(&x, &server.ns);
+    let viewer = Viewer::start(&x, Path::new(VIEWER), &server.ns, None);
     let mut c = server.client();
     let topo = c.scene(WAIT).expect("the scene");
     let pinned: Vec<u32> = topo.pinned().collect();
@@ -379,7 +191,7 @@ fn the_viewer_draws_a_penalty_line_given_without_direction_and_survives_a_stop()
     let ns = namespace("viewnodir");
     let path = scene_file(&ns, &text);
     let server = Server::start_in(&ns, &["--scene", path.to_str().expect("utf-8")]);
-    let mut viewer = Viewer::start(&x, &server.ns);
+    let mut viewer = Viewer::start(&x, Path::new(VIEWER), &server.ns, None);
     let probe = viewer.wait_probe("the penalty line", |v| v["penalty_line"].is_object());
     let line = &probe["penalty_line"];
     let v3 = |v: &Value| -> Vec<f64> {

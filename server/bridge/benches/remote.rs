@@ -22,16 +22,19 @@
 //! - `latency`: each client drags its own particle with a force that flips sign each round
 //!   and times the command to the first state showing it (as tests/benches/ipc.rs), and
 //!   times each fresh state from the server's send (`sent_unix_ns`) to its receipt.
-//! - `throughput`: a cloth of side x side particles at 60 Hz; each client counts the states
-//!   it receives against the server's published ticks; the bridges' CPU (from /proc).
+//! - `throughput`: a cloth of side x side particles at 60 Hz; each host reads every state
+//!   sample from its own subscriber (not a client's "latest", which skips a sample when two
+//!   arrive between reads) and counts them against the server's ticks, with the ticks that
+//!   never arrived; the bridges' CPU (from /proc).
 
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Barrier};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use iceoryx2::prelude::*;
 use keel_client::Client;
 use keel_proto::services::DOMAIN_ENV;
-use keel_proto::{action, drag_kind, DragCommand};
+use keel_proto::{action, drag_kind, DragCommand, Namespace};
 
 fn percentile(xs: &mut [f64], p: f64) -> f64 {
     if xs.is_empty() {
@@ -81,6 +84,9 @@ struct Hosts {
     domain: String,
     bridges: [Proc; 2],
     _server: Proc,
+    /// The client-side bridge's log: at its exit it says how many states came over the
+    /// link and how many ticks' states did not.
+    client_log: std::path::PathBuf,
 }
 
 fn profile_bin(name: &str) -> std::path::PathBuf {
@@ -109,8 +115,10 @@ fn hosts(tag: &str, scene_text: &str, rate: f64) -> Hosts {
     let ep = format!("tcp/127.0.0.1:{port}");
     let bridge = |side: &str, how: &str, domain: Option<&str>| {
         let mut c = Command::new(profile_bin("keel-bridge"));
+        let log = std::fs::File::create(std::env::temp_dir().join(format!("{ns}-{side}.log")))
+            .expect("a bridge log in the temp dir");
         c.args(["--namespace", &ns, "--side", side, how, &ep, "--insecure"])
-            .stderr(Stdio::null());
+            .stderr(log);
         match domain {
             Some(d) => c.env(DOMAIN_ENV, d),
             None => c.env_remove(DOMAIN_ENV),
@@ -123,6 +131,7 @@ fn hosts(tag: &str, scene_text: &str, rate: f64) -> Hosts {
     let a = bridge("server", "--listen", None);
     let b = bridge("client", "--connect", Some(&domain));
     Hosts {
+        client_log: std::env::temp_dir().join(format!("{ns}-client.log")),
         ns,
         domain,
         bridges: [a, b],
@@ -140,6 +149,39 @@ fn connect(h_ns: &str, domain: Option<&str>) -> Client {
     let c = Client::connect(h_ns, Duration::from_secs(30)).expect("connecting");
     std::env::remove_var(DOMAIN_ENV);
     c
+}
+
+/// A subscriber of the state service of `domain`'s host (None: the default domain), with
+/// its node; the domain is read from the environment, as in [`connect`].
+fn state_subscriber(
+    ns: &str,
+    domain: Option<&str>,
+) -> (
+    Node<ipc::Service>,
+    iceoryx2::port::subscriber::Subscriber<
+        ipc::Service,
+        [keel_proto::Particle],
+        keel_proto::StateHeader,
+    >,
+) {
+    match domain {
+        Some(d) => std::env::set_var(DOMAIN_ENV, d),
+        None => std::env::remove_var(DOMAIN_ENV),
+    }
+    let ns = Namespace::new(ns).unwrap();
+    std::env::remove_var(DOMAIN_ENV);
+    let node = NodeBuilder::new()
+        .config(&ns.config())
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap();
+    let sub = keel_proto::services::state(&node, &ns)
+        .open()
+        .unwrap()
+        .subscriber_builder()
+        .create()
+        .unwrap();
+    (node, sub)
 }
 
 struct Latencies {
@@ -268,8 +310,10 @@ fn throughput(side: usize, seconds: f64) {
                 barrier.wait();
             }
             let mut c = connect(&ns, domain.as_deref());
-            c.subscribe_state().unwrap();
+            // Every sample, read from a subscriber of the host's own state service.
+            let (node, sub) = state_subscriber(&ns, domain.as_deref());
             let s0 = c.wait_new_state(Duration::from_secs(60)).unwrap();
+            while sub.receive().unwrap().is_some() {}
             if first {
                 barrier.wait();
             }
@@ -278,21 +322,29 @@ fn throughput(side: usize, seconds: f64) {
             let start = Instant::now();
             let (mut got, mut bytes, mut lat) = (0u64, 0u64, Vec::new());
             let (mut first_tick, mut last_tick) = (None, s0.header.tick);
+            let mut missing = 0u64;
             while start.elapsed().as_secs_f64() < seconds {
-                let Ok(s) = c.wait_new_state(Duration::from_secs(5)) else {
+                let Some(s) = sub.receive().unwrap() else {
+                    std::thread::sleep(Duration::from_micros(300));
                     continue;
                 };
                 let now = unix_ns();
-                if s.header.tick < last_tick {
-                    panic!("out of order: {} after {last_tick}", s.header.tick);
+                let hd = *s.user_header();
+                if hd.tick <= last_tick && first_tick.is_some() {
+                    panic!("out of order: {} after {last_tick}", hd.tick);
                 }
-                assert_eq!(s.particles.len(), s.header.particle_count as usize, "whole");
-                first_tick.get_or_insert(s.header.tick);
-                last_tick = s.header.tick;
+                assert_eq!(s.payload().len(), hd.particle_count as usize, "whole");
+                if first_tick.is_some() {
+                    missing += hd.tick - last_tick - 1;
+                }
+                first_tick.get_or_insert(hd.tick);
+                last_tick = hd.tick;
                 got += 1;
-                bytes += (s.particles.len() * 48) as u64;
-                lat.push(now.saturating_sub(s.header.sent_unix_ns) as f64 / 1e3);
+                bytes += (s.payload().len() * 48) as u64;
+                lat.push(now.saturating_sub(hd.sent_unix_ns) as f64 / 1e3);
             }
+            drop(sub);
+            drop(node);
             let stats = c.wait_stats(Duration::from_secs(5)).unwrap();
             (
                 got,
@@ -300,6 +352,7 @@ fn throughput(side: usize, seconds: f64) {
                 last_tick - first_tick.unwrap_or(last_tick) + 1,
                 lat,
                 stats,
+                missing,
             )
         }
     };
@@ -327,10 +380,11 @@ fn throughput(side: usize, seconds: f64) {
     );
     for (name, r) in [("local", &mut local), ("remote", &mut remote)] {
         println!(
-            "  {name:6}: {} states of {} ticks sent ({:.1}/s, {:.1} MB/s), sent-to-received \
-             p50 {:.2} ms, p99 {:.2} ms",
+            "  {name:6}: {} states of {} ticks sent, {} missing ({:.1}/s, {:.1} MB/s), \
+             sent-to-received p50 {:.2} ms, p99 {:.2} ms",
             r.0,
             r.2,
+            r.5,
             r.0 as f64 / seconds,
             r.1 as f64 / seconds / 1e6,
             percentile(&mut r.3, 0.5) / 1e3,
@@ -341,6 +395,13 @@ fn throughput(side: usize, seconds: f64) {
         "  bridge CPU: server side {:.1}%, client side {:.1}% of a core",
         cpu[0], cpu[1]
     );
+    let log = h.client_log.clone();
+    drop(h);
+    let text = std::fs::read_to_string(&log).unwrap_or_default();
+    for l in text.lines().filter(|l| l.contains("over the link")) {
+        println!("  client-side bridge, whole run: {l}");
+    }
+    let _ = std::fs::remove_file(&log);
 }
 
 fn main() {

@@ -431,3 +431,40 @@ fn remote_load_set_and_reset_reach_the_server_and_bad_input_is_answered() {
     c.wait_stats_where(WAIT, |s| s.steps > after.steps + 3)
         .expect("still running");
 }
+
+/// The viewer on host B, unchanged: it finds the server through the bridges, draws the
+/// particle, and a mouse drag in its window pulls the particle on host A along its line.
+#[test]
+fn the_viewer_on_host_b_drags_the_particle_on_host_a() {
+    use keel_tests::x11::{press_and_move, tools, Viewer, Xvfb};
+    let Some(()) = tools() else { return };
+    let server = Server::with_scene(
+        "rview",
+        &scene("particle-on-line.toml"),
+        &["--set", "effects.constant_forces.0.force=[0.0, 0.0, 0.0]"],
+    );
+    let b = domain("rview");
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    wait_remote_status(&b, &server.ns);
+    let x = Xvfb::start();
+    let viewer = Viewer::start(&x, &keel_tests::viewer_bin(), &server.ns, Some(&b));
+    let mut c = server.client();
+    let p = viewer.particle_at(0);
+    press_and_move(&x, &viewer, p, (p.0 + 250.0, p.1 + 40.0));
+    let st = c
+        .wait_stats_where(WAIT, |s| s.active_drags == 1)
+        .expect("the remote viewer's drag reached the server");
+    assert_eq!(st.rejected_drags, 0, "{st:?}");
+    let moved = c
+        .wait_state_where(WAIT, |s| s.particles[0].position[0] > 0.5)
+        .expect("the particle follows the remote cursor along x");
+    let q = moved.particles[0];
+    assert!(q.position[1].abs() < 1e-3, "held on its line: {q:?}");
+    // The viewer draws where the particle now is, from the states that came over the link.
+    let drawn = viewer.particle_at(0);
+    assert!(drawn.0 > p.0 + 20.0, "drawn at {drawn:?}, grabbed at {p:?}");
+    x.run("xdotool", &["mouseup", "1"]);
+    c.wait_stats_where(WAIT, |s| s.active_drags == 0)
+        .expect("the release ends the drag on host A");
+    drop(viewer);
+}

@@ -171,3 +171,155 @@ fn mutual_tls_lets_the_right_certificate_in_and_refuses_another() {
     assert!(s.particles[0].velocity[0] > 0.0);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Zenoh's access control on the server's bridge (`--allow`, `--allow-watch`): every host
+/// below holds a certificate of the lab's authority, so TLS lets each one in; the rules then
+/// give the host named by `--allow` everything, the one named by `--allow-watch` the states
+/// but no say over the server, and the one not named nothing at all.
+#[test]
+fn access_control_gives_each_named_host_its_share_and_the_others_nothing() {
+    let server = Server::with_scene(
+        "racl",
+        &scene_file(&namespace("racl-scene"), &free_particles(1)),
+        &[],
+    );
+    let dir = std::env::temp_dir().join(format!("keel-test-pki-{}", server.ns));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (ca, ca_path) = authority(&dir, "lab");
+    let a_pki = host_cert(&dir, "a", &ca, &ca_path);
+    let port = free_port();
+    let listen = format!("tls/127.0.0.1:{port}");
+    let connect = format!("tls/localhost:{port}");
+    let mut args = tls_args("server", "--listen", &listen, &a_pki);
+    args.extend([
+        "--allow",
+        "keel host full",
+        "--allow-watch",
+        "keel host watch",
+    ]);
+    let _a = Bridge::start(&server.ns, None, &args);
+    let mut hosts = Vec::new();
+    for name in ["full", "watch", "other"] {
+        let pki = host_cert(&dir, name, &ca, &ca_path);
+        let d = domain(&format!("acl{name}"));
+        let b = Bridge::start(
+            &server.ns,
+            Some(&d),
+            &tls_args("client", "--connect", &connect, &pki),
+        );
+        hosts.push((d, b));
+    }
+    let (full, watch, other) = (&hosts[0].0, &hosts[1].0, &hosts[2].0);
+
+    // The full host is answered; the watcher sees the states.
+    let status = wait_remote_status(full, &server.ns);
+    assert_eq!(status["particle_count"], 1, "{status}");
+    let o = keel_in(watch, &server.ns, "20s", &["watch", "--count", "3"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines = json_lines(&o);
+    assert_eq!(lines.len(), 3);
+    assert!(lines
+        .iter()
+        .all(|l| l["positions"].as_array().unwrap().len() == 1));
+
+    let mut c = server.client();
+    let before = c.wait_stats(WAIT).unwrap();
+    // The watcher may not pause the server, nor drag its particle; the other host gets no
+    // state and no answer.
+    let o = keel_in(watch, &server.ns, "3s", &["pause"]);
+    assert!(!o.status.success(), "the watcher paused the server");
+    let mut drag = spawn_keel_in(
+        watch,
+        &server.ns,
+        &[
+            "drag",
+            "--particle",
+            "0",
+            "--force",
+            "50,0,0",
+            "--for",
+            "2s",
+        ],
+        Stdio::null(),
+    );
+    let o = keel_in(other, &server.ns, "3s", &["watch", "--count", "1"]);
+    assert!(!o.status.success(), "the host not named got a state");
+    let o = keel_in(other, &server.ns, "3s", &["status"]);
+    assert!(!o.status.success(), "the host not named got an answer");
+    let _ = drag.kill();
+    let _ = drag.wait();
+    let after = c
+        .wait_stats_where(WAIT, |s| s.tick >= before.tick + 10)
+        .unwrap();
+    assert_eq!(after.paused, 0, "{after:?}");
+    assert_eq!(after.active_drags, 0, "{after:?}");
+    assert_eq!(
+        after.rejected_drags, before.rejected_drags,
+        "no drag command reached the server"
+    );
+    assert_eq!(after.rejected_controls, before.rejected_controls);
+    let s = c.wait_state(WAIT).unwrap();
+    assert_eq!(s.particles[0].velocity, [0.0; 3], "no force reached it");
+
+    // The full host drags.
+    let o = keel_in(
+        full,
+        &server.ns,
+        "20s",
+        &[
+            "drag",
+            "--particle",
+            "0",
+            "--force",
+            "50,0,0",
+            "--for",
+            "300ms",
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = c
+        .wait_state_where(WAIT, |s| s.particles[0].velocity[0] > 0.0)
+        .unwrap();
+    assert!(s.particles[0].velocity[0] > 0.0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn access_control_needs_tls_and_the_server_side() {
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    for (args, says) in [
+        (
+            vec![
+                "--side",
+                "server",
+                "--listen",
+                &ep,
+                "--insecure",
+                "--allow",
+                "x",
+            ],
+            "tls/",
+        ),
+        (
+            vec![
+                "--side",
+                "client",
+                "--connect",
+                &ep,
+                "--insecure",
+                "--allow-watch",
+                "x",
+            ],
+            "server side",
+        ),
+    ] {
+        let o = std::process::Command::new(bridge_bin())
+            .args(&args)
+            .output()
+            .unwrap();
+        assert!(!o.status.success(), "{args:?}");
+        let e = stderr(&o);
+        assert!(e.contains(says), "{args:?}: {e}");
+        assert!(!e.contains("panicked"), "{e}");
+    }
+}
