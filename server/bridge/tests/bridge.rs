@@ -10,6 +10,15 @@ use std::process::Stdio;
 use common::*;
 use keel_tests::{free_particles, namespace, scene, scene_file, stderr, Server};
 
+/// The shipped particle-on-line with its own force off: only the drags move the particle.
+fn particle_on_line(tag: &str) -> Server {
+    Server::with_scene(
+        tag,
+        &scene("particle-on-line.toml"),
+        &["--set", "effects.constant_forces.0.force=[0.0, 0.0, 0.0]"],
+    )
+}
+
 #[test]
 fn host_b_sees_nothing_of_host_a_without_the_bridges() {
     let server = Server::with_scene("iso", &scene("spring-chain.toml"), &[]);
@@ -32,11 +41,7 @@ fn host_b_sees_nothing_of_host_a_without_the_bridges() {
 
 #[test]
 fn a_remote_drag_pulls_the_particle_on_line_along_x_and_it_stays_near_the_axis() {
-    let server = Server::with_scene(
-        "rline",
-        &scene("particle-on-line.toml"),
-        &["--set", "effects.constant_forces.0.force=[0.0, 0.0, 0.0]"],
-    );
+    let server = particle_on_line("rline");
     let b = domain("rline");
     let (_a, _bb) = insecure_pair(&server.ns, &b);
     wait_remote_status(&b, &server.ns);
@@ -438,11 +443,7 @@ fn remote_load_set_and_reset_reach_the_server_and_bad_input_is_answered() {
 fn the_viewer_on_host_b_drags_the_particle_on_host_a() {
     use keel_tests::x11::{press_and_move, tools, Viewer, Xvfb};
     let Some(()) = tools() else { return };
-    let server = Server::with_scene(
-        "rview",
-        &scene("particle-on-line.toml"),
-        &["--set", "effects.constant_forces.0.force=[0.0, 0.0, 0.0]"],
-    );
+    let server = particle_on_line("rview");
     let b = domain("rview");
     let (_a, _bb) = insecure_pair(&server.ns, &b);
     wait_remote_status(&b, &server.ns);

@@ -6,10 +6,12 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
+use std::process::{Child, Stdio};
 use std::time::Duration;
 
 use common::*;
+use keel_client::proto::Stats;
+use keel_client::Client;
 use keel_tests::{free_particles, namespace, scene_file, stderr, Server};
 use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, DnType, IsCa, KeyPair};
 
@@ -65,6 +67,67 @@ fn tls_args<'a>(side: &'a str, how: &'a str, ep: &'a str, p: &'a Pki) -> Vec<&'a
     ]
 }
 
+/// A 50 N drag of particle 0 for 2 s from `domain`'s host, in the background: a host that
+/// may not drag tries it.
+fn try_drag(domain: &str, ns: &str) -> Child {
+    spawn_keel_in(
+        domain,
+        ns,
+        &[
+            "drag",
+            "--particle",
+            "0",
+            "--force",
+            "50,0,0",
+            "--for",
+            "2s",
+        ],
+        Stdio::null(),
+    )
+}
+
+/// Since `before` the server took no command at all (nothing held, refused or paused) and
+/// its free particle has not moved; `drag` (a [`try_drag`]) is ended first.
+fn nothing_reached(c: &mut Client, before: &Stats, mut drag: Child) {
+    let _ = drag.kill();
+    let _ = drag.wait();
+    let after = c
+        .wait_stats_where(WAIT, |s| s.tick >= before.tick + 10)
+        .unwrap();
+    assert_eq!(after.paused, 0, "{after:?}");
+    assert_eq!(after.active_drags, 0, "{after:?}");
+    assert_eq!(
+        after.rejected_drags, before.rejected_drags,
+        "no drag command reached the server"
+    );
+    assert_eq!(after.rejected_controls, before.rejected_controls);
+    let s = c.wait_state(WAIT).unwrap();
+    assert_eq!(s.particles[0].velocity, [0.0; 3], "no force reached it");
+}
+
+/// A 50 N drag of particle 0 for 300 ms from `domain`'s host, which the server must feel.
+fn drag_reaches_the_server(domain: &str, ns: &str, c: &mut Client) {
+    let o = keel_in(
+        domain,
+        ns,
+        "20s",
+        &[
+            "drag",
+            "--particle",
+            "0",
+            "--force",
+            "50,0,0",
+            "--for",
+            "300ms",
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = c
+        .wait_state_where(WAIT, |s| s.particles[0].velocity[0] > 0.0)
+        .unwrap();
+    assert!(s.particles[0].velocity[0] > 0.0);
+}
+
 #[test]
 fn mutual_tls_lets_the_right_certificate_in_and_refuses_another() {
     let server = Server::with_scene(
@@ -110,37 +173,9 @@ fn mutual_tls_lets_the_right_certificate_in_and_refuses_another() {
     // Its clients find nobody answering, and their drags go nowhere.
     let o = keel_in(&x, &server.ns, "3s", &["status"]);
     assert!(!o.status.success(), "the intruder got an answer");
-    let mut drag = spawn_keel_in(
-        &x,
-        &server.ns,
-        &[
-            "drag",
-            "--particle",
-            "0",
-            "--force",
-            "50,0,0",
-            "--for",
-            "2s",
-        ],
-        Stdio::null(),
-    );
+    let drag = try_drag(&x, &server.ns);
     std::thread::sleep(Duration::from_secs(2));
-    let _ = drag.kill();
-    let _ = drag.wait();
-    let after = c
-        .wait_stats_where(WAIT, |s| s.tick >= before.tick + 10)
-        .unwrap();
-    assert_eq!(after.active_drags, 0, "{after:?}");
-    assert_eq!(
-        after.rejected_drags, before.rejected_drags,
-        "no command at all"
-    );
-    assert_eq!(after.rejected_controls, before.rejected_controls);
-    let s = c.wait_state(WAIT).unwrap();
-    assert_eq!(
-        s.particles[0].velocity, [0.0; 3],
-        "no force reached the server"
-    );
+    nothing_reached(&mut c, &before, drag);
     // It kept trying: refused by the handshake, not crashed.
     assert!(
         intr.child.as_mut().unwrap().try_wait().unwrap().is_none(),
@@ -150,25 +185,7 @@ fn mutual_tls_lets_the_right_certificate_in_and_refuses_another() {
     drop(intr);
 
     // The lab's host still works, a drag included.
-    let o = keel_in(
-        &b,
-        &server.ns,
-        "20s",
-        &[
-            "drag",
-            "--particle",
-            "0",
-            "--force",
-            "50,0,0",
-            "--for",
-            "300ms",
-        ],
-    );
-    assert!(o.status.success(), "{}", stderr(&o));
-    let s = c
-        .wait_state_where(WAIT, |s| s.particles[0].velocity[0] > 0.0)
-        .unwrap();
-    assert!(s.particles[0].velocity[0] > 0.0);
+    drag_reaches_the_server(&b, &server.ns, &mut c);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -228,59 +245,15 @@ fn access_control_gives_each_named_host_its_share_and_the_others_nothing() {
     // state and no answer.
     let o = keel_in(watch, &server.ns, "3s", &["pause"]);
     assert!(!o.status.success(), "the watcher paused the server");
-    let mut drag = spawn_keel_in(
-        watch,
-        &server.ns,
-        &[
-            "drag",
-            "--particle",
-            "0",
-            "--force",
-            "50,0,0",
-            "--for",
-            "2s",
-        ],
-        Stdio::null(),
-    );
+    let drag = try_drag(watch, &server.ns);
     let o = keel_in(other, &server.ns, "3s", &["watch", "--count", "1"]);
     assert!(!o.status.success(), "the host not named got a state");
     let o = keel_in(other, &server.ns, "3s", &["status"]);
     assert!(!o.status.success(), "the host not named got an answer");
-    let _ = drag.kill();
-    let _ = drag.wait();
-    let after = c
-        .wait_stats_where(WAIT, |s| s.tick >= before.tick + 10)
-        .unwrap();
-    assert_eq!(after.paused, 0, "{after:?}");
-    assert_eq!(after.active_drags, 0, "{after:?}");
-    assert_eq!(
-        after.rejected_drags, before.rejected_drags,
-        "no drag command reached the server"
-    );
-    assert_eq!(after.rejected_controls, before.rejected_controls);
-    let s = c.wait_state(WAIT).unwrap();
-    assert_eq!(s.particles[0].velocity, [0.0; 3], "no force reached it");
+    nothing_reached(&mut c, &before, drag);
 
     // The full host drags.
-    let o = keel_in(
-        full,
-        &server.ns,
-        "20s",
-        &[
-            "drag",
-            "--particle",
-            "0",
-            "--force",
-            "50,0,0",
-            "--for",
-            "300ms",
-        ],
-    );
-    assert!(o.status.success(), "{}", stderr(&o));
-    let s = c
-        .wait_state_where(WAIT, |s| s.particles[0].velocity[0] > 0.0)
-        .unwrap();
-    assert!(s.particles[0].velocity[0] > 0.0);
+    drag_reaches_the_server(full, &server.ns, &mut c);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
