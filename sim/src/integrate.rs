@@ -1256,7 +1256,10 @@ impl Integrator {
         self.x0.copy_from_slice(&s.x);
         self.v0.copy_from_slice(&s.v);
         self.stage.mass.copy_from_slice(&s.mass);
-        let clock = Instant::now();
+        // Two clock reads a stage: the end of a stage's solve is the start of the next
+        // stage's assembly (a tiny system's step is a few hundred ns, and a clock read is
+        // tens of ns).
+        let mut clock = Instant::now();
         assemble(
             m.effects,
             s,
@@ -1268,10 +1271,8 @@ impl Integrator {
             &mut self.f,
             &mut self.dfdx_w,
         );
-        report.assemble_seconds += clock.elapsed().as_secs_f64();
         let n = s.len();
         for i in 0..t.stages {
-            let clock = Instant::now();
             if i > 0 {
                 // The stage state Y_i, its force, rx and K rx.
                 for p in 0..n {
@@ -1314,7 +1315,8 @@ impl Integrator {
             } else {
                 solver.solve_again(matrix, &self.b, m.constraints, &mut self.kv[i])
             };
-            report.solve_seconds += clock_solve.elapsed().as_secs_f64();
+            clock = Instant::now();
+            report.solve_seconds += (clock - clock_solve).as_secs_f64();
             absorb_solve(&mut report, &stats);
             report.newton_iterations += 1;
             // ux_i = g (rx + uv_i); rx is v0 on the first stage.

@@ -12,6 +12,7 @@ pub mod plot;
 pub mod problems;
 pub mod references;
 pub mod report;
+pub mod stiff_cloth;
 pub mod sweep;
 
 use std::path::PathBuf;
@@ -30,6 +31,13 @@ pub enum StudyCommand {
     /// Work-precision study: error at a fixed time against CPU time, for every integrator,
     /// with diffsol as a peer; writes results.csv, report.md and work-precision.svg.
     Accuracy(AccuracyArgs),
+    /// The stiff cloth (32 x 32, stretch 1e4 N/m): a reduced set of implicit and explicit
+    /// runs against an adaptive rodas4 reference, the cheapest of each kind at error 1e-2
+    /// and 1e-4 (see `stiff_cloth`); prints its findings, writes the runs as CSV.
+    StiffCloth {
+        #[arg(long, default_value = "stiff-cloth.csv")]
+        out: PathBuf,
+    },
 }
 
 #[derive(Debug, clap::Args)]
@@ -40,6 +48,11 @@ pub struct AccuracyArgs {
     /// A reduced sweep (seconds, not minutes).
     #[arg(long)]
     pub quick: bool,
+    /// Only these problems (by name, e.g. `--problem oscillator`; repeatable): a subset of
+    /// the study in its own output directory, e.g. to compare two builds on one problem
+    /// under the same machine conditions. Default: all.
+    #[arg(long = "problem", value_name = "NAME")]
+    pub problems: Vec<String>,
 }
 
 /// Entry point of `keel-study`.
@@ -50,6 +63,7 @@ pub fn study(command: &StudyCommand) -> Result<(), String> {
                 out: a.out.clone(),
                 quick: a.quick,
                 progress: true,
+                problems: a.problems.clone(),
             })?;
             eprintln!(
                 "keel-study: {} runs in {:.1} s; wrote {}",
@@ -59,6 +73,7 @@ pub fn study(command: &StudyCommand) -> Result<(), String> {
             );
             Ok(())
         }
+        StudyCommand::StiffCloth { out } => stiff_cloth::study(out),
     }
 }
 
@@ -67,6 +82,8 @@ pub struct Options {
     pub quick: bool,
     /// Draw a progress bar on standard error.
     pub progress: bool,
+    /// Only the problems of these names (empty: all).
+    pub problems: Vec<String>,
 }
 
 /// What a problem's reference turned out to be.
@@ -124,6 +141,8 @@ pub struct Summary {
     /// The estimator check, per method (see [`estimator`]).
     pub estimator: Vec<estimator::Check>,
     pub quick: bool,
+    /// The problems asked for by name (empty: the whole study).
+    pub subset: Vec<String>,
     pub guards_off: bool,
     pub seconds: f64,
 }
@@ -186,7 +205,21 @@ impl Plan {
 pub fn accuracy(opts: &Options) -> Result<Summary, String> {
     let start = Instant::now();
     let plan = Plan::new(opts.quick);
-    let problems = problems::problems(opts.quick)?;
+    let mut problems = problems::problems(opts.quick)?;
+    if !opts.problems.is_empty() {
+        if let Some(unknown) = opts
+            .problems
+            .iter()
+            .find(|n| !problems.iter().any(|p| p.name == n.as_str()))
+        {
+            let names: Vec<&str> = problems.iter().map(|p| p.name).collect();
+            return Err(format!(
+                "no problem named {unknown:?}; the problems: {}",
+                names.join(", ")
+            ));
+        }
+        problems.retain(|p| opts.problems.iter().any(|n| n == p.name));
+    }
     let guards_off = problems.iter().all(problems::guards_quieted);
     let bar = if opts.progress {
         ProgressBar::new(plan.jobs(&problems))
@@ -312,6 +345,7 @@ pub fn accuracy(opts: &Options) -> Result<Summary, String> {
         analysis,
         estimator,
         quick: opts.quick,
+        subset: opts.problems.clone(),
         guards_off,
         seconds: start.elapsed().as_secs_f64(),
     };

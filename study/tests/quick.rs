@@ -12,6 +12,7 @@ fn quick_study_writes_its_files_and_measures_the_orders() {
         out: dir.clone(),
         quick: true,
         progress: false,
+        problems: Vec::new(),
     })
     .expect("the quick study runs");
 

@@ -200,11 +200,14 @@ impl Pcg {
         x: &mut [Vec3],
         setup: bool,
     ) -> SolveStats {
-        let t = std::time::Instant::now();
-        if setup {
+        // The clock only around a setup (a solve that reuses one reads none).
+        let setup_seconds = if setup {
+            let t = std::time::Instant::now();
             self.build_preconditioner(a, c);
-        }
-        let setup_seconds = t.elapsed().as_secs_f64();
+            t.elapsed().as_secs_f64()
+        } else {
+            0.0
+        };
         c.filter(x);
         // Filtered right-hand side norm, using r as scratch.
         self.r.copy_from_slice(b);
@@ -221,13 +224,41 @@ impl Pcg {
                 negative_curvature: false,
             };
         }
+        let wanted = self.tolerance * b_norm;
+        if self.preconditioner == Preconditioner::BlockJacobi && a.block_count() == a.dim() {
+            // No pair couplings (one particle, or particles held only by anchors, drags and
+            // fields): A is block-diagonal and the block-Jacobi preconditioner its exact
+            // (filtered) inverse, so z = P S b is the solution, which CG from zero reaches in
+            // its first iteration (alpha = r.z / z.A z = 1). Taken directly, without the
+            // loop's bookkeeping (a tiny system's solve is mostly that), and counted as that
+            // one iteration; checked as CG checks it: along z the curvature must be positive
+            // and the residual within the tolerance, else CG goes on from here as usual.
+            self.precondition(c);
+            x.copy_from_slice(&self.z);
+            product(self.helper.as_mut(), a, x, &mut self.q);
+            let curvature = dot(x, &self.q);
+            for ((r, bi), q) in self.r.iter_mut().zip(b).zip(&self.q) {
+                *r = bi - q;
+            }
+            c.filter(&mut self.r);
+            let r_norm = dot(&self.r, &self.r).sqrt();
+            if curvature > 0.0 && curvature.is_finite() && r_norm <= wanted {
+                return SolveStats {
+                    iterations: 1,
+                    residual: r_norm / b_norm,
+                    converged: true,
+                    at_rounding_floor: false,
+                    setup_seconds,
+                    negative_curvature: false,
+                };
+            }
+        }
         product(self.helper.as_mut(), a, x, &mut self.q);
         for ((r, bi), q) in self.r.iter_mut().zip(b).zip(&self.q) {
             *r = bi - q;
         }
         c.filter(&mut self.r);
         let mut r_norm = dot(&self.r, &self.r).sqrt();
-        let wanted = self.tolerance * b_norm;
         // A cheap over-estimate of the rounding floor first; the exact one (a product with
         // |A|) only once the residual gets down to the cheap one.
         let mut floor = rounding_floor(self.diag_max, x);
