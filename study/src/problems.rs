@@ -6,7 +6,7 @@ use keel_sim::{IntegratorKind, Scene, State, Vec3};
 const DECAY: &str = include_str!("../../scenes/decay-1d.toml");
 const PARTICLE_ON_LINE: &str = include_str!("../../scenes/particle-on-line.toml");
 const SPRING_CHAIN: &str = include_str!("../../scenes/spring-chain.toml");
-const CLOTH: &str = include_str!("../../scenes/cloth.toml");
+pub const CLOTH: &str = include_str!("../../scenes/cloth.toml");
 
 /// Oscillator parameters: one 1 kg particle on an anchor spring, held on the x axis.
 pub const OSC_K: f64 = 100.0;
@@ -66,7 +66,7 @@ const QUIET_GUARDS: [&str; 3] = [
     "guard.max_speed=1e300",
 ];
 
-fn scene(text: &str, origin: &str, sets: &[String]) -> Result<Scene, String> {
+pub fn scene(text: &str, origin: &str, sets: &[String]) -> Result<Scene, String> {
     let s = Scene::from_text(text, origin)
         .and_then(|s| s.with_overrides(sets))
         .map_err(|e| e.to_string())?;
