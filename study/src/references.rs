@@ -26,14 +26,14 @@ pub struct Bound {
 }
 
 impl Bound {
-    pub fn new(n: usize) -> Bound {
+    fn new(n: usize) -> Bound {
         Bound {
             coordinate: vec![0.0; 6 * n],
             scale: 0.0,
         }
     }
 
-    pub fn include(&mut self, s: &State) {
+    fn include(&mut self, s: &State) {
         let mut norm2 = 0.0;
         for (slot, c) in self.coordinate.iter_mut().zip(coordinates(s)) {
             *slot = slot.max(c.abs());

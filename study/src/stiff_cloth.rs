@@ -7,24 +7,36 @@
 //! Not a problem of the full study (`study accuracy` runs every method over the whole h,
 //! tolerance and adaptive sweeps, and an implicit method on 1024 particles at the smallest
 //! h or the tightest tolerance takes minutes): a reduced set of runs, each timed and
-//! compared as the study does ([`sweep::row`], [`sweep::adaptive_row`]), against a
-//! reference that is the cheapest honest one here: adaptive rodas4 at rtol = atol =
-//! [`REFERENCE_TOL`] (solves at the study's TIGHT, 1e-10), checked against the same at ten times the tolerance.
+//! compared as the study does ([`sweep::row`], [`sweep::adaptive_row`]), against the
+//! cheapest honest reference here, rk4 far inside its stability limit (see [`reference`]).
 //! The cheapest implicit and the cheapest explicit run reaching error 1e-2 and 1e-4 are
 //! printed with their ratio.
+//!
+//! Measured (2026-12-16, 2 cores shared with other builds, load 7.5 to 10; 35 runs, 222 s):
+//! the explicit method wins. At error <= 1e-2 rk4 at h = T/1024 (error 3.9e-6) takes 1.44 s
+//! per simulated second, the best implicit run, adaptive rodas4 at tol 1e-3 (97 steps,
+//! error 2.7e-3), 26.7 s: 18x dearer. At 1e-4 no implicit run qualifies (the closest:
+//! adaptive rodas4 at 1e-4, 277 steps, 3.5e-4). Why: the error counts the stretch springs'
+//! vibration, which the fall excites (m g / k = 1e-6 m, 4.5e-3 m/s a particle) and the
+//! springs' damping has not removed by T, so every method has to resolve it; rk4 at its
+//! stability limit (h = T/1024 stable, T/512 not) already does, with four force
+//! evaluations a step, while a Rosenbrock step takes four or six multigrid PCG solves at the
+//! study's TIGHT tolerance. And the Rosenbrock methods at fixed h >= T/64 end far off
+//! (errors 1e3 to 1e10: with the guards off, the linearisation of the rotating stretch
+//! springs at a large h is not corrected by Newton), as does implicit Euler, stable but
+//! damped (1.5e-1 at T/16 to 3.8e-2 at T/256).
 
 use std::time::Instant;
 
-use keel_sim::adapt::Controller;
-use keel_sim::{IntegratorKind, Simulation, State};
+use keel_sim::IntegratorKind;
 
 use super::problems::{scene, Problem, Rate, Reference, CLOTH};
-use super::references::{energy_of, relative_error, Bound, RefState};
-use super::sweep::{adaptive_row, configured, row, Row, Sweep, Timing, TIGHT};
+use super::references::RefState;
+use super::sweep::{adaptive_row, row, Row, Sweep, Timing, TIGHT};
 
 pub const END_TIME: f64 = 0.25;
 pub const STRETCH: f64 = 1e4;
-pub const REFERENCE_TOL: f64 = 1e-7;
+pub const REFERENCE_STEPS: u64 = 1 << 13;
 
 /// The problem (its `reference` field names the method; the reference itself is computed by
 /// [`reference`]).
@@ -39,8 +51,8 @@ pub fn problem() -> Result<Problem, String> {
         )?,
         end_time: END_TIME,
         reference: Reference::Computed {
-            method: IntegratorKind::Rodas4,
-            steps: 0,
+            method: IntegratorKind::Rk4,
+            steps: REFERENCE_STEPS,
         },
         rate: Rate::Oscillation {
             omega: (2.0 * STRETCH * 1024.0).sqrt(),
@@ -53,87 +65,40 @@ pub fn problem() -> Result<Problem, String> {
     })
 }
 
-/// Adaptive rodas4 at `tol` to the end time, solves at TIGHT: the end state, the size of
-/// the motion along the way, the steps and the seconds it took.
-fn adaptive_run(p: &Problem, tol: f64) -> Result<(State, Bound, u64, f64), String> {
-    let method = IntegratorKind::Rodas4;
-    let h0 = p.end_time / p.tolerance_steps as f64;
-    let scene = configured(&p.scene, method, h0, TIGHT)?
-        .with_overrides(&[
-            format!("integrator.rtol={tol:?}"),
-            format!("integrator.atol={tol:?}"),
-        ])
-        .map_err(|e| e.to_string())?;
-    let mut sim = Simulation::new(scene).map_err(|e| e.to_string())?;
-    let mut c = Controller::new(method, h0);
-    let mut bound = Bound::new(sim.state().len());
-    bound.include(sim.state());
-    let t = Instant::now();
-    let mut steps = 0u64;
-    while sim.time() < p.end_time * (1.0 - 1e-12) {
-        let r = sim.step_adaptive(&mut c, p.end_time - sim.time());
-        if r.rejected || r.at_min_dt {
-            return Err(format!(
-                "the reference run failed at t = {}: {r:?}",
-                sim.time()
-            ));
-        }
-        steps += 1;
-        bound.include(sim.state());
-        if steps % 50 == 0 {
-            eprintln!(
-                "  reference at tol {tol:e}: t = {:.4} s, {steps} steps",
-                sim.time()
-            );
-        }
-    }
-    Ok((sim.state().clone(), bound, steps, t.elapsed().as_secs_f64()))
-}
-
-/// The reference and a line describing it.
+/// The reference: rk4 at h = T / [`REFERENCE_STEPS`] (h w = 0.04, far inside its stability
+/// limit h w < 2.8), checked against half the steps, through the study's own
+/// [`super::references::reference`]; and a line describing it. An adaptive rodas4 reference at
+/// rtol = atol = 1e-7 was tried first and is far dearer: it resolves the stretch springs'
+/// vibration (amplitude about m g / k = 1e-6 m, 4.5e-3 m/s), taking h of about 1e-4 s with
+/// six solves of 1024 particles each, 0.2 s a step on a loaded machine (200 steps reached
+/// t = 0.049 s).
 pub fn reference(p: &Problem) -> Result<(RefState, String), String> {
-    let (state, bound, steps, seconds) = adaptive_run(p, REFERENCE_TOL)?;
-    let (check, _, check_steps, _) = adaptive_run(p, 10.0 * REFERENCE_TOL)?;
-    let self_check = relative_error(&check, &state, bound.scale);
-    let energy = energy_of(&p.scene, &state)?;
-    let e0 = energy_of(&p.scene, &p.scene.initial_state())?;
+    let t = Instant::now();
+    let r = super::references::reference(p, p.end_time)?;
     let line = format!(
-        "reference: adaptive rodas4 at rtol = atol = {REFERENCE_TOL:e} ({steps} steps, {seconds:.1} s); \
-         the same at {:e} ({check_steps} steps) differs from it by {self_check:.2e}",
-        10.0 * REFERENCE_TOL
+        "reference: rk4 at h = {:.3e} ({REFERENCE_STEPS} steps, both runs {:.1} s); half the steps differ from it by {:.2e}",
+        p.end_time / REFERENCE_STEPS as f64,
+        t.elapsed().as_secs_f64(),
+        r.self_check.unwrap_or(f64::NAN)
     );
-    Ok((
-        RefState {
-            state,
-            energy,
-            self_check: Some(self_check),
-            energy_scale: e0.abs().max(energy.abs()).max(f64::MIN_POSITIVE),
-            bound,
-        },
-        line,
-    ))
+    Ok((r, line))
 }
 
-/// The runs: adaptive at rtol = atol in 1e-1 .. 1e-6 for every method with an estimate
-/// except the first-order explicit ones (their runs to 1e-4 on this problem take millions of
-/// steps), and fixed h for rk4 (at and below its stable step) and rodas4, ros34pw2,
-/// implicit-euler (down to 1/1024 of the end time).
+/// The runs: adaptive at rtol = atol in 1e-1 .. 1e-4 for rk4 and the implicit methods with
+/// an estimate of order above one (the first-order explicit ones would take millions of
+/// steps), and fixed h for rk4 (around its stable step) and the Rosenbrock methods and
+/// implicit Euler (h from T/8 or T/16 down).
 pub fn runs(p: &Problem, reference: &RefState, timing: Timing) -> Result<Vec<Row>, String> {
     let mut rows = Vec::new();
     let adaptive = [
         IntegratorKind::Rk4,
-        IntegratorKind::ImplicitEuler,
-        IntegratorKind::Bdf2,
         IntegratorKind::Ros34pw2,
         IntegratorKind::Rodas4,
+        IntegratorKind::Bdf2,
     ];
     for method in adaptive {
-        for e in 1..=6 {
+        for e in 1..=4 {
             let tol = 10f64.powi(-e);
-            // First-order implicit methods at the tightest tolerances: too many steps.
-            if method == IntegratorKind::ImplicitEuler && e > 4 {
-                continue;
-            }
             let r = adaptive_row(p, method, tol, reference, timing)?;
             eprintln!(
                 "  {} adaptive tol {tol:e}: {} steps, error {:.2e}, {:.3e} s/s",
@@ -146,10 +111,10 @@ pub fn runs(p: &Problem, reference: &RefState, timing: Timing) -> Result<Vec<Row
         }
     }
     let fixed: [(IntegratorKind, std::ops::RangeInclusive<u32>); 4] = [
-        (IntegratorKind::Rk4, 9..=13),
-        (IntegratorKind::ImplicitEuler, 4..=10),
-        (IntegratorKind::Ros34pw2, 3..=9),
-        (IntegratorKind::Rodas4, 3..=9),
+        (IntegratorKind::Rk4, 8..=11),
+        (IntegratorKind::ImplicitEuler, 4..=8),
+        (IntegratorKind::Ros34pw2, 3..=7),
+        (IntegratorKind::Rodas4, 3..=7),
     ];
     for (method, powers) in fixed {
         for k in powers {
@@ -196,14 +161,7 @@ pub fn study(out: &std::path::Path) -> Result<(), String> {
     let (reference, line) = reference(&p)?;
     println!("{}: {}", p.name, p.description);
     println!("{line}");
-    let rows = runs(
-        &p,
-        &reference,
-        Timing {
-            min_time: 0.0,
-            min_reps: 2,
-        },
-    )?;
+    let rows = runs(&p, &reference, Timing::ONCE)?;
     for level in [1e-2, 1e-4] {
         let imp = cheapest(&rows, level, true);
         let exp = cheapest(&rows, level, false);
