@@ -336,17 +336,33 @@ fn newton_table(want: &dyn Fn(&str) -> bool) {
 /// after a warm-up, multigrid at the scene's tolerance): ms/step, the assembly, setup and
 /// solve parts, CG iterations and setups per step, and what each stage beyond the first costs
 /// as a share of the one-stage step ((ms - ms_euler) / (stages - 1) / ms_euler).
+/// A row runs when the filter matches "rosenbrock cloth-100 at NxN | METHOD" (so `rosenbrock`
+/// runs them all, `rosenbrock cloth-100 at 32x32 | rodas4` one); KEEL_BENCH_STEPS=N measures N
+/// steps per row after the 30 warm-up steps (for instruction counts under valgrind).
 fn rosenbrock_table(want: &dyn Fn(&str) -> bool) {
-    if !want("rosenbrock") {
+    let row = |n: usize, method: &str| format!("rosenbrock cloth-100 at {n}x{n} | {method}");
+    let methods = ["implicit-euler", "ros34pw2", "rodas4"];
+    if ![32usize, 100]
+        .iter()
+        .any(|&n| methods.iter().any(|m| want(&row(n, m))))
+    {
         return;
     }
+    let fixed_steps: Option<usize> = std::env::var("KEEL_BENCH_STEPS")
+        .ok()
+        .and_then(|s| s.parse().ok());
     println!();
-    println!("## Rosenbrock: a stage beyond the first against a one-stage implicit-Euler step (cloth-100, multigrid, tol 1e-2, median ms/step after 30 warm-up steps)");
-    println!("| case | integrator | stages | ms/step | assembly ms | solve ms | of which setup ms | CG iterations/step | setups/step | retries | per extra stage / one-stage step |");
-    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    println!("## Rosenbrock: a stage beyond the first against a one-stage implicit-Euler step (cloth-100, multigrid, tol 1e-2, median and mean ms/step after 30 warm-up steps; the mean counts the guard's retries)");
+    println!("| case | integrator | stages | ms/step | mean ms/step | assembly ms | solve ms | of which setup ms | CG iterations/step | setups/step | retries | retried steps | per extra stage / one-stage step | the same on the means |");
+    println!(
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"
+    );
     for n in [32usize, 100] {
-        let mut euler_ms = f64::NAN;
+        let (mut euler_ms, mut euler_mean) = (f64::NAN, f64::NAN);
         for (method, stages) in [("implicit-euler", 1usize), ("ros34pw2", 4), ("rodas4", 6)] {
+            if !want(&row(n, method)) {
+                continue;
+            }
             let sets = vec![
                 format!("cloth.nx={n}"),
                 format!("cloth.ny={n}"),
@@ -357,10 +373,10 @@ fn rosenbrock_table(want: &dyn Fn(&str) -> bool) {
                 sim.step();
             }
             let setups0 = sim.solver().setups();
-            let steps = if n == 32 { 200 } else { 40 };
+            let steps = fixed_steps.unwrap_or(if n == 32 { 200 } else { 40 });
             let (mut ms, mut asm, mut sol, mut setup, mut its) =
                 (Vec::new(), Vec::new(), Vec::new(), Vec::new(), 0u64);
-            let mut retries = 0;
+            let (mut retries, mut retried) = (0, 0);
             for _ in 0..steps {
                 let t = Instant::now();
                 let r = black_box(sim.step());
@@ -370,22 +386,24 @@ fn rosenbrock_table(want: &dyn Fn(&str) -> bool) {
                 setup.push(r.setup_seconds * 1e3);
                 its += r.iterations as u64;
                 retries += r.retries;
+                retried += usize::from(r.retries > 0);
             }
+            let mean = ms.iter().sum::<f64>() / ms.len() as f64;
             let setups = (sim.solver().setups() - setups0) as f64 / steps as f64;
             let m = median(&mut ms);
             if stages == 1 {
-                euler_ms = m;
+                (euler_ms, euler_mean) = (m, mean);
             }
-            let extra = if stages > 1 {
-                format!(
-                    "{:.0}%",
-                    100.0 * (m - euler_ms) / (stages - 1) as f64 / euler_ms
-                )
-            } else {
-                "-".to_string()
+            let share = |m: f64, euler: f64| {
+                if stages > 1 {
+                    format!("{:.0}%", 100.0 * (m - euler) / (stages - 1) as f64 / euler)
+                } else {
+                    "-".to_string()
+                }
             };
+            let (extra, extra_mean) = (share(m, euler_ms), share(mean, euler_mean));
             println!(
-                "| cloth-100 at {n}x{n} | {method} | {stages} | {m:.2} | {:.2} | {:.2} | {:.2} | {:.1} | {setups:.2} | {retries} | {extra} |",
+                "| cloth-100 at {n}x{n} | {method} | {stages} | {m:.2} | {mean:.2} | {:.2} | {:.2} | {:.2} | {:.1} | {setups:.2} | {retries} | {retried} | {extra} | {extra_mean} |",
                 median(&mut asm),
                 median(&mut sol),
                 median(&mut setup),
