@@ -24,9 +24,7 @@
 //! and the work of the linear potentials over the step), since a run's budget can stand far
 //! above its current energy once drags have worked on it.
 //!
-//! [`super::Simulation::step`] then retries: a refused `ros34pw2` or `rodas4` step first with
-//! the seed's one-stage `implicit-euler` at the same h (one assembly and one solve), a refused
-//! `implicit-euler` step (and a Rosenbrock one whose retry was refused) with the
+//! [`super::Simulation::step`] then retries: a refused `implicit-euler` step first with the
 //! globalised Newton (`implicit-newton`) at the same h, then (PCG) with the direct solver,
 //! then with substeps (`retry_substeps`, growing fourfold up to `max_substeps`). A step that
 //! fails all of them is refused, the last good state kept, and the simulation stalls with a

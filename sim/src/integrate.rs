@@ -67,9 +67,8 @@
 //!
 //! Linearly implicit: `ros34pw2` and `rodas4`, Rosenbrock methods of order 3 and 4 whose
 //! stages are solves with the seed's matrix at gamma_R h: one assembly and one solver setup
-//! a step (`Integrator::rosenbrock`). Their refused steps are retried with the seed's
-//! one-stage step first (one more assembly and solve), then with `implicit-newton`, as the
-//! seed's are.
+//! a step (`Integrator::rosenbrock`). Being linearisations, their refused steps are retried
+//! with `implicit-newton`, as the seed's are.
 //!
 //! Every step leaves an estimate of its local error, y1 minus a companion solution, normed
 //! with the scene's atol/rtol into `StepReport::error_estimate` (`Integrator::error_norm`):

@@ -191,8 +191,7 @@ impl Simulation {
     }
 
     /// One step of h, judged by the guards (see [`super::guard`]): a bad step is retried
-    /// (ros34pw2, rodas4: first with the seed's one-stage implicit-euler; implicit-euler,
-    /// ros34pw2, rodas4: with the globalised Newton; PCG: with the direct solver; then with
+    /// (implicit-euler, ros34pw2, rodas4: with the globalised Newton; PCG: with the direct solver; then with
     /// growing substeps); a step that still blows up is refused, the last good state kept,
     /// and the simulation stalls ([`Simulation::stall`]) until the scene changes: while
     /// stalled, a step does nothing and reports `stalled`. A step that is only unconverged
@@ -303,17 +302,6 @@ impl Simulation {
         };
         let mut ladder = [(kind, 1, false); 8];
         let mut n = 0;
-        if kind.is_rosenbrock() {
-            // A Rosenbrock step refused on a cloth at the scene's h is a real failure of the
-            // method there (the explicit part of the clamped Jacobian, a buckling that grows
-            // several-fold a step: docs/stability.md), not of the linearisation as such: the
-            // seed's one-stage step, whose force is only taken at the step's start and whose
-            // backward Euler damps that motion, takes it in one assembly and one solve where
-            // the Newton retry takes ~13. Judged as every attempt is, and followed by Newton
-            // when it is refused in turn.
-            ladder[n] = (IntegratorKind::ImplicitEuler, 1, false);
-            n += 1;
-        }
         if linearised {
             ladder[n] = (exact, 1, false);
             n += 1;
