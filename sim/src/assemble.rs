@@ -44,7 +44,8 @@ pub fn assemble(
 
 /// (df/dx)(s) w into `dfdx_w`, the matrix left as it is (a Rosenbrock stage's right-hand
 /// side needs the product with the step's Jacobian for a new w while the stages share the
-/// assembled matrix). `f` is scratch (it receives the force at `s`). The Jacobian is the one
+/// assembled matrix). `f` is scratch (the effects may add their force at `s` to it, or skip
+/// it: springs, gravity, constant forces and air drag do). The Jacobian is the one
 /// [`assemble`] puts into the matrix with the same `gamma` and `projection` at the same
 /// state.
 #[allow(clippy::too_many_arguments)]

@@ -1308,7 +1308,10 @@ impl Integrator {
             }
             let clock_solve = Instant::now();
             report.assemble_seconds += (clock_solve - clock).as_secs_f64();
-            // Warm start: the same stage of the previous step.
+            // From zero: the same stage of the previous step, as a warm start, saved no
+            // iteration on cloth-100 (2.06 against 2.04 a stage at 32x32), and a zero guess
+            // saves PCG its first product A x.
+            self.kv[i].fill(Vec3::zeros());
             let stats = if i == 0 {
                 solver.solve(matrix, &self.b, m.constraints, &mut self.kv[i])
             } else {

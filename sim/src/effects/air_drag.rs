@@ -54,6 +54,10 @@ impl Effect for AirDrag {
     }
 
     fn linearize(&self, s: &State, lin: &mut Linearization) {
+        // Only df/dv: a products-only pass (df/dx w) has nothing to do here.
+        if lin.products_only {
+            return;
+        }
         self.add_force(s, lin.f);
         let d = Mat3::from_diagonal_element(-self.c);
         for i in 0..s.len() {

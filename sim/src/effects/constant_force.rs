@@ -71,7 +71,10 @@ impl Effect for ConstantForces {
     }
 
     fn linearize(&self, s: &State, lin: &mut Linearization) {
-        self.add_force(s, lin.f);
+        // No Jacobian: a products-only pass has nothing to do here.
+        if !lin.products_only {
+            self.add_force(s, lin.f);
+        }
     }
 
     /// The potential of a constant force, -F . x, so that energy is conserved under it.

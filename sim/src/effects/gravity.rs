@@ -51,7 +51,10 @@ impl Effect for Gravity {
     }
 
     fn linearize(&self, s: &State, lin: &mut Linearization) {
-        self.add_force(s, lin.f);
+        // No Jacobian: a products-only pass has nothing to do here.
+        if !lin.products_only {
+            self.add_force(s, lin.f);
+        }
     }
 
     fn potential(&self, s: &State) -> f64 {

@@ -97,9 +97,10 @@ pub struct Linearization<'a> {
     pub cx: f64,
     /// Scale of df/dv in the matrix (the implicit step uses -h).
     pub cv: f64,
-    /// The matrix is left alone: a pass for the force and the product (df/dx) w only
+    /// The matrix is left alone: a pass for the product (df/dx) w only
     /// ([`crate::assemble::dfdx_product`]), with the Jacobian `cx`, `cv` and `projection`
-    /// would put into the matrix.
+    /// would put into the matrix; an effect may leave `f` alone then (the caller does not
+    /// read it).
     pub products_only: bool,
     /// When set, (df/dx) w is accumulated into `dfdx_w`.
     pub w: Option<&'a [Vec3]>,

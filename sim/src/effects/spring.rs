@@ -194,15 +194,18 @@ impl Effect for Springs {
                 // The common case, damping along the spring's own direction: both blocks are
                 // a I + b u u^T, so the pair's block is too, written from six products.
                 let transverse = self.transverse(s, l, lin);
-                let dv = st.v[s.i] - st.v[s.j];
-                let fe = if s.rest == 0.0 {
-                    -d * s.k
-                } else {
-                    -u * (s.k * (l - s.rest))
-                };
-                let fi = fe - u * (s.damping * dv.dot(&u));
-                lin.f[s.i] += fi;
-                lin.f[s.j] -= fi;
+                // A products-only pass (a Rosenbrock stage's K w) needs no force.
+                if !lin.products_only {
+                    let dv = st.v[s.i] - st.v[s.j];
+                    let fe = if s.rest == 0.0 {
+                        -d * s.k
+                    } else {
+                        -u * (s.k * (l - s.rest))
+                    };
+                    let fi = fe - u * (s.damping * dv.dot(&u));
+                    lin.f[s.i] += fi;
+                    lin.f[s.j] -= fi;
+                }
                 // kx = -k ((1 - t) u u^T + t I), dvv = -c u u^T.
                 lin.pair_axis(
                     s.i,

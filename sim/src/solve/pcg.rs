@@ -221,12 +221,16 @@ impl Pcg {
                 negative_curvature: false,
             };
         }
-        product(self.helper.as_mut(), a, x, &mut self.q);
-        for ((r, bi), q) in self.r.iter_mut().zip(b).zip(&self.q) {
-            *r = bi - q;
+        // From a zero guess the residual is S b, already in r: no product A x.
+        let mut r_norm = b_norm;
+        if x.iter().any(|xi| *xi != Vec3::zeros()) {
+            product(self.helper.as_mut(), a, x, &mut self.q);
+            for ((r, bi), q) in self.r.iter_mut().zip(b).zip(&self.q) {
+                *r = bi - q;
+            }
+            c.filter(&mut self.r);
+            r_norm = dot(&self.r, &self.r).sqrt();
         }
-        c.filter(&mut self.r);
-        let mut r_norm = dot(&self.r, &self.r).sqrt();
         let wanted = self.tolerance * b_norm;
         // A cheap over-estimate of the rounding floor first; the exact one (a product with
         // |A|) only once the residual gets down to the cheap one.
