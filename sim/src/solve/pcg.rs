@@ -279,6 +279,11 @@ impl Pcg {
             }
             iterations += 1;
             r_norm = dot(&self.r, &self.r).sqrt();
+            if r_norm <= wanted || iterations >= self.max_iterations {
+                // Done: the next direction (a preconditioner application, a V-cycle with
+                // multigrid) would not be used.
+                break;
+            }
             self.precondition(c);
             let rz_new = dot(&self.r, &self.z);
             // The multigrid hierarchy may be in f32, so not exactly the same operator every
