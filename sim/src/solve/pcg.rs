@@ -225,6 +225,8 @@ impl Pcg {
             };
         }
         let wanted = self.tolerance * b_norm;
+        // From a zero guess the residual is S b, already in r: no product A x.
+        let mut r_norm = b_norm;
         if self.preconditioner == Preconditioner::BlockJacobi && a.block_count() == a.dim() {
             // No pair couplings (one particle, or particles held only by anchors, drags and
             // fields): A is block-diagonal and the block-Jacobi preconditioner its exact
@@ -241,7 +243,7 @@ impl Pcg {
                 *r = bi - q;
             }
             c.filter(&mut self.r);
-            let r_norm = dot(&self.r, &self.r).sqrt();
+            r_norm = dot(&self.r, &self.r).sqrt();
             if curvature > 0.0 && curvature.is_finite() && r_norm <= wanted {
                 return SolveStats {
                     iterations: 1,
@@ -252,13 +254,14 @@ impl Pcg {
                     negative_curvature: false,
                 };
             }
+        } else if x.iter().any(|xi| *xi != Vec3::zeros()) {
+            product(self.helper.as_mut(), a, x, &mut self.q);
+            for ((r, bi), q) in self.r.iter_mut().zip(b).zip(&self.q) {
+                *r = bi - q;
+            }
+            c.filter(&mut self.r);
+            r_norm = dot(&self.r, &self.r).sqrt();
         }
-        product(self.helper.as_mut(), a, x, &mut self.q);
-        for ((r, bi), q) in self.r.iter_mut().zip(b).zip(&self.q) {
-            *r = bi - q;
-        }
-        c.filter(&mut self.r);
-        let mut r_norm = dot(&self.r, &self.r).sqrt();
         // A cheap over-estimate of the rounding floor first; the exact one (a product with
         // |A|) only once the residual gets down to the cheap one.
         let mut floor = rounding_floor(self.diag_max, x);
@@ -306,6 +309,11 @@ impl Pcg {
             }
             iterations += 1;
             r_norm = dot(&self.r, &self.r).sqrt();
+            if r_norm <= wanted || iterations >= self.max_iterations {
+                // Done: the next direction (a preconditioner application, a V-cycle with
+                // multigrid) would not be used.
+                break;
+            }
             self.precondition(c);
             let rz_new = dot(&self.r, &self.z);
             // The multigrid hierarchy may be in f32, so not exactly the same operator every
