@@ -8,6 +8,7 @@
 //! cargo bench -p keel-bridge --bench remote --profile test -- throughput --side 32 --seconds 10
 //! cargo bench -p keel-bridge --bench remote --profile test -- throughput --side 100 --seconds 10
 //! cargo bench -p keel-bridge --bench remote --profile test -- throughput --side 317 --seconds 10
+//! cargo bench -p keel-bridge --bench remote --profile test -- throughput --side 100 --free
 //! ```
 //!
 //! (`--side` 32, 100, 317: 1024, 10k, 100k particles.) The binaries are taken from the
@@ -22,7 +23,8 @@
 //! - `latency`: each client drags its own particle with a force that flips sign each round
 //!   and times the command to the first state showing it (as tests/benches/ipc.rs), and
 //!   times each fresh state from the server's send (`sent_unix_ns`) to its receipt.
-//! - `throughput`: a cloth of side x side particles at 60 Hz; each host reads every state
+//! - `throughput`: a cloth of side x side particles at 60 Hz (`--free`: as many particles
+//!   without springs, whose step cannot slow the server's rate); each host reads every state
 //!   sample from its own subscriber (not a client's "latest", which skips a sample when two
 //!   arrive between reads) and counts them against the server's ticks, with the ticks that
 //!   never arrived; the bridges' CPU (from /proc).
@@ -294,12 +296,29 @@ fn latency(rate: f64, rounds: usize) {
     );
 }
 
-fn throughput(side: usize, seconds: f64) {
+fn throughput(side: usize, seconds: f64, free: bool) {
     let n = side * side;
-    let text = format!(
-        "name = \"grid\"\n[integrator]\ndt = 0.016666666666666666\n[cloth]\nnx = {side}\n\
-         ny = {side}\nstretch = 1.0\nshear = 1.0\nbend = 1.0\n"
-    );
+    let text = if free {
+        // The same number of particles without springs: a step of microseconds, so the
+        // server keeps its rate at any size and the link alone is measured.
+        let mut t = String::from(
+            "name = \"free\"\n[integrator]\nmethod = \"implicit-euler\"\n\
+             dt = 0.016666666666666666\n",
+        );
+        for i in 0..n {
+            t += &format!(
+                "[[particles]]\nposition = [{}.0, {}.0, 0.0]\nmass = 1.0\n",
+                i % side,
+                i / side
+            );
+        }
+        t
+    } else {
+        format!(
+            "name = \"grid\"\n[integrator]\ndt = 0.016666666666666666\n[cloth]\nnx = {side}\n\
+             ny = {side}\nstretch = 1.0\nshear = 1.0\nbend = 1.0\n"
+        )
+    };
     let h = hosts(&format!("tp{n}"), &text, 60.0);
     let barrier = Arc::new(Barrier::new(3));
     let run = |domain: Option<String>, first: bool| {
@@ -420,9 +439,10 @@ fn main() {
         "throughput" => throughput(
             arg(&args, "--side", 32.0) as usize,
             arg(&args, "--seconds", 10.0),
+            args.iter().any(|a| a == "--free"),
         ),
         _ => {
-            eprintln!("usage: remote (latency [--rate HZ] [--rounds N] | throughput [--side S] [--seconds T])");
+            eprintln!("usage: remote (latency [--rate HZ] [--rounds N] | throughput [--side S] [--seconds T] [--free])");
         }
     }
 }
