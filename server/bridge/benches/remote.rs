@@ -332,12 +332,13 @@ fn throughput(side: usize, seconds: f64, free: bool) {
             // Every sample, read from a subscriber of the host's own state service.
             let (node, sub) = state_subscriber(&ns, domain.as_deref());
             let s0 = c.wait_new_state(Duration::from_secs(60)).unwrap();
-            while sub.receive().unwrap().is_some() {}
             if first {
                 barrier.wait();
             }
-            // Wait for the start together, then count for `seconds`.
+            // Wait for the start together, drop what queued meanwhile (stale samples would
+            // count as late), then count for `seconds`.
             barrier.wait();
+            while sub.receive().unwrap().is_some() {}
             let start = Instant::now();
             let (mut got, mut bytes, mut lat) = (0u64, 0u64, Vec::new());
             let (mut first_tick, mut last_tick) = (None, s0.header.tick);

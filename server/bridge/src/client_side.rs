@@ -127,9 +127,12 @@ struct Mirror {
     last_state: Option<(u64, u64)>,
     bad_payloads: u64,
     /// Live states received over the link, and the ticks between two of them (of one server
-    /// run) whose states never came: dropped under congestion on the way. Logged at exit.
+    /// run, with steps taken between them) whose states never came: dropped under congestion
+    /// on the way. Logged at exit.
     live_states: u64,
     ticks_missed: u64,
+    /// The steps of the last state published (its header's `steps`).
+    last_steps: u64,
 }
 
 impl Mirror {
@@ -161,12 +164,16 @@ impl Mirror {
                 }
                 if !latest {
                     self.live_states += 1;
+                    // A tick gap is a loss only when steps were taken in it: while paused the
+                    // server's ticks go on and it publishes nothing (docs/protocol.md).
                     if let Some((g, t)) = self.last_state {
-                        if g == at.0 && at.1 > t {
+                        let one_tick = f.header.steps == self.last_steps + f.header.substeps as u64;
+                        if g == at.0 && at.1 > t + 1 && !one_tick {
                             self.ticks_missed += at.1 - t - 1;
                         }
                     }
                 }
+                self.last_steps = f.header.steps;
                 self.last_state = Some(at);
                 if self.state.is_none() {
                     self.state = Some(
@@ -262,6 +269,7 @@ fn mirror(ns: &Namespace, session: &Session, rx: mpsc::Receiver<Msg>) -> Result<
         bad_payloads: 0,
         live_states: 0,
         ticks_missed: 0,
+        last_steps: 0,
     };
     let latest_key = key(ns, "latest/*");
     let mut last_update = Instant::now();

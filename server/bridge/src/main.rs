@@ -48,7 +48,8 @@ struct Args {
     #[arg(long)]
     connect: Vec<String>,
     /// A Zenoh config file (JSON5) for everything else (access control, buffers, ...); the
-    /// flags above override its `listen` and `connect`.
+    /// flags above override its `listen` and `connect`. Without `--listen` a bridge listens
+    /// only on the file's `listen` endpoints (none without a file), and gossip is off.
     #[arg(long)]
     config: Option<std::path::PathBuf>,
     /// Allow non-TLS endpoints (`tcp/...`): anybody who reaches the port gets the services.
@@ -130,6 +131,21 @@ pub fn open_services(node: &Node<ipc::Service>, ns: &Namespace) -> Result<Servic
 }
 
 fn zenoh_config(a: &Args) -> Result<zenoh::Config, String> {
+    let acl = if a.allow.is_empty() && a.allow_watch.is_empty() {
+        None
+    } else if a.side != Side::Server {
+        return Err(
+            "--allow and --allow-watch are the server side's (the host whose \
+                    services are carried)"
+                .into(),
+        );
+    } else {
+        Some(access_control(
+            &key_prefix(&a.namespace),
+            &a.allow,
+            &a.allow_watch,
+        )?)
+    };
     let mut cfg = match &a.config {
         Some(p) => {
             zenoh::Config::from_file(p).map_err(|e| format!("--config {}: {e}", p.display()))?
@@ -153,17 +169,34 @@ fn zenoh_config(a: &Args) -> Result<zenoh::Config, String> {
         let q: Vec<String> = eps.iter().map(|e| format!("{e:?}")).collect();
         format!("[{}]", q.join(","))
     };
+    // Zenoh's peer mode listens on `tcp/[::]:0` unless told otherwise: a plain-TCP port on
+    // every interface, which gossip would then announce to every host that connects. A
+    // bridge listens only where it is told (`--listen`, or the `--config` file's own), and
+    // announces nobody: the bridges find each other by their endpoints alone.
     if !a.listen.is_empty() {
         set(&mut cfg, "listen/endpoints", list(&a.listen))?;
+    } else if a.config.is_none() {
+        set(&mut cfg, "listen/endpoints", "[]".into())?;
     }
     if !a.connect.is_empty() {
         set(&mut cfg, "connect/endpoints", list(&a.connect))?;
     }
+    set(&mut cfg, "scouting/gossip/enabled", "false".into())?;
+    // A list, or (as in Zenoh's defaults and a config file may have it) one per mode: the
+    // peer's, the bridge's mode.
     let endpoints = |k: &str| -> Vec<String> {
-        cfg.get_json(k)
+        let Some(v) = cfg
+            .get_json(k)
             .ok()
-            .and_then(|j| serde_json::from_str::<Vec<String>>(&j).ok())
-            .unwrap_or_default()
+            .and_then(|j| serde_json::from_str::<serde_json::Value>(&j).ok())
+        else {
+            return Vec::new();
+        };
+        let v = match v {
+            serde_json::Value::Object(mut m) => m.remove("peer").unwrap_or_default(),
+            v => v,
+        };
+        serde_json::from_value::<Vec<String>>(v).unwrap_or_default()
     };
     let listen = endpoints("listen/endpoints");
     let connect = endpoints("connect/endpoints");
@@ -230,21 +263,13 @@ fn zenoh_config(a: &Args) -> Result<zenoh::Config, String> {
         )?;
         set(&mut cfg, &format!("{t}/enable_mtls"), "true".into())?;
     }
-    if !a.allow.is_empty() || !a.allow_watch.is_empty() {
-        if a.side != Side::Server {
-            return Err(
-                "--allow and --allow-watch are the server side's (the host whose \
-                        services are carried)"
-                    .into(),
-            );
-        }
+    if let Some(acl) = acl {
         if !open.is_empty() {
             return Err(format!(
                 "--allow / --allow-watch name hosts by their certificate, and the non-TLS \
                  endpoint(s) {open:?} carry none: use tls/ endpoints only"
             ));
         }
-        let acl = access_control(&key_prefix(&a.namespace), &a.allow, &a.allow_watch)?;
         set(&mut cfg, "access_control", acl)?;
     }
     Ok(cfg)
@@ -256,30 +281,29 @@ fn key_prefix(ns: &str) -> String {
     format!("keel/{ns}")
 }
 
-/// Zenoh's access control (docs/remote.md, "Access control"): deny by default; the hosts of
-/// `full` (certificate common names) get every key of the namespace, those of `watch` the
-/// read side only: `state`, `scene`, `stats`, `bye`, `latest/*`, the server bridge's
-/// liveliness token and `control/ping` (PING alone, which every client sends on connecting),
-/// not `control/command` (its queryable is not even declared to them) or `drag`.
-/// Rules are checked on this bridge's links in both directions.
+/// Zenoh's access control (docs/remote.md, "Access control"): deny by default; each rule
+/// allows only what one direction needs, checked on this bridge's links.
+/// - read (every host named): in, its subscriptions to `state`, `scene`, `stats` and `bye`,
+///   its queries of `latest/*` and `control/ping` and its liveliness subscription and query
+///   of `bridge/server`; out, the samples put there, the replies, the liveliness token and
+///   the queryables' declarations. So a watcher cannot put a state, a BYE or a reply.
+/// - command (`--allow` only): in, the drags put on `drag` and the queries of
+///   `control/command`; out, the drag subscriber's and that queryable's declarations (a
+///   watcher is not even told they exist) and the replies.
 fn access_control(prefix: &str, full: &[String], watch: &[String]) -> Result<String, String> {
     for cn in full.iter().chain(watch) {
         if cn.trim().is_empty() {
             return Err("--allow / --allow-watch: an empty certificate name".into());
         }
     }
-    let messages = serde_json::json!([
-        "put",
-        "delete",
-        "declare_subscriber",
-        "query",
-        "declare_queryable",
-        "reply",
-        "liveliness_token",
-        "declare_liveliness_subscriber",
-        "liveliness_query"
-    ]);
-    let read: Vec<String> = [
+    if let Some(cn) = full.iter().find(|cn| watch.contains(cn)) {
+        return Err(format!(
+            "`{cn}` is given to both --allow and --allow-watch: name each host once"
+        ));
+    }
+    let keys =
+        |ks: &[&str]| -> Vec<String> { ks.iter().map(|k| format!("{prefix}/{k}")).collect() };
+    let read = keys(&[
         "state",
         "scene",
         "stats",
@@ -287,37 +311,60 @@ fn access_control(prefix: &str, full: &[String], watch: &[String]) -> Result<Str
         "latest/*",
         "bridge/server",
         server_side::CONTROL_PING,
-    ]
-    .iter()
-    .map(|k| format!("{prefix}/{k}"))
-    .collect();
-    let command: Vec<String> = [server_side::CONTROL_COMMAND, "drag"]
-        .iter()
-        .map(|k| format!("{prefix}/{k}"))
-        .collect();
-    let mut subjects = Vec::new();
-    let mut policies = Vec::new();
-    if !full.is_empty() {
-        subjects.push(serde_json::json!({"id": "full", "cert_common_names": full}));
-        policies.push(serde_json::json!({"rules": ["read", "command"], "subjects": ["full"]}));
-    }
-    if !watch.is_empty() {
-        subjects.push(serde_json::json!({"id": "watch", "cert_common_names": watch}));
-        policies.push(serde_json::json!({"rules": ["read"], "subjects": ["watch"]}));
-    }
-    let rule = |id: &str, keys: &[String]| {
+    ]);
+    let command = keys(&[server_side::CONTROL_COMMAND, "drag"]);
+    let rule = |id: &str, keys: &[String], flow: &str, messages: &[&str]| {
         serde_json::json!({
             "id": id,
             "key_exprs": keys,
             "messages": messages,
-            "flows": ["ingress", "egress"],
+            "flows": [flow],
             "permission": "allow",
         })
     };
+    let rules = [
+        rule(
+            "read-in",
+            &read,
+            "ingress",
+            &[
+                "declare_subscriber",
+                "query",
+                "declare_liveliness_subscriber",
+                "liveliness_query",
+            ],
+        ),
+        rule(
+            "read-out",
+            &read,
+            "egress",
+            &["put", "reply", "declare_queryable", "liveliness_token"],
+        ),
+        rule("command-in", &command, "ingress", &["put", "query"]),
+        rule(
+            "command-out",
+            &command,
+            "egress",
+            &["declare_subscriber", "declare_queryable", "reply"],
+        ),
+    ];
+    let mut subjects = Vec::new();
+    let mut policies = Vec::new();
+    if !full.is_empty() {
+        subjects.push(serde_json::json!({"id": "full", "cert_common_names": full}));
+        policies.push(serde_json::json!({
+            "rules": ["read-in", "read-out", "command-in", "command-out"],
+            "subjects": ["full"],
+        }));
+    }
+    if !watch.is_empty() {
+        subjects.push(serde_json::json!({"id": "watch", "cert_common_names": watch}));
+        policies.push(serde_json::json!({"rules": ["read-in", "read-out"], "subjects": ["watch"]}));
+    }
     Ok(serde_json::json!({
         "enabled": true,
         "default_permission": "deny",
-        "rules": [rule("read", &read), rule("command", &command)],
+        "rules": rules,
         "subjects": subjects,
         "policies": policies,
     })

@@ -252,8 +252,14 @@ fn access_control_gives_each_named_host_its_share_and_the_others_nothing() {
     assert!(!o.status.success(), "the host not named got an answer");
     nothing_reached(&mut c, &before, drag);
 
-    // The full host drags.
+    // The full host drags, pauses and resumes.
     drag_reaches_the_server(full, &server.ns, &mut c);
+    for (cmd, paused) in [("pause", 1), ("resume", 0)] {
+        let o = keel_in(full, &server.ns, "20s", &[cmd]);
+        assert!(o.status.success(), "{cmd}: {}", stderr(&o));
+        c.wait_stats_where(WAIT, |s| s.paused == paused)
+            .unwrap_or_else(|e| panic!("{cmd} from the full host: {e}"));
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -284,6 +290,19 @@ fn access_control_needs_tls_and_the_server_side() {
                 "x",
             ],
             "server side",
+        ),
+        (
+            vec![
+                "--side",
+                "server",
+                "--listen",
+                "tls/127.0.0.1:1",
+                "--allow",
+                "x",
+                "--allow-watch",
+                "x",
+            ],
+            "both --allow and --allow-watch",
         ),
     ] {
         let o = std::process::Command::new(bridge_bin())
