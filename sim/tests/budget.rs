@@ -80,6 +80,13 @@ fn with_a_tolerance_the_budget_allows_the_estimate_is_within_it_on_99_percent_of
          tolerance, {limited} budget-limited, {substeps} substeps (at most {most} attempts a \
          tick), largest estimate {worst:.3}"
     );
+    // The target made the controller work: more than one substep on many ticks (an accepted
+    // substep not forced by the limit is within the tolerance by construction, so without
+    // this the check below would hold for a controller that never adapts).
+    assert!(
+        substeps > 2 * TICKS as u64 && most > 1,
+        "{substeps} substeps in {TICKS} ticks (at most {most} a tick): the controller did not adapt"
+    );
     assert!(
         limited * 100 <= TICKS,
         "{limited} of {TICKS} ticks budget-limited: the limit, not the target, set the accuracy"

@@ -6,8 +6,10 @@ mod common;
 /// The refusals of ros34pw2 and rodas4 on cloth-100 at 32x32 (h = 1/60; 56 and 54 blow-ups
 /// in steps 30..230) are the method failing at this h, not a spurious guard: with the guard
 /// off the energy of the falling cloth, which the exact motion loses monotonically (rk4 at
-/// h/64), rises above its flat start by step 16 and past 1 kJ soon after, while the same
-/// method at h/4 follows rk4's energy to 3 digits with no refusal over the same 17 steps of h.
+/// h/64), rises more than 1 J above its flat start within 20 steps (what is asserted; it
+/// passes 1 kJ soon after), while the same method at h/4 takes no retry and its energy falls
+/// monotonically over the same 17 steps of h (asserted; it also follows rk4's energy to 3
+/// digits there, which is not).
 /// (What grows is a buckling of the compressed cloth that the clamped Jacobian leaves to the
 /// explicit part of the method: docs/stability.md, bug 6.)
 #[test]

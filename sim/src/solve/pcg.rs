@@ -244,7 +244,21 @@ impl Pcg {
             }
             c.filter(&mut self.r);
             r_norm = dot(&self.r, &self.r).sqrt();
-            if curvature > 0.0 && curvature.is_finite() && r_norm <= wanted {
+            if !(curvature > 0.0 && curvature.is_finite()) {
+                // As CG's first iteration would end: x stays at zero, p = z keeps the
+                // direction of negative curvature for a caller that can use it (Newton).
+                x.fill(Vec3::zeros());
+                self.p.copy_from_slice(&self.z);
+                return SolveStats {
+                    iterations: 0,
+                    residual: 1.0,
+                    converged: false,
+                    at_rounding_floor: false,
+                    setup_seconds,
+                    negative_curvature: curvature.is_finite(),
+                };
+            }
+            if r_norm <= wanted {
                 return SolveStats {
                     iterations: 1,
                     residual: r_norm / b_norm,
@@ -279,6 +293,12 @@ impl Pcg {
         let mut iterations = 0;
         let mut negative_curvature = false;
         while r_norm > wanted && iterations < self.max_iterations {
+            if !floor_is_exact && r_norm <= NEAR_FLOOR * b_norm {
+                // The cheap floor grows with x, and from a zero guess it started at 0: near
+                // the floor, take it from the current x (and at least the b part of the
+                // exact one), so a tolerance below it stops there, not at the cap.
+                floor = rounding_floor(self.diag_max, x).max(16.0 * f64::EPSILON * b_norm);
+            }
             if r_norm <= floor {
                 if floor_is_exact {
                     break;
@@ -366,6 +386,9 @@ fn product(helper: Option<&mut Helper>, a: &BlockMatrix, x: &[Vec3], y: &mut [Ve
 
 /// An over-estimate of the rounding error of a residual b - A x: eps ||A|| ||x|| with
 /// ||A|| bounded by a few times the largest diagonal block.
+/// Below this relative residual the cheap rounding floor is taken again from the current x.
+const NEAR_FLOOR: f64 = 1e-8;
+
 fn rounding_floor(diag_max: f64, x: &[Vec3]) -> f64 {
     16.0 * f64::EPSILON * diag_max * dot(x, x).sqrt()
 }
@@ -374,4 +397,74 @@ fn rounding_floor(diag_max: f64, x: &[Vec3]) -> f64 {
 /// A residual below it is noise: no solver can do better for this right-hand side.
 pub fn exact_rounding_floor(a: &BlockMatrix, x: &[Vec3], b_norm: f64) -> f64 {
     4.0 * f64::EPSILON * (a.abs_mul_norm(x) + b_norm)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two particles without couplings, each block `d` times the identity.
+    fn diagonal(d: [f64; 2]) -> BlockMatrix {
+        let mut a = BlockMatrix::from_couplings(2, &[]);
+        for (i, di) in d.into_iter().enumerate() {
+            let s = a.diag_slot(i);
+            *a.block_mut(s) = Mat3::identity() * di;
+        }
+        a
+    }
+
+    #[test]
+    fn a_block_diagonal_system_is_solved_in_one_application() {
+        let a = diagonal([2.0, 4.0]);
+        let c = Constraints::new(2, &[]);
+        let mut pcg = Pcg::new(2, 1e-12, 100, Preconditioner::BlockJacobi);
+        let b = [Vec3::new(2.0, 4.0, 6.0), Vec3::new(4.0, 8.0, -4.0)];
+        let mut x = [Vec3::zeros(); 2];
+        let st = pcg.solve(&a, &b, &c, &mut x);
+        assert!(st.converged && st.iterations == 1, "{st:?}");
+        assert!((x[0] - Vec3::new(1.0, 2.0, 3.0)).norm() < 1e-14, "{x:?}");
+        assert!((x[1] - Vec3::new(1.0, 2.0, -1.0)).norm() < 1e-14, "{x:?}");
+    }
+
+    /// An indefinite block-diagonal A (a negative block): not converged, with the direction
+    /// of negative curvature kept, as CG's first iteration ends, even though z solves it.
+    #[test]
+    fn a_negative_block_is_reported_as_negative_curvature_not_solved() {
+        let a = diagonal([-2.0, -2.0]);
+        let c = Constraints::new(2, &[]);
+        let mut pcg = Pcg::new(2, 1e-6, 100, Preconditioner::BlockJacobi);
+        let b = [Vec3::new(1.0, 0.0, 0.0), Vec3::new(0.0, 1.0, 0.0)];
+        let mut x = [Vec3::zeros(); 2];
+        let st = pcg.solve(&a, &b, &c, &mut x);
+        assert!(!st.converged && st.negative_curvature, "{st:?}");
+        assert_eq!(x, [Vec3::zeros(); 2]);
+    }
+
+    /// From a zero guess a tolerance below the rounding floor stops at the floor, not at the
+    /// iteration cap (the cheap floor, 0 at x = 0, is taken again near the floor).
+    #[test]
+    fn a_tolerance_below_the_rounding_floor_stops_at_the_floor_from_zero() {
+        let n = 64;
+        let pairs: Vec<(u32, u32)> = (0..n as u32 - 1).map(|i| (i, i + 1)).collect();
+        let mut a = BlockMatrix::from_couplings(n, &pairs);
+        for i in 0..n {
+            let s = a.diag_slot(i);
+            *a.block_mut(s) = Mat3::identity() * 4.0;
+        }
+        for &(i, j) in &pairs {
+            for (p, q) in [(i, j), (j, i)] {
+                let s = a.slot(p, q).expect("a coupling");
+                *a.block_mut(s) = Mat3::identity() * -1.0;
+            }
+        }
+        let c = Constraints::new(n, &[]);
+        let mut pcg = Pcg::new(n, 1e-300, 10_000, Preconditioner::Jacobi);
+        let b: Vec<Vec3> = (0..n)
+            .map(|i| Vec3::new(1.0 + i as f64, -(i as f64).sqrt(), 0.5))
+            .collect();
+        let mut x = vec![Vec3::zeros(); n];
+        let st = pcg.solve(&a, &b, &c, &mut x);
+        assert!(st.at_rounding_floor, "{st:?}");
+        assert!(st.iterations < 1000, "ran to {} iterations", st.iterations);
+    }
 }
