@@ -469,3 +469,63 @@ fn the_viewer_on_host_b_drags_the_particle_on_host_a() {
         .expect("the release ends the drag on host A");
     drop(viewer);
 }
+
+/// The TCP ports a process listens on, from /proc: its sockets' inodes matched against the
+/// LISTEN entries (state 0A) of /proc/net/tcp and tcp6.
+fn listening_ports(pid: u32) -> Vec<u16> {
+    let inodes: Vec<String> = std::fs::read_dir(format!("/proc/{pid}/fd"))
+        .expect("the bridge's fds")
+        .flatten()
+        .filter_map(|e| std::fs::read_link(e.path()).ok())
+        .filter_map(|l| {
+            let l = l.to_string_lossy().into_owned();
+            l.strip_prefix("socket:[")
+                .and_then(|r| r.strip_suffix(']'))
+                .map(str::to_string)
+        })
+        .collect();
+    let mut ports = Vec::new();
+    for table in ["/proc/net/tcp", "/proc/net/tcp6"] {
+        for line in std::fs::read_to_string(table)
+            .unwrap_or_default()
+            .lines()
+            .skip(1)
+        {
+            let f: Vec<&str> = line.split_whitespace().collect();
+            if f.len() > 9 && f[3] == "0A" && inodes.iter().any(|i| i == f[9]) {
+                let port = f[1].rsplit(':').next().unwrap_or("0");
+                ports.push(u16::from_str_radix(port, 16).unwrap_or(0));
+            }
+        }
+    }
+    ports
+}
+
+/// A bridge listens only where it is told: the client side, given only `--connect`, has no
+/// listening socket (Zenoh's peer default would be a plain-TCP port on every interface,
+/// announced by gossip to whoever connects), and the server side only its `--listen` port.
+#[test]
+fn a_bridge_listens_only_where_it_is_told() {
+    let server = Server::with_scene("rlisten", &scene("spring-chain.toml"), &[]);
+    let b = domain("rlisten");
+    let port = free_port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let a = Bridge::start(
+        &server.ns,
+        None,
+        &["--side", "server", "--listen", &ep, "--insecure"],
+    );
+    let bb = Bridge::start(
+        &server.ns,
+        Some(&b),
+        &["--side", "client", "--connect", &ep, "--insecure"],
+    );
+    // Joined (so both sessions are fully up) before the sockets are read.
+    wait_remote_status(&b, &server.ns);
+    assert_eq!(listening_ports(a.pid()), vec![port], "the server side's");
+    assert_eq!(
+        listening_ports(bb.pid()),
+        Vec::<u16>::new(),
+        "the client side listens"
+    );
+}
