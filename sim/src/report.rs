@@ -64,18 +64,24 @@ pub struct StepReport {
 }
 
 impl StepReport {
-    /// Folds the report of a sub-step into this one.
-    pub fn absorb(&mut self, o: &StepReport) {
+    /// Adds the work of another attempt (its iterations and times), whatever became of it: a
+    /// retry, a substep, an attempt the error controller rejected.
+    pub fn add_work(&mut self, o: &StepReport) {
         self.iterations += o.iterations;
         self.newton_iterations += o.newton_iterations;
         self.line_search_cuts += o.line_search_cuts;
+        self.assemble_seconds += o.assemble_seconds;
+        self.solve_seconds += o.solve_seconds;
+        self.setup_seconds += o.setup_seconds;
+    }
+
+    /// Folds the report of a sub-step into this one.
+    pub fn absorb(&mut self, o: &StepReport) {
+        self.add_work(o);
         self.projected |= o.projected;
         self.residual = o.residual;
         self.converged &= o.converged;
         self.at_rounding_floor |= o.at_rounding_floor;
-        self.assemble_seconds += o.assemble_seconds;
-        self.solve_seconds += o.solve_seconds;
-        self.setup_seconds += o.setup_seconds;
         self.energy = o.energy;
         self.error_estimate += o.error_estimate;
         self.error_rejections += o.error_rejections;

@@ -240,12 +240,7 @@ impl Simulation {
                 self.integrator.forget();
                 let retry = self.attempt(retry_kind, self.dt / substeps as f64, substeps, direct);
                 report.retries += 1;
-                report.iterations += retry.iterations;
-                report.newton_iterations += retry.newton_iterations;
-                report.line_search_cuts += retry.line_search_cuts;
-                report.assemble_seconds += retry.assemble_seconds;
-                report.solve_seconds += retry.solve_seconds;
-                report.setup_seconds += retry.setup_seconds;
+                report.add_work(&retry);
                 report.residual = retry.residual;
                 report.error_estimate = retry.error_estimate;
                 report.converged = retry.converged;
@@ -418,20 +413,12 @@ impl Simulation {
             }
             if done {
                 report.error_rejections = rejections;
-                report.iterations += spent.iterations;
-                report.newton_iterations += spent.newton_iterations;
-                report.assemble_seconds += spent.assemble_seconds;
-                report.solve_seconds += spent.solve_seconds;
-                report.setup_seconds += spent.setup_seconds;
+                report.add_work(&spent);
                 return report;
             }
             // Rejected for accuracy: a smaller h.
             rejections += 1;
-            spent.iterations += report.iterations;
-            spent.newton_iterations += report.newton_iterations;
-            spent.assemble_seconds += report.assemble_seconds;
-            spent.solve_seconds += report.solve_seconds;
-            spent.setup_seconds += report.setup_seconds;
+            spent.add_work(&report);
         }
     }
 
@@ -524,11 +511,7 @@ impl Simulation {
                 total.absorb(&r);
             } else {
                 total.error_rejections += 1;
-                total.iterations += r.iterations;
-                total.newton_iterations += r.newton_iterations;
-                total.assemble_seconds += r.assemble_seconds;
-                total.solve_seconds += r.solve_seconds;
-                total.setup_seconds += r.setup_seconds;
+                total.add_work(&r);
             }
             if attempts >= max_attempts {
                 break;
