@@ -128,18 +128,45 @@ fn drag_reaches_the_server(domain: &str, ns: &str, c: &mut Client) {
     assert!(s.particles[0].velocity[0] > 0.0);
 }
 
-#[test]
-fn mutual_tls_lets_the_right_certificate_in_and_refuses_another() {
+/// A server with one free particle, a directory for certificates, the lab's authority and
+/// host A's certificate (for the server's bridge), which each test starts from.
+struct Lab {
+    server: Server,
+    dir: PathBuf,
+    ca: CertifiedIssuer<'static, KeyPair>,
+    ca_path: PathBuf,
+    a_pki: Pki,
+}
+
+fn lab(tag: &str) -> Lab {
     let server = Server::with_scene(
-        "rtls",
-        &scene_file(&namespace("rtls-scene"), &free_particles(1)),
+        tag,
+        &scene_file(&namespace(&format!("{tag}-scene")), &free_particles(1)),
         &[],
     );
     let dir = std::env::temp_dir().join(format!("keel-test-pki-{}", server.ns));
     std::fs::create_dir_all(&dir).unwrap();
     let (ca, ca_path) = authority(&dir, "lab");
-    let (other_ca, other_path) = authority(&dir, "other");
     let a_pki = host_cert(&dir, "a", &ca, &ca_path);
+    Lab {
+        server,
+        dir,
+        ca,
+        ca_path,
+        a_pki,
+    }
+}
+
+#[test]
+fn mutual_tls_lets_the_right_certificate_in_and_refuses_another() {
+    let Lab {
+        server,
+        dir,
+        ca,
+        ca_path,
+        a_pki,
+    } = lab("rtls");
+    let (other_ca, other_path) = authority(&dir, "other");
     let b_pki = host_cert(&dir, "b", &ca, &ca_path);
     // An intruder trusts the lab's CA but holds a certificate of another authority.
     let mut intruder = host_cert(&dir, "intruder", &other_ca, &other_path);
@@ -195,15 +222,13 @@ fn mutual_tls_lets_the_right_certificate_in_and_refuses_another() {
 /// but no say over the server, and the one not named nothing at all.
 #[test]
 fn access_control_gives_each_named_host_its_share_and_the_others_nothing() {
-    let server = Server::with_scene(
-        "racl",
-        &scene_file(&namespace("racl-scene"), &free_particles(1)),
-        &[],
-    );
-    let dir = std::env::temp_dir().join(format!("keel-test-pki-{}", server.ns));
-    std::fs::create_dir_all(&dir).unwrap();
-    let (ca, ca_path) = authority(&dir, "lab");
-    let a_pki = host_cert(&dir, "a", &ca, &ca_path);
+    let Lab {
+        server,
+        dir,
+        ca,
+        ca_path,
+        a_pki,
+    } = lab("racl");
     let port = free_port();
     let listen = format!("tls/127.0.0.1:{port}");
     let connect = format!("tls/localhost:{port}");
