@@ -5,7 +5,6 @@ use std::path::PathBuf;
 
 use serde_json::json;
 
-use keel_sim::adapt::Controller;
 use keel_sim::scene::load_scene;
 use keel_sim::{Simulation, StepReport};
 
@@ -42,6 +41,11 @@ pub struct SimulateArgs {
     /// The error estimate's absolute tolerance, m and m/s (overrides integrator.atol).
     #[arg(long)]
     pub atol: Option<f64>,
+    /// How each step's error is estimated (overrides integrator.estimate): embedded, or
+    /// doubling (rk4, ros34pw2, rodas4: two kept half steps and Richardson's estimate of
+    /// their own error, 1.5x the work).
+    #[arg(long, value_name = "embedded|doubling")]
+    pub estimate: Option<String>,
     /// Adaptive stepping (sets integrator.adaptive = true): a PI controller picks each h to
     /// keep the error estimate at or below 1; --dt is the first h, --steps counts accepted
     /// steps, --duration ends exactly at T.
@@ -61,13 +65,17 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), String> {
     if args.every == 0 {
         return Err("--every must be >= 1".into());
     }
-    // --rtol, --atol and --adaptive are overrides like --set, after the scene's own.
+    // --rtol, --atol, --estimate and --adaptive are overrides like --set, after the scene's
+    // own (a bad --estimate is refused by the scene, naming integrator.estimate).
     let mut sets = args.sets.clone();
     if let Some(r) = args.rtol {
         sets.push(format!("integrator.rtol={r:?}"));
     }
     if let Some(a) = args.atol {
         sets.push(format!("integrator.atol={a:?}"));
+    }
+    if let Some(e) = &args.estimate {
+        sets.push(format!("integrator.estimate={e}"));
     }
     if args.adaptive {
         sets.push("integrator.adaptive=true".into());
@@ -154,7 +162,7 @@ fn simulate_adaptive(
     mut sim: Simulation,
     duration: Option<f64>,
 ) -> Result<(), String> {
-    let mut controller = Controller::new(sim.integrator(), sim.dt());
+    let mut controller = sim.controller(sim.dt());
     let mut out = open_output(args, &sim)?;
     let io_err = |e: io::Error| format!("writing output: {e}");
     let max_steps = match (args.steps, duration) {

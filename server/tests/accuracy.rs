@@ -115,3 +115,51 @@ fn a_negative_tolerance_is_an_error_naming_the_field() {
         assert!(!ok && err.contains(field), "{flag}: {err}");
     }
 }
+
+/// `--estimate doubling`: rk4's step of h is two kept steps of h/2 (the records are those of
+/// a run at h/2, every other one), and its estimate is of that solution's own error, well
+/// below the embedded companion's (6x and more above rk4's error); a bad value is an error
+/// naming the field.
+#[test]
+fn step_doubling_keeps_the_half_steps_and_estimates_their_error() {
+    let run = |args: &[&str]| {
+        let (ok, records, err) = simulate(args);
+        assert!(ok, "{args:?}: {err}");
+        records
+    };
+    let doubled = run(&[
+        "--integrator",
+        "rk4",
+        "--dt",
+        "0.01",
+        "--steps",
+        "10",
+        "--estimate",
+        "doubling",
+    ]);
+    let halves = run(&[
+        "--integrator",
+        "rk4",
+        "--dt",
+        "0.005",
+        "--steps",
+        "20",
+        "--every",
+        "2",
+    ]);
+    let embedded = run(&["--integrator", "rk4", "--dt", "0.01", "--steps", "10"]);
+    assert_eq!(doubled.len(), 11);
+    assert_eq!(halves.len(), 11);
+    for ((d, h), e) in doubled.iter().zip(&halves).zip(&embedded).skip(1) {
+        for key in ["positions", "velocities"] {
+            assert!(d[key].is_array(), "no {key} in {d}");
+            assert_eq!(d[key], h[key], "{d} vs {h}");
+        }
+        let (td, th) = (d["t"].as_f64().unwrap(), h["t"].as_f64().unwrap());
+        assert!((td - th).abs() < 1e-12, "t {td} vs {th}");
+        let (ed, ee) = (estimate(d), estimate(e));
+        assert!(ed > 0.0 && ed * 3.0 < ee, "doubling {ed}, embedded {ee}");
+    }
+    let (ok, _, err) = simulate(&["--estimate", "richardson", "--steps", "1"]);
+    assert!(!ok && err.contains("integrator.estimate"), "{err}");
+}

@@ -4,8 +4,9 @@
 //! scaled by `integrator.atol` and `rtol`: `StepReport::error_estimate`) is at most 1 is
 //! accepted, and the next h is
 //!   h_next = h SAFETY err^(-BETA1/k) err_prev^(BETA2/k),  clamped to [MIN_FACTOR, MAX_FACTOR] h,
-//! with k = q + 1, q the order of the estimate ([`IntegratorKind::estimate_order`]), err_prev
-//! the previous accepted step's estimate (at least ERR_PREV_FLOOR). This is Gustafsson's PI
+//! with k = q + 1, q the order of the estimate ([`IntegratorKind::estimate_order_with`]; with
+//! step doubling the method's own order), err_prev the previous accepted step's estimate (at
+//! least ERR_PREV_FLOOR). This is Gustafsson's PI
 //! controller (K. Gustafsson, "Control theoretic techniques for stepsize selection in explicit
 //! Runge-Kutta methods", ACM TOMS 17 (1991) 533-554; Hairer & Wanner, Solving ODEs II, 2nd ed.,
 //! IV.8 "Step size control") with the constants of Hairer and Wanner's codes and of
@@ -18,7 +19,7 @@
 //! (`StepReport::at_min_dt`), so a run cannot grind to a halt. bdf2 takes its variable-step
 //! form after a change of h and may grow h by at most 2x a step (its zero-stable range).
 
-use super::integrate::BDF2_MAX_RATIO;
+use super::integrate::{Estimate, BDF2_MAX_RATIO};
 use super::IntegratorKind;
 
 /// Safety factor on the predicted optimal h.
@@ -49,12 +50,18 @@ pub struct Controller {
 }
 
 impl Controller {
-    /// A controller for `kind` starting with the step `h0`.
+    /// A controller for `kind` with its embedded estimate, starting with the step `h0`.
     pub fn new(kind: IntegratorKind, h0: f64) -> Controller {
+        Controller::for_estimate(kind, Estimate::Embedded, h0)
+    }
+
+    /// A controller for `kind` with the error estimate `estimate` (whose order sets k),
+    /// starting with the step `h0`.
+    pub fn for_estimate(kind: IntegratorKind, estimate: Estimate, h0: f64) -> Controller {
         Controller {
             h: h0,
             h_min: h0 * MIN_DT_RATIO,
-            k: f64::from(kind.estimate_order() + 1),
+            k: f64::from(kind.estimate_order_with(estimate) + 1),
             max_factor: if kind == IntegratorKind::Bdf2 {
                 BDF2_MAX_RATIO
             } else {

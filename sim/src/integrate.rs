@@ -78,6 +78,17 @@
 //! companion is of higher order for the Euler methods and bdf2 (the estimate is their local
 //! error to leading order), of lower order for rk4 and the Rosenbrock methods (the estimate
 //! is the companion's error, above theirs). sim/tests/accuracy.rs measures both.
+//!
+//! For those three the scene may ask for step doubling instead (`integrator.estimate =
+//! "doubling"`, [`Estimate::Doubling`], `Integrator::doubled`): the step of h is taken as two
+//! steps of h/2 (the kept solution) and once whole, and the kept solution's own error is
+//! estimated by Richardson's formula, (y_halves - y_whole) / (2^p - 1), p the method's order
+//! (Hairer, Norsett & Wanner I, II.4, "Richardson extrapolation"). The estimate is then of
+//! the state handed on, to leading order (not an upper bound of it), at 1.5 times the work
+//! of the two half steps: three steps, each with its own assembly and setup. Limit cases: a
+//! whole step that blows up while the halves do not gives the largest finite estimate
+//! (f64::MAX: far above any tolerance, and never a NaN in a published header); the Euler
+//! methods and bdf2 keep their estimate, which is already of their own error.
 
 use std::time::Instant;
 
@@ -160,6 +171,25 @@ impl IntegratorKind {
         }
     }
 
+    /// Whether `integrator.estimate = "doubling"` changes this method's estimate: the
+    /// methods whose embedded companion is of lower order than they are.
+    pub fn doubles(self) -> bool {
+        matches!(
+            self,
+            IntegratorKind::Rk4 | IntegratorKind::Ros34pw2 | IntegratorKind::Rodas4
+        )
+    }
+
+    /// The order of the error estimate under `estimate`: with step doubling, that of the
+    /// method's own local error (the estimate is O(h^(p+1))).
+    pub fn estimate_order_with(self, estimate: Estimate) -> u32 {
+        if estimate == Estimate::Doubling && self.doubles() {
+            self.order()
+        } else {
+            self.estimate_order()
+        }
+    }
+
     /// A Rosenbrock method: linearly implicit, every stage a solve with one matrix.
     pub fn is_rosenbrock(self) -> bool {
         matches!(self, IntegratorKind::Ros34pw2 | IntegratorKind::Rodas4)
@@ -233,6 +263,30 @@ impl Default for Tolerances {
         Tolerances {
             atol: 1e-6,
             rtol: 1e-3,
+        }
+    }
+}
+
+/// How a step's error is estimated (scene key `integrator.estimate`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, Hash)]
+#[serde(rename_all = "kebab-case")]
+pub enum Estimate {
+    /// The method's own companion (see the module header): no extra step. For rk4 and the
+    /// Rosenbrock methods it is the error of their lower-order companion, an upper bound of
+    /// theirs (6-19x above it at the study's steps).
+    #[default]
+    Embedded,
+    /// Step doubling for rk4, ros34pw2 and rodas4: two half steps kept, one whole step for
+    /// the estimate, Richardson's formula; about 1.5x the work of the half steps. The other
+    /// methods keep their embedded estimate.
+    Doubling,
+}
+
+impl Estimate {
+    pub fn name(self) -> &'static str {
+        match self {
+            Estimate::Embedded => "embedded",
+            Estimate::Doubling => "doubling",
         }
     }
 }
@@ -507,6 +561,8 @@ pub struct Integrator {
     pub newton: NewtonSettings,
     /// What the error estimate is scaled by.
     pub tolerances: Tolerances,
+    /// How it is formed (embedded or step doubling).
+    pub estimate: Estimate,
     /// The estimated local error of the last step, positions and velocities (filtered).
     ex: Vec<Vec3>,
     ev: Vec<Vec3>,
@@ -534,6 +590,11 @@ pub struct Integrator {
     /// This step's h / h_prev when it is a BDF2 step (None: backward Euler).
     bdf2_ratio: Option<f64>,
     stage: State,
+    /// Step doubling's start (x, v) and its whole step's result.
+    x_start: Vec<Vec3>,
+    v_start: Vec<Vec3>,
+    x_whole: Vec<Vec3>,
+    v_whole: Vec<Vec3>,
     /// RK4's stages, or a Rosenbrock method's transformed stages (ux, uv).
     kx: [Vec<Vec3>; MAX_STAGES],
     kv: [Vec<Vec3>; MAX_STAGES],
@@ -549,6 +610,7 @@ impl Integrator {
             kind,
             newton,
             tolerances: Tolerances::default(),
+            estimate: Estimate::Embedded,
             ex: z()?,
             ev: z()?,
             a0: z()?,
@@ -574,6 +636,10 @@ impl Integrator {
                 v: z()?,
                 mass: try_filled(n, 0.0, "the integrator's masses")?,
             },
+            x_start: z()?,
+            v_start: z()?,
+            x_whole: z()?,
+            v_whole: z()?,
             kx: [z()?, z()?, z()?, z()?, z()?, z()?],
             kv: [z()?, z()?, z()?, z()?, z()?, z()?],
         })
@@ -623,7 +689,26 @@ impl Integrator {
         s: &mut State,
         h: f64,
     ) -> StepReport {
-        let mut report = match kind {
+        if self.estimate == Estimate::Doubling && kind.doubles() {
+            return self.doubled(kind, m, solver, matrix, s, h);
+        }
+        let mut report = self.plain(kind, m, solver, matrix, s, h);
+        report.error_estimate = self.error_norm(m, s);
+        report
+    }
+
+    /// One step of `kind`, leaving its embedded estimate's error vector in (ex, ev) and its
+    /// start in (x0, v0), the norm not yet taken.
+    fn plain(
+        &mut self,
+        kind: IntegratorKind,
+        m: &Model,
+        solver: &mut LinearSolver,
+        matrix: &mut BlockMatrix,
+        s: &mut State,
+        h: f64,
+    ) -> StepReport {
+        match kind {
             IntegratorKind::ExplicitEuler => self.explicit_euler(m, s, h, false),
             IntegratorKind::SymplecticEuler => self.explicit_euler(m, s, h, true),
             IntegratorKind::Rk4 => self.rk4(m, s, h),
@@ -635,8 +720,51 @@ impl Integrator {
                 self.rosenbrock(&t, m, solver, matrix, s, h)
             }
             IntegratorKind::Rodas4 => self.rosenbrock(&RODAS4, m, solver, matrix, s, h),
-        };
-        report.error_estimate = self.error_norm(m, s);
+        }
+    }
+
+    /// A step of h by step doubling (`integrator.estimate = "doubling"`): the whole step from
+    /// y0 (kept aside), then two steps of h/2 from y0, which are kept; the estimate of their
+    /// error is (y_halves - y_whole) / (2^p - 1), Richardson's formula for a method of order
+    /// p: with local errors C h^(p+1), the halves err by 2 C (h/2)^(p+1) to leading order and
+    /// the whole step by C h^(p+1), and their difference is (2^p - 1) times the former. The
+    /// report is the halves' (as substeps), with the whole step's work added.
+    fn doubled(
+        &mut self,
+        kind: IntegratorKind,
+        m: &Model,
+        solver: &mut LinearSolver,
+        matrix: &mut BlockMatrix,
+        s: &mut State,
+        h: f64,
+    ) -> StepReport {
+        self.x_start.copy_from_slice(&s.x);
+        self.v_start.copy_from_slice(&s.v);
+        let whole = self.plain(kind, m, solver, matrix, s, h);
+        self.x_whole.copy_from_slice(&s.x);
+        self.v_whole.copy_from_slice(&s.v);
+        s.x.copy_from_slice(&self.x_start);
+        s.v.copy_from_slice(&self.v_start);
+        let mut report = self.plain(kind, m, solver, matrix, s, 0.5 * h);
+        if s.is_finite() {
+            let second = self.plain(kind, m, solver, matrix, s, 0.5 * h);
+            report.absorb(&second);
+        } else {
+            report.converged = false;
+        }
+        report.add_work(&whole);
+        let c = 1.0 / (2f64.powi(kind.order() as i32) - 1.0);
+        for i in 0..s.len() {
+            self.ex[i] = (s.x[i] - self.x_whole[i]) * c;
+            self.ev[i] = (s.v[i] - self.v_whole[i]) * c;
+        }
+        m.constraints.filter(&mut self.ex);
+        m.constraints.filter(&mut self.ev);
+        // The norm's scales are taken over the step's start and end.
+        self.x0.copy_from_slice(&self.x_start);
+        self.v0.copy_from_slice(&self.v_start);
+        let e = self.error_norm(m, s);
+        report.error_estimate = if e.is_finite() { e } else { f64::MAX };
         report
     }
 

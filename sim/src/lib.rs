@@ -22,7 +22,7 @@ pub mod solve;
 pub mod state;
 
 pub use guard::Stall;
-pub use integrate::{IntegratorKind, Tolerances};
+pub use integrate::{Estimate, IntegratorKind, Tolerances};
 pub use report::StepReport;
 pub use scene::{Scene, SceneError};
 pub use simulation::Simulation;

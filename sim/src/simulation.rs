@@ -5,7 +5,7 @@ use super::adapt::Controller;
 use super::constraints::Constraints;
 use super::effects::{ConstantForce, Effect, EffectSet, MouseSpring, Rates};
 use super::guard::{judge, EnergyWatch, GuardSpec, Stall, StepStart, Verdict};
-use super::integrate::{Integrator, IntegratorKind, Model, NewtonSettings, Tolerances};
+use super::integrate::{Estimate, Integrator, IntegratorKind, Model, NewtonSettings, Tolerances};
 use super::matrix::BlockMatrix;
 use super::scene::{Blueprint, Scene, SceneError, SolverKind};
 use super::solve::{Cholesky, LinearSolver, Multigrid, Pcg, Preconditioner};
@@ -137,6 +137,7 @@ impl Simulation {
             atol: stepping.atol,
             rtol: stepping.rtol,
         };
+        integrator.estimate = stepping.estimate;
         let rates = effects.rates(&state);
         let watch = start_watch(&effects, &state, rates);
         let limit = integrator.kind.stable_step(rates.stiffness, rates.damping);
@@ -530,6 +531,17 @@ impl Simulation {
     /// (e.g. the exact solution there, to measure its local error).
     pub fn set_history(&mut self, prev: &State, h_prev: f64) {
         self.integrator.set_history(prev, h_prev);
+    }
+
+    /// How the steps' error is estimated (`integrator.estimate`).
+    pub fn estimate(&self) -> Estimate {
+        self.integrator.estimate
+    }
+
+    /// A step-size controller for this simulation's integrator and estimate, starting at
+    /// `h0` (the exponents follow the estimate's order: see [`crate::adapt`]).
+    pub fn controller(&self, h0: f64) -> Controller {
+        Controller::for_estimate(self.integrator.kind, self.integrator.estimate, h0)
     }
 
     /// The error estimate's tolerances (`integrator.atol`, `integrator.rtol`).

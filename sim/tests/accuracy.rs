@@ -7,7 +7,7 @@
 mod common;
 
 use keel_sim::adapt::Controller;
-use keel_sim::{IntegratorKind, Simulation, State, Tolerances};
+use keel_sim::{Estimate, IntegratorKind, Simulation, State, Tolerances};
 
 #[derive(Clone, Copy, Debug)]
 enum Problem {
@@ -88,7 +88,19 @@ fn one_step(p: Problem, kind: IntegratorKind, h: f64, t0: f64) -> (f64, f64) {
 
 /// [`one_step`], BDF2's history `h_prev` back.
 fn one_step_after(p: Problem, kind: IntegratorKind, h: f64, h_prev: f64, t0: f64) -> (f64, f64) {
-    let mut sim = p.sim(kind, h, &[]);
+    one_step_with(p, kind, h, h_prev, t0, &[])
+}
+
+/// [`one_step_after`] with more scene overrides.
+fn one_step_with(
+    p: Problem,
+    kind: IntegratorKind,
+    h: f64,
+    h_prev: f64,
+    t0: f64,
+    extra: &[&str],
+) -> (f64, f64) {
+    let mut sim = p.sim(kind, h, extra);
     let start = p.state_at(&sim, t0);
     sim.set_motion(&start).unwrap();
     if kind == IntegratorKind::Bdf2 {
@@ -205,6 +217,56 @@ fn the_embedded_estimate_bounds_the_local_error_of_rk4_and_the_rosenbrock_method
     }
 }
 
+/// With `integrator.estimate = "doubling"` rk4 and the Rosenbrock methods estimate the
+/// error of the solution they keep (two steps of h/2), by Richardson's formula: the
+/// estimate is that solution's exact local error to leading order, within 25% at h w = 0.1
+/// and 0.05 (the embedded estimate is 6-80x above it there, the test above).
+#[test]
+fn step_doubling_estimates_the_kept_solutions_own_error() {
+    for p in Problem::ALL {
+        for kind in EMBEDDED_LOWER {
+            for h in [1e-2, 5e-3] {
+                let (est, truth) =
+                    one_step_with(p, kind, h, h, 0.13, &["integrator.estimate=doubling"]);
+                let ratio = est / truth;
+                eprintln!("{p:?} {kind:?} doubling h = {h}: estimate {est:.4e}, exact {truth:.4e}, ratio {ratio:.3}");
+                assert!(
+                    (0.8..=1.25).contains(&ratio),
+                    "{p:?} {kind:?} h = {h}: estimate {est:e}, exact local error {truth:e}"
+                );
+            }
+        }
+    }
+}
+
+/// The state a doubled step keeps is bit for bit that of two plain steps of h/2, and the
+/// estimate's order is the method's own (the controller's exponent follows it).
+#[test]
+fn a_doubled_step_keeps_two_half_steps() {
+    for kind in EMBEDDED_LOWER {
+        let p = Problem::Damped;
+        let h = 1e-2;
+        let mut doubled = p.sim(kind, h, &["integrator.estimate=doubling"]);
+        let mut halves = p.sim(kind, h / 2.0, &[]);
+        for _ in 0..20 {
+            let r = doubled.step();
+            assert!(!r.rejected && r.converged, "{kind:?}: {r:?}");
+            halves.step();
+            halves.step();
+            assert_eq!(doubled.state().x, halves.state().x, "{kind:?}");
+            assert_eq!(doubled.state().v, halves.state().v, "{kind:?}");
+        }
+        assert_eq!(kind.estimate_order_with(Estimate::Doubling), kind.order());
+    }
+    // The others keep their own estimate.
+    for kind in OWN {
+        assert_eq!(
+            kind.estimate_order_with(Estimate::Doubling),
+            kind.estimate_order()
+        );
+    }
+}
+
 /// The global error at T = 1 s of `kind` at a fixed h: |y(T) - y_exact(T)|.
 fn global_error(p: Problem, kind: IntegratorKind, h: f64, t_end: f64) -> f64 {
     let mut sim = p.sim(kind, h, &[]);
@@ -254,11 +316,12 @@ fn the_rosenbrock_methods_converge_at_their_order() {
 }
 
 /// Adaptive runs to T = 1 s exactly with rtol = atol = tol: (global error at T, steps).
-fn adaptive_run(p: Problem, kind: IntegratorKind, tol: f64) -> (f64, u64) {
+fn adaptive_run(p: Problem, kind: IntegratorKind, tol: f64, estimate: Estimate) -> (f64, u64) {
     let r = format!("integrator.rtol={tol:?}");
     let a = format!("integrator.atol={tol:?}");
-    let mut sim = p.sim(kind, 1e-3, &[&r, &a, "integrator.adaptive=true"]);
-    let mut c = Controller::new(kind, sim.dt());
+    let e = format!("integrator.estimate={}", estimate.name());
+    let mut sim = p.sim(kind, 1e-3, &[&r, &a, &e, "integrator.adaptive=true"]);
+    let mut c = sim.controller(sim.dt());
     let t_end = 1.0;
     while sim.time() < t_end * (1.0 - 1e-12) {
         let rep = sim.step_adaptive(&mut c, t_end - sim.time());
@@ -279,26 +342,35 @@ fn adaptive_run(p: Problem, kind: IntegratorKind, tol: f64) -> (f64, u64) {
 /// 10^(p/(q+1)) for a method of order p whose estimate is of order q (the controller holds the
 /// local error estimate, O(h^(q+1)), at the tolerance, and the global error is O(h^p)): 10x
 /// for rk4 and rodas4 (4/4) and ros34pw2 (3/3), 10^(2/3) = 4.6x for bdf2 (variable-step, 2/2);
-/// for the first-order methods sqrt(10) = 3.16x, so there the test asks for 2.5x to 4x.
+/// for the first-order methods sqrt(10) = 3.16x, so there the test asks for 2.5x to 4x. With
+/// step doubling (rk4, ros34pw2, rodas4) the estimate is of order p: 10^(p/(p+1)), 6.3x and
+/// 5.6x.
 #[test]
 fn a_tenfold_tolerance_moves_the_global_error_3x_to_30x() {
-    for p in [Problem::Oscillator, Problem::Damped] {
-        for kind in IntegratorKind::ALL {
+    let runs = IntegratorKind::ALL
+        .into_iter()
+        .map(|k| (k, Estimate::Embedded))
+        .chain(EMBEDDED_LOWER.into_iter().map(|k| (k, Estimate::Doubling)));
+    for (kind, estimate) in runs {
+        for p in [Problem::Oscillator, Problem::Damped] {
             let tols = [1e-4, 1e-5, 1e-6];
-            let runs: Vec<(f64, u64)> = tols.iter().map(|&t| adaptive_run(p, kind, t)).collect();
-            let window = match kind.estimate_order() {
+            let runs: Vec<(f64, u64)> = tols
+                .iter()
+                .map(|&t| adaptive_run(p, kind, t, estimate))
+                .collect();
+            let window = match kind.estimate_order_with(estimate) {
                 1 => 2.5..=4.0,
                 _ => 3.0..=30.0,
             };
             for k in 1..tols.len() {
                 let ratio = runs[k - 1].0 / runs[k].0;
                 eprintln!(
-                    "{p:?} {kind:?}: tol {:e} -> {:e}: error {:.3e} -> {:.3e} ({ratio:.2}x), steps {} -> {}",
+                    "{p:?} {kind:?} {estimate:?}: tol {:e} -> {:e}: error {:.3e} -> {:.3e} ({ratio:.2}x), steps {} -> {}",
                     tols[k - 1], tols[k], runs[k - 1].0, runs[k].0, runs[k - 1].1, runs[k].1
                 );
                 assert!(
                     window.contains(&ratio),
-                    "{p:?} {kind:?}: tol {:e} -> {:e} changed the error by {ratio}x, not {window:?}",
+                    "{p:?} {kind:?} {estimate:?}: tol {:e} -> {:e} changed the error by {ratio}x, not {window:?}",
                     tols[k - 1],
                     tols[k]
                 );
@@ -314,6 +386,7 @@ fn bad_tolerances_are_refused_naming_the_field() {
         ("integrator.atol=-1e-6", "integrator.atol"),
         ("integrator.atol=0.0", "integrator.atol"),
         ("integrator.rtol=-0.1", "integrator.rtol"),
+        ("integrator.estimate=richardson", "integrator.estimate"),
     ] {
         let err = keel_sim::Scene::from_file(path.as_ref())
             .and_then(|s| s.with_overrides(&[set.to_string()]))

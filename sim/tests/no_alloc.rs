@@ -3,7 +3,6 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use keel_sim::adapt::Controller;
 use keel_sim::effects::{ConstantForce, MouseSpring};
 use keel_sim::{IntegratorKind, Scene, Vec3};
 
@@ -172,16 +171,27 @@ fn steady_state_steps_do_not_allocate() {
             "{name} {sets:?}: {fewest} allocations in 20 steps"
         );
     }
-    // Adaptive steps (the controller, its rejections) of every method with an estimate.
-    for kind in IntegratorKind::ALL {
+    // Adaptive steps (the controller, its rejections) of every method with an estimate,
+    // and of those with step doubling (`integrator.estimate`) with it.
+    let runs = IntegratorKind::ALL
+        .into_iter()
+        .map(|k| (k, "embedded"))
+        .chain(
+            IntegratorKind::ALL
+                .into_iter()
+                .filter(|k| k.doubles())
+                .map(|k| (k, "doubling")),
+        );
+    for (kind, estimate) in runs {
         let m = format!("integrator.method={}", kind.name());
+        let e = format!("integrator.estimate={estimate}");
         let mut sim = scene(
             "spring-chain",
-            &[&m, "integrator.dt=0.001", "integrator.rtol=1e-4"],
+            &[&m, &e, "integrator.dt=0.001", "integrator.rtol=1e-4"],
         )
         .build()
         .unwrap();
-        let mut c = Controller::new(kind, sim.dt());
+        let mut c = sim.controller(sim.dt());
         for _ in 0..3 {
             sim.step_adaptive(&mut c, f64::INFINITY);
         }
@@ -196,11 +206,11 @@ fn steady_state_steps_do_not_allocate() {
         let (_, rejected) = c.counts();
         assert_eq!(
             fewest, 0,
-            "adaptive {kind:?} ({rejected} rejections): {fewest} allocations in 20 steps"
+            "adaptive {kind:?} {estimate} ({rejected} rejections): {fewest} allocations in 20 steps"
         );
         // The server's budgeted tick (runtime.step_budget): adaptive substeps within a count
         // of attempts, some forced by it.
-        let mut c = Controller::new(kind, sim.dt());
+        let mut c = sim.controller(sim.dt());
         let mut fewest = usize::MAX;
         for _ in 0..3 {
             let before = ALLOCS.load(Ordering::Relaxed);
@@ -211,7 +221,7 @@ fn steady_state_steps_do_not_allocate() {
         }
         assert_eq!(
             fewest, 0,
-            "budgeted tick {kind:?}: {fewest} allocations in 10 ticks"
+            "budgeted tick {kind:?} {estimate}: {fewest} allocations in 10 ticks"
         );
     }
 }

@@ -4,9 +4,11 @@
 //! norm of the true local error y1 - y(t0 + h) with the same scales (atol = 1e-6, rtol =
 //! 1e-3, sc = atol + rtol max(|y0|, |y1|), over the free coordinates), for h = T / n,
 //! n in [`STEPS`], and t0 at [`STARTS`] points of [h, T - h]. Samples whose true error is at
-//! the rounding level (norm below [`FLOOR`]) are left out.
+//! the rounding level (norm below [`FLOOR`]) are left out. Every method is checked with
+//! its embedded estimate, and rk4, ros34pw2 and rodas4 also with step doubling
+//! (`integrator.estimate = "doubling"`: the step of h is then two kept steps of h/2).
 
-use keel_sim::{IntegratorKind, Simulation, State};
+use keel_sim::{Estimate, IntegratorKind, Simulation, State};
 
 use super::problems::{exact_state, Problem, Reference};
 use super::sweep::{configured, TIGHT};
@@ -19,6 +21,7 @@ const RTOL: f64 = 1e-3;
 
 pub struct Check {
     pub method: IntegratorKind,
+    pub estimate: Estimate,
     pub samples: usize,
     /// Estimated over true local error.
     pub median: f64,
@@ -71,7 +74,16 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
 /// The check of every method over the smooth problems with a closed form.
 pub fn check(problems: &[Problem]) -> Result<Vec<Check>, String> {
     let mut out = Vec::new();
-    for method in IntegratorKind::ALL {
+    let runs = IntegratorKind::ALL
+        .into_iter()
+        .map(|k| (k, Estimate::Embedded))
+        .chain(
+            IntegratorKind::ALL
+                .into_iter()
+                .filter(|k| k.doubles())
+                .map(|k| (k, Estimate::Doubling)),
+        );
+    for (method, estimate) in runs {
         let mut ratios = Vec::new();
         for p in problems.iter().filter(|p| p.smooth) {
             let Reference::Exact(f) = p.reference else {
@@ -84,6 +96,7 @@ pub fn check(problems: &[Problem]) -> Result<Vec<Check>, String> {
                     .with_overrides(&[
                         format!("integrator.rtol={RTOL:?}"),
                         format!("integrator.atol={ATOL:?}"),
+                        format!("integrator.estimate={}", estimate.name()),
                     ])
                     .map_err(|e| e.to_string())?;
                 let mut sim = Simulation::new(scene).map_err(|e| e.to_string())?;
@@ -111,6 +124,7 @@ pub fn check(problems: &[Problem]) -> Result<Vec<Check>, String> {
         ratios.sort_by(f64::total_cmp);
         out.push(Check {
             method,
+            estimate,
             samples: ratios.len(),
             median: quantile(&ratios, 0.5),
             p05: quantile(&ratios, 0.05),

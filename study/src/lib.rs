@@ -32,12 +32,18 @@ pub enum StudyCommand {
     /// with diffsol as a peer; writes results.csv, report.md and work-precision.svg.
     Accuracy(AccuracyArgs),
     /// The stiff cloth (32 x 32, stretch 1e4 N/m): a reduced set of implicit and explicit
-    /// runs against an adaptive rodas4 reference, the cheapest of each kind at error 1e-2
-    /// and 1e-4 (see `stiff_cloth`); prints its findings, writes the runs as CSV.
+    /// runs against an rk4 reference far inside its stability limit, the cheapest of each
+    /// kind at error 1e-2 and 1e-4 (see `stiff_cloth`); prints its findings, writes the runs
+    /// as CSV.
     StiffCloth {
         #[arg(long, default_value = "stiff-cloth.csv")]
         out: PathBuf,
     },
+    /// The estimator check alone (the `accuracy` study's section of that name, seconds):
+    /// every method's estimate against its true local error on the problems with a closed
+    /// form, embedded and, for rk4 and the Rosenbrock methods, with step doubling; prints
+    /// the table.
+    Estimator,
 }
 
 #[derive(Debug, clap::Args)]
@@ -74,6 +80,23 @@ pub fn study(command: &StudyCommand) -> Result<(), String> {
             Ok(())
         }
         StudyCommand::StiffCloth { out } => stiff_cloth::study(out),
+        StudyCommand::Estimator => {
+            let checks = estimator::check(&problems::problems(false)?)?;
+            println!("| method | estimate | samples | estimated / true: median | 5% | 95% |");
+            println!("| --- | --- | --- | --- | --- | --- |");
+            for c in &checks {
+                println!(
+                    "| {} | {} | {} | {:.3} | {:.3} | {:.3} |",
+                    c.method.name(),
+                    c.estimate.name(),
+                    c.samples,
+                    c.median,
+                    c.p05,
+                    c.p95
+                );
+            }
+            Ok(())
+        }
     }
 }
 

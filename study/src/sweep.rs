@@ -280,7 +280,6 @@ pub fn adaptive_row(
     reference: &RefState,
     timing: Timing,
 ) -> Result<Row, String> {
-    use keel_sim::adapt::Controller;
     let h0 = p.end_time / p.tolerance_steps as f64;
     let scene = configured(&p.scene, method, h0, TIGHT.min(tol * 1e-2))?
         .with_overrides(&[
@@ -294,7 +293,7 @@ pub fn adaptive_row(
     let mut reps = 0u32;
     loop {
         let mut sim = Simulation::new(scene.clone()).map_err(|e| e.to_string())?;
-        let mut c = Controller::new(method, h0);
+        let mut c = sim.controller(h0);
         let (mut newton, mut linear, mut unconverged) = (0u64, 0u64, 0u64);
         let mut refused = false;
         let mut over = false;

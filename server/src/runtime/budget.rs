@@ -101,8 +101,8 @@ impl Budget {
         self.generation = generation;
         self.share = sim.scene().spec.runtime.step_budget;
         self.cost = 0.0;
-        self.controller = (self.share > 0.0)
-            .then(|| Controller::new(sim.integrator(), sim.dt() * f64::from(sim.substeps())));
+        self.controller =
+            (self.share > 0.0).then(|| sim.controller(sim.dt() * f64::from(sim.substeps())));
     }
 
     /// Forgets the controller's history and the measured cost, as a new scene does: a

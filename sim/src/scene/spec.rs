@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use super::cloth::ClothSpec;
 use crate::effects::{serde_defaults, EffectsSpec, Listed};
 use crate::guard::GuardSpec;
-use crate::integrate::IntegratorKind;
+use crate::integrate::{Estimate, IntegratorKind};
 
 fn unlisted<T: Listed>(t: &T) -> bool {
     !t.is_listed()
@@ -107,6 +107,14 @@ pub struct IntegratorSpec {
     /// The relative tolerance of the error estimate (default 1e-3, >= 0); see `atol`.
     #[serde(default = "integrator_defaults::rtol")]
     pub rtol: f64,
+    /// How each step's error is estimated (default "embedded"): "embedded", the method's
+    /// own companion at no or one force evaluation's cost (for rk4, ros34pw2 and rodas4 the
+    /// error of their lower-order companion: an upper bound of theirs, 6-19x above it in the
+    /// study's estimator check); or "doubling", for those three, the step taken as two half
+    /// steps plus one whole step for Richardson's estimate of the kept solution's own error
+    /// (within 3x of it; 1.5x the work of the half steps). The other methods ignore it.
+    #[serde(default)]
+    pub estimate: Estimate,
     /// Adaptive stepping in `keel-server simulate` (default false): h is chosen each step by
     /// a PI controller so that the error estimate stays at or below 1 (a step above it is
     /// rejected and retaken with a smaller h); `dt` is then the first step's h.
@@ -124,6 +132,7 @@ impl Default for IntegratorSpec {
             newton_max_iterations: 30,
             atol: 1e-6,
             rtol: 1e-3,
+            estimate: Estimate::Embedded,
             adaptive: false,
         }
     }
