@@ -88,7 +88,12 @@
 //! of the two half steps: three steps, each with its own assembly and setup. Limit cases: a
 //! whole step that blows up while the halves do not gives the largest finite estimate
 //! (f64::MAX: far above any tolerance, and never a NaN in a published header); the Euler
-//! methods and bdf2 keep their estimate, which is already of their own error.
+//! methods and bdf2 keep their estimate, which is already of their own error; and an
+//! explicit method on a stiff scene: the kept halves are stable up to twice the whole
+//! step's limit, and an unstable mode shows in the estimate only in proportion to its
+//! amplitude, so at a loose tolerance the controller can grow h past the halves' limit
+//! before it shows (rk4 on the study's spring chain at 1e-2, docs/accuracy/update.md); the
+//! embedded companion, which diverges from rk4 near the limit, does not let it.
 
 use std::time::Instant;
 

@@ -8,7 +8,6 @@
 
 use std::time::Instant;
 
-use keel_sim::adapt::Controller;
 use keel_sim::IntegratorKind;
 use keel_study::problems::problems;
 use keel_study::sweep::{configured, TIGHT};
@@ -43,7 +42,7 @@ fn main() {
                     ])
                     .unwrap();
                 let mut sim = keel_sim::Simulation::new(scene).unwrap();
-                let mut c = Controller::new(method, h0);
+                let mut c = sim.controller(h0);
                 let t = Instant::now();
                 steps = 0;
                 while sim.time() < p.end_time * (1.0 - 1e-12) {

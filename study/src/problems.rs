@@ -18,6 +18,7 @@ pub const LINE_K: f64 = 100.0;
 /// The closed form of a problem: the state at time t.
 pub type ExactFn = fn(f64) -> (Vec<Vec3>, Vec<Vec3>);
 
+#[derive(Clone)]
 pub enum Reference {
     Exact(ExactFn),
     /// The same scene with `method` at `steps` steps over the end time (and at half as many,
@@ -37,6 +38,7 @@ pub enum Rate {
     Oscillation { omega: f64, decay: f64 },
 }
 
+#[derive(Clone)]
 pub struct Problem {
     pub name: &'static str,
     pub description: &'static str,
