@@ -133,3 +133,22 @@ pub fn check(problems: &[Problem]) -> Result<Vec<Check>, String> {
     }
     Ok(out)
 }
+
+/// The checks as a markdown table (the report's section and `keel-study estimator`).
+pub fn table(checks: &[Check]) -> String {
+    let mut o = String::from(
+        "| method | estimate | samples | median | 5% | 95% |\n|---|---|---|---|---|---|\n",
+    );
+    for c in checks {
+        o.push_str(&format!(
+            "| {} | {} | {} | {:.3} | {:.3} | {:.3} |\n",
+            c.method.name(),
+            c.estimate.name(),
+            c.samples,
+            c.median,
+            c.p05,
+            c.p95
+        ));
+    }
+    o
+}

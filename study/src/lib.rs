@@ -82,19 +82,7 @@ pub fn study(command: &StudyCommand) -> Result<(), String> {
         StudyCommand::StiffCloth { out } => stiff_cloth::study(out),
         StudyCommand::Estimator => {
             let checks = estimator::check(&problems::problems(false)?)?;
-            println!("| method | estimate | samples | estimated / true: median | 5% | 95% |");
-            println!("| --- | --- | --- | --- | --- | --- |");
-            for c in &checks {
-                println!(
-                    "| {} | {} | {} | {:.3} | {:.3} | {:.3} |",
-                    c.method.name(),
-                    c.estimate.name(),
-                    c.samples,
-                    c.median,
-                    c.p05,
-                    c.p95
-                );
-            }
+            print!("{}", estimator::table(&checks));
             Ok(())
         }
     }

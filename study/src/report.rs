@@ -959,22 +959,7 @@ fn estimator_section(o: &mut String, s: &Summary) {
         super::estimator::STARTS,
         super::estimator::FLOOR
     );
-    let _ = writeln!(
-        o,
-        "| method | estimate | samples | median | 5% | 95% |\n|---|---|---|---|---|---|"
-    );
-    for c in &s.estimator {
-        let _ = writeln!(
-            o,
-            "| {} | {} | {} | {:.3} | {:.3} | {:.3} |",
-            c.method.name(),
-            c.estimate.name(),
-            c.samples,
-            c.median,
-            c.p05,
-            c.p95
-        );
-    }
+    let _ = write!(o, "{}", super::estimator::table(&s.estimator));
     let _ = writeln!(
         o,
         "\nWhy rk4, ros34pw2 and rodas4 miss it: their estimate is the error of the embedded lower-order solution, while the step keeps the higher-order one, so estimated / true grows as h shrinks (like h^(q - p)); the spread of the 5-95% range is that growth over the three h. The estimate stays an upper bound (the controller takes smaller steps than it needs, never larger). With `integrator.estimate = \"doubling\"` (the rows `doubling`) the step of h is two kept steps of h/2 and one whole step, and Richardson's formula estimates the kept solution's own error, at 1.5x the work of the half steps. The ratio by h on the oscillator: `cargo test -p keel-sim --test accuracy estimate_over_true -- --nocapture`."
