@@ -151,6 +151,9 @@ pub struct Summary {
     pub analysis: report::Analysis,
     /// The estimator check, per method (see [`estimator`]).
     pub estimator: Vec<estimator::Check>,
+    /// The stiff cloth's runs (see [`stiff_cloth`]), in the whole study (not `--quick`, and
+    /// in a `--problem` subset only when named).
+    pub stiff_cloth: Option<stiff_cloth::Findings>,
     pub quick: bool,
     /// The problems asked for by name (empty: the whole study).
     pub subset: Vec<String>,
@@ -347,6 +350,14 @@ pub fn accuracy(opts: &Options) -> Result<Summary, String> {
     }
     bar.set_message("the estimator check");
     let estimator = estimator::check(&problems)?;
+    let cloth = stiff_cloth::problem()?.name;
+    let stiff_cloth =
+        if !opts.quick && (opts.problems.is_empty() || opts.problems.iter().any(|n| n == cloth)) {
+            bar.set_message(format!("{cloth} (minutes)"));
+            Some(stiff_cloth::measure()?)
+        } else {
+            None
+        };
     bar.finish_and_clear();
     let analysis = report::analyse(&problems, &rows, &refs);
     let summary = Summary {
@@ -355,6 +366,7 @@ pub fn accuracy(opts: &Options) -> Result<Summary, String> {
         references: refs,
         analysis,
         estimator,
+        stiff_cloth,
         quick: opts.quick,
         subset: opts.problems.clone(),
         guards_off,
@@ -363,6 +375,9 @@ pub fn accuracy(opts: &Options) -> Result<Summary, String> {
     std::fs::create_dir_all(&opts.out)
         .map_err(|e| format!("{}: cannot create: {e}", opts.out.display()))?;
     report::write_csv(&opts.out.join("results.csv"), &summary.rows)?;
+    if let Some(f) = &summary.stiff_cloth {
+        report::write_csv(&opts.out.join("stiff-cloth.csv"), &f.rows)?;
+    }
     plot::work_precision(
         &opts.out.join("work-precision.svg"),
         &problems,

@@ -845,8 +845,27 @@ fn targets(o: &mut String, problems: &[Problem], s: &Summary) {
     );
     let _ = writeln!(
         o,
-        "- Not measured here: the cloth at 32 x 32 with stretch 1e4 N/m (not among the problems yet); the budgeted tick (achieved estimate against step budget on scenes/cloth.toml at 60 Hz) is measured apart, with the real server: [budget.md](budget.md) (`sh docs/accuracy/budget.sh`); its 60 s no-overrun run is not done.\n"
+        "- Measured apart, with the real server: the budgeted tick, achieved estimate against step budget on scenes/cloth.toml and cloth-100 at 60 Hz, and its 60 s run with a drag ([budget.md](budget.md): `sh docs/accuracy/budget.sh`, `sh docs/accuracy/budget60.sh`)."
     );
+    match &s.stiff_cloth {
+        Some(f) => {
+            let _ = writeln!(
+                o,
+                "- The stiff cloth, {} (`keel-study stiff-cloth`; {}; {} runs in {:.0} s, stiff-cloth.csv): {}. Why the implicit runs lose here: the error at T counts the stretch springs' vibration, which the fall excites (m g / k = 1e-6 m, about 4.5e-3 m/s a particle) and which is still there at T, so every method has to resolve it, and rk4 at its stability limit already does, with four force evaluations a step against a Rosenbrock step's four or six multigrid solves (study/src/stiff_cloth.rs, docs/accuracy/update.md).\n",
+                f.description,
+                f.reference,
+                f.rows.len(),
+                f.seconds,
+                f.lines().join("; ")
+            );
+        }
+        None => {
+            let _ = writeln!(
+                o,
+                "- The stiff cloth (32 x 32, stretch 1e4 N/m): not in this run (`--quick` or a subset); `keel-study stiff-cloth`.\n"
+            );
+        }
+    }
 }
 
 /// Keel's adaptive runs: for each problem and method, the error and the steps at each
@@ -962,6 +981,6 @@ fn estimator_section(o: &mut String, s: &Summary) {
     let _ = write!(o, "{}", super::estimator::table(&s.estimator));
     let _ = writeln!(
         o,
-        "\nWhy rk4, ros34pw2 and rodas4 miss it: their estimate is the error of the embedded lower-order solution, while the step keeps the higher-order one, so estimated / true grows as h shrinks (like h^(q - p)); the spread of the 5-95% range is that growth over the three h. The estimate stays an upper bound (the controller takes smaller steps than it needs, never larger). With `integrator.estimate = \"doubling\"` (the rows `doubling`) the step of h is two kept steps of h/2 and one whole step, and Richardson's formula estimates the kept solution's own error, at 1.5x the work of the half steps. The ratio by h on the oscillator: `cargo test -p keel-sim --test accuracy estimate_over_true -- --nocapture`."
+        "\nWhy rk4, ros34pw2 and rodas4 miss it with the embedded estimate: their estimate is the error of the embedded lower-order solution, while the step keeps the higher-order one, so estimated / true grows as h shrinks (like h^(q - p)); the spread of the 5-95% range is that growth over the three h. The estimate stays an upper bound (the controller takes smaller steps than it needs, never larger). With `integrator.estimate = \"doubling\"` (the rows `doubling`) the step of h is two kept steps of h/2 and one whole step, and Richardson's formula estimates the kept solution's own error, at 1.5x the work of the half steps. The ratio by h on the oscillator: `cargo test -p keel-sim --test accuracy estimate_over_true -- --nocapture`."
     );
 }

@@ -154,35 +154,88 @@ fn describe(r: &Row) -> String {
     }
 }
 
-/// Runs it all; prints the findings on standard output and writes the rows as CSV.
-pub fn study(out: &std::path::Path) -> Result<(), String> {
+/// What the stiff cloth's runs found: the reference's description, every run, and per error
+/// level the cheapest implicit and explicit runs reaching it.
+pub struct Findings {
+    pub description: String,
+    pub reference: String,
+    pub rows: Vec<Row>,
+    /// (level, cheapest implicit, cheapest explicit).
+    pub levels: Vec<(f64, Option<Row>, Option<Row>)>,
+    pub seconds: f64,
+}
+
+impl Findings {
+    /// One line per level: both runs and their ratio.
+    pub fn lines(&self) -> Vec<String> {
+        self.levels
+            .iter()
+            .map(|(level, imp, exp)| {
+                let ratio = match (imp, exp) {
+                    (Some(i), Some(e)) => {
+                        let r = e.cpu_per_sim_second / i.cpu_per_sim_second;
+                        if r > 1.0 {
+                            format!("the explicit run costs {r:.1}x the implicit one: met")
+                        } else {
+                            format!("the explicit run is {:.1}x cheaper: not met", 1.0 / r)
+                        }
+                    }
+                    (None, Some(_)) => "no implicit run reaches it: not met".to_string(),
+                    (Some(_), None) => "no explicit run reaches it: met".to_string(),
+                    (None, None) => "no run reaches it".to_string(),
+                };
+                format!(
+                    "at {level:e}: implicit {}; explicit {}; {ratio}",
+                    imp.as_ref().map_or("none".to_string(), describe),
+                    exp.as_ref().map_or("none".to_string(), describe)
+                )
+            })
+            .collect()
+    }
+}
+
+/// The reference and every run, timed once each (`progress`: a line per run on standard
+/// error).
+pub fn measure() -> Result<Findings, String> {
     let start = Instant::now();
     let p = problem()?;
     let (reference, line) = reference(&p)?;
-    println!("{}: {}", p.name, p.description);
-    println!("{line}");
     let rows = runs(&p, &reference, Timing::ONCE)?;
-    for level in [1e-2, 1e-4] {
-        let imp = cheapest(&rows, level, true);
-        let exp = cheapest(&rows, level, false);
-        println!("error <= {level:e}:");
-        println!("  implicit: {}", imp.map_or("none".to_string(), describe));
-        println!("  explicit: {}", exp.map_or("none".to_string(), describe));
-        if let (Some(i), Some(e)) = (imp, exp) {
-            println!(
-                "  explicit over implicit: {:.1}x",
-                e.cpu_per_sim_second / i.cpu_per_sim_second
-            );
-        }
+    let levels = [1e-2, 1e-4]
+        .into_iter()
+        .map(|level| {
+            (
+                level,
+                cheapest(&rows, level, true).cloned(),
+                cheapest(&rows, level, false).cloned(),
+            )
+        })
+        .collect();
+    Ok(Findings {
+        description: format!("{}: {}", p.name, p.description),
+        reference: line,
+        rows,
+        levels,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// Runs it all; prints the findings on standard output and writes the rows as CSV.
+pub fn study(out: &std::path::Path) -> Result<(), String> {
+    let f = measure()?;
+    println!("{}", f.description);
+    println!("{}", f.reference);
+    for line in f.lines() {
+        println!("error {line}");
     }
     if let Some(dir) = out.parent() {
         std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     }
-    super::report::write_csv(out, &rows)?;
+    super::report::write_csv(out, &f.rows)?;
     println!(
         "{} runs in {:.0} s; wrote {}",
-        rows.len(),
-        start.elapsed().as_secs_f64(),
+        f.rows.len(),
+        f.seconds,
         out.display()
     );
     Ok(())
