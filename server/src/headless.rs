@@ -218,6 +218,7 @@ fn write_record(
                 "energy": r.energy,
                 "error_estimate": r.error_estimate,
                 "error_rejections": r.error_rejections,
+                "refusal_rejections": r.refusal_rejections,
                 "at_min_dt": r.at_min_dt,
                 "solver": {
                     "iterations": r.iterations,

@@ -17,6 +17,21 @@
 //! MIN_DT_RATIO times the first h: a step there is accepted whatever its estimate and flagged
 //! (`StepReport::at_min_dt`), so a run cannot grind to a halt. bdf2 takes its variable-step
 //! form after a change of h and may grow h by at most 2x a step (its zero-stable range).
+//!
+//! A step the guards would refuse (non-finite, an energy rise, a solve that did not
+//! converge: [`crate::guard`]) is, in an adaptive run, rejected like one above the
+//! tolerance and retaken from its start with h REFUSAL_FACTOR h ([`Controller::refuse`]),
+//! without the guards' retry ladder: Hairer and Wanner's codes cut h the same way on a
+//! failed step, where no error estimate exists (RADAU5 halves h when Newton diverges; RODAS
+//! halves it on a singular matrix and gives up after 5 in a row; Solving ODEs II, IV.8 and
+//! the codes' sources). The cut is MIN_FACTOR, the most an over-tolerance rejection cuts,
+//! rather than RADAU5's 1/2: the refusals seen (the Rosenbrock methods' buckling cloth,
+//! docs/performance.md) pass at h/4 and not at h/2, so 1/2 would cost two failed attempts
+//! where 1/5 costs one. The limit cases: at the controller's floor (MIN_DT_RATIO), and
+//! after MAX_REFUSALS refusals within one step, the next attempt is judged as a fixed-h
+//! step is (the ladder, then a stall with its message if every rung fails), so a step
+//! never loops: h falls by at least 1/SAFETY on every rejection, and refusals are counted
+//! per step (`StepReport::refusal_rejections`).
 
 use super::integrate::BDF2_MAX_RATIO;
 use super::IntegratorKind;
@@ -34,6 +49,11 @@ pub const MAX_FACTOR: f64 = 5.0;
 pub const ERR_PREV_FLOOR: f64 = 1e-4;
 /// The smallest h, relative to the first.
 pub const MIN_DT_RATIO: f64 = 1e-8;
+/// The cut of h after a step the guards would refuse (no estimate to size it by).
+pub const REFUSAL_FACTOR: f64 = MIN_FACTOR;
+/// Refusals of one adaptive step rejected with a smaller h; the attempt after them goes down
+/// the guards' retry ladder instead (4 cuts by REFUSAL_FACTOR: h / 625).
+pub const MAX_REFUSALS: u32 = 4;
 
 #[derive(Clone, Debug)]
 pub struct Controller {
@@ -46,6 +66,7 @@ pub struct Controller {
     rejected_last: bool,
     accepted: u64,
     rejected: u64,
+    refused: u64,
 }
 
 impl Controller {
@@ -64,6 +85,7 @@ impl Controller {
             rejected_last: false,
             accepted: 0,
             rejected: 0,
+            refused: 0,
         }
     }
 
@@ -72,9 +94,14 @@ impl Controller {
         self.h
     }
 
-    /// Steps accepted and attempts rejected so far.
+    /// Steps accepted and attempts rejected for accuracy so far.
     pub fn counts(&self) -> (u64, u64) {
         (self.accepted, self.rejected)
+    }
+
+    /// Attempts refused by the guards and rejected with a smaller h so far.
+    pub fn refusals(&self) -> u64 {
+        self.refused
     }
 
     /// True when `h` is at the controller's floor.
@@ -106,6 +133,14 @@ impl Controller {
         self.h = (h * factor).max(self.h_min);
         self.rejected_last = true;
         self.rejected += 1;
+    }
+
+    /// An attempt of `h` the guards would refuse (blow-up, non-finite, unconverged): the h to
+    /// retry, REFUSAL_FACTOR h (not below the floor); the next accepted step may not grow h.
+    pub fn refuse(&mut self, h: f64) {
+        self.h = (h * REFUSAL_FACTOR).max(self.h_min);
+        self.rejected_last = true;
+        self.refused += 1;
     }
 }
 
@@ -156,6 +191,21 @@ mod tests {
         b.accept(0.01, 1.0);
         b.accept(0.5, 1.0);
         assert!(a.h() > b.h(), "{} vs {}", a.h(), b.h());
+    }
+
+    #[test]
+    fn a_refusal_cuts_h_by_its_factor_down_to_the_floor_and_holds_back_growth() {
+        let mut c = Controller::new(IntegratorKind::Rodas4, 1.0);
+        c.refuse(1.0);
+        assert_eq!(c.h(), REFUSAL_FACTOR);
+        c.accept(1e-9, REFUSAL_FACTOR);
+        assert!(c.h() <= REFUSAL_FACTOR, "grew after a refusal: {}", c.h());
+        for _ in 0..40 {
+            let h = c.h();
+            c.refuse(h);
+        }
+        assert!(c.at_floor(c.h()), "{}", c.h());
+        assert_eq!((c.counts(), c.refusals()), ((1, 0), 41));
     }
 
     #[test]

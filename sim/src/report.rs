@@ -38,6 +38,11 @@ pub struct StepReport {
     /// Adaptive stepping: attempts of this step rejected because their error estimate was
     /// above 1 (each retaken with a smaller h).
     pub error_rejections: u32,
+    /// Adaptive stepping: attempts of this step the guards would have refused (non-finite,
+    /// an energy rise, an unconverged solve), rejected and retaken with a smaller h instead of
+    /// going down the retry ladder (`adapt::REFUSAL_FACTOR`, at most `adapt::MAX_REFUSALS` a
+    /// step). Not on the wire: the server's stats count `error_rejections` only.
+    pub refusal_rejections: u32,
     /// Adaptive stepping: the step was accepted above the tolerance at the controller's
     /// smallest h (`adapt::MIN_DT_RATIO` times the first h).
     pub at_min_dt: bool,
@@ -85,6 +90,7 @@ impl StepReport {
         self.energy = o.energy;
         self.error_estimate += o.error_estimate;
         self.error_rejections += o.error_rejections;
+        self.refusal_rejections += o.refusal_rejections;
         self.at_min_dt |= o.at_min_dt;
         self.budget_limited |= o.budget_limited;
         self.rejected |= o.rejected;

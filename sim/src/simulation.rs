@@ -1,7 +1,7 @@
 //! A running simulation: the scene's state, effects, constraints, matrix, solver and
 //! integrator, stepped by [`Simulation::step`] with no allocation.
 
-use super::adapt::Controller;
+use super::adapt::{Controller, MAX_REFUSALS};
 use super::constraints::Constraints;
 use super::effects::{ConstantForce, Effect, EffectSet, MouseSpring, Rates};
 use super::guard::{judge, EnergyWatch, GuardSpec, Stall, StepStart, Verdict};
@@ -198,8 +198,18 @@ impl Simulation {
     /// after the retries is kept (it is finite and energy-bounded) and reported as not
     /// converged.
     pub fn step(&mut self) -> StepReport {
+        self.step_guarded(false).0
+    }
+
+    /// [`Simulation::step`], or with `refuse` (the adaptive steps): a first attempt the guards
+    /// would send down the retry ladder for a blow-up, a non-finite value or an unconverged
+    /// solve is not retried: the state, energy and integrator are back at the step's start,
+    /// time and step count unchanged, and the verdict is returned for the caller to retake
+    /// the step with a smaller h. (A step only too fast still goes down the ladder: a smaller
+    /// h does not slow the motion.) Returns the report and the first attempt's verdict.
+    fn step_guarded(&mut self, refuse: bool) -> (StepReport, Verdict) {
         if self.stall.is_some() {
-            return StepReport {
+            let report = StepReport {
                 rejected: true,
                 stalled: true,
                 energy: self.known_energy.unwrap_or_else(|| self.energy()),
@@ -208,6 +218,7 @@ impl Simulation {
                     .is_some_and(|limit| self.dt > limit),
                 ..Default::default()
             };
+            return (report, Verdict::Good);
         }
         self.last_good.copy_motion_from(&self.state);
         self.step_start = StepStart {
@@ -226,6 +237,15 @@ impl Simulation {
             .is_some_and(|limit| self.dt > limit);
         let mut energy = self.energy();
         let mut verdict = self.judge(kind, energy, &report);
+        let first = verdict;
+        if refuse && refusable(verdict) {
+            self.state.copy_motion_from(&self.last_good);
+            self.integrator.forget();
+            self.known_energy = Some(self.step_start.energy);
+            report.converged = false;
+            report.energy = self.step_start.energy;
+            return (report, verdict);
+        }
         if verdict != Verdict::Good {
             match verdict {
                 Verdict::Unconverged => report.unconverged += 1,
@@ -277,7 +297,7 @@ impl Simulation {
         }
         report.energy = energy;
         self.known_energy = Some(energy);
-        report
+        (report, first)
     }
 
     /// The retries of a bad step, in order: (integrator, substeps, direct solver).
@@ -397,51 +417,69 @@ impl Simulation {
     /// h (no longer than `max_h`, e.g. what is left to an end time), and retaken with a
     /// smaller h while its error estimate is above 1 (each such rejection counted in
     /// `error_rejections`); the accepted error estimate sets the next h (see
-    /// [`crate::adapt`]). A step the guards refuse ends the attempt as [`Simulation::step`]
-    /// does. After the call, [`Simulation::dt`] is the h the accepted step was taken with.
+    /// [`crate::adapt`]). An attempt the guards would refuse (blow-up, non-finite,
+    /// unconverged) is retaken the same way, with h cut by `adapt::REFUSAL_FACTOR`, and
+    /// counted in `refusal_rejections`, not retried by the guards' ladder; at the
+    /// controller's floor, or after `adapt::MAX_REFUSALS` such refusals in the step, the
+    /// attempt goes down the ladder, and one that fails it ends the step as
+    /// [`Simulation::step`] does (a stall). The report counts the work of every attempt.
+    /// After the call, [`Simulation::dt`] is the h the accepted step was taken with.
     /// `guard.refuse_unstable_explicit` is not consulted for the controller's h: an
     /// explicit method past its stability limit shows as a growing estimate and a smaller h.
     pub fn step_adaptive(&mut self, controller: &mut Controller, max_h: f64) -> StepReport {
-        let mut rejections = 0;
+        let (mut rejections, mut refusals) = (0, 0);
         let mut spent = StepReport::default();
         loop {
             let h = controller.h().min(max_h);
-            let (mut report, done) = self.adaptive_attempt(controller, h, false);
-            if report.rejected || report.stalled {
+            let (mut report, done) = self.adaptive_attempt(controller, h, false, refusals);
+            if report.rejected || report.stalled || done {
                 report.error_rejections = rejections;
-                return report;
-            }
-            if done {
-                report.error_rejections = rejections;
+                report.refusal_rejections = refusals;
                 report.add_work(&spent);
                 return report;
             }
-            // Rejected for accuracy: a smaller h.
-            rejections += 1;
+            // Rejected for accuracy or refused: a smaller h.
+            if report.refusal_rejections > 0 {
+                refusals += 1;
+            } else {
+                rejections += 1;
+            }
             spent.add_work(&report);
         }
     }
 
     /// One attempt of an adaptive step of `h` (the building block of
-    /// [`Simulation::step_adaptive`] and [`Simulation::tick_budgeted`]). Returns its report
-    /// and whether the attempt is final: true when it is accepted (estimate <= 1, h at the
-    /// controller's floor, or `accept_any`: the controller then takes its estimate for the
-    /// next h; `at_min_dt` flags one accepted at the floor above the tolerance) or the guards
-    /// refused it (a stall, as in [`Simulation::step`]); false when it was rejected for
-    /// accuracy: the state, time and step count are back at the step's start and the
-    /// controller's h is smaller. [`Simulation::dt`] is `h` afterwards.
+    /// [`Simulation::step_adaptive`] and [`Simulation::tick_budgeted`]), `refusals` the
+    /// attempts of this step the guards refused so far. Returns its report and whether the
+    /// attempt is final: true when it is accepted (estimate <= 1, h at the controller's
+    /// floor, or `accept_any`: the controller then takes its estimate for the next h;
+    /// `at_min_dt` flags one accepted at the floor above the tolerance) or the guards
+    /// refused it after their retry ladder (a stall, as in [`Simulation::step`]); false when
+    /// it was rejected: for accuracy, or (its `refusal_rejections` 1) because the guards would
+    /// have refused it, while h is above the floor, the attempt is not `accept_any` and
+    /// `refusals` < [`crate::adapt::MAX_REFUSALS`] (otherwise it goes down the ladder as a
+    /// fixed-h step does). A rejected attempt leaves the state, time and step count at the
+    /// step's start and the controller's h smaller. [`Simulation::dt`] is `h` afterwards.
     pub fn adaptive_attempt(
         &mut self,
         controller: &mut Controller,
         h: f64,
         accept_any: bool,
+        refusals: u32,
     ) -> (StepReport, bool) {
         self.dt = h;
-        let mut report = self.step();
+        let floor = controller.at_floor(h);
+        let may_refuse = !accept_any && !floor && refusals < MAX_REFUSALS;
+        let (mut report, verdict) = self.step_guarded(may_refuse);
         if report.rejected || report.stalled {
             return (report, true);
         }
-        let floor = controller.at_floor(h);
+        if may_refuse && refusable(verdict) {
+            // Refused: step_guarded left everything at the step's start.
+            controller.refuse(h);
+            report.refusal_rejections = 1;
+            return (report, false);
+        }
         if report.error_estimate <= 1.0 || floor || accept_any {
             controller.accept(report.error_estimate, h);
             report.at_min_dt = floor && report.error_estimate > 1.0;
@@ -467,7 +505,9 @@ impl Simulation {
     /// falls behind real time for accuracy), and in no more attempts than the budget. The
     /// report sums the substeps' work; its `error_estimate` is the largest of the accepted
     /// substeps' (each one's local error against the tolerance: <= 1 when the target was
-    /// met), `error_rejections` the attempts rejected. A stall ends the tick early, as in
+    /// met), `error_rejections` the attempts rejected for accuracy, `refusal_rejections`
+    /// those the guards would have refused (as in [`Simulation::adaptive_attempt`]: an
+    /// attempt whose h the budget forces goes down the retry ladder instead). A stall ends the tick early, as in
     /// [`Simulation::step`]. [`Simulation::dt`] is the tick's h again afterwards. No clock
     /// is read: the same `max_attempts` give the same states.
     pub fn tick_budgeted(&mut self, controller: &mut Controller, max_attempts: u32) -> StepReport {
@@ -481,6 +521,8 @@ impl Simulation {
         };
         let mut largest: f64 = 0.0;
         let mut attempts = 0;
+        // The refusals of the current substep (see `adaptive_attempt`).
+        let mut refusals = 0;
         let mut stalled = false;
         loop {
             let rest = end - self.time;
@@ -498,7 +540,7 @@ impl Simulation {
             } else {
                 (wanted, false)
             };
-            let (mut r, done) = self.adaptive_attempt(controller, h, forced);
+            let (mut r, done) = self.adaptive_attempt(controller, h, forced, refusals);
             attempts += 1;
             if r.rejected || r.stalled {
                 total.absorb(&r);
@@ -509,6 +551,11 @@ impl Simulation {
                 r.budget_limited = forced && r.error_estimate > 1.0;
                 largest = largest.max(r.error_estimate);
                 total.absorb(&r);
+                refusals = 0;
+            } else if r.refusal_rejections > 0 {
+                refusals += 1;
+                total.refusal_rejections += 1;
+                total.add_work(&r);
             } else {
                 total.error_rejections += 1;
                 total.add_work(&r);
@@ -764,6 +811,15 @@ impl Simulation {
             .sum::<Vec3>()
             / m
     }
+}
+
+/// Whether an adaptive step retakes an attempt with this verdict with a smaller h (see
+/// [`Simulation::adaptive_attempt`]).
+fn refusable(verdict: Verdict) -> bool {
+    matches!(
+        verdict,
+        Verdict::NonFinite | Verdict::BlowUp | Verdict::Unconverged
+    )
 }
 
 /// The energy bookkeeping at the state `s`: the budget is its energy; the scale its kinetic

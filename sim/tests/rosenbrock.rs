@@ -63,3 +63,130 @@ fn a_rosenbrock_step_does_not_depend_on_the_previous_steps_stages() {
         assert_eq!(a.state(), b.state(), "{method}: the next steps differ");
     }
 }
+
+/// An adaptive Rosenbrock run on the same buckling cloth (h0 = 1/60, rtol = atol = 1e-2,
+/// 1 s): a step the guards would refuse is rejected and retaken at a smaller h
+/// (`refusal_rejections`, `adapt::REFUSAL_FACTOR`), never sent down the guards' retry
+/// ladder (implicit-newton, the direct solver, substeps) above the controller's floor; the
+/// run reaches its end without a stall or a step at the floor, the energy never rises above
+/// the flat start (the falling cloth only loses energy), and the refusals are bounded (at
+/// most `adapt::MAX_REFUSALS` a step, and one in ten steps at most; 1 in 124 steps when
+/// written, for both methods). Before the
+/// refusals, every such step took the ladder's implicit-newton retry (`retries` > 0).
+#[test]
+fn an_adaptive_rosenbrock_run_on_the_buckling_cloth_cuts_h_instead_of_retrying() {
+    use keel_sim::adapt::{Controller, MAX_REFUSALS};
+    for method in ["ros34pw2", "rodas4"] {
+        let m = format!("integrator.method={method}");
+        let sets = [
+            "cloth.nx=32",
+            "cloth.ny=32",
+            &m,
+            "integrator.adaptive=true",
+            "integrator.rtol=1e-2",
+            "integrator.atol=1e-2",
+        ];
+        let mut sim = common::sim("cloth-100", &sets);
+        let start = sim.energy();
+        let mut c = Controller::new(sim.integrator(), sim.dt());
+        let (end, mut steps, mut refusals) = (1.0, 0u64, 0u64);
+        while sim.time() < end * (1.0 - 1e-12) {
+            let r = sim.step_adaptive(&mut c, end - sim.time());
+            steps += 1;
+            assert!(
+                steps < 2000,
+                "{method}: {steps} steps by t = {}",
+                sim.time()
+            );
+            assert!(
+                !r.stalled && !r.rejected,
+                "{method}: {r:?} {:?}",
+                sim.stall()
+            );
+            assert!(!r.at_min_dt, "{method}: a step at the floor: {r:?}");
+            assert_eq!(
+                r.retries, 0,
+                "{method}, step {steps}: the retry ladder: {r:?}"
+            );
+            assert!(r.refusal_rejections <= MAX_REFUSALS, "{method}: {r:?}");
+            assert!(
+                r.energy <= start + 1e-6,
+                "{method}, step {steps}: the energy rose {start} -> {}",
+                r.energy
+            );
+            refusals += u64::from(r.refusal_rejections);
+        }
+        assert_eq!(refusals, c.refusals(), "{method}");
+        assert!(
+            refusals <= steps / 10,
+            "{method}: {refusals} refusals in {steps} steps"
+        );
+        eprintln!(
+            "{method}: {steps} steps, {refusals} refusals, {} rejections for accuracy",
+            c.counts().1
+        );
+    }
+}
+
+/// A run that no h can take ends in the guards' stall with its message, not in a loop of
+/// ever smaller attempts: explicit Euler from rest under gravity gains m (g h)^2 / 2 of
+/// energy every step, whatever h, and the scene allows no gain (max_energy_gain 1e-300).
+/// An adaptive step refuses `MAX_REFUSALS` attempts (h cut by `REFUSAL_FACTOR` each), then
+/// the attempt after them goes down the retry ladder, fails it and stalls; the step and a
+/// budgeted tick report it, and the stall names the check.
+#[test]
+fn an_adaptive_run_that_no_h_can_take_stalls_with_a_message() {
+    use keel_sim::adapt::{Controller, MAX_REFUSALS, REFUSAL_FACTOR};
+    use keel_sim::{Scene, Simulation};
+    let text = r#"
+        name = "unstoppable"
+        [integrator]
+        method = "explicit-euler"
+        dt = 0.01
+        adaptive = true
+        [[particles]]
+        position = [0.0, 0.0, 0.0]
+        mass = 1.0
+        [effects.gravity]
+        g = [0.0, -9.81, 0.0]
+        [guard]
+        max_energy_gain = 1e-300
+    "#;
+    let scene = Scene::from_text(text, "test").unwrap();
+    for budgeted in [false, true] {
+        let mut sim = Simulation::new(scene.clone()).unwrap();
+        let mut c = Controller::new(sim.integrator(), sim.dt());
+        let r = if budgeted {
+            sim.tick_budgeted(&mut c, 1000)
+        } else {
+            sim.step_adaptive(&mut c, f64::INFINITY)
+        };
+        assert!(r.stalled && r.rejected, "budgeted {budgeted}: {r:?}");
+        assert_eq!(
+            r.refusal_rejections, MAX_REFUSALS,
+            "budgeted {budgeted}: {r:?}"
+        );
+        assert_eq!(c.refusals(), u64::from(MAX_REFUSALS));
+        assert!(r.retries > 0, "budgeted {budgeted}: no ladder: {r:?}");
+        // The ladder's attempt took h0 cut MAX_REFUSALS times (a budgeted tick puts its h
+        // back afterwards).
+        let h = 0.01 * REFUSAL_FACTOR.powi(MAX_REFUSALS as i32);
+        assert!(
+            budgeted || (sim.dt() - h).abs() < 1e-12 * h,
+            "h {}",
+            sim.dt()
+        );
+        let stall = sim.stall().expect("a stall");
+        let message = stall.to_string();
+        assert!(
+            message.contains("cannot be taken after every fallback")
+                && message.contains("energy rise"),
+            "{message}"
+        );
+        assert_eq!((sim.steps(), sim.time()), (0, 0.0), "budgeted {budgeted}");
+        // Stalled, the next step takes no attempt at all.
+        let again = sim.step_adaptive(&mut c, f64::INFINITY);
+        assert!(again.stalled, "{again:?}");
+        assert_eq!(c.refusals(), u64::from(MAX_REFUSALS));
+    }
+}

@@ -142,7 +142,11 @@ impl Budget {
                 let t0 = Instant::now();
                 let report = sim.tick_budgeted(controller, limit);
                 let spent = t0.elapsed().as_secs_f64();
-                let attempts = (sim.steps() - steps_before) as u32 + report.error_rejections;
+                // Every attempt costs: the accepted ones, those rejected for accuracy and
+                // those the guards would have refused (not on the wire, see Accuracy).
+                let attempts = (sim.steps() - steps_before) as u32
+                    + report.error_rejections
+                    + report.refusal_rejections;
                 if attempts > 0 {
                     self.cost = next_cost(self.cost, spent / f64::from(attempts));
                 }
