@@ -1,5 +1,15 @@
 //! A running simulation: the scene's state, effects, constraints, matrix, solver and
 //! integrator, stepped by [`Simulation::step`] with no allocation.
+//!
+//! A fixed-h step the guards refuse goes down the retry ladder ([`Simulation::step`]). An
+//! adaptive step (`step_adaptive`, `tick_budgeted`) does not: a refused attempt is retaken
+//! with a smaller h like one above the tolerance (the refusals of the Rosenbrock methods on
+//! the cloth, a buckling that a smaller h removes, cost ~13 implicit-newton solves a step
+//! on the ladder; docs/performance.md). The limit cases, where the ladder still runs: h at
+//! the controller's floor, `adapt::MAX_REFUSALS` refusals in one step, and an attempt whose
+//! h a budgeted tick forces. So a step never loops: each rejection cuts h, the refusals
+//! are bounded per step, and a step that fails the ladder stalls the run as a fixed-h one
+//! does (`adaptive_attempt`; tests in sim/tests/rosenbrock.rs).
 
 use super::adapt::{Controller, MAX_REFUSALS};
 use super::constraints::Constraints;
@@ -10,6 +20,10 @@ use super::matrix::BlockMatrix;
 use super::scene::{Blueprint, Scene, SceneError, SolverKind};
 use super::solve::{Cholesky, LinearSolver, Multigrid, Pcg, Preconditioner};
 use super::{State, StepReport, Vec3};
+
+/// The energy rise, relative to the step's energy scale, a retry of a linearised method as
+/// itself may show (rounding; see [`Simulation::step`]'s retry ladder).
+const RETRY_ENERGY_ROUNDING: f64 = 1e-9;
 
 /// Capacity reserved for run-time drags, so adding one never allocates in the tick.
 pub const MAX_DRAGS: usize = 64;
@@ -191,8 +205,9 @@ impl Simulation {
     }
 
     /// One step of h, judged by the guards (see [`super::guard`]): a bad step is retried
-    /// (implicit-euler, ros34pw2, rodas4: with the globalised Newton; PCG: with the direct solver; then with
-    /// growing substeps); a step that still blows up is refused, the last good state kept,
+    /// (ros34pw2: first as itself at 4 substeps, kept if the energy did not rise;
+    /// implicit-euler, ros34pw2, rodas4: with the globalised Newton; PCG: with the direct
+    /// solver; then with growing substeps: `retry_ladder`); a step that still blows up is refused, the last good state kept,
     /// and the simulation stalls ([`Simulation::stall`]) until the scene changes: while
     /// stalled, a step does nothing and reports `stalled`. A step that is only unconverged
     /// after the retries is kept (it is finite and energy-bounded) and reported as not
@@ -267,6 +282,11 @@ impl Simulation {
                 report.at_rounding_floor = retry.at_rounding_floor;
                 energy = self.energy();
                 verdict = self.judge(retry_kind, energy, &retry);
+                if verdict == Verdict::Good && retry_kind == kind && self.gained_energy(energy) {
+                    // The method retried as itself is kept only if it did not raise the
+                    // energy (the exact retries after it are minimisations, which cannot).
+                    verdict = Verdict::BlowUp;
+                }
             }
             self.integrator.forget();
         }
@@ -317,6 +337,19 @@ impl Simulation {
         };
         let mut ladder = [(kind, 1, false); 8];
         let mut n = 0;
+        // ros34pw2 is first retried as itself at 4 substeps, kept only if the energy did not
+        // rise (`gained_energy`): its refusals on the cloth are a buckling that h/4 no
+        // longer leaves to the explicit part, and 4 of its steps cost less than
+        // implicit-newton's ~13 assemblies and solves there (21% fewer instructions a step on
+        // the bench's cloth). Not at 2 then 4 substeps: the 1e9 N/m spring of the stability
+        // suite's `stiff_spring_among_soft_ones` then gains energy on a later, unretried
+        // step. Not for rodas4: 60% more instructions a step (its 4-substep retries fail the
+        // energy check more often and the trajectory buckles in more steps; see
+        // docs/performance.md, "Issue 16, refused steps", 2026-12-16).
+        if kind == IntegratorKind::Ros34pw2 {
+            ladder[n] = (kind, 4, false);
+            n += 1;
+        }
         if linearised {
             ladder[n] = (exact, 1, false);
             n += 1;
@@ -333,6 +366,17 @@ impl Simulation {
             substeps = substeps.saturating_mul(4);
         }
         (ladder, n)
+    }
+
+    /// Whether `energy` is above the energy the step started from by more than rounding
+    /// (RETRY_ENERGY_ROUNDING of the step's scale): what a retry of a linearised method as
+    /// itself may not do (a damped scene's total energy, its potentials included, never
+    /// rises over a step; the guards' own allowance is far looser, and a Rosenbrock step of
+    /// the 1e9 N/m spring of `stiff_spring_among_soft_ones` passed it gaining 0.68 J).
+    fn gained_energy(&self, energy: f64) -> bool {
+        let s = &self.step_start;
+        let scale = s.energy.abs() + s.kinetic + self.watch.start_scale;
+        energy - s.energy > RETRY_ENERGY_ROUNDING * scale
     }
 
     /// What refused the step, from the failed state (before the last good one is restored).
