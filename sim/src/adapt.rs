@@ -24,14 +24,14 @@
 //! without the guards' retry ladder: Hairer and Wanner's codes cut h the same way on a
 //! failed step, where no error estimate exists (RADAU5 halves h when Newton diverges; RODAS
 //! halves it on a singular matrix and gives up after 5 in a row; Solving ODEs II, IV.8 and
-//! the codes' sources). The cut is MIN_FACTOR, the most an over-tolerance rejection cuts,
-//! rather than RADAU5's 1/2: the refusals seen (the Rosenbrock methods' buckling cloth,
-//! docs/performance.md) pass at h/4 and not at h/2, so 1/2 would cost two failed attempts
-//! where 1/5 costs one. The limit cases: at the controller's floor (MIN_DT_RATIO), and
-//! after MAX_REFUSALS refusals within one step, the next attempt is judged as a fixed-h
-//! step is (the ladder, then a stall with its message if every rung fails), so a step
-//! never loops: h falls by at least 1/SAFETY on every rejection, and refusals are counted
-//! per step (`StepReport::refusal_rejections`).
+//! the codes' sources). The cut is MIN_FACTOR, what a rejection whose estimate is far too
+//! large gets (a refused attempt has no usable estimate); 1/2 was not measured against it.
+//! The limit cases: at the controller's floor (MIN_DT_RATIO), after MAX_REFUSALS refusals
+//! within one step, and for an attempt whose h a budgeted tick forces, the attempt is
+//! judged as a fixed-h step is (the ladder, then a stall with its message if every rung
+//! fails). So a step never loops: every rejection multiplies h by at most SAFETY, the
+//! refusals of a step are bounded, and they are counted (`StepReport::refusal_rejections`;
+//! tests in sim/tests/rosenbrock.rs).
 
 use super::integrate::BDF2_MAX_RATIO;
 use super::IntegratorKind;

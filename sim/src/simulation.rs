@@ -207,8 +207,9 @@ impl Simulation {
     /// One step of h, judged by the guards (see [`super::guard`]): a bad step is retried
     /// (ros34pw2: first as itself at 4 substeps, kept if the energy did not rise;
     /// implicit-euler, ros34pw2, rodas4: with the globalised Newton; PCG: with the direct
-    /// solver; then with growing substeps: `retry_ladder`); a step that still blows up is refused, the last good state kept,
-    /// and the simulation stalls ([`Simulation::stall`]) until the scene changes: while
+    /// solver; then with growing substeps: `retry_ladder`); a step that still blows up is
+    /// refused, the last good state kept, and the simulation stalls ([`Simulation::stall`])
+    /// until the scene changes: while
     /// stalled, a step does nothing and reports `stalled`. A step that is only unconverged
     /// after the retries is kept (it is finite and energy-bounded) and reported as not
     /// converged.
