@@ -283,9 +283,12 @@ impl Simulation {
                 report.at_rounding_floor = retry.at_rounding_floor;
                 energy = self.energy();
                 verdict = self.judge(retry_kind, energy, &retry);
-                if verdict == Verdict::Good && retry_kind == kind && self.gained_energy(energy) {
-                    // The method retried as itself is kept only if it did not raise the
-                    // energy (the exact retries after it are minimisations, which cannot).
+                let own = retry_kind == IntegratorKind::Ros34pw2;
+                if verdict == Verdict::Good && own && self.gained_energy(energy) {
+                    // ros34pw2 retried as itself (its only rung with itself) is kept only if
+                    // it did not raise the energy (the exact retries after it are
+                    // minimisations, which cannot). Not the explicit methods' substep
+                    // retries: they are judged by the guards alone, as before.
                     verdict = Verdict::BlowUp;
                 }
             }
