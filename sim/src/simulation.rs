@@ -555,9 +555,9 @@ impl Simulation {
     /// substeps' (each one's local error against the tolerance: <= 1 when the target was
     /// met), `error_rejections` the attempts rejected for accuracy, `refusal_rejections`
     /// those the guards would have refused (as in [`Simulation::adaptive_attempt`]: an
-    /// attempt whose h the budget forces goes down the retry ladder instead). A stall ends the tick early, as in
-    /// [`Simulation::step`]. [`Simulation::dt`] is the tick's h again afterwards. No clock
-    /// is read: the same `max_attempts` give the same states.
+    /// attempt whose h the budget forces goes down the retry ladder instead). A stall ends
+    /// the tick early, as in [`Simulation::step`]. [`Simulation::dt`] is the tick's h again
+    /// afterwards. No clock is read: the same `max_attempts` give the same states.
     pub fn tick_budgeted(&mut self, controller: &mut Controller, max_attempts: u32) -> StepReport {
         let h0 = self.dt;
         let span = h0 * f64::from(self.substeps);
