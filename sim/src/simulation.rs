@@ -1,7 +1,17 @@
 //! A running simulation: the scene's state, effects, constraints, matrix, solver and
 //! integrator, stepped by [`Simulation::step`] with no allocation.
+//!
+//! A fixed-h step the guards refuse goes down the retry ladder ([`Simulation::step`]). An
+//! adaptive step (`step_adaptive`, `tick_budgeted`) does not: a refused attempt is retaken
+//! with a smaller h like one above the tolerance (the refusals of the Rosenbrock methods on
+//! the cloth, a buckling that a smaller h removes, cost ~13 implicit-newton solves a step
+//! on the ladder; docs/performance.md). The limit cases, where the ladder still runs: h at
+//! the controller's floor, `adapt::MAX_REFUSALS` refusals in one step, and an attempt whose
+//! h a budgeted tick forces. So a step never loops: each rejection cuts h, the refusals
+//! are bounded per step, and a step that fails the ladder stalls the run as a fixed-h one
+//! does (`adaptive_attempt`; tests in sim/tests/rosenbrock.rs).
 
-use super::adapt::Controller;
+use super::adapt::{Controller, MAX_REFUSALS};
 use super::constraints::Constraints;
 use super::effects::{ConstantForce, Effect, EffectSet, MouseSpring, Rates};
 use super::guard::{judge, EnergyWatch, GuardSpec, Stall, StepStart, Verdict};
@@ -10,6 +20,10 @@ use super::matrix::BlockMatrix;
 use super::scene::{Blueprint, Scene, SceneError, SolverKind};
 use super::solve::{Cholesky, LinearSolver, Multigrid, Pcg, Preconditioner};
 use super::{State, StepReport, Vec3};
+
+/// The energy rise, relative to the step's energy scale, a retry of a linearised method as
+/// itself may show (rounding; see [`Simulation::step`]'s retry ladder).
+const RETRY_ENERGY_ROUNDING: f64 = 1e-9;
 
 /// Capacity reserved for run-time drags, so adding one never allocates in the tick.
 pub const MAX_DRAGS: usize = 64;
@@ -192,15 +206,27 @@ impl Simulation {
     }
 
     /// One step of h, judged by the guards (see [`super::guard`]): a bad step is retried
-    /// (implicit-euler, ros34pw2, rodas4: with the globalised Newton; PCG: with the direct solver; then with
-    /// growing substeps); a step that still blows up is refused, the last good state kept,
-    /// and the simulation stalls ([`Simulation::stall`]) until the scene changes: while
+    /// (ros34pw2: first as itself at 4 substeps, kept if the energy did not rise;
+    /// implicit-euler, ros34pw2, rodas4: with the globalised Newton; PCG: with the direct
+    /// solver; then with growing substeps: `retry_ladder`); a step that still blows up is
+    /// refused, the last good state kept, and the simulation stalls ([`Simulation::stall`])
+    /// until the scene changes: while
     /// stalled, a step does nothing and reports `stalled`. A step that is only unconverged
     /// after the retries is kept (it is finite and energy-bounded) and reported as not
     /// converged.
     pub fn step(&mut self) -> StepReport {
+        self.step_guarded(false).0
+    }
+
+    /// [`Simulation::step`], or with `refuse` (the adaptive steps): a first attempt the guards
+    /// would send down the retry ladder for a blow-up, a non-finite value or an unconverged
+    /// solve is not retried: the state, energy and integrator are back at the step's start,
+    /// time and step count unchanged, and the verdict is returned for the caller to retake
+    /// the step with a smaller h. (A step only too fast still goes down the ladder: a smaller
+    /// h does not slow the motion.) Returns the report and the first attempt's verdict.
+    fn step_guarded(&mut self, refuse: bool) -> (StepReport, Verdict) {
         if self.stall.is_some() {
-            return StepReport {
+            let report = StepReport {
                 rejected: true,
                 stalled: true,
                 energy: self.known_energy.unwrap_or_else(|| self.energy()),
@@ -209,6 +235,7 @@ impl Simulation {
                     .is_some_and(|limit| self.dt > limit),
                 ..Default::default()
             };
+            return (report, Verdict::Good);
         }
         self.last_good.copy_motion_from(&self.state);
         self.step_start = StepStart {
@@ -227,6 +254,15 @@ impl Simulation {
             .is_some_and(|limit| self.dt > limit);
         let mut energy = self.energy();
         let mut verdict = self.judge(kind, energy, &report);
+        let first = verdict;
+        if refuse && refusable(verdict) {
+            self.state.copy_motion_from(&self.last_good);
+            self.integrator.forget();
+            self.known_energy = Some(self.step_start.energy);
+            report.converged = false;
+            report.energy = self.step_start.energy;
+            return (report, verdict);
+        }
         if verdict != Verdict::Good {
             match verdict {
                 Verdict::Unconverged => report.unconverged += 1,
@@ -248,6 +284,14 @@ impl Simulation {
                 report.at_rounding_floor = retry.at_rounding_floor;
                 energy = self.energy();
                 verdict = self.judge(retry_kind, energy, &retry);
+                let own = retry_kind == IntegratorKind::Ros34pw2;
+                if verdict == Verdict::Good && own && self.gained_energy(energy) {
+                    // ros34pw2 retried as itself (its only rung with itself) is kept only if
+                    // it did not raise the energy (the exact retries after it are
+                    // minimisations, which cannot). Not the explicit methods' substep
+                    // retries: they are judged by the guards alone, as before.
+                    verdict = Verdict::BlowUp;
+                }
             }
             self.integrator.forget();
         }
@@ -278,7 +322,7 @@ impl Simulation {
         }
         report.energy = energy;
         self.known_energy = Some(energy);
-        report
+        (report, first)
     }
 
     /// The retries of a bad step, in order: (integrator, substeps, direct solver).
@@ -298,6 +342,19 @@ impl Simulation {
         };
         let mut ladder = [(kind, 1, false); 8];
         let mut n = 0;
+        // ros34pw2 is first retried as itself at 4 substeps, kept only if the energy did not
+        // rise (`gained_energy`): its refusals on the cloth are a buckling that h/4 no
+        // longer leaves to the explicit part, and 4 of its steps cost less than
+        // implicit-newton's ~13 assemblies and solves there (21% fewer instructions a step on
+        // the bench's cloth). Not at 2 then 4 substeps: the 1e9 N/m spring of the stability
+        // suite's `stiff_spring_among_soft_ones` then gains energy on a later, unretried
+        // step. Not for rodas4: 60% more instructions a step (its 4-substep retries fail the
+        // energy check more often and the trajectory buckles in more steps; see
+        // docs/performance.md, "Issue 16, refused steps", 2026-12-16).
+        if kind == IntegratorKind::Ros34pw2 {
+            ladder[n] = (kind, 4, false);
+            n += 1;
+        }
         if linearised {
             ladder[n] = (exact, 1, false);
             n += 1;
@@ -314,6 +371,17 @@ impl Simulation {
             substeps = substeps.saturating_mul(4);
         }
         (ladder, n)
+    }
+
+    /// Whether `energy` is above the energy the step started from by more than rounding
+    /// (RETRY_ENERGY_ROUNDING of the step's scale): what a retry of a linearised method as
+    /// itself may not do (a damped scene's total energy, its potentials included, never
+    /// rises over a step; the guards' own allowance is far looser, and a Rosenbrock step of
+    /// the 1e9 N/m spring of `stiff_spring_among_soft_ones` passed it gaining 0.68 J).
+    fn gained_energy(&self, energy: f64) -> bool {
+        let s = &self.step_start;
+        let scale = s.energy.abs() + s.kinetic + self.watch.start_scale;
+        energy - s.energy > RETRY_ENERGY_ROUNDING * scale
     }
 
     /// What refused the step, from the failed state (before the last good one is restored).
@@ -398,51 +466,69 @@ impl Simulation {
     /// h (no longer than `max_h`, e.g. what is left to an end time), and retaken with a
     /// smaller h while its error estimate is above 1 (each such rejection counted in
     /// `error_rejections`); the accepted error estimate sets the next h (see
-    /// [`crate::adapt`]). A step the guards refuse ends the attempt as [`Simulation::step`]
-    /// does. After the call, [`Simulation::dt`] is the h the accepted step was taken with.
+    /// [`crate::adapt`]). An attempt the guards would refuse (blow-up, non-finite,
+    /// unconverged) is retaken the same way, with h cut by `adapt::REFUSAL_FACTOR`, and
+    /// counted in `refusal_rejections`, not retried by the guards' ladder; at the
+    /// controller's floor, or after `adapt::MAX_REFUSALS` such refusals in the step, the
+    /// attempt goes down the ladder, and one that fails it ends the step as
+    /// [`Simulation::step`] does (a stall). The report counts the work of every attempt.
+    /// After the call, [`Simulation::dt`] is the h the accepted step was taken with.
     /// `guard.refuse_unstable_explicit` is not consulted for the controller's h: an
     /// explicit method past its stability limit shows as a growing estimate and a smaller h.
     pub fn step_adaptive(&mut self, controller: &mut Controller, max_h: f64) -> StepReport {
-        let mut rejections = 0;
+        let (mut rejections, mut refusals) = (0, 0);
         let mut spent = StepReport::default();
         loop {
             let h = controller.h().min(max_h);
-            let (mut report, done) = self.adaptive_attempt(controller, h, false);
-            if report.rejected || report.stalled {
+            let (mut report, done) = self.adaptive_attempt(controller, h, false, refusals);
+            if report.rejected || report.stalled || done {
                 report.error_rejections = rejections;
-                return report;
-            }
-            if done {
-                report.error_rejections = rejections;
+                report.refusal_rejections = refusals;
                 report.add_work(&spent);
                 return report;
             }
-            // Rejected for accuracy: a smaller h.
-            rejections += 1;
+            // Rejected for accuracy or refused: a smaller h.
+            if report.refusal_rejections > 0 {
+                refusals += 1;
+            } else {
+                rejections += 1;
+            }
             spent.add_work(&report);
         }
     }
 
     /// One attempt of an adaptive step of `h` (the building block of
-    /// [`Simulation::step_adaptive`] and [`Simulation::tick_budgeted`]). Returns its report
-    /// and whether the attempt is final: true when it is accepted (estimate <= 1, h at the
-    /// controller's floor, or `accept_any`: the controller then takes its estimate for the
-    /// next h; `at_min_dt` flags one accepted at the floor above the tolerance) or the guards
-    /// refused it (a stall, as in [`Simulation::step`]); false when it was rejected for
-    /// accuracy: the state, time and step count are back at the step's start and the
-    /// controller's h is smaller. [`Simulation::dt`] is `h` afterwards.
+    /// [`Simulation::step_adaptive`] and [`Simulation::tick_budgeted`]), `refusals` the
+    /// attempts of this step the guards refused so far. Returns its report and whether the
+    /// attempt is final: true when it is accepted (estimate <= 1, h at the controller's
+    /// floor, or `accept_any`: the controller then takes its estimate for the next h;
+    /// `at_min_dt` flags one accepted at the floor above the tolerance) or the guards
+    /// refused it after their retry ladder (a stall, as in [`Simulation::step`]); false when
+    /// it was rejected: for accuracy, or (its `refusal_rejections` 1) because the guards would
+    /// have refused it, while h is above the floor, the attempt is not `accept_any` and
+    /// `refusals` < [`crate::adapt::MAX_REFUSALS`] (otherwise it goes down the ladder as a
+    /// fixed-h step does). A rejected attempt leaves the state, time and step count at the
+    /// step's start and the controller's h smaller. [`Simulation::dt`] is `h` afterwards.
     pub fn adaptive_attempt(
         &mut self,
         controller: &mut Controller,
         h: f64,
         accept_any: bool,
+        refusals: u32,
     ) -> (StepReport, bool) {
         self.dt = h;
-        let mut report = self.step();
+        let floor = controller.at_floor(h);
+        let may_refuse = !accept_any && !floor && refusals < MAX_REFUSALS;
+        let (mut report, verdict) = self.step_guarded(may_refuse);
         if report.rejected || report.stalled {
             return (report, true);
         }
-        let floor = controller.at_floor(h);
+        if may_refuse && refusable(verdict) {
+            // Refused: step_guarded left everything at the step's start.
+            controller.refuse(h);
+            report.refusal_rejections = 1;
+            return (report, false);
+        }
         if report.error_estimate <= 1.0 || floor || accept_any {
             controller.accept(report.error_estimate, h);
             report.at_min_dt = floor && report.error_estimate > 1.0;
@@ -468,9 +554,11 @@ impl Simulation {
     /// falls behind real time for accuracy), and in no more attempts than the budget. The
     /// report sums the substeps' work; its `error_estimate` is the largest of the accepted
     /// substeps' (each one's local error against the tolerance: <= 1 when the target was
-    /// met), `error_rejections` the attempts rejected. A stall ends the tick early, as in
-    /// [`Simulation::step`]. [`Simulation::dt`] is the tick's h again afterwards. No clock
-    /// is read: the same `max_attempts` give the same states.
+    /// met), `error_rejections` the attempts rejected for accuracy, `refusal_rejections`
+    /// those the guards would have refused (as in [`Simulation::adaptive_attempt`]: an
+    /// attempt whose h the budget forces goes down the retry ladder instead). A stall ends
+    /// the tick early, as in [`Simulation::step`]. [`Simulation::dt`] is the tick's h again
+    /// afterwards. No clock is read: the same `max_attempts` give the same states.
     pub fn tick_budgeted(&mut self, controller: &mut Controller, max_attempts: u32) -> StepReport {
         let h0 = self.dt;
         let span = h0 * f64::from(self.substeps);
@@ -482,6 +570,8 @@ impl Simulation {
         };
         let mut largest: f64 = 0.0;
         let mut attempts = 0;
+        // The refusals of the current substep (see `adaptive_attempt`).
+        let mut refusals = 0;
         let mut stalled = false;
         loop {
             let rest = end - self.time;
@@ -499,7 +589,7 @@ impl Simulation {
             } else {
                 (wanted, false)
             };
-            let (mut r, done) = self.adaptive_attempt(controller, h, forced);
+            let (mut r, done) = self.adaptive_attempt(controller, h, forced, refusals);
             attempts += 1;
             if r.rejected || r.stalled {
                 total.absorb(&r);
@@ -510,6 +600,11 @@ impl Simulation {
                 r.budget_limited = forced && r.error_estimate > 1.0;
                 largest = largest.max(r.error_estimate);
                 total.absorb(&r);
+                refusals = 0;
+            } else if r.refusal_rejections > 0 {
+                refusals += 1;
+                total.refusal_rejections += 1;
+                total.add_work(&r);
             } else {
                 total.error_rejections += 1;
                 total.add_work(&r);
@@ -776,6 +871,15 @@ impl Simulation {
             .sum::<Vec3>()
             / m
     }
+}
+
+/// Whether an adaptive step retakes an attempt with this verdict with a smaller h (see
+/// [`Simulation::adaptive_attempt`]).
+fn refusable(verdict: Verdict) -> bool {
+    matches!(
+        verdict,
+        Verdict::NonFinite | Verdict::BlowUp | Verdict::Unconverged
+    )
 }
 
 /// The energy bookkeeping at the state `s`: the budget is its energy; the scale its kinetic
