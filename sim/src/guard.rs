@@ -24,11 +24,9 @@
 //! and the work of the linear potentials over the step), since a run's budget can stand far
 //! above its current energy once drags have worked on it.
 //!
-//! [`super::Simulation::step`] then retries: a refused `ros34pw2` step first as itself at 4
-//! substeps (kept only if the energy did not rise over the step at all); a refused
-//! `implicit-euler`, `ros34pw2` or `rodas4` step with the globalised Newton
-//! (`implicit-newton`) at the same h, then (PCG) with the direct solver,
-//! then with substeps (`retry_substeps`, growing fourfold up to `max_substeps`). A step that
+//! [`super::Simulation::step`] then retries: a refused `implicit-euler`, `ros34pw2` or
+//! `rodas4` step first with the globalised Newton (`implicit-newton`) at the same h, then
+//! (PCG) with the direct solver, then with substeps (`retry_substeps`, growing fourfold up to `max_substeps`). A step that
 //! fails all of them is refused, the last good state kept, and the simulation stalls with a
 //! [`Stall`] saying why until the scene changes. Every action is counted in the report.
 

@@ -21,10 +21,6 @@ use super::scene::{Blueprint, Scene, SceneError, SolverKind};
 use super::solve::{Cholesky, LinearSolver, Multigrid, Pcg, Preconditioner};
 use super::{State, StepReport, Vec3};
 
-/// The energy rise, relative to the step's energy scale, a retry of a linearised method as
-/// itself may show (rounding; see [`Simulation::step`]'s retry ladder).
-const RETRY_ENERGY_ROUNDING: f64 = 1e-9;
-
 /// Capacity reserved for run-time drags, so adding one never allocates in the tick.
 pub const MAX_DRAGS: usize = 64;
 
@@ -206,8 +202,7 @@ impl Simulation {
     }
 
     /// One step of h, judged by the guards (see [`super::guard`]): a bad step is retried
-    /// (ros34pw2: first as itself at 4 substeps, kept if the energy did not rise;
-    /// implicit-euler, ros34pw2, rodas4: with the globalised Newton; PCG: with the direct
+    /// (implicit-euler, ros34pw2, rodas4: with the globalised Newton; PCG: with the direct
     /// solver; then with growing substeps: `retry_ladder`); a step that still blows up is
     /// refused, the last good state kept, and the simulation stalls ([`Simulation::stall`])
     /// until the scene changes: while
@@ -284,14 +279,6 @@ impl Simulation {
                 report.at_rounding_floor = retry.at_rounding_floor;
                 energy = self.energy();
                 verdict = self.judge(retry_kind, energy, &retry);
-                let own = retry_kind == IntegratorKind::Ros34pw2;
-                if verdict == Verdict::Good && own && self.gained_energy(energy) {
-                    // ros34pw2 retried as itself (its only rung with itself) is kept only if
-                    // it did not raise the energy (the exact retries after it are
-                    // minimisations, which cannot). Not the explicit methods' substep
-                    // retries: they are judged by the guards alone, as before.
-                    verdict = Verdict::BlowUp;
-                }
             }
             self.integrator.forget();
         }
@@ -342,19 +329,10 @@ impl Simulation {
         };
         let mut ladder = [(kind, 1, false); 8];
         let mut n = 0;
-        // ros34pw2 is first retried as itself at 4 substeps, kept only if the energy did not
-        // rise (`gained_energy`): its refusals on the cloth are a buckling that h/4 no
-        // longer leaves to the explicit part, and 4 of its steps cost less than
-        // implicit-newton's ~13 assemblies and solves there (21% fewer instructions a step on
-        // the bench's cloth). Not at 2 then 4 substeps: the 1e9 N/m spring of the stability
-        // suite's `stiff_spring_among_soft_ones` then gains energy on a later, unretried
-        // step. Not for rodas4: 60% more instructions a step (its 4-substep retries fail the
-        // energy check more often and the trajectory buckles in more steps; see
-        // docs/performance.md, "Issue 16, refused steps", 2026-12-16).
-        if kind == IntegratorKind::Ros34pw2 {
-            ladder[n] = (kind, 4, false);
-            n += 1;
-        }
+        // A cheaper first rung for ros34pw2, itself at 4 substeps kept when the energy did
+        // not rise, was tried and reverted: -21% instructions a step at 32 x 32 but more
+        // retried steps, setups and CG iterations at 100 x 100 (the cheaper retry leaves a
+        // trajectory that buckles again); docs/performance.md, "Issue 16, refused steps".
         if linearised {
             ladder[n] = (exact, 1, false);
             n += 1;
@@ -371,17 +349,6 @@ impl Simulation {
             substeps = substeps.saturating_mul(4);
         }
         (ladder, n)
-    }
-
-    /// Whether `energy` is above the energy the step started from by more than rounding
-    /// (RETRY_ENERGY_ROUNDING of the step's scale): what a retry of a linearised method as
-    /// itself may not do (a damped scene's total energy, its potentials included, never
-    /// rises over a step; the guards' own allowance is far looser, and a Rosenbrock step of
-    /// the 1e9 N/m spring of `stiff_spring_among_soft_ones` passed it gaining 0.68 J).
-    fn gained_energy(&self, energy: f64) -> bool {
-        let s = &self.step_start;
-        let scale = s.energy.abs() + s.kinetic + self.watch.start_scale;
-        energy - s.energy > RETRY_ENERGY_ROUNDING * scale
     }
 
     /// What refused the step, from the failed state (before the last good one is restored).

@@ -190,36 +190,3 @@ fn an_adaptive_run_that_no_h_can_take_stalls_with_a_message() {
         assert_eq!(c.refusals(), u64::from(MAX_REFUSALS));
     }
 }
-
-/// At fixed h a refused ros34pw2 step on the buckling cloth is first retried as itself at
-/// 4 substeps (4 + 4 x 4 stage solves, no Newton line search), kept when the energy did not
-/// rise over the step, before implicit-newton; rodas4 goes to implicit-newton at once
-/// (its 4-substep retry cost 60% more a step, docs/performance.md). Over 60 steps from flat
-/// some ros34pw2 refusals are settled by that retry and none of rodas4's. (The energy of a
-/// kept step may rise within the guards' allowance, 0.47 J at step 14 here, as before this
-/// retry: the energy claims are the stability suite's.)
-#[test]
-fn a_refused_ros34pw2_step_is_first_retried_as_itself_at_a_quarter_of_h() {
-    for (method, stages) in [("ros34pw2", 4), ("rodas4", 6)] {
-        let m = format!("integrator.method={method}");
-        let mut sim = common::sim("cloth-100", &["cloth.nx=32", "cloth.ny=32", &m]);
-        let (mut own, mut retried) = (0, 0);
-        for k in 0..60 {
-            let r = sim.step();
-            assert!(!r.stalled, "{method}, step {k}: {r:?}");
-            if r.retries > 0 {
-                retried += 1;
-            }
-            if r.retries == 1 && r.newton_iterations == stages * 5 && r.line_search_cuts == 0 {
-                own += 1;
-            }
-        }
-        assert!(retried > 0, "{method}: no step refused");
-        if method == "ros34pw2" {
-            assert!(own > 0, "{method}: no refusal settled by its own retry");
-        } else {
-            assert_eq!(own, 0, "{method}: retried as itself");
-        }
-        eprintln!("{method}: {retried} retried steps, {own} by the method at h/4");
-    }
-}
