@@ -631,7 +631,14 @@ impl Client {
                 return Ok(true);
             }
             match self.node.wait(left.min(WAIT_SLICE)) {
-                Ok(()) => {}
+                // A process-directed signal goes to any one thread: a Ctrl-C that another
+                // thread took (a viewer's window thread) interrupts no sleep here, and a node
+                // that does not handle signals does not look at it, so look here.
+                Ok(()) => {
+                    if self.interrupted_by_termination() {
+                        return Ok(false);
+                    }
+                }
                 Err(NodeWaitFailure::TerminationRequest) => {
                     self.terminated = true;
                     return Ok(false);
