@@ -294,9 +294,11 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
          `integrator.newton_tolerance` both set to the tolerance. Adaptive sweep: every method \
          with `Simulation::step_adaptive` (the PI controller of sim/src/adapt.rs on its embedded \
          estimate) from h = T / (the tolerance sweep's n) to T, `integrator.rtol` = `atol` = the \
-         tolerance, the solver 100 times tighter (at most 1e-10); such a run also counts as \
+         tolerance, `solver.tolerance` and `integrator.newton_tolerance` at {:.0e} times it (tied to the \
+         target, as adaptive codes tie theirs; at the h sweep's {:.0e} the stiff cloth's rodas4 run \
+         at tol 1e-3 took the same 97 steps to the same error in 4.6 times the time); such a run also counts as \
          unstable when a step was accepted at the controller's smallest h.\n\
-         - Unstable: a step refused or retried, or (explicit methods) an end state grown out of \
+         - Unstable: a step refused or retried, or an end state grown out of \
          the reference motion: a coordinate past twice its largest reference magnitude plus 1% \
          of the motion's size (wrong phase or too much damping stay inside; growth does not); \
          or an explicit run whose h is above the largest stable h its stability probe measured \
@@ -306,6 +308,8 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
         } else {
             "the fastest of at least 3 repetitions and 0.05 s"
         },
+        super::sweep::TIGHT,
+        super::sweep::ADAPTIVE_SOLVE,
         super::sweep::TIGHT,
         if s.guards_off {
             " The core's runtime guards are turned off for the study (a retry with substeps would measure another method)."
@@ -851,7 +855,7 @@ fn targets(o: &mut String, problems: &[Problem], s: &Summary) {
         Some(f) => {
             let _ = writeln!(
                 o,
-                "- The stiff cloth, {} (`keel-study stiff-cloth`; {}; {} runs in {:.0} s, stiff-cloth.csv): {}. Why the implicit runs lose here: the error at T counts the stretch springs' vibration, which the fall excites (m g / k = 1e-6 m, about 4.5e-3 m/s a particle) and which is still there at T, so every method has to resolve it, and rk4 at its stability limit already does, with four force evaluations a step against a Rosenbrock step's four or six multigrid solves (study/src/stiff_cloth.rs, docs/accuracy/update.md).\n",
+                "- The stiff cloth, {} (`keel-study stiff-cloth`; {}; {} runs in {:.0} s, stiff-cloth.csv): {}. Why the implicit runs lose here: the problem is stiff by a small factor only. rk4's stable step (h w < 2.8) takes about 570 steps to T, while the implicit methods need 60 to 100 for error 1e-2 (below, the Rosenbrock methods at fixed h >= T/64 end far off and implicit Euler, first order, at 3.8e-2 with 256 steps), and an implicit step on 1024 particles costs 20 to 30 rk4 steps (one assembly, one multigrid setup, four or six solves). At 1e-4 the error at T counts the stretch springs' vibration, which the fall excites (m g / k = 1e-6 m a spring, a few 1e-3 m/s a particle: over 1024 particles an estimated 1e-3 of the error's scale) and which is still there at T: a method that damps it is out at 1e-4, so every method has to resolve it, at h w of about 1, where rk4 already steps for stability (study/src/stiff_cloth.rs, docs/accuracy/update.md).\n",
                 f.description,
                 f.reference,
                 f.rows.len(),

@@ -12,19 +12,27 @@
 //! The cheapest implicit and the cheapest explicit run reaching error 1e-2 and 1e-4 are
 //! printed with their ratio.
 //!
-//! Measured (2026-12-16, 2 cores shared with other builds, load 7.5 to 10; 35 runs, 222 s):
-//! the explicit method wins. At error <= 1e-2 rk4 at h = T/1024 (error 3.9e-6) takes 1.44 s
-//! per simulated second, the best implicit run, adaptive rodas4 at tol 1e-3 (97 steps,
-//! error 2.7e-3), 26.7 s: 18x dearer. At 1e-4 no implicit run qualifies (the closest:
-//! adaptive rodas4 at 1e-4, 277 steps, 3.5e-4). Why: the error counts the stretch springs'
-//! vibration, which the fall excites (m g / k = 1e-6 m, 4.5e-3 m/s a particle) and the
-//! springs' damping has not removed by T, so every method has to resolve it; rk4 at its
-//! stability limit (h = T/1024 stable, T/512 not) already does, with four force
-//! evaluations a step, while a Rosenbrock step takes four or six multigrid PCG solves at the
-//! study's TIGHT tolerance. And the Rosenbrock methods at fixed h >= T/64 end far off
-//! (errors 1e3 to 1e10: with the guards off, the linearisation of the rotating stretch
-//! springs at a large h is not corrected by Newton), as does implicit Euler, stable but
-//! damped (1.5e-1 at T/16 to 3.8e-2 at T/256).
+//! Measured (2026-12-16, 21:15, quiet machine, load 0.4 to 1; 35 runs, 36 s): the explicit
+//! method wins. At error <= 1e-2 rk4 adaptive at tol 1e-3 (569 steps, error 3.3e-4) takes
+//! 0.55 s per simulated second, the best implicit run, adaptive rodas4 at tol 1e-3 (97 steps,
+//! error 2.7e-3), 2.96 s: 5.4x dearer. At 1e-4 no implicit run qualifies (the closest:
+//! adaptive rodas4 at 1e-4, 277 steps, 3.5e-4). Before the adaptive rows' solves were tied to
+//! their target (they ran at TIGHT) the same rodas4 run took 13.8 s, 24.6x rk4's.
+//!
+//! Why: the problem is stiff by a small factor only. rk4 at its stable step (h = T/1024
+//! stable, T/512 not) takes about 570 steps; the implicit methods need 60 to 100 for 1e-2,
+//! and a step of theirs costs 20 to 30 rk4 steps (one assembly, one multigrid setup, four or
+//! six solves on 1024 particles). At 1e-4 the error counts the stretch springs' vibration,
+//! which the fall excites (m g / k = 1e-6 m a spring, a few 1e-3 m/s a particle: over 1024
+//! particles, an estimated 1e-3 of the error's scale max_t ||y_ref|| = 67) and the springs'
+//! damping has not removed by T: a method that damps it
+//! is out, so every method has to resolve it, at h w of about 1, where rk4 already steps for
+//! stability. The Rosenbrock methods at fixed h >= T/64 end far off (errors 1e3 to 1e10: with
+//! the guards off, the linearisation of the rotating stretch springs at a large h is not
+//! corrected by Newton), and implicit Euler, stable but damped and first order, ends at
+//! 1.5e-1 at T/16 to 3.8e-2 at T/256. A stiffer cloth does not turn it round: at stretch
+//! 1e6 adaptive rodas4 at tol 1e-2 takes 189 steps (25 ms each; the estimate resolves the
+//! vibration), where rk4's stable step would take about 4000 of 0.24 ms.
 
 use std::time::Instant;
 

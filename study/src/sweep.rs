@@ -36,6 +36,11 @@ impl Sweep {
 /// above 1e-9, loose enough for Newton's relative residual to reach it at the smallest h.
 pub const TIGHT: f64 = 1e-10;
 
+/// The adaptive sweep's solver and Newton tolerance, as a fraction of its target rtol = atol:
+/// a solve's relative residual of 1e-2 tol leaves a stage's error far below the tolerance the
+/// error estimate is held to.
+pub const ADAPTIVE_SOLVE: f64 = 1e-2;
+
 /// One row of the results.
 #[derive(Clone, Debug)]
 pub struct Row {
@@ -141,7 +146,9 @@ pub fn run(
         fastest = fastest.min(elapsed);
         reps += 1;
         let state = sim.state().clone();
-        let blown = method.is_explicit() && bound.exceeded_by(&state);
+        // Any method: with the guards off an implicit one can blow up too (the Rosenbrock
+        // methods on the cloth at large h end at errors of 1e3 to 1e13).
+        let blown = bound.exceeded_by(&state);
         let stable = !refused && state.is_finite() && !blown;
         if !stable || (total >= timing.min_time && reps >= timing.min_reps) || reps >= 10_000 {
             return Ok(Measured {
@@ -269,9 +276,12 @@ pub fn probe(p: &Problem, method: IntegratorKind, profile: &Profile) -> Result<P
 }
 
 /// A row of the adaptive sweep: `method` with adaptive steps from a first h of
-/// T / `p.tolerance_steps` to the end time, at rtol = atol = `tol` (solver and Newton at
-/// TIGHT, or 100 times tighter than `tol` when that is tighter). Unstable: a step refused or
-/// retried, one accepted at the controller's smallest h above the tolerance, or (explicit) an
+/// T / `p.tolerance_steps` to the end time, at rtol = atol = `tol`, the solver and Newton at
+/// [`ADAPTIVE_SOLVE`] times `tol` (tied to the target, as an adaptive code ties its Newton
+/// and linear tolerances to rtol and atol: CVODE's 0.1 and 0.05, diffsol's from rtol and
+/// atol; not TIGHT, which at a target of 1e-3 made each implicit step's solves cost about
+/// four times what the target needs). Unstable: a step refused or
+/// retried, one accepted at the controller's smallest h above the tolerance, or an
 /// end state out of the reference motion.
 pub fn adaptive_row(
     p: &Problem,
@@ -281,7 +291,7 @@ pub fn adaptive_row(
     timing: Timing,
 ) -> Result<Row, String> {
     let h0 = p.end_time / p.tolerance_steps as f64;
-    let scene = configured(&p.scene, method, h0, TIGHT.min(tol * 1e-2))?
+    let scene = configured(&p.scene, method, h0, tol * ADAPTIVE_SOLVE)?
         .with_overrides(&[
             format!("integrator.rtol={tol:?}"),
             format!("integrator.atol={tol:?}"),
@@ -317,7 +327,7 @@ pub fn adaptive_row(
         fastest = fastest.min(elapsed);
         reps += 1;
         let state = sim.state().clone();
-        let blown = method.is_explicit() && reference.bound.exceeded_by(&state);
+        let blown = reference.bound.exceeded_by(&state);
         let stable =
             !refused && state.is_finite() && !blown && sim.time() >= p.end_time * (1.0 - 1e-9);
         if !stable || (total >= timing.min_time && reps >= timing.min_reps) || reps >= 10_000 {
