@@ -25,8 +25,10 @@
 //! without the guards' retry ladder: Hairer and Wanner's codes cut h the same way on a
 //! failed step, where no error estimate exists (RADAU5 halves h when Newton diverges; RODAS
 //! halves it on a singular matrix and gives up after 5 in a row; Solving ODEs II, IV.8 and
-//! the codes' sources). The cut is MIN_FACTOR, what a rejection whose estimate is far too
-//! large gets (a refused attempt has no usable estimate); 1/2 was not measured against it.
+//! the codes' sources). The cut is 1/2, as theirs; MIN_FACTOR (1/5, what a rejection whose
+//! estimate is far too large gets) was measured against it on the budgeted tick: ros34pw2's
+//! substeps cost 0.70x and it overran 21% less with 1/2 (docs/performance.md, "Issue 16, the
+//! refusal cut"), implicit-euler the same.
 //! The limit cases: at the controller's floor (MIN_DT_RATIO), after MAX_REFUSALS refusals
 //! within one step, and for an attempt whose h a budgeted tick forces, the attempt is
 //! judged as a fixed-h step is (the ladder, then a stall with its message if every rung
@@ -51,9 +53,9 @@ pub const ERR_PREV_FLOOR: f64 = 1e-4;
 /// The smallest h, relative to the first.
 pub const MIN_DT_RATIO: f64 = 1e-8;
 /// The cut of h after a step the guards would refuse (no estimate to size it by).
-pub const REFUSAL_FACTOR: f64 = MIN_FACTOR;
+pub const REFUSAL_FACTOR: f64 = 0.5;
 /// Refusals of one adaptive step rejected with a smaller h; the attempt after them goes down
-/// the guards' retry ladder instead (4 cuts by REFUSAL_FACTOR: h / 625).
+/// the guards' retry ladder instead (4 cuts by REFUSAL_FACTOR: h / 16).
 pub const MAX_REFUSALS: u32 = 4;
 
 #[derive(Clone, Debug)]
