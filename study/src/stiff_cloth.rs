@@ -20,7 +20,7 @@
 //! their target (they ran at TIGHT) the same rodas4 run took 13.8 s, 24.6x rk4's.
 //!
 //! Why: the problem is stiff by a small factor only. rk4 at its stable step (h = T/1024
-//! stable, T/512 not) takes about 570 steps; the implicit methods need 60 to 100 for 1e-2,
+//! stable, T/512 not) takes about 570 steps; the implicit methods need about 100 for 1e-2,
 //! and a step of theirs costs 20 to 30 rk4 steps (one assembly, one multigrid setup, four or
 //! six solves on 1024 particles). At 1e-4 the error counts the stretch springs' vibration,
 //! which the fall excites (m g / k = 1e-6 m a spring, a few 1e-3 m/s a particle: over 1024
