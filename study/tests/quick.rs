@@ -33,6 +33,18 @@ fn quick_study_writes_its_files_and_measures_the_orders() {
     for sweep in [",h,", ",tolerance,", ",peer,"] {
         assert!(body.iter().any(|l| l.contains(sweep)), "no {sweep} rows");
     }
+    // A run whose end state is further from the reference than twice the motion's size has
+    // grown out of it, whatever its method: counted unstable (here the cloth's ros34pw2 at
+    // h = 6.25e-2, error 3.3 with the guards off, was counted stable before the bound
+    // applied to implicit methods too; the stable rows of the full study end at most 1.3).
+    for l in &body {
+        let f: Vec<&str> = l.split(',').collect();
+        let error: f64 = f[7].parse().unwrap_or(f64::INFINITY);
+        assert!(
+            !(f[6] == "true" && error > 2.0),
+            "counted stable with error {error}: {l}"
+        );
+    }
 
     let report = fs::read_to_string(dir.join("report.md")).expect("report.md");
     for section in [
