@@ -32,7 +32,8 @@
 //! corrected by Newton), and implicit Euler, stable but damped and first order, ends at
 //! 1.5e-1 at T/16 to 3.8e-2 at T/256. A stiffer cloth does not turn it round: at stretch
 //! 1e6 adaptive rodas4 at tol 1e-2 takes 189 steps (25 ms each; the estimate resolves the
-//! vibration), where rk4's stable step would take about 4000 of 0.24 ms.
+//! vibration), where rk4's stable step would take an estimated 4000 (not run;
+//! docs/accuracy/update.md has the command).
 
 use std::time::Instant;
 
