@@ -231,21 +231,31 @@ impl Csr {
 /// the coarse rows of i's parents. A P never goes to memory. A_c is symmetric: only its upper
 /// triangle is accumulated, and each block below the diagonal is then the transpose of its
 /// mirror (half the scatter, and A_c exactly symmetric).
+///
+/// Both halves of a row's product are flat lists that carry their weights (the plan is made
+/// once per scene, the product every step): the gather walks one list of (block, accumulator,
+/// weight), not the row's blocks and then each column's parents, and the scatter one of
+/// (accumulator, weight, coarse slot). Same operations in the same order as the nested walk,
+/// so the same sums; a third fewer instructions in the setup (docs/performance.md).
 struct Transfer<T: Real> {
     /// The parents of fine node i are `parents[parent_start[i]..parent_start[i + 1]]`.
     parent_start: Vec<u32>,
     parents: Vec<(u32, T)>,
     /// Row i's local accumulators are `local_start[i]..local_start[i + 1]` (as counts).
     local_start: Vec<u32>,
-    /// For each fine block k and each parent of its column, in order: the local accumulator.
-    gather: Vec<u16>,
+    /// Row i's gather is `gather[gather_start[i]..gather_start[i + 1]]`: for each block of the
+    /// row and each parent of its column, in order, (the block's offset in the row, the local
+    /// accumulator, the parent's weight).
+    gather_start: Vec<u32>,
+    gather: Vec<(u16, u16, T)>,
     /// Row i's scatter is `scatter[scatter_start[i]..scatter_start[i + 1]]`: (local
-    /// accumulator, index among the row's parents, coarse slot), for the coarse blocks on and
+    /// accumulator, the weight of the row's parent, coarse slot), for the coarse blocks on and
     /// above the diagonal only.
     scatter_start: Vec<u32>,
-    scatter: Vec<(u16, u16, u32)>,
+    scatter: Vec<(u16, T, u32)>,
     /// (slot below the diagonal, slot of its transpose above it) of every coarse block below.
     mirror: Vec<(u32, u32)>,
+    /// The local accumulators, as many as the row that reaches most coarse columns needs.
     acc: Vec<Block<T>>,
 }
 
@@ -488,7 +498,6 @@ impl<T: Real> Levels<T> {
             if let Some(coarse) = coarse.as_deref_mut() {
                 coarse.fill(Block::default());
             }
-            let mut g = 0usize;
             for i in 0..level.n {
                 if l == 0 {
                     let m = mass.get(i).copied().unwrap_or(0.0);
@@ -497,7 +506,7 @@ impl<T: Real> Levels<T> {
                 let d = level.a[level.csr.diag[i] as usize].get();
                 level.dinv[i] = Block::of(&d.try_inverse().unwrap_or_else(Mat3::identity));
                 if let (Some(t), Some(coarse)) = (level.down.as_mut(), coarse.as_deref_mut()) {
-                    galerkin_row(t, &level.csr, &level.a, coarse, i, &mut g);
+                    galerkin_row(t, &level.csr, &level.a, coarse, i);
                 }
             }
             if let (Some(t), Some(coarse)) = (level.down.as_ref(), coarse) {
@@ -527,20 +536,25 @@ impl<T: Real> Levels<T> {
         }
         // In-place Cholesky (lower triangle); a non-positive pivot is clamped so the
         // preconditioner stays defined (CG then reports what it can reach).
+        // The rows' leading parts as zipped slices: the same products in the same order as
+        // indexed loops, without a bounds check each.
         let d = &mut self.dense;
         for j in 0..n {
-            let mut s = d[j * n + j];
-            for k in 0..j {
-                s -= d[j * n + k] * d[j * n + k];
+            let (above, below) = d.split_at_mut((j + 1) * n);
+            let row_j = &mut above[j * n..];
+            let mut s = row_j[j];
+            for &x in &row_j[..j] {
+                s -= x * x;
             }
             let pivot = if s > 0.0 { s.sqrt() } else { 1e-300f64.sqrt() };
-            d[j * n + j] = pivot;
-            for i in j + 1..n {
-                let mut s = d[i * n + j];
-                for k in 0..j {
-                    s -= d[i * n + k] * d[j * n + k];
+            row_j[j] = pivot;
+            let row_j = &row_j[..j];
+            for row_i in below.chunks_exact_mut(n) {
+                let mut s = row_i[j];
+                for (a, b) in row_i[..j].iter().zip(row_j) {
+                    s -= a * b;
                 }
-                d[i * n + j] = s / pivot;
+                row_i[j] = s / pivot;
             }
         }
     }
@@ -552,15 +566,17 @@ impl<T: Real> Levels<T> {
         let mut y = [0.0f64; 3 * BOTTOM_NODES];
         for i in 0..n {
             let mut s = T::lanes(b[i / 3].0)[i % 3].get();
-            for k in 0..i {
-                s -= d[i * n + k] * y[k];
+            for (a, yk) in d[i * n..i * n + i].iter().zip(&y[..i]) {
+                s -= a * yk;
             }
             y[i] = s / d[i * n + i];
         }
         for i in (0..n).rev() {
             let mut s = y[i];
-            for k in i + 1..n {
-                s -= d[k * n + i] * y[k];
+            // Column i below the diagonal: d[k n + i] for k > i.
+            let column = d[i..].iter().skip((i + 1) * n).step_by(n);
+            for (a, yk) in column.zip(&y[i + 1..n]) {
+                s -= a * yk;
             }
             y[i] = s / d[i * n + i];
         }
@@ -629,17 +645,24 @@ impl<T: Real> Transfer<T> {
         }
         let mut local_start = try_with_capacity(node_parents.len() + 1, &what)?;
         local_start.push(0u32);
+        let mut gather_start = try_with_capacity(node_parents.len() + 1, &what)?;
+        gather_start.push(0u32);
         // About parents-per-column gathers per block and parents^2 pairs per row: reserved
         // up front (they grow, fallibly, if the guess is short).
-        let mut gather: Vec<u16> = try_with_capacity(fine.cols.len().saturating_mul(4), &what)?;
+        let mut gather: Vec<(u16, u16, T)> =
+            try_with_capacity(fine.cols.len().saturating_mul(4), &what)?;
         let mut pairs: Vec<(u32, u32)> =
             try_with_capacity(node_parents.len().saturating_mul(16), &what)?;
         let mut max_local = 0;
         for (i, row_parents) in node_parents.iter().enumerate() {
             let mut local: Vec<u32> = Vec::new();
             if !row_parents.is_empty() {
-                for k in fine.row(i) {
-                    for &(jc, _) in &node_parents[fine.cols[k] as usize] {
+                let row = fine.row(i);
+                for k in row.clone() {
+                    let Ok(offset) = u16::try_from(k - row.start) else {
+                        return Ok(None);
+                    };
+                    for &(jc, w) in &node_parents[fine.cols[k] as usize] {
                         let at = local.iter().position(|&c| c == jc).unwrap_or_else(|| {
                             local.push(jc);
                             local.len() - 1
@@ -652,7 +675,7 @@ impl<T: Real> Transfer<T> {
                                 .try_reserve(gather.len().max(64))
                                 .map_err(|_| format!("out of memory: {what}"))?;
                         }
-                        gather.push(at);
+                        gather.push((offset, at, T::of(w)));
                     }
                 }
                 pairs
@@ -666,6 +689,7 @@ impl<T: Real> Transfer<T> {
             }
             max_local = max_local.max(local.len());
             local_start.push(local_start.last().unwrap() + local.len() as u32);
+            gather_start.push(gather.len() as u32);
         }
         let coarse = BlockMatrix::try_from_couplings(coarse_n, &pairs)?;
         // The scatter of the upper triangle, row by row in the order `pairs` was made (each
@@ -688,7 +712,7 @@ impl<T: Real> Transfer<T> {
                                 .try_reserve(scatter.len().max(64))
                                 .map_err(|_| format!("out of memory: {what}"))?;
                         }
-                        scatter.push((l as u16, p as u16, slot));
+                        scatter.push((l as u16, T::of(row_parents[p].1), slot));
                     }
                 }
             }
@@ -713,6 +737,7 @@ impl<T: Real> Transfer<T> {
             parent_start,
             parents,
             local_start,
+            gather_start,
             gather,
             scatter_start,
             scatter,
@@ -755,40 +780,28 @@ fn fill_row<T: Real>(
 }
 
 /// Row i's part of A_c = P^T A P: row i of A P into the local accumulators, then each,
-/// weighted, into the coarse rows of i's parents (on and above the diagonal). `g` walks the
-/// gather plan.
+/// weighted, into the coarse rows of i's parents (on and above the diagonal).
 fn galerkin_row<T: Real>(
     t: &mut Transfer<T>,
     csr: &Csr,
     a: &[Block<T>],
     coarse: &mut [Block<T>],
     i: usize,
-    g: &mut usize,
 ) {
-    let (l0, l1) = (t.local_start[i] as usize, t.local_start[i + 1] as usize);
-    if l0 == l1 {
+    let (g0, g1) = (t.gather_start[i] as usize, t.gather_start[i + 1] as usize);
+    if g0 == g1 {
         return;
     }
-    let acc = &mut t.acc[..l1 - l0];
+    let locals = (t.local_start[i + 1] - t.local_start[i]) as usize;
+    let acc = &mut t.acc[..locals];
     acc.fill(Block::default());
-    let mut gather = t.gather[*g..].iter();
-    let row = csr.row(i);
-    for (blk, &j) in a[row.clone()].iter().zip(&csr.cols[row]) {
-        let (p0, p1) = (
-            t.parent_start[j as usize] as usize,
-            t.parent_start[j as usize + 1] as usize,
-        );
-        for &(_, w) in &t.parents[p0..p1] {
-            let Some(&at) = gather.next() else { break };
-            acc[at as usize].add_scaled(w, blk);
-            *g += 1;
-        }
+    let row = &a[csr.row(i)];
+    for &(k, at, w) in &t.gather[g0..g1] {
+        acc[at as usize].add_scaled(w, &row[k as usize]);
     }
-    let (p0, p1) = (t.parent_start[i] as usize, t.parent_start[i + 1] as usize);
-    let parents = &t.parents[p0..p1];
     let (s0, s1) = (t.scatter_start[i] as usize, t.scatter_start[i + 1] as usize);
-    for &(l, p, slot) in &t.scatter[s0..s1] {
-        coarse[slot as usize].add_scaled(parents[p as usize].1, &acc[l as usize]);
+    for &(l, w, slot) in &t.scatter[s0..s1] {
+        coarse[slot as usize].add_scaled(w, &acc[l as usize]);
     }
 }
 
