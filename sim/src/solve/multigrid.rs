@@ -702,7 +702,7 @@ impl<T: Real> Transfer<T> {
             let locals = (local_start[i + 1] - local_start[i]) as usize;
             let count = if row_parents.is_empty() { 0 } else { locals };
             for l in 0..count {
-                for p in 0..row_parents.len() {
+                for &(_, w) in row_parents {
                     let (ic, jc) = pairs[at];
                     at += 1;
                     if ic <= jc {
@@ -712,7 +712,7 @@ impl<T: Real> Transfer<T> {
                                 .try_reserve(scatter.len().max(64))
                                 .map_err(|_| format!("out of memory: {what}"))?;
                         }
-                        scatter.push((l as u16, T::of(row_parents[p].1), slot));
+                        scatter.push((l as u16, T::of(w), slot));
                     }
                 }
             }
