@@ -37,9 +37,14 @@ impl Sweep {
 pub const TIGHT: f64 = 1e-10;
 
 /// The adaptive sweep's solver and Newton tolerance, as a fraction of its target rtol = atol:
-/// a solve's relative residual of 1e-2 tol leaves a stage's error far below the tolerance the
-/// error estimate is held to.
-pub const ADAPTIVE_SOLVE: f64 = 1e-2;
+/// CVODE's factor for its Newton test (0.1 of the error target). The solves' tolerance is
+/// relative to the step's right-hand side, whose size is that of the step's change, not of
+/// the state the target is relative to, so a stage's error stays far below the target. On the
+/// stiff cloth (`keel-study stiff-cloth`, docs/accuracy/update.md) the stable Rosenbrock rows
+/// ended at the same errors to 2-3 digits with 1e-2, 1e-1 and 1 times tol, with the same
+/// steps; bdf2's Newton took other steps and ended no worse; 1e-1 cost about a third less
+/// than 1e-2.
+pub const ADAPTIVE_SOLVE: f64 = 1e-1;
 
 /// One row of the results.
 #[derive(Clone, Debug)]
