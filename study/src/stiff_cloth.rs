@@ -12,12 +12,13 @@
 //! The cheapest implicit and the cheapest explicit run reaching error 1e-2 and 1e-4 are
 //! printed with their ratio.
 //!
-//! Measured (2026-12-16, 21:15, quiet machine, load 0.4 to 1; 35 runs, 36 s): the explicit
-//! method wins. At error <= 1e-2 rk4 adaptive at tol 1e-3 (569 steps, error 3.3e-4) takes
-//! 0.55 s per simulated second, the best implicit run, adaptive rodas4 at tol 1e-3 (97 steps,
-//! error 2.7e-3), 2.96 s: 5.4x dearer. At 1e-4 no implicit run qualifies (the closest:
-//! adaptive rodas4 at 1e-4, 277 steps, 3.5e-4). Before the adaptive rows' solves were tied to
-//! their target (they ran at TIGHT) the same rodas4 run took 13.8 s, 24.6x rk4's.
+//! Measured (2026-12-16, 23:41, load about 2 from another build; 35 runs, 36 s): the
+//! explicit method wins. At error <= 1e-2 rk4 adaptive at tol 1e-3 (569 steps, error 3.3e-4)
+//! takes 0.56 s per simulated second, the best implicit run, adaptive rodas4 at tol 1e-3 (97
+//! steps, error 2.7e-3), 2.13 s: 3.8x dearer. At 1e-4 no implicit run qualifies (the closest:
+//! adaptive rodas4 at 1e-4, 277 steps, 3.5e-4). The same rodas4 run took 13.8 s (24.6x rk4's)
+//! with the adaptive rows' solves at TIGHT, and 2.96-3.13 s with them at 1e-2 x tol
+//! ([`super::sweep::ADAPTIVE_SOLVE`] is 1e-1 now; docs/accuracy/update.md).
 //!
 //! Why: the problem is stiff by a small factor only. rk4 at its stable step (h = T/1024
 //! stable, T/512 not) takes about 570 steps; the implicit methods need about 100 for 1e-2,
