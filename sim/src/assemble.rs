@@ -6,13 +6,15 @@
 //! and the effects also give f(x, v) and, when asked, (df/dx) w for the right-hand side.
 //! One pass over the effects fills all three (a fused assembly): no effect is visited twice.
 
-use super::effects::{EffectSet, Linearization, Projection};
+use super::effects::{EffectSet, Linearization, Projection, Reuse};
 use super::matrix::BlockMatrix;
 use super::{State, Vec3};
 
 /// Fills `matrix` with A, `f` with the force and, if `w` is given, `dfdx_w` with (df/dx) w.
 /// `frame`: the positions the damping forces take their geometry from (None: `s.x`; see
-/// [`Linearization::frame`]); `projection`: see [`Projection`].
+/// [`Linearization::frame`]); `projection`: see [`Projection`]. `reuse`: [`Reuse::Keep`]
+/// to keep the linearisation for [`dfdx_product`]s that replay it, [`Reuse::Fresh`]
+/// otherwise (`Replay` is for products passes only).
 #[allow(clippy::too_many_arguments)]
 pub fn assemble(
     effects: &EffectSet,
@@ -21,10 +23,15 @@ pub fn assemble(
     w: Option<&[Vec3]>,
     frame: Option<&[Vec3]>,
     projection: Projection,
+    reuse: Reuse,
     matrix: &mut BlockMatrix,
     f: &mut [Vec3],
     dfdx_w: &mut [Vec3],
 ) {
+    debug_assert!(
+        reuse != Reuse::Replay,
+        "an assembly computes its linearisation"
+    );
     matrix.reset_to_mass(&s.mass);
     f.fill(Vec3::zeros());
     dfdx_w.fill(Vec3::zeros());
@@ -38,6 +45,7 @@ pub fn assemble(
         frame,
         projection,
         products_only: false,
+        reuse,
     };
     effects.linearize(s, &mut lin);
 }
@@ -48,6 +56,14 @@ pub fn assemble(
 /// it: springs, gravity, constant forces and air drag do). The Jacobian is the one
 /// [`assemble`] puts into the matrix with the same `gamma` and `projection` at the same
 /// state.
+///
+/// `replay`: the pass follows an [`assemble`] with [`Reuse::Keep`] at this same state `s`
+/// (unchanged since), `gamma` and `projection`, with no other assembly in between (a
+/// Rosenbrock step's stages after its one assembly at y0): the springs then replay the
+/// direction and coefficients that assembly computed for each spring instead of recomputing
+/// them, which gives the same products bit for bit. Checked cheaply (gamma, the projection
+/// and the state's buffer: a mismatch recomputes, and fails a debug assertion); debug builds
+/// also recompute each replayed spring and compare. `false`: everything from `s`.
 #[allow(clippy::too_many_arguments)]
 pub fn dfdx_product(
     effects: &EffectSet,
@@ -55,6 +71,7 @@ pub fn dfdx_product(
     gamma: f64,
     w: &[Vec3],
     projection: Projection,
+    replay: bool,
     matrix: &mut BlockMatrix,
     f: &mut [Vec3],
     dfdx_w: &mut [Vec3],
@@ -71,6 +88,7 @@ pub fn dfdx_product(
         frame: None,
         projection,
         products_only: true,
+        reuse: if replay { Reuse::Replay } else { Reuse::Fresh },
     };
     effects.linearize(s, &mut lin);
 }

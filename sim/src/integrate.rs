@@ -101,7 +101,7 @@ use serde::{Deserialize, Serialize};
 
 use super::assemble::{assemble, dfdx_product};
 use super::constraints::Constraints;
-use super::effects::{EffectSet, Projection};
+use super::effects::{EffectSet, Projection, Reuse};
 use super::matrix::BlockMatrix;
 use super::solve::{LinearSolver, SolveStats};
 use super::state::{dot, try_filled, try_zeros};
@@ -954,6 +954,7 @@ impl Integrator {
             Some(&self.w),
             None,
             Projection::Clamp,
+            Reuse::Fresh,
             matrix,
             &mut self.f,
             &mut self.dfdx_w,
@@ -1037,6 +1038,7 @@ impl Integrator {
                 } else {
                     Projection::Share(m.inertia_share)
                 },
+                Reuse::Fresh,
                 matrix,
                 &mut self.f,
                 &mut self.dfdx_w,
@@ -1325,6 +1327,7 @@ impl Integrator {
             None,
             Some(&self.x0),
             Projection::Share(m.inertia_share),
+            Reuse::Fresh,
             matrix,
             &mut self.f,
             &mut self.dfdx_w,
@@ -1369,7 +1372,12 @@ impl Integrator {
     /// (or Cholesky factor) serves every stage; each stage is one solve with a new
     /// right-hand side, one force evaluation at Y_i and one product K rx (an effects pass
     /// that leaves the matrix alone; stage 1's rx = v0, whose product comes with the
-    /// assembly). y1 = y0 + sum m_i u_i; the error estimate is y1 - y1_hat =
+    /// assembly). The assembly keeps the springs' linearisation at y0 (`Reuse::Keep`: per
+    /// spring its direction u and coefficients kt, ku) and each stage's products pass
+    /// replays it (`dfdx_product` with `replay`: K rx from dw = rx_i - rx_j as
+    /// dw kt + u (ku u.dw), no direction, sqrt or division recomputed), which is valid
+    /// because every stage's K is the one at y0 with the same gamma and projection, and
+    /// gives the same bits. y1 = y0 + sum m_i u_i; the error estimate is y1 - y1_hat =
     /// sum e_i u_i. The filter S holds on every stage (the solves are filtered, and every
     /// u is made of filtered vectors).
     fn rosenbrock(
@@ -1400,6 +1408,7 @@ impl Integrator {
             Some(&self.v0),
             None,
             Projection::Clamp,
+            Reuse::Keep,
             matrix,
             &mut self.f,
             &mut self.dfdx_w,
@@ -1428,6 +1437,7 @@ impl Integrator {
                     g,
                     &self.w,
                     Projection::Clamp,
+                    true,
                     matrix,
                     &mut self.delta,
                     &mut self.dfdx_w,

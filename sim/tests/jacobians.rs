@@ -65,6 +65,7 @@ fn jacobian_as(
         frame: None,
         projection,
         products_only: false,
+        reuse: Reuse::Fresh,
     };
     e.linearize(s, &mut lin);
     let mut dense = vec![vec![Mat3::zeros(); n]; n];
@@ -139,6 +140,7 @@ fn check_as(name: &str, mut e: Box<dyn Effect>, s: &State, wrt: &[bool], project
         frame: None,
         projection,
         products_only: false,
+        reuse: Reuse::Fresh,
     };
     e.linearize(s, &mut lin);
     let f_ref = force(&*e, s);
@@ -280,6 +282,73 @@ fn coincident_particles_give_finite_forces_and_jacobians() {
             .iter()
             .flatten()
             .all(|b| b.iter().all(|c| c.is_finite())));
+    }
+}
+
+/// A products-only pass that replays a `Reuse::Keep` assembly's springs gives the products
+/// of one that recomputes them, bit for bit: in tension, under compression (each
+/// projection), at zero rest length and with coincident ends (the general path).
+#[test]
+fn a_replayed_spring_product_equals_the_recomputed_one_bit_for_bit() {
+    let mut s = state(6);
+    s.x[5] = s.x[4];
+    let l12 = (s.x[1] - s.x[2]).norm();
+    let spring = |i, j, k, damping, rest| Spring {
+        i,
+        j,
+        k,
+        damping,
+        rest,
+    };
+    let mut e = Springs::new(vec![
+        spring(0, 1, 30.0, 0.5, 0.2),
+        spring(1, 2, 10.0, 0.25, 3.0 * l12),
+        spring(0, 2, 1.0, 0.0, 0.0),
+        spring(2, 3, 5.0, 1.0, 0.7),
+        spring(4, 5, 10.0, 1.0, 1.0),
+        spring(5, 4, 10.0, 1.0, 0.0),
+    ]);
+    let n = s.len();
+    let mut pairs = Vec::new();
+    e.couplings(&mut pairs);
+    let mut m = BlockMatrix::from_couplings(n, &pairs);
+    e.bind(&m);
+    let w0: Vec<Vec3> = (0..n).map(|i| Vec3::new(0.3, i as f64, -0.1)).collect();
+    let w1: Vec<Vec3> = (0..n)
+        .map(|i| Vec3::new(1.0 / (1.0 + i as f64), -0.5 * i as f64, 0.25))
+        .collect();
+    let share: Vec<f64> = s.mass.iter().map(|m| m / 3.0).collect();
+    let g = 0.05;
+    for projection in [
+        Projection::Clamp,
+        Projection::Share(&share),
+        Projection::Exact,
+    ] {
+        let pass = |e: &Springs, m: &mut BlockMatrix, w: &[Vec3], products_only, reuse| {
+            let mut f = vec![Vec3::zeros(); n];
+            let mut dw = vec![Vec3::zeros(); n];
+            let mut lin = Linearization {
+                f: &mut f,
+                matrix: m,
+                cx: -g * g,
+                cv: -g,
+                w: Some(w),
+                dfdx_w: &mut dw,
+                frame: None,
+                projection,
+                products_only,
+                reuse,
+            };
+            e.linearize(&s, &mut lin);
+            dw
+        };
+        let fresh = pass(&e, &mut m, &w1, true, Reuse::Fresh);
+        m.reset_to_mass(&s.mass);
+        pass(&e, &mut m, &w0, false, Reuse::Keep);
+        let replayed = pass(&e, &mut m, &w1, true, Reuse::Replay);
+        let bits = |v: &[Vec3]| -> Vec<u64> { v.iter().flatten().map(|c| c.to_bits()).collect() };
+        assert_eq!(bits(&fresh), bits(&replayed), "{projection:?}");
+        assert!(fresh.iter().any(|v| v.norm() > 0.0));
     }
 }
 

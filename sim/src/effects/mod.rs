@@ -113,6 +113,29 @@ pub struct Linearization<'a> {
     /// What an effect does with a negative eigenvalue of its exact Hessian (a compressed
     /// spring's transverse one).
     pub projection: Projection<'a>,
+    /// Whether the pass keeps its linearisation for later products passes, or replays the
+    /// one kept ([`Reuse`]). [`Reuse::Replay`] is only for a products-only pass that follows
+    /// a [`Reuse::Keep`] assembly at the same state, `cx`, `cv` and `projection`, with no
+    /// other assembly in between ([`crate::assemble::dfdx_product`]): the effects then
+    /// take what the assembly computed as the Jacobian at this state.
+    pub reuse: Reuse,
+}
+
+/// What a pass may keep of an effect's linearisation, or take from a kept one.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Reuse {
+    /// Everything from the state; an assembly forgets what an earlier one kept.
+    Fresh,
+    /// An assembly that keeps the parts of its linearisation a products pass needs (the
+    /// springs: per spring its direction u and its coefficients kt, ku at the state).
+    Keep,
+    /// A products-only pass at the state, `cx`, `cv` and `projection` of the last assembly,
+    /// which was a [`Reuse::Keep`] one: the effects replay what it kept instead of
+    /// recomputing it, with the same arithmetic (the same results, bit for bit). The caller
+    /// promises the state did not change; the springs check `cx`, the projection and the
+    /// state's buffer (a mismatch recomputes, and fails a debug assertion), and in debug
+    /// builds recompute every replayed spring and compare.
+    Replay,
 }
 
 /// How the effects' Hessians enter the system matrix.
@@ -164,7 +187,7 @@ impl Linearization<'_> {
     }
 
     /// A pair interaction in both x (block k, as in `pair_x`) and v (block d), written once.
-    #[inline]
+    #[inline(always)]
     pub fn pair_xv(&mut self, i: usize, j: usize, slots: &PairSlots, k: &Mat3, d: &Mat3) {
         if !self.products_only {
             self.pair(slots, &(k * self.cx + d * self.cv));
@@ -180,7 +203,7 @@ impl Linearization<'_> {
     /// df/dv = dv u u^T. The block is built from the six products u_r u_c, so it is exactly
     /// symmetric, and (df/dx) w takes one dot product.
     #[allow(clippy::too_many_arguments)]
-    #[inline]
+    #[inline(always)]
     pub fn pair_axis(
         &mut self,
         i: usize,

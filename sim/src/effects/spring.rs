@@ -8,8 +8,11 @@
 
 use serde::{Deserialize, Serialize};
 
+use std::cell::RefCell;
+
 use super::{
-    non_negative, outer, Build, Check, Effect, Linearization, Projection, Rates, Refusal, Schema,
+    non_negative, outer, Build, Check, Effect, Linearization, Projection, Rates, Refusal, Reuse,
+    Schema,
 };
 use crate::matrix::{BlockMatrix, PairSlots};
 use crate::{Mat3, State, Vec3};
@@ -105,6 +108,69 @@ pub struct Spring {
 pub struct Springs {
     pub springs: Vec<Spring>,
     slots: Vec<PairSlots>,
+    /// The linearisation the last [`Reuse::Keep`] assembly computed, for the products passes
+    /// that replay it ([`Reuse::Replay`]). Written by assemblies only (`linearize` takes
+    /// `&self`; an effect is `Send`, not `Sync`, so a `RefCell` is enough).
+    kept: RefCell<Kept>,
+}
+
+/// A spring's df/dx = kt I + ku u u^T as an assembly on the axis path computed it
+/// ([`Linearization::pair_axis`]). u = 0 (never a unit direction) marks a spring the assembly
+/// took on the general path (no direction, or a damping frame given): a replay recomputes it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Axis {
+    u: Vec3,
+    kt: f64,
+    ku: f64,
+}
+
+impl Axis {
+    /// Bit for bit (NaN included), for the debug check of a replay.
+    #[cfg(debug_assertions)]
+    fn bits(&self) -> [u64; 5] {
+        let (u, kt, ku) = (self.u, self.kt, self.ku);
+        [u.x, u.y, u.z, kt, ku].map(f64::to_bits)
+    }
+}
+
+const GENERAL: Axis = Axis {
+    u: Vec3::new(0.0, 0.0, 0.0),
+    kt: 0.0,
+    ku: 0.0,
+};
+
+/// What a replay checks of the assembly it follows: its cx and cv (bits), its projection
+/// (the kind, and a share's buffer), and the state's position buffer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Stamp {
+    cx: u64,
+    cv: u64,
+    projection: (u8, usize, usize),
+    x: (usize, usize),
+}
+
+impl Stamp {
+    fn of(st: &State, lin: &Linearization) -> Stamp {
+        let projection = match lin.projection {
+            Projection::Clamp => (0, 0, 0),
+            Projection::Share(share) => (1, share.as_ptr() as usize, share.len()),
+            Projection::Exact => (2, 0, 0),
+        };
+        Stamp {
+            cx: lin.cx.to_bits(),
+            cv: lin.cv.to_bits(),
+            projection,
+            x: (st.x.as_ptr() as usize, st.x.len()),
+        }
+    }
+}
+
+#[derive(Default)]
+struct Kept {
+    /// One per spring (allocated at `bind`).
+    axes: Vec<Axis>,
+    /// The assembly the axes are of; None when the last assembly kept nothing.
+    stamp: Option<Stamp>,
 }
 
 /// Below this length (relative to the rest length) a spring has no direction.
@@ -138,7 +204,131 @@ impl Springs {
         Springs {
             springs,
             slots: Vec::new(),
+            kept: RefCell::default(),
         }
+    }
+
+    /// One spring's force (unless products only), blocks and product; the axis it took on
+    /// the common path, None on the general one.
+    #[inline(always)]
+    fn linearize_one(
+        &self,
+        s: &Spring,
+        slots: &PairSlots,
+        st: &State,
+        lin: &mut Linearization,
+    ) -> Option<Axis> {
+        let (d, l, u) = direction(s, &st.x);
+        if let (Some(u), None) = (u, lin.frame) {
+            // The common case, damping along the spring's own direction: both blocks are
+            // a I + b u u^T, so the pair's block is too, written from six products.
+            let transverse = self.transverse(s, l, lin);
+            // A products-only pass (a Rosenbrock stage's K w) needs no force.
+            if !lin.products_only {
+                let dv = st.v[s.i] - st.v[s.j];
+                let fe = if s.rest == 0.0 {
+                    -d * s.k
+                } else {
+                    -u * (s.k * (l - s.rest))
+                };
+                let fi = fe - u * (s.damping * dv.dot(&u));
+                lin.f[s.i] += fi;
+                lin.f[s.j] -= fi;
+            }
+            // kx = -k ((1 - t) u u^T + t I), dvv = -c u u^T.
+            let axis = Axis {
+                u,
+                kt: -s.k * transverse,
+                ku: -s.k * (1.0 - transverse),
+            };
+            lin.pair_axis(s.i, s.j, slots, &u, axis.kt, axis.ku, -s.damping);
+            return Some(axis);
+        }
+        // The damping's direction: at the frame when one is given (Linearization::frame).
+        let ud = match lin.frame {
+            Some(frame) => direction(s, frame).2,
+            None => u,
+        };
+        let (fe, kx) = match u {
+            Some(u) => {
+                let uu = outer(&u);
+                // Under compression the exact Hessian's transverse eigenvalue k (1 - L/l)
+                // is negative. Projected to 0 it keeps the system matrix SPD; with an
+                // inertia share it is kept as far as the ends' inertia allows.
+                let transverse = self.transverse(s, l, lin);
+                let kx = -(uu + (Mat3::identity() - uu) * transverse) * s.k;
+                let f = if s.rest == 0.0 {
+                    -d * s.k
+                } else {
+                    -u * (s.k * (l - s.rest))
+                };
+                (f, kx)
+            }
+            // Coincident ends: only a zero-length spring has a (linear) force there.
+            None if s.rest == 0.0 => (-d * s.k, Mat3::from_diagonal_element(-s.k)),
+            None => (Vec3::zeros(), Mat3::zeros()),
+        };
+        let (fd, dvv) = match ud {
+            Some(ud) if s.damping != 0.0 => {
+                let dv = st.v[s.i] - st.v[s.j];
+                (-ud * (s.damping * dv.dot(&ud)), outer(&ud) * -s.damping)
+            }
+            _ => (Vec3::zeros(), Mat3::zeros()),
+        };
+        let fi = fe + fd;
+        lin.f[s.i] += fi;
+        lin.f[s.j] -= fi;
+        lin.pair_xv(s.i, s.j, slots, &kx, &dvv);
+        None
+    }
+
+    /// `linearize_one` out of line, for the springs a replay recomputes (rare: no
+    /// direction).
+    #[inline(never)]
+    fn linearize_general(&self, s: &Spring, slots: &PairSlots, st: &State, lin: &mut Linearization) {
+        self.linearize_one(s, slots, st, lin);
+    }
+
+    /// A products-only pass replaying the kept axes: the product of `pair_axis` with the
+    /// assembly's u, kt and ku (the same arithmetic, so the same bits); the springs the
+    /// assembly took on the general path are recomputed. False (nothing done) when the kept
+    /// linearisation is not of this state, cx, cv and projection.
+    fn replay(&self, st: &State, lin: &mut Linearization) -> bool {
+        let kept = self.kept.borrow();
+        let fits = kept.stamp == Some(Stamp::of(st, lin)) && kept.axes.len() == self.springs.len();
+        debug_assert!(
+            fits,
+            "a replay of the springs' linearisation that follows no assembly keeping it at \
+             this state, cx, cv and projection"
+        );
+        if !fits {
+            return false;
+        }
+        for ((s, slots), a) in self.springs.iter().zip(&self.slots).zip(&kept.axes) {
+            if a.u == GENERAL.u {
+                self.linearize_general(s, slots, st, lin);
+                continue;
+            }
+            #[cfg(debug_assertions)]
+            {
+                let (_, l, u) = direction(s, &st.x);
+                let transverse = self.transverse(s, l, lin);
+                let fresh = Axis {
+                    u: u.unwrap_or(GENERAL.u),
+                    kt: -s.k * transverse,
+                    ku: -s.k * (1.0 - transverse),
+                };
+                debug_assert!(
+                    fresh.bits() == a.bits(),
+                    "a replayed spring ({}, {}) differs from its linearisation at this state: \
+                     kept {a:?}, now {fresh:?}",
+                    s.i,
+                    s.j
+                );
+            }
+            lin.pair_axis(s.i, s.j, slots, &a.u, a.kt, a.ku, -s.damping);
+        }
+        true
     }
 
     /// The transverse stiffness of a spring of length l as a fraction of k (its exact value
@@ -188,71 +378,29 @@ impl Effect for Springs {
     }
 
     fn linearize(&self, st: &State, lin: &mut Linearization) {
-        for (s, slots) in self.springs.iter().zip(&self.slots) {
-            let (d, l, u) = direction(s, &st.x);
-            if let (Some(u), None) = (u, lin.frame) {
-                // The common case, damping along the spring's own direction: both blocks are
-                // a I + b u u^T, so the pair's block is too, written from six products.
-                let transverse = self.transverse(s, l, lin);
-                // A products-only pass (a Rosenbrock stage's K w) needs no force.
-                if !lin.products_only {
-                    let dv = st.v[s.i] - st.v[s.j];
-                    let fe = if s.rest == 0.0 {
-                        -d * s.k
-                    } else {
-                        -u * (s.k * (l - s.rest))
-                    };
-                    let fi = fe - u * (s.damping * dv.dot(&u));
-                    lin.f[s.i] += fi;
-                    lin.f[s.j] -= fi;
+        if lin.products_only && lin.reuse == Reuse::Replay && self.replay(st, lin) {
+            return;
+        }
+        // An assembly keeps its axes when asked to, and otherwise forgets the kept ones; a
+        // products pass leaves them alone.
+        let mut kept = (!lin.products_only).then(|| self.kept.borrow_mut());
+        let axes: &mut [Axis] = match kept.as_deref_mut() {
+            Some(kept) => {
+                let keep = lin.reuse == Reuse::Keep && kept.axes.len() == self.springs.len();
+                kept.stamp = keep.then(|| Stamp::of(st, lin));
+                if keep {
+                    &mut kept.axes
+                } else {
+                    &mut []
                 }
-                // kx = -k ((1 - t) u u^T + t I), dvv = -c u u^T.
-                lin.pair_axis(
-                    s.i,
-                    s.j,
-                    slots,
-                    &u,
-                    -s.k * transverse,
-                    -s.k * (1.0 - transverse),
-                    -s.damping,
-                );
-                continue;
             }
-            // The damping's direction: at the frame when one is given (Linearization::frame).
-            let ud = match lin.frame {
-                Some(frame) => direction(s, frame).2,
-                None => u,
-            };
-            let (fe, kx) = match u {
-                Some(u) => {
-                    let uu = outer(&u);
-                    // Under compression the exact Hessian's transverse eigenvalue k (1 - L/l)
-                    // is negative. Projected to 0 it keeps the system matrix SPD; with an
-                    // inertia share it is kept as far as the ends' inertia allows.
-                    let transverse = self.transverse(s, l, lin);
-                    let kx = -(uu + (Mat3::identity() - uu) * transverse) * s.k;
-                    let f = if s.rest == 0.0 {
-                        -d * s.k
-                    } else {
-                        -u * (s.k * (l - s.rest))
-                    };
-                    (f, kx)
-                }
-                // Coincident ends: only a zero-length spring has a (linear) force there.
-                None if s.rest == 0.0 => (-d * s.k, Mat3::from_diagonal_element(-s.k)),
-                None => (Vec3::zeros(), Mat3::zeros()),
-            };
-            let (fd, dvv) = match ud {
-                Some(ud) if s.damping != 0.0 => {
-                    let dv = st.v[s.i] - st.v[s.j];
-                    (-ud * (s.damping * dv.dot(&ud)), outer(&ud) * -s.damping)
-                }
-                _ => (Vec3::zeros(), Mat3::zeros()),
-            };
-            let fi = fe + fd;
-            lin.f[s.i] += fi;
-            lin.f[s.j] -= fi;
-            lin.pair_xv(s.i, s.j, slots, &kx, &dvv);
+            None => &mut [],
+        };
+        for (k, (s, slots)) in self.springs.iter().zip(&self.slots).enumerate() {
+            let axis = self.linearize_one(s, slots, st, lin);
+            if let Some(a) = axes.get_mut(k) {
+                *a = axis.unwrap_or(GENERAL);
+            }
         }
     }
 
@@ -288,6 +436,11 @@ impl Effect for Springs {
             .iter()
             .map(|s| m.pair_slots(s.i as u32, s.j as u32))
             .collect();
+        // Room for an assembly's axes now, so that the steady-state step allocates nothing.
+        *self.kept.get_mut() = Kept {
+            axes: vec![GENERAL; self.springs.len()],
+            stamp: None,
+        };
     }
 
     fn rates(&self, st: &State) -> Rates {
