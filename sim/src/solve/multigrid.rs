@@ -232,31 +232,75 @@ impl Csr {
 /// triangle is accumulated, and each block below the diagonal is then the transpose of its
 /// mirror (half the scatter, and A_c exactly symmetric).
 ///
-/// Both halves of a row's product are flat lists that carry their weights (the plan is made
-/// once per scene, the product every step): the gather walks one list of (block, accumulator,
-/// weight), not the row's blocks and then each column's parents, and the scatter one of
-/// (accumulator, weight, coarse slot). Same operations in the same order as the nested walk,
-/// so the same sums; a third fewer instructions in the setup (docs/performance.md).
+/// Both halves of a row's product are flat lists (the plan is made once per scene, the
+/// product every step): the gather walks one list of (block, accumulator, weight), not the
+/// row's blocks and then each column's parents, and the scatter one of (coarse slot,
+/// accumulator, weight). Same operations in the same order as the nested walk, so the same
+/// sums, in a quarter fewer instructions (docs/performance.md). A gather entry is one packed
+/// u32 and a weight a byte's index into the level's few distinct weights (bilinear P has
+/// three: 1, 1/2, 1/4), so the plan streams 4 bytes a gather, not 8: at 100k particles the
+/// setup is bound by memory, and 8-byte entries cost there what they saved in instructions.
 struct Transfer<T: Real> {
     /// The parents of fine node i are `parents[parent_start[i]..parent_start[i + 1]]`.
     parent_start: Vec<u32>,
     parents: Vec<(u32, T)>,
     /// Row i's local accumulators are `local_start[i]..local_start[i + 1]` (as counts).
     local_start: Vec<u32>,
+    /// The distinct weights of P, which the gather and the scatter index.
+    weights: Vec<T>,
     /// Row i's gather is `gather[gather_start[i]..gather_start[i + 1]]`: for each block of the
     /// row and each parent of its column, in order, (the block's offset in the row, the local
-    /// accumulator, the parent's weight).
+    /// accumulator, the parent's weight), packed by [`Gather`].
     gather_start: Vec<u32>,
-    gather: Vec<(u16, u16, T)>,
-    /// Row i's scatter is `scatter[scatter_start[i]..scatter_start[i + 1]]`: (local
-    /// accumulator, the weight of the row's parent, coarse slot), for the coarse blocks on and
-    /// above the diagonal only.
+    gather: Vec<u32>,
+    /// Row i's scatter is `scatter[scatter_start[i]..scatter_start[i + 1]]`: (coarse slot,
+    /// local accumulator, the weight of the row's parent), for the coarse blocks on and above
+    /// the diagonal only.
     scatter_start: Vec<u32>,
-    scatter: Vec<(u16, T, u32)>,
+    scatter: Vec<(u32, u16, u16)>,
     /// (slot below the diagonal, slot of its transpose above it) of every coarse block below.
     mirror: Vec<(u32, u32)>,
     /// The local accumulators, as many as the row that reaches most coarse columns needs.
     acc: Vec<Block<T>>,
+}
+
+/// A gather entry packed in a u32: the block's offset in its row (12 bits), the local
+/// accumulator (12 bits), the weight's index (8 bits).
+struct Gather;
+
+impl Gather {
+    const BITS: u32 = 12;
+    const MASK: u32 = (1 << Self::BITS) - 1;
+
+    /// None when a field does not fit (a row of more than 4096 blocks or coarse columns, or
+    /// more than 256 distinct weights): the plan then gives up, and the scene has no multigrid.
+    fn pack(offset: usize, at: usize, weight: usize) -> Option<u32> {
+        let limit = 1usize << Self::BITS;
+        (offset < limit && at < limit && weight < 256).then_some(
+            offset as u32 | (at as u32) << Self::BITS | (weight as u32) << (2 * Self::BITS),
+        )
+    }
+
+    #[inline(always)]
+    fn unpack(g: u32) -> (usize, usize, usize) {
+        (
+            (g & Self::MASK) as usize,
+            (g >> Self::BITS & Self::MASK) as usize,
+            (g >> (2 * Self::BITS)) as usize,
+        )
+    }
+}
+
+/// The index of `w` among `weights`, added if new.
+fn weight_index<T: Real>(weights: &mut Vec<T>, w: f64) -> usize {
+    let w = T::of(w);
+    match weights.iter().position(|&x| x.get() == w.get()) {
+        Some(k) => k,
+        None => {
+            weights.push(w);
+            weights.len() - 1
+        }
+    }
 }
 
 impl<T: Real> Transfer<T> {
@@ -649,8 +693,8 @@ impl<T: Real> Transfer<T> {
         gather_start.push(0u32);
         // About parents-per-column gathers per block and parents^2 pairs per row: reserved
         // up front (they grow, fallibly, if the guess is short).
-        let mut gather: Vec<(u16, u16, T)> =
-            try_with_capacity(fine.cols.len().saturating_mul(4), &what)?;
+        let mut gather: Vec<u32> = try_with_capacity(fine.cols.len().saturating_mul(4), &what)?;
+        let mut weights: Vec<T> = Vec::new();
         let mut pairs: Vec<(u32, u32)> =
             try_with_capacity(node_parents.len().saturating_mul(16), &what)?;
         let mut max_local = 0;
@@ -659,15 +703,13 @@ impl<T: Real> Transfer<T> {
             if !row_parents.is_empty() {
                 let row = fine.row(i);
                 for k in row.clone() {
-                    let Ok(offset) = u16::try_from(k - row.start) else {
-                        return Ok(None);
-                    };
                     for &(jc, w) in &node_parents[fine.cols[k] as usize] {
                         let at = local.iter().position(|&c| c == jc).unwrap_or_else(|| {
                             local.push(jc);
                             local.len() - 1
                         });
-                        let Ok(at) = u16::try_from(at) else {
+                        let weight = weight_index(&mut weights, w);
+                        let Some(entry) = Gather::pack(k - row.start, at, weight) else {
                             return Ok(None);
                         };
                         if gather.len() == gather.capacity() {
@@ -675,7 +717,7 @@ impl<T: Real> Transfer<T> {
                                 .try_reserve(gather.len().max(64))
                                 .map_err(|_| format!("out of memory: {what}"))?;
                         }
-                        gather.push((offset, at, T::of(w)));
+                        gather.push(entry);
                     }
                 }
                 pairs
@@ -712,7 +754,8 @@ impl<T: Real> Transfer<T> {
                                 .try_reserve(scatter.len().max(64))
                                 .map_err(|_| format!("out of memory: {what}"))?;
                         }
-                        scatter.push((l as u16, T::of(w), slot));
+                        let weight = weight_index(&mut weights, w) as u16;
+                        scatter.push((slot, l as u16, weight));
                     }
                 }
             }
@@ -737,6 +780,7 @@ impl<T: Real> Transfer<T> {
             parent_start,
             parents,
             local_start,
+            weights,
             gather_start,
             gather,
             scatter_start,
@@ -795,13 +839,14 @@ fn galerkin_row<T: Real>(
     let locals = (t.local_start[i + 1] - t.local_start[i]) as usize;
     let acc = &mut t.acc[..locals];
     acc.fill(Block::default());
-    let row = &a[csr.row(i)];
-    for &(k, at, w) in &t.gather[g0..g1] {
-        acc[at as usize].add_scaled(w, &row[k as usize]);
+    let (row, weights) = (&a[csr.row(i)], &t.weights);
+    for &g in &t.gather[g0..g1] {
+        let (k, at, w) = Gather::unpack(g);
+        acc[at].add_scaled(weights[w], &row[k]);
     }
     let (s0, s1) = (t.scatter_start[i] as usize, t.scatter_start[i + 1] as usize);
-    for &(l, w, slot) in &t.scatter[s0..s1] {
-        coarse[slot as usize].add_scaled(w, &acc[l as usize]);
+    for &(slot, l, w) in &t.scatter[s0..s1] {
+        coarse[slot as usize].add_scaled(weights[w as usize], &acc[l as usize]);
     }
 }
 
@@ -861,5 +906,57 @@ fn backward_gauss_seidel<T: Real>(f: &mut Level<T>) {
         let s = row_sub(b[i], &a[r0..d], &csr.cols[r0..d], x);
         let s = row_sub(s, &a[d + 1..r1], &csr.cols[d + 1..r1], x);
         x[i] = dinv[i].mul(&s);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_gather_entry_unpacks_to_what_was_packed_and_refuses_what_does_not_fit() {
+        for (offset, at, weight) in [(0, 0, 0), (12, 48, 2), (4095, 4095, 255), (1, 4095, 0)] {
+            let g = Gather::pack(offset, at, weight).expect("fits");
+            assert_eq!(Gather::unpack(g), (offset, at, weight));
+        }
+        assert_eq!(Gather::pack(4096, 0, 0), None);
+        assert_eq!(Gather::pack(0, 4096, 0), None);
+        assert_eq!(Gather::pack(0, 0, 256), None);
+    }
+
+    #[test]
+    fn a_grid_levels_plan_indexes_the_three_bilinear_weights() {
+        // A 9 x 6 grid with 4-neighbour couplings: the bilinear P of every level has the
+        // weights 1, 1/2 and 1/4 and no others, each stored once.
+        let (nx, ny) = (9usize, 6usize);
+        let mut pairs = Vec::new();
+        for j in 0..ny {
+            for i in 0..nx {
+                let p = (j * nx + i) as u32;
+                if i + 1 < nx {
+                    pairs.push((p, p + 1));
+                }
+                if j + 1 < ny {
+                    pairs.push((p, p + nx as u32));
+                }
+            }
+        }
+        let a = BlockMatrix::from_couplings(nx * ny, &pairs);
+        let grid = GridHint { nx, ny, offset: 0 };
+        let levels = Levels::<f32>::new(&a, grid).unwrap().expect("a hierarchy");
+        let transfers: Vec<_> = levels
+            .levels
+            .iter()
+            .filter_map(|l| l.down.as_ref())
+            .collect();
+        assert!(!transfers.is_empty());
+        for t in transfers {
+            let mut w = t.weights.clone();
+            w.sort_by(|a, b| b.total_cmp(a));
+            assert_eq!(w, vec![1.0, 0.5, 0.25]);
+            for &g in &t.gather {
+                assert!(Gather::unpack(g).2 < t.weights.len());
+            }
+        }
     }
 }
