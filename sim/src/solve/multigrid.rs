@@ -236,10 +236,10 @@ impl Csr {
 /// product every step): the gather walks one list of (block, accumulator, weight), not the
 /// row's blocks and then each column's parents, and the scatter one of (coarse slot,
 /// accumulator, weight). Same operations in the same order as the nested walk, so the same
-/// sums, in a quarter fewer instructions (docs/performance.md). A gather entry is one packed
-/// u32 and a weight a byte's index into the level's few distinct weights (bilinear P has
-/// three: 1, 1/2, 1/4), so the plan streams 4 bytes a gather, not 8: at 100k particles the
-/// setup is bound by memory, and 8-byte entries cost there what they saved in instructions.
+/// sums, in a fifth fewer instructions at 32 x 32 (docs/performance.md). A gather entry is
+/// one packed u32 and a weight a byte's index into the level's few distinct weights
+/// (bilinear P has three: 1, 1/2, 1/4), so the plan streams 4 bytes a gather, not 8: at 100k
+/// particles the setup is bound by memory, and 8-byte entries made it 10% slower there.
 struct Transfer<T: Real> {
     /// The parents of fine node i are `parents[parent_start[i]..parent_start[i + 1]]`.
     parent_start: Vec<u32>,
