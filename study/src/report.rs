@@ -296,7 +296,8 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
          estimate) from h = T / (the tolerance sweep's n) to T, `integrator.rtol` = `atol` = the \
          tolerance, `solver.tolerance` and `integrator.newton_tolerance` at {:.0e} times it (tied to the \
          target, as adaptive codes tie theirs; at the h sweep's {:.0e} the stiff cloth's rodas4 run \
-         at tol 1e-3 took the same 97 steps to the same error in 4.6 times the time); such a run also counts as \
+         at tol 1e-3 took the same 97 steps to the same error at 13.8 s per simulated second, against \
+         3.0 s at 1e-2 times tol and 2.1 s at 1e-1 in other runs: docs/accuracy/update.md); such a run also counts as \
          unstable when a step was accepted at the controller's smallest h.\n\
          - Unstable: a step refused or retried, or an end state grown out of \
          the reference motion: a coordinate past twice its largest reference magnitude plus 1% \

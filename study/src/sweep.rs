@@ -284,8 +284,8 @@ pub fn probe(p: &Problem, method: IntegratorKind, profile: &Profile) -> Result<P
 /// T / `p.tolerance_steps` to the end time, at rtol = atol = `tol`, the solver and Newton at
 /// [`ADAPTIVE_SOLVE`] times `tol` (tied to the target, as an adaptive code ties its Newton
 /// and linear tolerances to rtol and atol: CVODE's 0.1 and 0.05, diffsol's from rtol and
-/// atol; not TIGHT, which at a target of 1e-3 made each implicit step's solves cost about
-/// four times what the target needs). Unstable: a step refused or
+/// atol; not TIGHT, at which the stiff cloth's rodas4 run at tol 1e-3 took 4.6 times the
+/// time of 1e-2 x tol for the same steps and error: docs/accuracy/update.md). Unstable: a step refused or
 /// retried, one accepted at the controller's smallest h above the tolerance, or an
 /// end state out of the reference motion.
 pub fn adaptive_row(
