@@ -208,6 +208,14 @@ fn publish() {
             sample.send().unwrap();
             while let Ok(Some(_)) = sub.receive() {}
         });
+        // The same bytes memcpy'd into the loaned sample (the copy publish makes, without the
+        // interleaving and the check), sent and drained: the destination is shared memory.
+        let t_loan_copy = best(&mut || {
+            let sample = ports.state.loan_slice_uninit(n).unwrap();
+            let sample = sample.write_from_slice(std::hint::black_box(&src));
+            sample.send().unwrap();
+            while let Ok(Some(_)) = sub.receive() {}
+        });
         assert!(sent > 0);
         drop(sub);
         drop(ports);
@@ -215,7 +223,7 @@ fn publish() {
         println!(
             "publish n={n} ({} kB): publish {t_pub:.2} us, memcpy {t_copy:.2} us, ratio {:.2}; \
              fixed: notify {t_notify:.2} us, loan+send {t_loan_send:.2} us; \
-             copy part {:.2} us, ratio {:.2}",
+             copy part {:.2} us, ratio {:.2}; loan+memcpy+send {t_loan_copy:.2} us",
             n * 48 / 1000,
             t_pub / t_copy,
             t_pub - t_notify - t_loan_send,
