@@ -20,6 +20,8 @@ use crate::probe::Probe;
 
 /// A press this close (pixels) to a particle grabs it.
 const PICK_RADIUS: f32 = 14.0;
+/// The side panel's width in points, margins included: the widest stats row fits.
+const PANEL_WIDTH: f32 = 400.0;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Gesture {
@@ -41,6 +43,8 @@ pub struct ViewerApp {
     gesture: Option<(Gesture, PointerButton)>,
     /// The last cursor position (canvas coordinates, pixels).
     cursor: Option<Pos2>,
+    /// Where the last press on the canvas was (for the probe).
+    pressed_at: Option<Pos2>,
     /// The force (N) or target (m) last sent for the held drag.
     drag_vector: Option<V3>,
     stiffness: f64,
@@ -66,6 +70,7 @@ impl ViewerApp {
             refit: true,
             gesture: None,
             cursor: None,
+            pressed_at: None,
             drag_vector: None,
             stiffness: START_STIFFNESS,
             force_gain: 1.0,
@@ -129,8 +134,10 @@ impl eframe::App for ViewerApp {
         }
         self.track_generation(state.as_ref(), scene.as_ref());
 
+        // A fixed width: sized to its content, the panel grew and shrank as the stats' digits
+        // changed, and the canvas, and every particle on it, moved with it.
         egui::Panel::left("panel")
-            .default_size(270.0)
+            .exact_size(PANEL_WIDTH)
             .resizable(false)
             .show(ui, |ui| {
                 self.panel(
@@ -262,19 +269,22 @@ impl ViewerApp {
                         "drags",
                         format!("{} active, {} refused", s.active_drags, s.rejected_drags),
                     );
-                    // Each reason refused so far, with its count.
-                    for (code, n) in s.rejected_drags_by.iter().enumerate() {
-                        if *n > 0 {
-                            let why = keel_proto::refusal::describe(code as u32)
-                                .unwrap_or("a reason this viewer does not know");
-                            row("  refused", format!("{n}: {why}"));
-                        }
-                    }
                     row("paused", (s.paused != 0).to_string());
                 }
                 None => row("", "no stats yet".into()),
             }
         });
+        if let Some(s) = stats {
+            // Each reason refused so far, with its count: below the grid, wrapped to the
+            // panel's width (the grid's cells do not wrap).
+            for (code, n) in s.rejected_drags_by.iter().enumerate() {
+                if *n > 0 {
+                    let why = keel_proto::refusal::describe(code as u32)
+                        .unwrap_or("a reason this viewer does not know");
+                    ui.label(format!("refused {n} drag(s): {why}"));
+                }
+            }
+        }
         if let Some(s) = stats.filter(|s| s.stalled != 0) {
             // Loud, outside the grid: the run is frozen until the scene changes.
             ui.colored_label(
@@ -552,7 +562,7 @@ impl ViewerApp {
                     _ => None,
                 };
                 let pen = self.penalty.as_ref().and_then(|(_, p)| p.as_ref());
-                probe.write(rect, conn, state, &screen, dragging, pen);
+                probe.write(rect, conn, state, &screen, dragging, self.pressed_at, pen);
             }
         }
     }
@@ -571,6 +581,7 @@ impl ViewerApp {
                     modifiers,
                 } if rect.contains(pos) && self.gesture.is_none() => {
                     self.cursor = Some(pos);
+                    self.pressed_at = Some(pos);
                     let near = (button == PointerButton::Primary)
                         .then(|| nearest(screen, pos))
                         .flatten();

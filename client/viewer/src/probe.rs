@@ -22,6 +22,7 @@ impl Probe {
         state: Option<&StateSample>,
         screen: &[Pos2],
         dragging: Option<(usize, bool)>,
+        pressed_at: Option<Pos2>,
         penalty: Option<&Penalty>,
     ) {
         let conn = match conn {
@@ -30,7 +31,7 @@ impl Probe {
             Conn::Lost { .. } => "lost",
         };
         let mut s = format!(
-            "{{\"canvas\":[{},{},{},{}],\"conn\":\"{conn}\",\"tick\":{},\"generation\":{},\"dragging\":{},\"drag_kind\":{},\"penalty_line\":{},\"screen\":[",
+            "{{\"canvas\":[{},{},{},{}],\"conn\":\"{conn}\",\"tick\":{},\"generation\":{},\"dragging\":{},\"drag_kind\":{},\"pressed_at\":{},\"penalty_line\":{},\"screen\":[",
             canvas.min.x,
             canvas.min.y,
             canvas.max.x,
@@ -43,6 +44,8 @@ impl Probe {
                 Some((_, false)) => "\"force\"",
                 None => "null",
             },
+            // Where the last press on the canvas was, or null.
+            pressed_at.map_or("null".to_string(), |p| format!("[{:.1},{:.1}]", p.x, p.y)),
             // The penalty line drawn (point, direction), or null.
             penalty.map_or("null".to_string(), |p| format!(
                 "{{\"point\":[{},{},{}],\"direction\":[{},{},{}],\"k\":{}}}",

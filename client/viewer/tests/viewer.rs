@@ -128,6 +128,7 @@ fn dragging_the_cloth_with_shift_applies_a_constant_force_and_a_screenshot_shows
     viewer.wait_probe("the paused cloth", |v| v["tick"] == last.header.tick);
 
     let p = viewer.particle_at(corner);
+    let aim_canvas = viewer.probe().map(|v| v["canvas"].clone());
     // No window manager gives the window the keyboard: focus it, or Shift goes nowhere.
     x.run("xdotool", &["windowfocus", "--sync", &viewer.window]);
     x.run("xdotool", &["keydown", "shift"]);
@@ -141,9 +142,34 @@ fn dragging_the_cloth_with_shift_applies_a_constant_force_and_a_screenshot_shows
         let (r, c, cr, cc) = (i / 32, i % 32, corner as u64 / 32, corner as u64 % 32);
         r.abs_diff(cr) <= 2 && c.abs_diff(cc) <= 2
     };
-    let probe = viewer.wait_probe("the drag of the corner", |v| {
-        v["dragging"].as_u64().is_some_and(near_corner)
-    });
+    // Which particle the press grabbed, where the viewer saw the press, and where it drew
+    // the grabbed particle and the corner: a failure seen once (2026-12-17) grabbed particle
+    // 81, far from the corner, and its last probe did not say where the press was.
+    let probe = viewer.wait_probe("a grabbed particle", |v| v["dragging"].is_u64());
+    let at = |v: &Value| -> (f64, f64) {
+        (
+            v[0].as_f64().unwrap_or(f64::NAN),
+            v[1].as_f64().unwrap_or(f64::NAN),
+        )
+    };
+    let grabbed = probe["dragging"].as_u64().expect("a grabbed particle");
+    let seen = at(&probe["pressed_at"]);
+    let drawn = |i: u64| at(&probe["screen"][i as usize]);
+    let why = format!(
+        "pressed at {p:?} (window pixels), seen at {seen:?}; grabbed {grabbed} drawn at {:?}, \
+         corner {corner} drawn at {:?}; canvas {} (at the aim: {aim_canvas:?})",
+        drawn(grabbed),
+        drawn(corner as u64),
+        probe["canvas"]
+    );
+    assert!(
+        (seen.0 - p.0).abs() <= 1.5 && (seen.1 - p.1).abs() <= 1.5,
+        "the viewer saw the press elsewhere: {why}"
+    );
+    assert!(
+        near_corner(grabbed),
+        "the press grabbed a particle far from the corner: {why}"
+    );
     assert_eq!(probe["conn"], "connected");
     assert_eq!(
         probe["drag_kind"], "force",
