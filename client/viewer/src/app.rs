@@ -16,7 +16,7 @@ use crate::penalty::{self, Penalty};
 /// server's default (`SceneHeader::drag_stiffness`, 400/s^2), as a cloth particle weighs a
 /// gram and 400/s^2 barely moves it against its springs.
 const START_STIFFNESS: f64 = 1e4;
-use crate::probe::Probe;
+use crate::probe::{Pointer, Probe};
 
 /// A press this close (pixels) to a particle grabs it.
 const PICK_RADIUS: f32 = 14.0;
@@ -562,7 +562,11 @@ impl ViewerApp {
                     _ => None,
                 };
                 let pen = self.penalty.as_ref().and_then(|(_, p)| p.as_ref());
-                probe.write(rect, conn, state, &screen, dragging, self.pressed_at, pen);
+                let pointer = Pointer {
+                    dragging,
+                    pressed_at: self.pressed_at,
+                };
+                probe.write(rect, conn, state, &screen, pointer, pen);
             }
         }
     }

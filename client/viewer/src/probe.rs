@@ -10,6 +10,13 @@ use keel_client::StateSample;
 use crate::link::Conn;
 use crate::penalty::Penalty;
 
+/// What the mouse does: the particle dragged (its index, and true for a spring, false for a
+/// constant force) and where the last press on the canvas was.
+pub struct Pointer {
+    pub dragging: Option<(usize, bool)>,
+    pub pressed_at: Option<Pos2>,
+}
+
 pub struct Probe {
     pub path: PathBuf,
 }
@@ -21,10 +28,13 @@ impl Probe {
         conn: &Conn,
         state: Option<&StateSample>,
         screen: &[Pos2],
-        dragging: Option<(usize, bool)>,
-        pressed_at: Option<Pos2>,
+        pointer: Pointer,
         penalty: Option<&Penalty>,
     ) {
+        let Pointer {
+            dragging,
+            pressed_at,
+        } = pointer;
         let conn = match conn {
             Conn::Connected => "connected",
             Conn::Connecting { .. } => "connecting",
