@@ -5,7 +5,11 @@
 //! scale (a blow-up seen before it reaches NaN), or a solve that did not converge. The budget
 //! is the initial energy plus the work the run-time drags put in: conservative motion keeps
 //! the total at the budget and damping and backward Euler take energy out, while a blow-up
-//! adds about as much energy as it has kinetic energy.
+//! adds about as much energy as it has kinetic energy. A drag's work is counted as its
+//! potential's change when it is set; since it acts through discrete steps, a change (a
+//! release) can leave the state above the budget by more than the allowance, and then the
+//! state's energy becomes the budget ([`super::Simulation::set_drags`]), so that no step is
+//! refused for energy it did not add. Drags on pinned particles are left out altogether.
 //!
 //! The scale must not grow with the motion it judges (else a blow-up widens its own
 //! allowance and is never seen: explicit Euler at h > 2/k once reached |v| = 4e153 with no

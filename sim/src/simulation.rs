@@ -795,15 +795,25 @@ impl Simulation {
 
     /// Replaces the run-time drags; no allocation within [`MAX_DRAGS`]. Drags that differ
     /// from the current ones clear a stall: the scene changed, so the step may go now.
+    ///
+    /// A drag on a pinned particle is left out: the filter removes its force, so it moves
+    /// nothing and its potential is a constant. Counted, that constant entered the budget
+    /// and the energy scales the guards judge steps by, however large (a mouse spring held
+    /// 21 m from a pinned particle: 9.3e4 J beside a chain's 1e-4 J), so a step that made
+    /// 39 J from nothing passed, and after the release, which takes the constant out of the
+    /// budget again, every step was refused (docs/stability.md, bug 5).
     pub fn set_drags(
         &mut self,
         forces: impl Iterator<Item = ConstantForce>,
         springs: impl Iterator<Item = MouseSpring>,
     ) {
+        let c = &self.constraints;
         self.spare_forces.clear();
-        self.spare_forces.extend(forces.take(MAX_DRAGS));
+        self.spare_forces
+            .extend(forces.filter(|f| !c.is_pinned(f.particle)).take(MAX_DRAGS));
         self.spare_springs.clear();
-        self.spare_springs.extend(springs.take(MAX_DRAGS));
+        self.spare_springs
+            .extend(springs.filter(|s| !c.is_pinned(s.particle)).take(MAX_DRAGS));
         if self.spare_forces == self.effects.drag_forces.forces
             && self.spare_springs == self.effects.drag_springs.springs
         {
@@ -819,7 +829,21 @@ impl Simulation {
         let work = self.drag_potential() - before;
         self.watch.budget += work;
         self.stall = None;
-        self.known_energy = None;
+        // The drags' work is counted as their potentials' change, but they acted through
+        // the steps they were held for, whose discrete work differs: a linearised step under
+        // a strong mouse spring can leave the system more energy than the spring's potential
+        // lost, accepted while the spring's potential stood in the budget and its scale.
+        // Once a change (a release) takes that potential out, such a state can stand above
+        // the budget by more than the guard's allowance, and every step from it would be
+        // refused for energy it did not add: the run would stall for good. Then the budget
+        // is the state's energy (docs/stability.md, bug 5). A state within the allowance
+        // keeps its budget, so a slow blow-up is not excused by a moving drag.
+        let energy = self.energy();
+        self.known_energy = Some(energy);
+        let allowance = self.guard.max_energy_gain * self.energy_scale();
+        if energy - self.watch.budget > allowance {
+            self.watch.budget = energy;
+        }
     }
 
     fn drag_potential(&self) -> f64 {

@@ -288,14 +288,16 @@ fn bug_stiff_cloth_at_h_1_never_takes_a_step() {
 }
 
 /// Found by `implicit_integrators_stay_finite_and_bounded` once it asked that every step
-/// advance: a 1 kg + 5e-6 kg chain (k = 1 N/m) at h = 1 s whose light end is flung by a
-/// mouse spring for one step: after the release the run stalled, the guard's per-step energy
-/// check refusing Newton's energy rise; with that check off for Newton steps, the run's
-/// budget check still refuses a rise of 5.1e-5 J above the budget (docs/stability.md).
+/// advance (bug 5 of docs/stability.md, fixed): a 1 kg + 5e-6 kg chain (k = 1 N/m) at h = 1 s
+/// with a mouse spring held for one step on particle 6 % 2 = 0, the pinned one. The spring
+/// moved nothing, but its potential (9.3e4 J) stood in the budget and in the energy scales,
+/// so the linearised step that made 39 J from nothing (the light end falling 9.8 m against
+/// its spring) passed; the release took the 9.3e4 J out again and every later step was
+/// refused. A drag on a pinned particle is now left out: the run is the drag-free run, to
+/// the bit, and every step advances.
 #[test]
-#[ignore = "core bug: a chain flung by a mouse spring at h = 1 s stalls after the release"]
-fn bug_flung_light_chain_stalls_after_release() {
-    let c = Case {
+fn a_drag_on_a_pinned_particle_moves_nothing_and_leaves_the_guards_alone() {
+    let flung = Case {
         shape: Shape::Chain {
             masses: vec![1.0, 5.250349255766318e-6],
             k: vec![1.0],
@@ -309,9 +311,113 @@ fn bug_flung_light_chain_stalls_after_release() {
             held: 1,
         }],
     };
+    let free = Case {
+        drags: Vec::new(),
+        ..flung.clone()
+    };
+    for method in ["implicit-euler", "implicit-newton", "bdf2"] {
+        let mut sim = build(&flung, method, &[]).unwrap();
+        let accepted = run(&flung, &mut sim).unwrap();
+        assert_eq!(accepted, STEPS, "{method}: stall {:?}", sim.stall());
+        let mut alone = build(&free, method, &[]).unwrap();
+        assert_eq!(run(&free, &mut alone).unwrap(), STEPS, "{method}, no drag");
+        assert_eq!(
+            sim.state().x,
+            alone.state().x,
+            "{method}: the drag moved something"
+        );
+        assert_eq!(sim.state().v, alone.state().v, "{method}");
+        assert_eq!(
+            sim.energy_watch().budget,
+            alone.energy_watch().budget,
+            "{method}"
+        );
+    }
+}
+
+/// Found by the property test under random seeds (once in six runs of 4096 cases), bug 7 of
+/// docs/stability.md: bdf2 on the penalty line, a 1e-4 kg particle pushed by run-time forces
+/// of 4.2e4 N (two steps) and 1.8e4 N (six steps) at h = 1 s. After the second release the
+/// state stands 2.38e12 J above the budget, within the allowance (2.5e12 J), and every step
+/// from it is refused: the run stalls at step 8.
+#[test]
+#[ignore = "core bug: bdf2 stalls for energy its state already had after constant forces are released"]
+fn bug_bdf2_on_a_line_stalls_after_constant_forces_are_released() {
+    let c = Case {
+        shape: Shape::Line {
+            mass: 0.00010403575575117021,
+            k: 711678598.5162735,
+            f: 2062.372031332189,
+        },
+        h: 1.0,
+        damping: 0.0,
+        drags: vec![
+            Drag {
+                particle: 0,
+                force: Vec3::new(-41631.27631039621, 0.0, 0.0),
+                spring: false,
+                held: 2,
+            },
+            Drag {
+                particle: 0,
+                force: Vec3::new(18025.442064286595, 0.0, 0.0),
+                spring: false,
+                held: 6,
+            },
+        ],
+    };
+    let mut sim = build(&c, "bdf2", &[]).unwrap();
+    let accepted = run(&c, &mut sim).unwrap();
+    assert_eq!(accepted, STEPS, "stall {:?}", sim.stall());
+}
+
+/// Found by the same property test under random seeds (4096 cases): a 3 x 2 cloth of
+/// 3.5 g particles (k = 359 N/m, h = 0.035 s) whose corner a mouse spring pulls towards a
+/// target 87 m away for two steps. The spring's potential (5.3e3 J) stood in the budget; the
+/// linearised steps under it left the cloth 41 J above the budget the release left (-6.5
+/// J), more than the guard's allowance (6.6 J), and every later step was refused. A drag
+/// change that leaves the state above the budget by more than the allowance now makes the
+/// state's energy the budget: every step advances, and after the release the budget covers
+/// the energy.
+#[test]
+fn a_cloth_flung_by_a_mouse_spring_keeps_stepping_after_the_release() {
+    let c = Case {
+        shape: Shape::Cloth {
+            nx: 3,
+            ny: 2,
+            mass: 0.0035408086691878877,
+            k: 359.1727064932842,
+        },
+        h: 0.03542429413711613,
+        damping: 0.0,
+        drags: vec![Drag {
+            particle: 5,
+            force: Vec3::new(0.0, -17287.212244125327, 85056.92910625586),
+            spring: true,
+            held: 2,
+        }],
+    };
     for method in ["implicit-euler", "implicit-newton", "bdf2"] {
         let mut sim = build(&c, method, &[]).unwrap();
-        let accepted = run(&c, &mut sim).unwrap();
-        assert_eq!(accepted, STEPS, "{method}: stall {:?}", sim.stall());
+        for n in 0..STEPS {
+            apply_drags(&mut sim, &c, n);
+            if n == 2 {
+                // Just released: the budget covers the state's energy.
+                let e = sim.energy();
+                let w = sim.energy_watch();
+                assert!(
+                    e <= w.budget,
+                    "{method}: energy {e:e} above the budget {:e}",
+                    w.budget
+                );
+            }
+            let r = sim.step();
+            assert!(
+                !r.rejected,
+                "{method}: step {n} refused, stall {:?}",
+                sim.stall()
+            );
+        }
+        assert!((sim.time() - STEPS as f64 * c.h).abs() <= 1e-12, "{method}");
     }
 }
