@@ -67,7 +67,20 @@ pub fn viewer_bin() -> PathBuf {
             let release = dir.file_name().is_some_and(|n| n == "release");
             let status = Command::new(option_env!("CARGO").unwrap_or("cargo"))
                 .current_dir(workspace_dir())
-                .args(["build", "--workspace", "--bin", "keel-viewer", "--profile"])
+                // With the viewer's own test target: a build of the binary alone resolves the
+                // dependencies' features without the dev-dependencies' (cargo's resolver 2),
+                // so after `cargo test --workspace` it rebuilt egui and its tree (54 s of a CI
+                // run); with a test target selected they are those of the test build, and
+                // there it is already built.
+                .args([
+                    "build",
+                    "--workspace",
+                    "--bin",
+                    "keel-viewer",
+                    "--test",
+                    "viewer",
+                    "--profile",
+                ])
                 .arg(if release { "release" } else { "test" })
                 .status()
                 .expect("running cargo build for keel-viewer");
