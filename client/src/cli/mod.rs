@@ -97,19 +97,25 @@ fn watch(c: &mut Client, stats: bool, count: Option<u64>) -> Result<(), Error> {
     let mut out = std::io::stdout().lock();
     let mut printed = 0;
     let forever = Duration::from_secs(365 * 24 * 3600);
+    let t0 = Instant::now();
     while count.is_none_or(|n| printed < n) {
-        let line = if stats {
-            match c.wait_stats(forever) {
-                Ok(s) => json::stats(&s),
-                Err(Error::Interrupted) => break,
-                Err(e) => return Err(e),
-            }
+        let got = if stats {
+            c.wait_stats(forever).map(|s| json::stats(&s))
         } else {
-            match c.wait_new_state(forever) {
-                Ok(s) => json::state(&s),
-                Err(Error::Interrupted) => break,
-                Err(e) => return Err(e),
+            c.wait_new_state(forever).map(|s| json::state(&s))
+        };
+        let line = match got {
+            Ok(line) => line,
+            Err(Error::Interrupted) => break,
+            // Drag clients confirming their starts hold `stats` slots for a few ticks each:
+            // a server full at the first subscription is often full for a moment only.
+            Err(Error::Full { .. }) if printed == 0 && t0.elapsed() < SLOT_WAIT => {
+                if !c.idle(Duration::from_millis(20))? {
+                    break;
+                }
+                continue;
             }
+            Err(e) => return Err(e),
         };
         // A closed pipe (`| head`) ends the watch quietly.
         if writeln!(out, "{line}").and_then(|_| out.flush()).is_err() {
@@ -177,8 +183,9 @@ pub fn start_drag(c: &mut Client, d: &DragArgs) -> Result<Drag, Error> {
     confirmed
 }
 
-/// How long a drag client waits for a free `stats` slot to confirm its start.
-const CONFIRM_WAIT: Duration = Duration::from_secs(10);
+/// How long a drag client waits for a free `stats` slot to confirm its start, and `keel watch`
+/// for a free slot of the service it follows.
+const SLOT_WAIT: Duration = Duration::from_secs(10);
 
 fn confirm_drag(
     c: &mut Client,
@@ -187,7 +194,7 @@ fn confirm_drag(
     let t0 = Instant::now();
     let before = loop {
         match c.wait_stats(Duration::from_secs(5)) {
-            Err(Error::Full { .. }) if t0.elapsed() < CONFIRM_WAIT => {
+            Err(Error::Full { .. }) if t0.elapsed() < SLOT_WAIT => {
                 if !c.idle(Duration::from_millis(20))? {
                     return Err(Error::Interrupted);
                 }
