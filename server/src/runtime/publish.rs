@@ -308,6 +308,18 @@ mod tests {
         }
     }
 
+    /// [`arrays`] with value `c` of particle `i` (0-2 its position, 3-5 its velocity) set to
+    /// `value`.
+    fn with_value(n: usize, i: usize, c: usize, value: f64) -> (Vec<Vec3>, Vec<Vec3>) {
+        let (mut x, mut v) = arrays(n);
+        if c < 3 {
+            x[i][c] = value;
+        } else {
+            v[i][c - 3] = value;
+        }
+        (x, v)
+    }
+
     #[test]
     fn every_writer_reports_a_nan_or_an_infinity_in_any_value_of_any_particle() {
         let extremes = [f64::MAX, -f64::MAX, f64::MIN_POSITIVE, 5e-324, -0.0];
@@ -316,12 +328,7 @@ mod tests {
                 for i in 0..n {
                     for c in 0..6 {
                         for bad in [f64::NAN, -f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
-                            let (mut x, mut v) = arrays(n);
-                            if c < 3 {
-                                x[i][c] = bad;
-                            } else {
-                                v[i][c - 3] = bad;
-                            }
+                            let (x, v) = with_value(n, i, c, bad);
                             let (ok, _) = write(f, &x, &v);
                             assert!(
                                 !ok,
@@ -330,12 +337,7 @@ mod tests {
                         }
                         // The largest, the smallest and a negative zero are finite.
                         for good in extremes {
-                            let (mut x, mut v) = arrays(n);
-                            if c < 3 {
-                                x[i][c] = good;
-                            } else {
-                                v[i][c - 3] = good;
-                            }
+                            let (x, v) = with_value(n, i, c, good);
                             let (ok, _) = write(f, &x, &v);
                             assert!(ok, "{name}: {good:e} at particle {i} of {n} reported bad");
                         }
