@@ -204,12 +204,13 @@ fn build(c: &Case, method: &str, sets: &[&str]) -> Result<Simulation, keel_sim::
 
 proptest! {
     #![proptest_config(ProptestConfig {
-        cases: 256,
+        // 4096 cases: about 2 s for both tests in the test profile (256 took 0.3 s).
+        cases: 4096,
         // Shrinking reruns whole simulations: keep it short.
         max_shrink_iters: 64,
         // Failures are kept as regression tests by hand (below), not in files; a fixed seed
-        // so that the suite runs the same 256 cases every time (the known bug below is
-        // outside them: a random seed finds it about once in three runs).
+        // so that the suite runs the same cases every time (the known bug 7 below is outside
+        // them: random seeds found it once in six runs of 4096 cases).
         failure_persistence: None,
         rng_seed: proptest::test_runner::RngSeed::Fixed(0x6b65_656c),
         ..ProptestConfig::default()
