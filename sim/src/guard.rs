@@ -9,7 +9,11 @@
 //! potential's change when it is set; since it acts through discrete steps, a change (a
 //! release) can leave the state above the budget by more than the allowance, and then the
 //! state's energy becomes the budget ([`super::Simulation::set_drags`]), so that no step is
-//! refused for energy it did not add. Drags on pinned particles are left out altogether.
+//! refused for energy it did not add. Drags on pinned particles are left out altogether. And a
+//! step that did not raise the energy it started from is never a blow-up, whatever the
+//! budget: the allowance counts the work the linear potentials can have done since the
+//! start, which shrinks as a particle moves back, so a state accepted near the limit could
+//! otherwise be refused every step after.
 //!
 //! The scale must not grow with the motion it judges (else a blow-up widens its own
 //! allowance and is never seen: explicit Euler at h > 2/k once reached |v| = 4e153 with no
@@ -148,7 +152,9 @@ pub fn judge(
     if !g.enabled {
         return Verdict::Good;
     }
-    if energy - watch.budget > g.max_energy_gain * watch.scale(work) {
+    // A step that did not raise the energy is no blow-up, whatever the budget: a state the
+    // guards accepted above its budget (bug 7 of docs/stability.md) can still be stepped.
+    if energy - watch.budget > g.max_energy_gain * watch.scale(work) && energy > start.energy {
         return Verdict::BlowUp;
     }
     // Within one step (the drags held fixed), the energy may rise by what the step's linear

@@ -170,6 +170,7 @@ fn run(c: &Case, sim: &mut Simulation) -> Result<usize, TestCaseError> {
     let mut accepted = 0;
     for n in 0..STEPS {
         apply_drags(sim, c, n);
+        let start = sim.energy();
         let r = sim.step();
         let s = sim.state();
         prop_assert!(s.is_finite(), "step {n}: non-finite state {r:?}");
@@ -180,12 +181,14 @@ fn run(c: &Case, sim: &mut Simulation) -> Result<usize, TestCaseError> {
         if !r.rejected {
             accepted += 1;
             // Energy-bounded: never above the initial energy plus the drags' work by more
-            // than the guard's gain times the run's energy scale.
+            // than the guard's gain times the run's energy scale, unless the step did not
+            // raise the energy it started from (a state left above that bound by a drag's
+            // release may go on, but not gain).
             let w = sim.energy_watch();
             let gain = sim.scene().spec.guard.max_energy_gain;
             let scale = sim.energy_scale();
             prop_assert!(
-                r.energy - w.budget <= gain * scale * (1.0 + 1e-12),
+                r.energy - w.budget <= gain * scale * (1.0 + 1e-12) || r.energy <= start,
                 "step {n}: energy {:e} over the budget {:e} (scale {scale:e}) {r:?}",
                 r.energy,
                 w.budget
@@ -209,8 +212,8 @@ proptest! {
         // Shrinking reruns whole simulations: keep it short.
         max_shrink_iters: 64,
         // Failures are kept as regression tests by hand (below), not in files; a fixed seed
-        // so that the suite runs the same cases every time (the known bug 7 below is outside
-        // them: random seeds found it once in six runs of 4096 cases).
+        // so that the suite runs the same cases every time (bug 7 below was outside
+        // them: random seeds found it once in six runs of 4096 cases; fixed since).
         failure_persistence: None,
         rng_seed: proptest::test_runner::RngSeed::Fixed(0x6b65_656c),
         ..ProptestConfig::default()
@@ -337,13 +340,13 @@ fn a_drag_on_a_pinned_particle_moves_nothing_and_leaves_the_guards_alone() {
 }
 
 /// Found by the property test under random seeds (once in six runs of 4096 cases), bug 7 of
-/// docs/stability.md: bdf2 on the penalty line, a 1e-4 kg particle pushed by run-time forces
-/// of 4.2e4 N (two steps) and 1.8e4 N (six steps) at h = 1 s. After the second release the
-/// state stands 2.38e12 J above the budget, within the allowance (2.5e12 J), and every step
-/// from it is refused: the run stalls at step 8.
+/// docs/stability.md (fixed): bdf2 on the penalty line, a 1e-4 kg particle pushed by
+/// run-time forces of 4.2e4 N (two steps) and 1.8e4 N (six steps) at h = 1 s. After the
+/// second release the state stood 2.38e12 J above the budget, within an allowance that
+/// shrank as the particle moved back, and every step from it was refused: the run stalled at
+/// step 8. A step that does not raise the energy is now no blow-up: every step advances.
 #[test]
-#[ignore = "core bug: bdf2 stalls for energy its state already had after constant forces are released"]
-fn bug_bdf2_on_a_line_stalls_after_constant_forces_are_released() {
+fn bdf2_on_a_line_keeps_stepping_after_constant_forces_are_released() {
     let c = Case {
         shape: Shape::Line {
             mass: 0.00010403575575117021,
