@@ -15,6 +15,8 @@
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
+use keel_sim::solve::multigrid::LevelBytes;
+use keel_sim::solve::{LinearSolver, Pcg};
 use keel_sim::Scene;
 
 fn scene(name: &str, sets: &[String]) -> Scene {
@@ -61,6 +63,9 @@ struct Row {
     mb_iter: f64,
     gbs: f64,
     stream_gbs: f64,
+    /// Of a CG iteration's bytes: the product A p, the vector passes, and each multigrid
+    /// level's part of the V-cycle (finest first; empty without multigrid).
+    split: Option<(usize, usize, Vec<LevelBytes>)>,
 }
 
 struct Case {
@@ -146,7 +151,16 @@ fn bench_cloth(c: &Case) -> Row {
         }
         _ => (f64::NAN, f64::NAN, f64::NAN),
     };
+    let split = match sim.solver() {
+        LinearSolver::Pcg(p) => p.multigrid().map(|m| {
+            let passes =
+                sim.matrix().dim() * Pcg::MULTIGRID_PASSES * std::mem::size_of::<[f64; 3]>();
+            (sim.matrix().mul_bytes(), passes, m.level_bytes())
+        }),
+        LinearSolver::Cholesky(_) => None,
+    };
     Row {
+        split,
         label: label(c),
         particles: n * n,
         ms_step: median(&mut ms),
@@ -159,6 +173,54 @@ fn bench_cloth(c: &Case) -> Row {
         mb_iter,
         gbs,
         stream_gbs: bytes.map_or(f64::NAN, stream_read),
+    }
+}
+
+/// Where a multigrid CG iteration's bytes go, and the floor they set: the solve after its
+/// setup moves (iterations + 1) times them, so at the streaming read's rate of the same run it
+/// takes at least `floor` ms. A step cannot be faster than that floor plus its assembly and
+/// setup, whatever the code, without fewer bytes a level or fewer iterations.
+fn floor_table(rows: &[(&str, &str, &str, Row)]) {
+    let mg: Vec<&Row> = rows
+        .iter()
+        .filter(|(_, p, _, r)| *p == "multigrid" && r.split.is_some())
+        .map(|(.., r)| r)
+        .collect();
+    if mg.is_empty() {
+        return;
+    }
+    println!();
+    println!("## Where a multigrid CG iteration's bytes go, and the solve's streaming floor (one thread)");
+    println!("| case | A p MB | vector passes MB | V-cycle MB by level, finest first (nodes, blocks a node) | MB/CG iteration | solve after setup ms | floor ms: (iterations + 1) x MB / stream | solve / floor |");
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
+    for r in mg {
+        let Some((product, passes, levels)) = &r.split else {
+            continue;
+        };
+        let by_level: Vec<String> = levels
+            .iter()
+            .map(|l| {
+                format!(
+                    "{:.2} ({}, {:.1})",
+                    l.bytes as f64 / 1e6,
+                    l.nodes,
+                    l.blocks as f64 / l.nodes as f64
+                )
+            })
+            .collect();
+        let floor = (r.iterations + 1.0) * r.mb_iter / 1e3 / r.stream_gbs * 1e3;
+        let solve = r.solve_ms - r.setup_ms;
+        println!(
+            "| {} | {:.2} | {:.2} | {} | {:.2} | {:.2} | {:.2} | {:.2} |",
+            r.label,
+            *product as f64 / 1e6,
+            *passes as f64 / 1e6,
+            by_level.join(" + "),
+            r.mb_iter,
+            solve,
+            floor,
+            solve / floor
+        );
     }
 }
 
@@ -513,6 +575,7 @@ fn main() {
             rows.push((c.solver, c.preconditioner, c.tolerance, r));
         }
     }
+    floor_table(&rows);
     if let Ok(path) = std::env::var("KEEL_BENCH_PLOT") {
         // cargo runs benches in the package's directory: a relative path is taken from the
         // workspace root, where the command is typed.

@@ -332,6 +332,14 @@ enum Hierarchy {
     Double(Levels<f64>),
 }
 
+/// One level's share of a V-cycle's bytes ([`Multigrid::level_bytes`]).
+#[derive(Clone, Copy, Debug)]
+pub struct LevelBytes {
+    pub nodes: usize,
+    pub blocks: usize,
+    pub bytes: usize,
+}
+
 pub struct Multigrid {
     hierarchy: Hierarchy,
     /// Set when the f64 rebuild could not be had (out of memory): the f32 hierarchy stays.
@@ -392,6 +400,15 @@ impl Multigrid {
         match &self.hierarchy {
             Hierarchy::Single(h) => h.cycle_bytes(),
             Hierarchy::Double(h) => h.cycle_bytes(),
+        }
+    }
+
+    /// Of [`Multigrid::cycle_bytes`], each level's part, finest first: (nodes, blocks,
+    /// bytes). The rest of the cycle's bytes are r's conversion in and z's out on level 0.
+    pub fn level_bytes(&self) -> Vec<LevelBytes> {
+        match &self.hierarchy {
+            Hierarchy::Single(h) => h.level_bytes(),
+            Hierarchy::Double(h) => h.level_bytes(),
         }
     }
 
@@ -507,27 +524,39 @@ impl<T: Real> Levels<T> {
         }))
     }
 
-    fn cycle_bytes(&self) -> usize {
+    fn level_bytes(&self) -> Vec<LevelBytes> {
         use std::mem::size_of;
         let (block, v4) = (size_of::<Block<T>>(), size_of::<V4<T>>());
-        let mut bytes = 0;
-        for l in &self.levels {
-            let Some(t) = &l.down else {
-                // The bottom: forward and backward substitution read the dense factor's lower
-                // triangle once each.
-                bytes += self.dense_n * self.dense_n * 8 + 2 * l.n * v4;
-                continue;
+        let level = |l: &Level<T>| {
+            let bytes = match &l.down {
+                // The bottom: forward and backward substitution read the dense factor's
+                // lower triangle once each.
+                None => self.dense_n * self.dense_n * 8 + 2 * l.n * v4,
+                // Two sweeps over the blocks, their columns and the inverse diagonal; the
+                // rows; b, x and r (x written twice, read by both sweeps); restriction and
+                // prolongation read the parents and the vectors on both levels.
+                Some(t) => {
+                    let sweeps = 2 * (l.a.len() * (block + 4) + l.n * (block + 8));
+                    let vectors = 8 * l.n * v4;
+                    let transfer =
+                        2 * (t.parents.len() * size_of::<(u32, T)>() + l.n * (4 + 2 * v4));
+                    sweeps + vectors + transfer
+                }
             };
-            // Two sweeps over the blocks, their columns and the inverse diagonal; the rows;
-            // b, x and r (x written twice, read by both sweeps); restriction and prolongation
-            // read the parents and the vectors on both levels.
-            let sweeps = 2 * (l.a.len() * (block + 4) + l.n * (block + 8));
-            let vectors = 8 * l.n * v4;
-            let transfer = 2 * (t.parents.len() * size_of::<(u32, T)>() + l.n * (4 + 2 * v4));
-            bytes += sweeps + vectors + transfer;
-        }
+            LevelBytes {
+                nodes: l.n,
+                blocks: l.a.len(),
+                bytes,
+            }
+        };
+        self.levels.iter().map(level).collect()
+    }
+
+    fn cycle_bytes(&self) -> usize {
+        let v4 = std::mem::size_of::<V4<T>>();
+        let levels: usize = self.level_bytes().iter().map(|l| l.bytes).sum();
         // r in and z out (f64), converted to and from level 0.
-        bytes + self.levels[0].n * 2 * (24 + v4)
+        levels + self.levels[0].n * 2 * (24 + v4)
     }
 
     /// One pass per level, a row at a time: on level 0 the row of S A S + (I - S) in T, then

@@ -115,15 +115,22 @@ impl Pcg {
         self.multigrid.as_ref().map_or(0, |m| m.level_count())
     }
 
+    /// The vector passes of one iteration with multigrid, counted in n-vectors read or
+    /// written (p.q; x += alpha p and r -= alpha q; r.r; r.z; p = z + beta p; z.q for the
+    /// flexible beta, which block-Jacobi's fixed beta does without: two fewer).
+    pub const MULTIGRID_PASSES: usize = 16;
+
     /// Bytes one iteration of the loop reads and writes: the product A p, the vector passes
-    /// (p.q; x += alpha p and r -= alpha q; r.r; r.z; p = z + beta p; z.q for the flexible
-    /// beta) and the preconditioner.
+    /// ([`Pcg::MULTIGRID_PASSES`]) and the preconditioner.
     pub fn bytes_per_iteration(&self, a: &BlockMatrix) -> usize {
         let n = a.dim();
         let vec3 = std::mem::size_of::<Vec3>();
         let (passes, preconditioner) = match &self.multigrid {
-            Some(mg) => (16, mg.cycle_bytes()),
-            None => (14, n * (2 * vec3 + std::mem::size_of::<Mat3>())),
+            Some(mg) => (Self::MULTIGRID_PASSES, mg.cycle_bytes()),
+            None => (
+                Self::MULTIGRID_PASSES - 2,
+                n * (2 * vec3 + std::mem::size_of::<Mat3>()),
+            ),
         };
         a.mul_bytes() + n * passes * vec3 + preconditioner
     }
