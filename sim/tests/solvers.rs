@@ -125,6 +125,54 @@ fn multigrid_moves_to_f64_when_the_system_is_too_stiff_for_f32() {
     }
 }
 
+/// An f32 hierarchy stores each block in its symmetric form. A particle held to a tilted
+/// plane makes its filtered blocks S_i A_ij S_j unsymmetric, which that form does not hold:
+/// the first setup moves the hierarchy to f64, and the solve agrees with Cholesky as on a
+/// free cloth. The free cloth stays in f32.
+#[test]
+fn a_cloth_on_a_tilted_plane_moves_multigrid_to_f64_and_agrees_with_cholesky() {
+    let path = format!("{}/../scenes/cloth.toml", env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(path).unwrap();
+    let planar = format!(
+        "{text}\n[[constraints]]\nkind = \"plane\"\nparticles = [3, 4, 5, 20, 21]\nnormal = [0.3, 1.0, 0.2]\n"
+    );
+    for (scene_text, precision) in [(&text, "f32"), (&planar, "f64")] {
+        let build = |extra: &str| {
+            let sets: Vec<String> = [
+                "cloth.nx=12",
+                "cloth.ny=12",
+                "solver.tolerance=1e-10",
+                "solver.max_iterations=2000",
+                extra,
+            ]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+            let scene = keel_sim::Scene::from_text(scene_text, "cloth")
+                .and_then(|s| s.with_overrides(&sets))
+                .unwrap_or_else(|e| panic!("{e}"));
+            keel_sim::Simulation::new(scene).unwrap_or_else(|e| panic!("{e}"))
+        };
+        let mut mg = build("solver.preconditioner=multigrid");
+        let mut chol = build("solver.kind=cholesky");
+        assert_eq!(mg.solver().multigrid_precision(), Some("f32"));
+        for step in 0..10 {
+            let (rm, rc) = (mg.step(), chol.step());
+            assert!(
+                rm.converged && rc.converged,
+                "{precision}, step {step}: {rm:?}"
+            );
+            let scale = chol.state().v.iter().map(|v| v.norm()).fold(0.0, f64::max);
+            for (a, b) in mg.state().v.iter().zip(&chol.state().v) {
+                assert!((a - b).norm() <= 1e-6 * scale, "{precision}, step {step}");
+            }
+            let c = chol.state().clone();
+            mg.set_motion(&c).unwrap();
+        }
+        assert_eq!(mg.solver().multigrid_precision(), Some(precision));
+    }
+}
+
 /// With its products on two threads PCG takes the same steps: the halves of A p are the
 /// same sums in the same order.
 #[test]

@@ -11,11 +11,17 @@
 //! V-cycle is a fixed symmetric positive definite operator, which CG needs.
 //!
 //! The hierarchy is kept in f32 while the system is mild enough (the diagonal at most
-//! [`F32_STIFFNESS_LIMIT`] times the mass): a preconditioner needs no more digits, and f32
-//! blocks padded to four lanes make each block-vector product three register multiplies and
-//! adds, in 48 bytes instead of 72. A stiffer system switches the hierarchy to f64 for good
-//! (once, at the setup that sees it). Structures and the Galerkin plans are built once per
-//! scene; each step refills values in place: no allocation.
+//! [`F32_STIFFNESS_LIMIT`] times the mass) and every block of level 0 is exactly symmetric:
+//! a preconditioner needs no more digits, and an f32 block is then its diagonal and three
+//! off-diagonal values in two four-lane registers ([`Sym`]), 32 bytes instead of 72, a
+//! product three register multiplies and two shuffles. The V-cycle and the setup stream
+//! these blocks (at 100k particles, bound by memory): with them a cloth-100 step takes 12%
+//! (32 x 32) to 25% (100 x 100) less time than with 48-byte blocks of three padded columns
+//! (docs/performance.md). A stiffer system, or a filter that
+//! projects (a line or plane constraint: S_i A_ij S_j is not symmetric), switches the
+//! hierarchy to f64 columns for good (once, at the setup that sees it). Structures and the
+//! Galerkin plans are built once per scene; each step refills values in place: no
+//! allocation.
 
 use std::ops::{Add, AddAssign, Mul, Sub};
 
@@ -43,14 +49,17 @@ pub const BOTTOM_NODES: usize = 40;
 /// remains positive definite.
 pub const F32_STIFFNESS_LIMIT: f64 = 1e5;
 
-/// The scalar a hierarchy is stored in, and its four-lane vector.
-pub trait Real: Copy + Default + 'static {
+/// The scalar a hierarchy is stored in, its four-lane vector and its block: f32 hierarchies
+/// store each block in the symmetric form [`Sym`] (32 bytes), f64 ones as three columns,
+/// [`Cols`] (96 bytes), which holds any block.
+trait Real: Copy + Default + 'static {
     type X4: Copy
         + Default
         + Add<Output = Self::X4>
         + Sub<Output = Self::X4>
         + Mul<Output = Self::X4>
         + AddAssign;
+    type Block: Blk<Self>;
     fn of(x: f64) -> Self;
     fn get(self) -> f64;
     fn splat(x: Self) -> Self::X4;
@@ -60,6 +69,7 @@ pub trait Real: Copy + Default + 'static {
 
 impl Real for f32 {
     type X4 = f32x4;
+    type Block = Sym;
     fn of(x: f64) -> Self {
         x as f32
     }
@@ -79,6 +89,7 @@ impl Real for f32 {
 
 impl Real for f64 {
     type X4 = f64x4;
+    type Block = Cols<f64>;
     fn of(x: f64) -> Self {
         x
     }
@@ -100,10 +111,144 @@ impl Real for f64 {
 #[derive(Clone, Copy, Default)]
 struct V4<T: Real>(T::X4);
 
-/// A 3x3 block as three columns of four lanes (the fourth lane of each stays zero), so a
+/// A 3x3 block in a hierarchy's storage.
+type Block<T> = <T as Real>::Block;
+
+/// What the levels do with a block: the sweeps' products, the Galerkin sums, the conversions.
+trait Blk<T: Real>: Copy + Default {
+    /// Whether `m` is stored exactly (else [`Blk::of`] keeps an approximation of it).
+    fn holds(m: &Mat3) -> bool;
+    fn of(m: &Mat3) -> Self;
+    fn get(&self) -> Mat3;
+    /// self x.
+    fn mul(&self, x: &V4<T>) -> V4<T>;
+    /// s - self x.
+    #[inline(always)]
+    fn sub_mul(&self, s: &V4<T>, x: &V4<T>) -> V4<T> {
+        V4(s.0 - self.mul(x).0)
+    }
+    fn transpose(&self) -> Self;
+    /// self += w b.
+    fn add_scaled(&mut self, w: T, b: &Self);
+}
+
+/// Any 3x3 block as three columns of four lanes (the fourth lane of each stays zero), so a
 /// block-vector product is three whole-register multiplies and adds.
 #[derive(Clone, Copy, Default)]
-struct Block<T: Real>([T::X4; 3]);
+struct Cols<T: Real>([T::X4; 3]);
+
+impl<T: Real> Blk<T> for Cols<T> {
+    fn holds(_: &Mat3) -> bool {
+        true
+    }
+
+    fn of(m: &Mat3) -> Self {
+        let col = |c: usize| {
+            T::pack([
+                T::of(m[(0, c)]),
+                T::of(m[(1, c)]),
+                T::of(m[(2, c)]),
+                T::default(),
+            ])
+        };
+        Cols([col(0), col(1), col(2)])
+    }
+
+    fn get(&self) -> Mat3 {
+        let cols = self.0.map(T::lanes);
+        Mat3::from_fn(|r, c| cols[c][r].get())
+    }
+
+    #[inline(always)]
+    fn mul(&self, x: &V4<T>) -> V4<T> {
+        let l = T::lanes(x.0);
+        V4(self.0[0] * T::splat(l[0]) + self.0[1] * T::splat(l[1]) + self.0[2] * T::splat(l[2]))
+    }
+
+    fn transpose(&self) -> Self {
+        let c = self.0.map(T::lanes);
+        let col = |r: usize| T::pack([c[0][r], c[1][r], c[2][r], T::default()]);
+        Cols([col(0), col(1), col(2)])
+    }
+
+    #[inline(always)]
+    fn add_scaled(&mut self, w: T, b: &Self) {
+        let w = T::splat(w);
+        for c in 0..3 {
+            self.0[c] += w * b.0[c];
+        }
+    }
+}
+
+/// An exactly symmetric 3x3 block in two vectors of four f32 lanes, 32 bytes where [`Cols`]
+/// takes 48: the diagonal (A00, A11, A22) and the off-diagonal (A01, A12, A20). Every block
+/// of an f32 hierarchy is one: a spring's block is built exactly symmetric
+/// (`Linearization::pair_axis`), every other effect's too, a pin's filter keeps or zeroes a
+/// block whole, and a Galerkin block is a weighted sum of them. A filter that projects (a
+/// particle on a line or plane) makes S_i A_ij S_j unsymmetric: the setup that meets one
+/// moves the hierarchy to f64 ([`Multigrid::setup`]).
+///
+/// The product is y = D x + O (x1, x2, x0) + O' (x2, x0, x1), O' = (A02, A10, A21) being O
+/// rotated: two rotations of x and one of O, where three columns need three broadcasts of
+/// x, so as many shuffles for a third fewer bytes. The sums run in another order than
+/// [`Cols`]' (lane 1 adds A11 x1 first, not A10 x0), so an f32 V-cycle rounds differently
+/// from one over columns, within f32's rounding.
+#[derive(Clone, Copy, Default)]
+struct Sym {
+    d: f32x4,
+    o: f32x4,
+}
+
+impl Blk<f32> for Sym {
+    fn holds(m: &Mat3) -> bool {
+        m[(0, 1)] == m[(1, 0)] && m[(1, 2)] == m[(2, 1)] && m[(2, 0)] == m[(0, 2)]
+    }
+
+    /// The diagonal and (A01, A12, A20): of an unsymmetric `m`, a symmetric neighbour (the
+    /// smoother's inverse diagonal blocks, which a computed inverse leaves symmetric to
+    /// rounding only, are kept so).
+    fn of(m: &Mat3) -> Self {
+        let f = |r: usize, c: usize| m[(r, c)] as f32;
+        Sym {
+            d: f32x4::new([f(0, 0), f(1, 1), f(2, 2), 0.0]),
+            o: f32x4::new([f(0, 1), f(1, 2), f(2, 0), 0.0]),
+        }
+    }
+
+    fn get(&self) -> Mat3 {
+        let ([a, d, f, _], [b, e, c, _]) = (self.d.to_array(), self.o.to_array());
+        #[rustfmt::skip]
+        let m = Mat3::new(
+            a as f64, b as f64, c as f64,
+            b as f64, d as f64, e as f64,
+            c as f64, e as f64, f as f64,
+        );
+        m
+    }
+
+    /// Each rotation keeps its fourth lane in place (zero in x and in O), so it is one
+    /// shuffle of one register.
+    #[inline(always)]
+    fn mul(&self, x: &V4<f32>) -> V4<f32> {
+        let [x0, x1, x2, x3] = x.0.to_array();
+        let [o0, o1, o2, o3] = self.o.to_array();
+        let next = f32x4::new([x1, x2, x0, x3]);
+        let after = f32x4::new([x2, x0, x1, x3]);
+        let o_after = f32x4::new([o2, o0, o1, o3]);
+        V4(self.d * x.0 + self.o * next + o_after * after)
+    }
+
+    fn transpose(&self) -> Self {
+        *self
+    }
+
+    #[inline(always)]
+    fn add_scaled(&mut self, w: f32, b: &Self) {
+        let w = f32x4::splat(w);
+        self.d += w * b.d;
+        self.o += w * b.o;
+    }
+}
 
 impl<T: Real> V4<T> {
     fn of(v: &Vec3) -> Self {
@@ -118,52 +263,6 @@ impl<T: Real> V4<T> {
     #[inline(always)]
     fn add_scaled(&mut self, w: T, y: &V4<T>) {
         self.0 += T::splat(w) * y.0;
-    }
-}
-
-impl<T: Real> Block<T> {
-    fn of(m: &Mat3) -> Self {
-        let col = |c: usize| {
-            T::pack([
-                T::of(m[(0, c)]),
-                T::of(m[(1, c)]),
-                T::of(m[(2, c)]),
-                T::default(),
-            ])
-        };
-        Block([col(0), col(1), col(2)])
-    }
-
-    fn get(&self) -> Mat3 {
-        let cols = self.0.map(T::lanes);
-        Mat3::from_fn(|r, c| cols[c][r].get())
-    }
-
-    /// self x.
-    #[inline(always)]
-    fn mul(&self, x: &V4<T>) -> V4<T> {
-        let l = T::lanes(x.0);
-        V4(self.0[0] * T::splat(l[0]) + self.0[1] * T::splat(l[1]) + self.0[2] * T::splat(l[2]))
-    }
-
-    /// s - self x.
-    #[inline(always)]
-    fn sub_mul(&self, s: &V4<T>, x: &V4<T>) -> V4<T> {
-        V4(s.0 - self.mul(x).0)
-    }
-
-    fn transpose(&self) -> Self {
-        let c = self.0.map(T::lanes);
-        let col = |r: usize| T::pack([c[0][r], c[1][r], c[2][r], T::default()]);
-        Block([col(0), col(1), col(2)])
-    }
-
-    #[inline(always)]
-    fn add_scaled(&mut self, w: T, b: &Block<T>) {
-        let w = T::splat(w);
-        for c in 0..3 {
-            self.0[c] += w * b.0[c];
-        }
     }
 }
 
@@ -416,10 +515,12 @@ impl Multigrid {
     /// inverses, bottom factor.
     pub fn setup(&mut self, a: &BlockMatrix, c: &Constraints) {
         if let Hierarchy::Single(h) = &mut self.hierarchy {
-            if h.setup(a, c, &self.mass) <= F32_STIFFNESS_LIMIT || self.f64_refused {
+            let (stiffness, held) = h.setup(a, c, &self.mass);
+            if (stiffness <= F32_STIFFNESS_LIMIT && held) || self.f64_refused {
                 return;
             }
-            // Too stiff for f32: rebuild in f64, once (this allocates; it is not the steady
+            // Too stiff for f32, or a block the symmetric f32 form does not hold (a line or
+            // plane filter): rebuild in f64, once (this allocates; it is not the steady
             // state). If the memory cannot be had, the f32 hierarchy stays (a weaker
             // preconditioner, not an abort).
             match Levels::<f64>::new(a, self.grid) {
@@ -463,8 +564,8 @@ impl<T: Real> Levels<T> {
             let zeros = || try_filled(fine_n, V4::default(), &what("vectors"));
             let mut level = Level {
                 n: fine_n,
-                a: try_filled(blocks, Block::default(), &what("blocks"))?,
-                dinv: try_filled(fine_n, Block::default(), &what("inverse diagonal"))?,
+                a: try_filled(blocks, Block::<T>::default(), &what("blocks"))?,
+                dinv: try_filled(fine_n, Block::<T>::default(), &what("inverse diagonal"))?,
                 x: zeros()?,
                 b: zeros()?,
                 r: zeros()?,
@@ -561,23 +662,27 @@ impl<T: Real> Levels<T> {
 
     /// One pass per level, a row at a time: on level 0 the row of S A S + (I - S) in T, then
     /// the row's smoother inverse and its part of the Galerkin product (the row is still in
-    /// cache for both); last the bottom factor. Returns max_i trace(A_ii) / m_i.
-    fn setup(&mut self, a: &BlockMatrix, c: &Constraints, mass: &[f64]) -> f64 {
+    /// cache for both); last the bottom factor. Returns max_i trace(A_ii) / m_i, and whether
+    /// T's blocks held level 0 exactly.
+    fn setup(&mut self, a: &BlockMatrix, c: &Constraints, mass: &[f64]) -> (f64, bool) {
         let mut stiffness = 0.0f64;
+        let mut held = true;
         for l in 0..self.levels.len() {
             let (fine, rest) = self.levels.split_at_mut(l + 1);
             let level = &mut fine[l];
             let mut coarse = rest.first_mut().map(|c| &mut c.a);
             if let Some(coarse) = coarse.as_deref_mut() {
-                coarse.fill(Block::default());
+                coarse.fill(Block::<T>::default());
             }
             for i in 0..level.n {
                 if l == 0 {
                     let m = mass.get(i).copied().unwrap_or(0.0);
-                    stiffness = stiffness.max(fill_row(level, a, c, i, m));
+                    let (k, row_held) = fill_row(level, a, c, i, m);
+                    stiffness = stiffness.max(k);
+                    held &= row_held;
                 }
                 let d = level.a[level.csr.diag[i] as usize].get();
-                level.dinv[i] = Block::of(&d.try_inverse().unwrap_or_else(Mat3::identity));
+                level.dinv[i] = Block::<T>::of(&d.try_inverse().unwrap_or_else(Mat3::identity));
                 if let (Some(t), Some(coarse)) = (level.down.as_mut(), coarse.as_deref_mut()) {
                     galerkin_row(t, &level.csr, &level.a, coarse, i);
                 }
@@ -589,7 +694,7 @@ impl<T: Real> Levels<T> {
             }
         }
         self.factor_bottom();
-        stiffness
+        (stiffness, held)
     }
 
     fn factor_bottom(&mut self) {
@@ -599,10 +704,10 @@ impl<T: Real> Levels<T> {
         for i in 0..bottom.n {
             for k in bottom.csr.row(i) {
                 let j = bottom.csr.cols[k] as usize;
-                let blk = &bottom.a[k];
+                let blk = bottom.a[k].get();
                 for r in 0..3 {
                     for q in 0..3 {
-                        self.dense[(3 * i + r) * n + 3 * j + q] = T::lanes(blk.0[q])[r].get();
+                        self.dense[(3 * i + r) * n + 3 * j + q] = blk[(r, q)];
                     }
                 }
             }
@@ -815,41 +920,48 @@ impl<T: Real> Transfer<T> {
             scatter_start,
             scatter,
             mirror,
-            acc: try_filled(max_local, Block::default(), &what)?,
+            acc: try_filled(max_local, Block::<T>::default(), &what)?,
         };
         Ok(Some((transfer, Csr::of(&coarse)?)))
     }
 }
 
-/// Row i of level 0 = S A S + (I - S), in T. Returns trace(A_ii) / m_i (0 for no mass).
+/// Row i of level 0 = S A S + (I - S), in T. Returns trace(A_ii) / m_i (0 for no mass), and
+/// whether T's blocks hold the row exactly ([`Blk::holds`]).
 fn fill_row<T: Real>(
     level: &mut Level<T>,
     a: &BlockMatrix,
     c: &Constraints,
     i: usize,
     m: f64,
-) -> f64 {
+) -> (f64, bool) {
     let si = c.filter_of(i);
+    let mut held = true;
     for k in level.csr.row(i) {
         let j = level.csr.cols[k] as usize;
         let blk = a.block(k);
         level.a[k] = match (si, c.filter_of(j)) {
-            (None, None) => Block::of(blk),
+            (None, None) => {
+                held &= Block::<T>::holds(blk);
+                Block::<T>::of(blk)
+            }
             (si, sj) => {
                 let l = si.map_or(*blk, |s| s * blk);
                 let mut f = sj.map_or(l, |s| l * s);
                 if i == j {
                     f += Mat3::identity() - si.copied().unwrap_or_else(Mat3::identity);
                 }
-                Block::of(&f)
+                held &= Block::<T>::holds(&f);
+                Block::<T>::of(&f)
             }
         };
     }
-    if m > 0.0 {
+    let stiffness = if m > 0.0 {
         a.block(level.csr.diag[i] as usize).trace() / m
     } else {
         0.0
-    }
+    };
+    (stiffness, held)
 }
 
 /// Row i's part of A_c = P^T A P: row i of A P into the local accumulators, then each,
@@ -867,7 +979,7 @@ fn galerkin_row<T: Real>(
     }
     let locals = (t.local_start[i + 1] - t.local_start[i]) as usize;
     let acc = &mut t.acc[..locals];
-    acc.fill(Block::default());
+    acc.fill(Block::<T>::default());
     let (row, weights) = (&a[csr.row(i)], &t.weights);
     for &g in &t.gather[g0..g1] {
         let (k, at, w) = Gather::unpack(g);
@@ -941,6 +1053,41 @@ fn backward_gauss_seidel<T: Real>(f: &mut Level<T>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The symmetric f32 block: what it holds, its round trip, its product against the f64
+    /// one (to f32's rounding) and its weighted sum; the fourth lane stays zero.
+    #[test]
+    fn a_symmetric_block_multiplies_like_its_matrix_and_refuses_an_unsymmetric_one() {
+        #[rustfmt::skip]
+        let m = Mat3::new(
+            4.0, -1.5, 0.25,
+            -1.5, 3.0, 2.0,
+            0.25, 2.0, 5.5,
+        );
+        assert!(Sym::holds(&m));
+        let mut skew = m;
+        skew[(2, 0)] += 1e-12;
+        assert!(!Sym::holds(&skew));
+        let b = Sym::of(&m);
+        assert_eq!(b.get(), m);
+        assert_eq!(b.transpose().get(), m);
+        for x in [
+            Vec3::new(1.0, 0.0, 0.0),
+            Vec3::new(0.0, 1.0, 0.0),
+            Vec3::new(0.0, 0.0, 1.0),
+            Vec3::new(0.3, -2.0, 7.0),
+        ] {
+            let y = b.mul(&V4::of(&x));
+            assert_eq!(y.0.to_array()[3], 0.0);
+            let want = m * x;
+            assert!((y.get() - want).norm() <= 1e-6 * want.norm(), "{x:?}");
+            let s = b.sub_mul(&V4::of(&want), &V4::of(&x));
+            assert!(s.get().norm() <= 1e-6 * want.norm());
+        }
+        let mut sum = Sym::of(&m);
+        sum.add_scaled(0.5, &Sym::of(&(m * 2.0)));
+        assert_eq!(sum.get(), m * 2.0);
+    }
 
     #[test]
     fn a_gather_entry_unpacks_to_what_was_packed_and_refuses_what_does_not_fit() {
