@@ -13,7 +13,7 @@
 //! The hierarchy is kept in f32 while the system is mild enough (the diagonal at most
 //! [`F32_STIFFNESS_LIMIT`] times the mass) and every block of level 0 is exactly symmetric:
 //! a preconditioner needs no more digits, and an f32 block is then its diagonal and three
-//! off-diagonal values in two four-lane registers ([`Sym`]), 32 bytes instead of 72, a
+//! off-diagonal values in two four-lane registers ([`Sym`]), 32 bytes (72 in the f64 system), a
 //! product three register multiplies and two shuffles. The V-cycle and the setup stream
 //! these blocks (at 100k particles, bound by memory): with them a cloth-100 step takes 12%
 //! (32 x 32) to 25% (100 x 100) less time than with 48-byte blocks of three padded columns
