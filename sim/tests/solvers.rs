@@ -74,6 +74,28 @@ fn multigrid_pcg_agrees_with_cholesky_and_needs_few_iterations() {
     );
 }
 
+/// Steps `mg` beside `chol` from the same state each step: both converge, the guards judge
+/// both alike (a stiff cloth's step may be retried), and the velocities agree to 1e-6 of the
+/// largest; then `mg` takes Cholesky's state.
+fn follow_cholesky(
+    mg: &mut keel_sim::Simulation,
+    chol: &mut keel_sim::Simulation,
+    steps: usize,
+    what: &str,
+) {
+    for step in 0..steps {
+        let (rm, rc) = (mg.step(), chol.step());
+        assert!(rm.converged && rc.converged, "{what}, step {step}: {rm:?}");
+        assert_eq!(rm.retries, rc.retries, "{what}, step {step}: {rm:?} {rc:?}");
+        let scale = chol.state().v.iter().map(|v| v.norm()).fold(0.0, f64::max);
+        for (a, b) in mg.state().v.iter().zip(&chol.state().v) {
+            assert!((a - b).norm() <= 1e-6 * scale, "{what}, step {step}");
+        }
+        let c = chol.state().clone();
+        mg.set_motion(&c).unwrap();
+    }
+}
+
 /// The hierarchy starts in f32; a system whose diagonal outgrows the mass by more than f32
 /// can carry (a cloth 10^4 times stiffer) moves it to f64, and the solve stays as exact.
 #[test]
@@ -99,24 +121,7 @@ fn multigrid_moves_to_f64_when_the_system_is_too_stiff_for_f32() {
         let mut mg = sim("cloth", &as_str(&mg_sets));
         let mut chol = sim("cloth", &as_str(&chol_sets));
         assert_eq!(mg.solver().multigrid_precision(), Some("f32"));
-        for step in 0..10 {
-            let (rm, rc) = (mg.step(), chol.step());
-            assert!(
-                rm.converged && rc.converged,
-                "k {stiffness}, step {step}: {rm:?}"
-            );
-            // The energy guard may retry a step of the stiff cloth: it must judge both alike.
-            assert_eq!(
-                rm.retries, rc.retries,
-                "k {stiffness}, step {step}: {rm:?} {rc:?}"
-            );
-            let scale = chol.state().v.iter().map(|v| v.norm()).fold(0.0, f64::max);
-            for (a, b) in mg.state().v.iter().zip(&chol.state().v) {
-                assert!((a - b).norm() <= 1e-6 * scale, "k {stiffness}, step {step}");
-            }
-            let c = chol.state().clone();
-            mg.set_motion(&c).unwrap();
-        }
+        follow_cholesky(&mut mg, &mut chol, 10, &format!("k {stiffness}"));
         assert_eq!(
             mg.solver().multigrid_precision(),
             Some(precision),
@@ -156,19 +161,7 @@ fn a_cloth_on_a_tilted_plane_moves_multigrid_to_f64_and_agrees_with_cholesky() {
         let mut mg = build("solver.preconditioner=multigrid");
         let mut chol = build("solver.kind=cholesky");
         assert_eq!(mg.solver().multigrid_precision(), Some("f32"));
-        for step in 0..10 {
-            let (rm, rc) = (mg.step(), chol.step());
-            assert!(
-                rm.converged && rc.converged,
-                "{precision}, step {step}: {rm:?}"
-            );
-            let scale = chol.state().v.iter().map(|v| v.norm()).fold(0.0, f64::max);
-            for (a, b) in mg.state().v.iter().zip(&chol.state().v) {
-                assert!((a - b).norm() <= 1e-6 * scale, "{precision}, step {step}");
-            }
-            let c = chol.state().clone();
-            mg.set_motion(&c).unwrap();
-        }
+        follow_cholesky(&mut mg, &mut chol, 10, precision);
         assert_eq!(mg.solver().multigrid_precision(), Some(precision));
     }
 }
