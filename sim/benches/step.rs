@@ -10,7 +10,8 @@
 //! cargo bench -p keel-sim --bench step [-- FILTER]   (FILTER matches a row's label, its end
 //! if it ends in '$';
 //! `strain` runs the correctness check against h/10; KEEL_BENCH_STEPS=N measures exactly N
-//! steps per row, e.g. for `valgrind --tool=callgrind`)
+//! steps per row, e.g. for `valgrind --tool=callgrind`; KEEL_BENCH_SETS="key=value ..." adds
+//! scene overrides to every cloth row)
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -121,7 +122,12 @@ fn bench_cloth(c: &Case) -> Row {
         Some(steps) => (steps, Duration::MAX),
         None => (measure, budget),
     };
-    let sets = sets(n, solver, c.preconditioner, c.tolerance, c.threads);
+    let mut sets = sets(n, solver, c.preconditioner, c.tolerance, c.threads);
+    // KEEL_BENCH_SETS="key=value ...": more overrides for every cloth row (after the row's
+    // own), e.g. "cloth.stretch=1e6" for a cloth stiff enough for an f64 hierarchy.
+    if let Ok(more) = std::env::var("KEEL_BENCH_SETS") {
+        sets.extend(more.split_whitespace().map(str::to_string));
+    }
     let mut sim = scene("cloth-100", &sets).build().unwrap();
     for _ in 0..warm {
         sim.step();
