@@ -17,11 +17,11 @@
 //! product three register multiplies and two shuffles. The V-cycle and the setup stream
 //! these blocks (at 100k particles, bound by memory): with them a cloth-100 step takes 12%
 //! (32 x 32) to 25% (100 x 100) less time than with 48-byte blocks of three padded columns
-//! (docs/performance.md). A stiffer system, or a filter that
-//! projects (a line or plane constraint: S_i A_ij S_j is not symmetric), switches the
-//! hierarchy to f64 columns for good (once, at the setup that sees it). Structures and the
-//! Galerkin plans are built once per scene; each step refills values in place: no
-//! allocation.
+//! (docs/performance.md). A stiffer system switches the hierarchy to f64 (the same symmetric
+//! form, 64 bytes a block), a filter that projects (a line or plane constraint: S_i A_ij S_j
+//! is not symmetric) to f64 in three columns ([`Any64`], 96 bytes), for good (once, at the
+//! setup that sees it). Structures and the Galerkin plans are built once per scene; each
+//! step refills values in place: no allocation.
 
 use std::ops::{Add, AddAssign, Mul, Sub};
 
@@ -49,9 +49,9 @@ pub const BOTTOM_NODES: usize = 40;
 /// remains positive definite.
 pub const F32_STIFFNESS_LIMIT: f64 = 1e5;
 
-/// The scalar a hierarchy is stored in, its four-lane vector and its block: f32 hierarchies
-/// store each block in the symmetric form [`Sym`] (32 bytes), f64 ones as three columns,
-/// [`Cols`] (96 bytes), which holds any block.
+/// The scalar a hierarchy is stored in, its four-lane vector and its block: f32 and f64
+/// hierarchies store each block in the symmetric form [`Sym`] (32 and 64 bytes), [`Any64`]
+/// ones (f64 too) as three columns, [`Cols`] (96 bytes), which hold any block.
 trait Real: Copy + Default + 'static {
     type X4: Copy
         + Default
@@ -69,7 +69,7 @@ trait Real: Copy + Default + 'static {
 
 impl Real for f32 {
     type X4 = f32x4;
-    type Block = Sym;
+    type Block = Sym<f32>;
     fn of(x: f64) -> Self {
         x as f32
     }
@@ -89,7 +89,7 @@ impl Real for f32 {
 
 impl Real for f64 {
     type X4 = f64x4;
-    type Block = Cols<f64>;
+    type Block = Sym<f64>;
     fn of(x: f64) -> Self {
         x
     }
@@ -104,6 +104,31 @@ impl Real for f64 {
     }
     fn lanes(x: f64x4) -> [Self; 4] {
         x.to_array()
+    }
+}
+
+/// f64 for a hierarchy whose level 0 has an unsymmetric block (a line or plane filter):
+/// its blocks are three columns, [`Cols`].
+#[derive(Clone, Copy, Default)]
+struct Any64(f64);
+
+impl Real for Any64 {
+    type X4 = f64x4;
+    type Block = Cols<Any64>;
+    fn of(x: f64) -> Self {
+        Any64(x)
+    }
+    fn get(self) -> f64 {
+        self.0
+    }
+    fn splat(x: Self) -> f64x4 {
+        f64x4::splat(x.0)
+    }
+    fn pack(a: [Self; 4]) -> f64x4 {
+        f64x4::new(a.map(|x| x.0))
+    }
+    fn lanes(x: f64x4) -> [Self; 4] {
+        x.to_array().map(Any64)
     }
 }
 
@@ -180,26 +205,26 @@ impl<T: Real> Blk<T> for Cols<T> {
     }
 }
 
-/// An exactly symmetric 3x3 block in two vectors of four f32 lanes, 32 bytes where [`Cols`]
-/// takes 48: the diagonal (A00, A11, A22) and the off-diagonal (A01, A12, A20). Every block
-/// of an f32 hierarchy is one: a spring's block is built exactly symmetric
-/// (`Linearization::pair_axis`), every other effect's too, a pin's filter keeps or zeroes a
-/// block whole, and a Galerkin block is a weighted sum of them. A filter that projects (a
-/// particle on a line or plane) makes S_i A_ij S_j unsymmetric: the setup that meets one
-/// moves the hierarchy to f64 ([`Multigrid::setup`]).
+/// An exactly symmetric 3x3 block in two vectors of four lanes, 32 bytes in f32 and 64 in
+/// f64 where [`Cols`] takes 48 and 96: the diagonal (A00, A11, A22) and the off-diagonal
+/// (A01, A12, A20). Every block of a hierarchy in f32 or f64 is one: a spring's block is
+/// built exactly symmetric (`Linearization::pair_axis`), every other effect's too, a pin's
+/// filter keeps or zeroes a block whole, and a Galerkin block is a weighted sum of them. A
+/// filter that projects (a particle on a line or plane) makes S_i A_ij S_j unsymmetric: the
+/// setup that meets one moves the hierarchy to [`Any64`] ([`Multigrid::setup`]).
 ///
 /// The product is y = D x + O (x1, x2, x0) + O' (x2, x0, x1), O' = (A02, A10, A21) being O
 /// rotated: two rotations of x and one of O, where three columns need three broadcasts of
 /// x, so as many shuffles for a third fewer bytes. The sums run in another order than
-/// [`Cols`]' (lane 1 adds A11 x1 first, not A10 x0), so an f32 V-cycle rounds differently
-/// from one over columns, within f32's rounding.
+/// [`Cols`]' (lane 1 adds A11 x1 first, not A10 x0), so the V-cycle rounds differently
+/// from one over columns, within the precision's rounding.
 #[derive(Clone, Copy, Default)]
-struct Sym {
-    d: f32x4,
-    o: f32x4,
+struct Sym<T: Real> {
+    d: T::X4,
+    o: T::X4,
 }
 
-impl Blk<f32> for Sym {
+impl<T: Real> Blk<T> for Sym<T> {
     fn holds(m: &Mat3) -> bool {
         m[(0, 1)] == m[(1, 0)] && m[(1, 2)] == m[(2, 1)] && m[(2, 0)] == m[(0, 2)]
     }
@@ -208,20 +233,21 @@ impl Blk<f32> for Sym {
     /// smoother's inverse diagonal blocks, which a computed inverse leaves symmetric to
     /// rounding only, are kept so).
     fn of(m: &Mat3) -> Self {
-        let f = |r: usize, c: usize| m[(r, c)] as f32;
+        let f = |r: usize, c: usize| T::of(m[(r, c)]);
         Sym {
-            d: f32x4::new([f(0, 0), f(1, 1), f(2, 2), 0.0]),
-            o: f32x4::new([f(0, 1), f(1, 2), f(2, 0), 0.0]),
+            d: T::pack([f(0, 0), f(1, 1), f(2, 2), T::default()]),
+            o: T::pack([f(0, 1), f(1, 2), f(2, 0), T::default()]),
         }
     }
 
     fn get(&self) -> Mat3 {
-        let ([a, d, f, _], [b, e, c, _]) = (self.d.to_array(), self.o.to_array());
+        let ([a, d, f, _], [b, e, c, _]) = (T::lanes(self.d), T::lanes(self.o));
+        let [a, b, c, d, e, f] = [a, b, c, d, e, f].map(T::get);
         #[rustfmt::skip]
         let m = Mat3::new(
-            a as f64, b as f64, c as f64,
-            b as f64, d as f64, e as f64,
-            c as f64, e as f64, f as f64,
+            a, b, c,
+            b, d, e,
+            c, e, f,
         );
         m
     }
@@ -229,12 +255,12 @@ impl Blk<f32> for Sym {
     /// Each rotation keeps its fourth lane in place (zero in x and in O), so it is one
     /// shuffle of one register.
     #[inline(always)]
-    fn mul(&self, x: &V4<f32>) -> V4<f32> {
-        let [x0, x1, x2, x3] = x.0.to_array();
-        let [o0, o1, o2, o3] = self.o.to_array();
-        let next = f32x4::new([x1, x2, x0, x3]);
-        let after = f32x4::new([x2, x0, x1, x3]);
-        let o_after = f32x4::new([o2, o0, o1, o3]);
+    fn mul(&self, x: &V4<T>) -> V4<T> {
+        let [x0, x1, x2, x3] = T::lanes(x.0);
+        let [o0, o1, o2, o3] = T::lanes(self.o);
+        let next = T::pack([x1, x2, x0, x3]);
+        let after = T::pack([x2, x0, x1, x3]);
+        let o_after = T::pack([o2, o0, o1, o3]);
         V4(self.d * x.0 + self.o * next + o_after * after)
     }
 
@@ -243,8 +269,8 @@ impl Blk<f32> for Sym {
     }
 
     #[inline(always)]
-    fn add_scaled(&mut self, w: f32, b: &Self) {
-        let w = f32x4::splat(w);
+    fn add_scaled(&mut self, w: T, b: &Self) {
+        let w = T::splat(w);
         self.d += w * b.d;
         self.o += w * b.o;
     }
@@ -429,6 +455,7 @@ struct Levels<T: Real> {
 enum Hierarchy {
     Single(Levels<f32>),
     Double(Levels<f64>),
+    DoubleAny(Levels<Any64>),
 }
 
 /// One level's share of a V-cycle's bytes ([`Multigrid::level_bytes`]).
@@ -471,6 +498,7 @@ impl Multigrid {
         match &self.hierarchy {
             Hierarchy::Single(h) => h.levels.len(),
             Hierarchy::Double(h) => h.levels.len(),
+            Hierarchy::DoubleAny(h) => h.levels.len(),
         }
     }
 
@@ -479,6 +507,7 @@ impl Multigrid {
         match &self.hierarchy {
             Hierarchy::Single(h) => h.levels.iter().map(|l| l.n).collect(),
             Hierarchy::Double(h) => h.levels.iter().map(|l| l.n).collect(),
+            Hierarchy::DoubleAny(h) => h.levels.iter().map(|l| l.n).collect(),
         }
     }
 
@@ -486,7 +515,7 @@ impl Multigrid {
     pub fn precision(&self) -> &'static str {
         match &self.hierarchy {
             Hierarchy::Single(_) => "f32",
-            Hierarchy::Double(_) => "f64",
+            Hierarchy::Double(_) | Hierarchy::DoubleAny(_) => "f64",
         }
     }
 
@@ -499,6 +528,7 @@ impl Multigrid {
         match &self.hierarchy {
             Hierarchy::Single(h) => h.cycle_bytes(),
             Hierarchy::Double(h) => h.cycle_bytes(),
+            Hierarchy::DoubleAny(h) => h.cycle_bytes(),
         }
     }
 
@@ -508,31 +538,50 @@ impl Multigrid {
         match &self.hierarchy {
             Hierarchy::Single(h) => h.level_bytes(),
             Hierarchy::Double(h) => h.level_bytes(),
+            Hierarchy::DoubleAny(h) => h.level_bytes(),
         }
     }
 
     /// Per step: the filtered copy of A, Galerkin products down the hierarchy, smoother
     /// inverses, bottom factor.
     pub fn setup(&mut self, a: &BlockMatrix, c: &Constraints) {
-        if let Hierarchy::Single(h) = &mut self.hierarchy {
-            let (stiffness, held) = h.setup(a, c, &self.mass);
-            if (stiffness <= F32_STIFFNESS_LIMIT && held) || self.f64_refused {
-                return;
-            }
-            // Too stiff for f32, or a block the symmetric f32 form does not hold (a line or
-            // plane filter): rebuild in f64, once (this allocates; it is not the steady
-            // state). If the memory cannot be had, the f32 hierarchy stays (a weaker
-            // preconditioner, not an abort).
-            match Levels::<f64>::new(a, self.grid) {
-                Ok(Some(double)) => self.hierarchy = Hierarchy::Double(double),
-                _ => {
-                    self.f64_refused = true;
+        // A move to f64 (too stiff for f32) or to f64 columns (a block the symmetric form
+        // does not hold: a line or plane filter) rebuilds the hierarchy once (this allocates;
+        // it is not the steady state). If the memory cannot be had, the hierarchy stays as it
+        // is (a weaker preconditioner, not an abort).
+        let held = match &mut self.hierarchy {
+            Hierarchy::Single(h) => {
+                let (stiffness, held) = h.setup(a, c, &self.mass);
+                if (stiffness <= F32_STIFFNESS_LIMIT && held) || self.f64_refused {
                     return;
                 }
+                held
             }
-        }
-        if let Hierarchy::Double(h) = &mut self.hierarchy {
-            h.setup(a, c, &self.mass);
+            Hierarchy::Double(h) => {
+                let (_, held) = h.setup(a, c, &self.mass);
+                if held || self.f64_refused {
+                    return;
+                }
+                false
+            }
+            Hierarchy::DoubleAny(h) => {
+                h.setup(a, c, &self.mass);
+                return;
+            }
+        };
+        let rebuilt = if held {
+            Levels::<f64>::new(a, self.grid).map(|l| l.map(Hierarchy::Double))
+        } else {
+            Levels::<Any64>::new(a, self.grid).map(|l| l.map(Hierarchy::DoubleAny))
+        };
+        match rebuilt {
+            // Set up the new hierarchy (an f64 one whose blocks turn out unsymmetric moves on
+            // to f64 columns there: at most two rebuilds).
+            Ok(Some(h)) => {
+                self.hierarchy = h;
+                self.setup(a, c);
+            }
+            _ => self.f64_refused = true,
         }
     }
 
@@ -541,6 +590,7 @@ impl Multigrid {
         match &mut self.hierarchy {
             Hierarchy::Single(h) => h.apply(r, z),
             Hierarchy::Double(h) => h.apply(r, z),
+            Hierarchy::DoubleAny(h) => h.apply(r, z),
         }
         c.filter(z);
     }
@@ -1054,21 +1104,21 @@ fn backward_gauss_seidel<T: Real>(f: &mut Level<T>) {
 mod tests {
     use super::*;
 
-    /// The symmetric f32 block: what it holds, its round trip, its product against the f64
-    /// one (to f32's rounding) and its weighted sum; the fourth lane stays zero.
-    #[test]
-    fn a_symmetric_block_multiplies_like_its_matrix_and_refuses_an_unsymmetric_one() {
+    /// The symmetric block, in f32 and f64: what it holds, its round trip, its product
+    /// against the f64 matrix (to the precision's rounding) and its weighted sum; the fourth
+    /// lane stays zero.
+    fn symmetric_block_behaves<T: Real>(eps: f64) {
         #[rustfmt::skip]
         let m = Mat3::new(
             4.0, -1.5, 0.25,
             -1.5, 3.0, 2.0,
             0.25, 2.0, 5.5,
         );
-        assert!(Sym::holds(&m));
+        assert!(Sym::<T>::holds(&m));
         let mut skew = m;
         skew[(2, 0)] += 1e-12;
-        assert!(!Sym::holds(&skew));
-        let b = Sym::of(&m);
+        assert!(!Sym::<T>::holds(&skew));
+        let b = Sym::<T>::of(&m);
         assert_eq!(b.get(), m);
         assert_eq!(b.transpose().get(), m);
         for x in [
@@ -1078,15 +1128,21 @@ mod tests {
             Vec3::new(0.3, -2.0, 7.0),
         ] {
             let y = b.mul(&V4::of(&x));
-            assert_eq!(y.0.to_array()[3], 0.0);
+            assert_eq!(T::lanes(y.0)[3].get(), 0.0);
             let want = m * x;
-            assert!((y.get() - want).norm() <= 1e-6 * want.norm(), "{x:?}");
+            assert!((y.get() - want).norm() <= eps * want.norm(), "{x:?}");
             let s = b.sub_mul(&V4::of(&want), &V4::of(&x));
-            assert!(s.get().norm() <= 1e-6 * want.norm());
+            assert!(s.get().norm() <= eps * want.norm());
         }
-        let mut sum = Sym::of(&m);
-        sum.add_scaled(0.5, &Sym::of(&(m * 2.0)));
+        let mut sum = Sym::<T>::of(&m);
+        sum.add_scaled(T::of(0.5), &Sym::<T>::of(&(m * 2.0)));
         assert_eq!(sum.get(), m * 2.0);
+    }
+
+    #[test]
+    fn a_symmetric_block_multiplies_like_its_matrix_and_refuses_an_unsymmetric_one() {
+        symmetric_block_behaves::<f32>(1e-6);
+        symmetric_block_behaves::<f64>(1e-15);
     }
 
     #[test]
