@@ -160,7 +160,7 @@ fn bench_cloth(c: &Case) -> Row {
     let split = match sim.solver() {
         LinearSolver::Pcg(p) => p.multigrid().map(|m| {
             let passes =
-                sim.matrix().dim() * Pcg::MULTIGRID_PASSES * std::mem::size_of::<[f64; 3]>();
+                sim.matrix().dim() * Pcg::MULTIGRID_PASSES * std::mem::size_of::<keel_sim::Vec3>();
             (sim.matrix().mul_bytes(), passes, m.level_bytes())
         }),
         LinearSolver::Cholesky(_) => None,
