@@ -139,6 +139,9 @@ pub struct Client {
     terminated: bool,
     server_node: u128,
     last_alive_check: Instant,
+    /// The last liveness check did not see the server's node alive (one miss is not enough:
+    /// see [`Connection::check_alive`]).
+    missed_alive: bool,
     next_handle: u32,
     seq: u64,
     latest_scene: Option<SceneTopology>,
@@ -366,6 +369,7 @@ impl Client {
             terminated: false,
             server_node: 0,
             last_alive_check: Instant::now(),
+            missed_alive: false,
             next_handle: 0,
             seq: 0,
             latest_scene: None,
@@ -419,7 +423,11 @@ impl Client {
             }
             if let Some(resp) = pending.receive().map_err(ipc("receiving an answer"))? {
                 let r = resp.payload();
-                self.server_node = join_id(r.server_node);
+                let node = join_id(r.server_node);
+                if node != self.server_node {
+                    self.missed_alive = false;
+                }
+                self.server_node = node;
                 self.particle_count = r.particle_count;
                 let status = Status::from(r);
                 return if r.ok == 1 {
@@ -524,8 +532,11 @@ impl Client {
 
     // ---- liveness --------------------------------------------------------------------
 
-    /// Fails with [`Error::ServerGone`] when the server's node no longer lives. Looks it up
-    /// at most every 250 ms; cheap to call often.
+    /// Fails with [`Error::ServerGone`] when the server's node no longer lives: listed dead,
+    /// or not listed, at two checks in a row. Looks it up at most every 250 ms; cheap to call
+    /// often. A node whose state iceoryx2 cannot tell (`Inaccessible`, `Undefined`) counts
+    /// as alive, and so does a single miss: a client once reported a live server gone in a
+    /// loaded test run (the server ran on to the test's end).
     pub fn check_alive(&mut self) -> Result<(), Error> {
         if self.server_node == 0 || self.last_alive_check.elapsed() < ALIVE_CHECK {
             return Ok(());
@@ -534,15 +545,22 @@ impl Client {
         let id = self.server_node;
         let mut alive = false;
         let listed = Node::<S>::list(&self.config, |state| {
-            if let NodeState::Alive(view) = &state {
-                if iceoryx2::node::NodeView::id(view).value() == id {
-                    alive = true;
-                    return CallbackProgression::Stop;
-                }
+            let seen = match &state {
+                NodeState::Alive(view) => iceoryx2::node::NodeView::id(view).value() == id,
+                NodeState::Inaccessible(node) | NodeState::Undefined(node) => node.value() == id,
+                NodeState::Dead(_) => false,
+            };
+            if seen {
+                alive = true;
+                return CallbackProgression::Stop;
             }
             CallbackProgression::Continue
         });
-        if listed.is_ok() && !alive {
+        if listed.is_err() || alive {
+            self.missed_alive = false;
+            return Ok(());
+        }
+        if std::mem::replace(&mut self.missed_alive, true) {
             return Err(self.gone());
         }
         Ok(())

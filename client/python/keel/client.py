@@ -161,6 +161,15 @@ def _open_all(node: Any, ns: str) -> dict:
     }
 
 
+def _node_id(node_id: Any) -> Optional[int]:
+    """The integer of an iceoryx2 UniqueNodeId (an inaccessible or undefined node's state
+    carries the id itself), or None when it cannot be read."""
+    try:
+        return int(_value(node_id).value)
+    except Exception:
+        return None
+
+
 def _value(x: Any) -> Any:
     """A property in some versions of the binding is a method in others."""
     return x() if callable(x) else x
@@ -354,6 +363,7 @@ class Client:
         self._next_handle = 0
         self._server_node = 0
         self._last_alive = time.monotonic()
+        self._missed_alive = False
         start = time.monotonic()
         while True:
             try:
@@ -453,8 +463,9 @@ class Client:
                 d.refresh()
 
     def check_alive(self) -> None:
-        """Raises ServerGone when the server's node no longer lives (looked up at most every
-        0.25 s)."""
+        """Raises ServerGone when the server's node no longer lives: not listed alive at two
+        checks in a row (looked up at most every 0.25 s). A node whose state iceoryx2 cannot
+        tell (inaccessible, undefined) counts as alive, as in the Rust client."""
         now = time.monotonic()
         if not self._server_node or now - self._last_alive < _ALIVE_CHECK:
             return
@@ -466,7 +477,15 @@ class Client:
         for st in nodes:
             if isinstance(st, iox2.NodeState.Alive):
                 if int(_value(st[0].id).value) == self._server_node:
+                    self._missed_alive = False
                     return
+            elif not isinstance(st, iox2.NodeState.Dead) and _node_id(st[0]) == self._server_node:
+                # Inaccessible or undefined: not known to be gone.
+                self._missed_alive = False
+                return
+        if not self._missed_alive:
+            self._missed_alive = True
+            return
         raise ServerGone(f"the keel server of namespace `{self.namespace}` went away")
 
     def _block(self, listener: Any, seconds: float) -> bool:
