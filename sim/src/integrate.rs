@@ -1072,8 +1072,7 @@ impl Integrator {
             };
             if damping > 0.0 {
                 for i in 0..s.len() {
-                    *matrix.block_mut(matrix.diag_slot(i)) +=
-                        Mat3::identity() * (damping * s.mass[i]);
+                    *matrix.diag_mut(i) += Mat3::identity() * (damping * s.mass[i]);
                 }
             }
             solver.set_tolerance(forcing);

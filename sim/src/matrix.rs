@@ -1,7 +1,19 @@
-//! The symmetric block-sparse system matrix: 3x3 blocks in CSR, both triangles stored.
+//! The system matrix: 3x3 blocks in CSR, both triangles indexed, each coupled pair's block
+//! stored once.
+//!
+//! Every effect writes a pair (i, j) as the pattern (+B at ii and jj, -B at ij and ji) (see
+//! `Linearization::pair` in effects/mod.rs), so A_ij = A_ji = -B_ij, where B_ij sums what the
+//! effects coupling i and j wrote. The matrix keeps n diagonal blocks and one block B per
+//! pair: a spring's assembly writes three blocks, not four, the memset before it clears n +
+//! pairs blocks, not n + 2 pairs, and the product A x streams each pair's block once from
+//! memory (its second row reads it again from cache at any grid ordering: a row's pairs
+//! reach at most a few grid rows ahead). The CSR keeps both triangles' column indices, and
+//! per slot the index of its block, so the product still visits each row's blocks in column
+//! order and its sums are the same as with four stored blocks, bit for bit: acc - B x is
+//! acc + (-B) x exactly.
 //!
 //! The structure is built once per scene from the couplings the effects declare; each step
-//! only the values are refilled in place, through slots the effects looked up at bind time.
+//! only the values are refilled in place, through indices the effects looked up at bind time.
 
 use super::state::{try_filled, try_with_capacity};
 use super::{Mat3, Vec3};
@@ -11,17 +23,22 @@ pub struct BlockMatrix {
     n: usize,
     row_start: Vec<u32>,
     cols: Vec<u32>,
+    /// Per slot: the index of its block in `blocks` (the row i for the diagonal slot of row
+    /// i, n + the pair's number for the others; the two slots of a pair share it).
+    index: Vec<u32>,
+    /// The n diagonal blocks, then B of each coupled pair (A_ij = A_ji = -B).
     blocks: Vec<Mat3>,
+    /// The slot of each row's diagonal block.
     diag: Vec<u32>,
 }
 
-/// Where the four blocks of a coupled pair (i, j) live.
+/// Where a coupled pair (i, j) writes: its two diagonal blocks and its pair block B (A_ij =
+/// A_ji = -B), as indices into the matrix's stored blocks.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct PairSlots {
     pub ii: u32,
     pub jj: u32,
-    pub ij: u32,
-    pub ji: u32,
+    pub pair: u32,
 }
 
 impl BlockMatrix {
@@ -67,18 +84,39 @@ impl BlockMatrix {
         }
         let mut cols: Vec<u32> = try_with_capacity(entries.len(), &what("columns"))?;
         cols.extend(entries.iter().map(|&(_, j)| j));
-        let blocks = try_filled(entries.len(), Mat3::zeros(), &what("blocks"))?;
         drop(entries);
+        let slots = cols.len();
         let mut m = BlockMatrix {
             n,
             row_start,
             cols,
-            blocks,
+            index: try_filled(slots, 0u32, &what("block indices"))?,
+            blocks: Vec::new(),
             diag: Vec::new(),
         };
         let mut diag = try_with_capacity(n, &what("diagonal"))?;
         diag.extend((0..n as u32).map(|i| m.slot(i, i).expect("diagonal present") as u32));
         m.diag = diag;
+        // The pairs in the order of their upper slots (row by row); a lower slot (i, j), j < i,
+        // takes the index of its mirror (j, i), numbered when row j was.
+        let mut stored = n as u32;
+        for i in 0..n {
+            for k in m.row(i) {
+                let j = m.cols[k] as usize;
+                m.index[k] = match j.cmp(&i) {
+                    std::cmp::Ordering::Equal => i as u32,
+                    std::cmp::Ordering::Greater => {
+                        stored += 1;
+                        stored - 1
+                    }
+                    std::cmp::Ordering::Less => {
+                        let mirror = m.slot(j as u32, i as u32).expect("both triangles");
+                        m.index[mirror]
+                    }
+                };
+            }
+        }
+        m.blocks = try_filled(stored as usize, Mat3::zeros(), &what("blocks"))?;
         Ok(m)
     }
 
@@ -86,7 +124,13 @@ impl BlockMatrix {
         self.n
     }
 
+    /// The 3x3 blocks of A, both triangles: its slots (fewer are stored, see the header).
     pub fn block_count(&self) -> usize {
+        self.cols.len()
+    }
+
+    /// The blocks kept: n diagonal ones and one per coupled pair.
+    pub fn stored_block_count(&self) -> usize {
         self.blocks.len()
     }
 
@@ -98,47 +142,82 @@ impl BlockMatrix {
         &self.cols
     }
 
-    pub fn blocks(&self) -> &[Mat3] {
-        &self.blocks
+    fn row(&self, i: usize) -> std::ops::Range<usize> {
+        self.row_start[i] as usize..self.row_start[i + 1] as usize
     }
 
     /// The slot of block (i, j), if the structure has it.
     pub fn slot(&self, i: u32, j: u32) -> Option<usize> {
-        let (a, b) = (
-            self.row_start[i as usize] as usize,
-            self.row_start[i as usize + 1] as usize,
-        );
-        self.cols[a..b].binary_search(&j).ok().map(|k| a + k)
+        let r = self.row(i as usize);
+        let a = r.start;
+        self.cols[r].binary_search(&j).ok().map(|k| a + k)
     }
 
     pub fn diag_slot(&self, i: usize) -> usize {
         self.diag[i] as usize
     }
 
+    /// Where the pair (i, j), i != j, writes. Panics if the structure has no such coupling.
     pub fn pair_slots(&self, i: u32, j: u32) -> PairSlots {
-        let get = |a, b| self.slot(a, b).expect("coupling declared before bind") as u32;
+        let k = self.slot(i, j).expect("coupling declared before bind");
+        assert!(i != j, "a pair couples two particles");
         PairSlots {
-            ii: get(i, i),
-            jj: get(j, j),
-            ij: get(i, j),
-            ji: get(j, i),
+            ii: i,
+            jj: j,
+            pair: self.index[k],
         }
     }
 
-    pub fn block(&self, slot: usize) -> &Mat3 {
-        &self.blocks[slot]
+    /// Block (i, j) of A at slot `slot`: the diagonal block, or -B of the slot's pair.
+    #[inline]
+    pub fn block(&self, slot: usize) -> Mat3 {
+        match self.stored_block(slot) {
+            (b, false) => *b,
+            (b, true) => -b,
+        }
     }
 
-    pub fn block_mut(&mut self, slot: usize) -> &mut Mat3 {
-        &mut self.blocks[slot]
+    /// The block stored for slot `slot`, and whether A's block there is its negation (a
+    /// pair's slot) rather than itself (a diagonal slot).
+    #[inline]
+    pub fn stored_block(&self, slot: usize) -> (&Mat3, bool) {
+        let b = self.index[slot] as usize;
+        (&self.blocks[b], b >= self.n)
+    }
+
+    /// Diagonal block i.
+    #[inline]
+    pub fn diag_block(&self, i: usize) -> &Mat3 {
+        &self.blocks[i]
+    }
+
+    /// Diagonal block i, to write.
+    #[inline]
+    pub fn diag_mut(&mut self, i: usize) -> &mut Mat3 {
+        &mut self.blocks[i]
+    }
+
+    /// Adds b to a pair's three blocks: A_ii and A_jj gain b, A_ij and A_ji lose it.
+    #[inline]
+    pub fn add_pair(&mut self, slots: &PairSlots, b: &Mat3) {
+        self.blocks[slots.ii as usize] += b;
+        self.blocks[slots.jj as usize] += b;
+        self.blocks[slots.pair as usize] += b;
+    }
+
+    /// Sets A_ij = A_ji = -b, for a coupled pair i != j (tests, hand-built systems).
+    pub fn set_pair(&mut self, i: u32, j: u32, b: &Mat3) {
+        let p = self.pair_slots(i, j).pair as usize;
+        self.blocks[p] = *b;
     }
 
     /// Sets the diagonal to the mass matrix and every other block to zero.
     pub fn reset_to_mass(&mut self, mass: &[f64]) {
-        self.blocks.fill(Mat3::zeros());
-        for (i, &m) in mass.iter().enumerate() {
-            self.blocks[self.diag[i] as usize] = Mat3::from_diagonal_element(m);
+        let (diag, pairs) = self.blocks.split_at_mut(self.n);
+        for (d, &m) in diag.iter_mut().zip(mass) {
+            *d = Mat3::from_diagonal_element(m);
         }
+        pairs.fill(Mat3::zeros());
     }
 
     /// y = A x.
@@ -146,15 +225,37 @@ impl BlockMatrix {
         self.mul_rows(0, x, y);
     }
 
-    /// Rows first.. of A x into y (as many rows as y holds).
+    /// Rows first.. of A x into y (as many rows as y holds). Each row in column order: the
+    /// pairs left of the diagonal, the diagonal, the pairs right of it.
     pub fn mul_rows(&self, first: usize, x: &[Vec3], y: &mut [Vec3]) {
-        for (i, yi) in (first..).zip(y.iter_mut()) {
-            let (a, b) = (self.row_start[i] as usize, self.row_start[i + 1] as usize);
-            let mut acc = Vec3::zeros();
-            // Zipped slices: only the gather from x is bounds-checked.
-            for (blk, &j) in self.blocks[a..b].iter().zip(&self.cols[a..b]) {
-                acc += blk * x[j as usize];
+        assert!(
+            x.len() == self.n && first + y.len() <= self.n,
+            "mul_rows: rows {first}..{} of a {}-row matrix times {} values",
+            first + y.len(),
+            self.n,
+            x.len()
+        );
+        let (blocks, x) = (self.blocks.as_slice(), x);
+        // Row i's pairs in a..b (the diagonal slot d in between left out) as -B x_j.
+        // SAFETY (both gathers): every index is < blocks.len() and every column < n = x.len()
+        // (the constructor made them so and nothing changes them).
+        let pairs = |acc: &mut Vec3, index: &[u32], cols: &[u32]| {
+            for (&p, &j) in index.iter().zip(cols) {
+                unsafe {
+                    *acc -= blocks.get_unchecked(p as usize) * x.get_unchecked(j as usize);
+                }
             }
+        };
+        for (i, yi) in (first..).zip(y.iter_mut()) {
+            let (a, d, b) = (
+                self.row_start[i] as usize,
+                self.diag[i] as usize,
+                self.row_start[i + 1] as usize,
+            );
+            let mut acc = Vec3::zeros();
+            pairs(&mut acc, &self.index[a..d], &self.cols[a..d]);
+            acc += blocks[i] * x[i];
+            pairs(&mut acc, &self.index[d + 1..b], &self.cols[d + 1..b]);
             *yi = acc;
         }
     }
@@ -167,17 +268,103 @@ impl BlockMatrix {
             let (a, b) = (self.row_start[i] as usize, self.row_start[i + 1] as usize);
             let mut acc = Vec3::zeros();
             for k in a..b {
-                acc += self.blocks[k].abs() * x[self.cols[k] as usize].abs();
+                acc += self.block(k).abs() * x[self.cols[k] as usize].abs();
             }
             sum += acc.norm_squared();
         }
         sum.sqrt()
     }
 
-    /// Bytes one `mul` reads from the matrix and the vectors, for bandwidth figures.
+    /// Bytes one `mul` reads from the matrix and the vectors, for bandwidth figures: per
+    /// slot its column, its block index and the gathered x_j; each stored block once (a
+    /// pair's second row reads it from cache); per row its start, x_i and y_i.
     pub fn mul_bytes(&self) -> usize {
-        let nb = self.blocks.len();
-        nb * (std::mem::size_of::<Mat3>() + 4 + std::mem::size_of::<Vec3>())
+        let (slots, stored) = (self.cols.len(), self.blocks.len());
+        slots * (4 + 4 + std::mem::size_of::<Vec3>())
+            + stored * std::mem::size_of::<Mat3>()
             + self.n * (4 + 2 * std::mem::size_of::<Vec3>())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 3x3 block whose nine values are distinct and depend on `seed`.
+    fn block(seed: f64) -> Mat3 {
+        Mat3::from_fn(|r, c| seed + 0.5 * r as f64 - 0.25 * c as f64 + 0.125 * (r * c) as f64)
+    }
+
+    #[test]
+    fn a_pair_is_stored_once_and_read_as_minus_its_block_from_both_triangles() {
+        // Repeated, reversed couplings: three distinct pairs.
+        let pairs = [(0, 2), (2, 0), (1, 2), (0, 2), (3, 1)];
+        let mut m = BlockMatrix::from_couplings(4, &pairs);
+        assert_eq!(m.block_count(), 4 + 2 * 3);
+        assert_eq!(m.stored_block_count(), 4 + 3);
+        for &(i, j) in &pairs {
+            assert_eq!(
+                m.pair_slots(i, j).pair,
+                m.pair_slots(j, i).pair,
+                "({i}, {j})"
+            );
+        }
+        m.reset_to_mass(&[1.0, 2.0, 3.0, 4.0]);
+        for (k, &(i, j)) in [(0u32, 2u32), (1, 2), (1, 3)].iter().enumerate() {
+            let slots = m.pair_slots(i, j);
+            m.add_pair(&slots, &block(k as f64 + 1.0));
+        }
+        // The dense matrix the pattern (+B at ii and jj, -B at ij and ji) makes.
+        let mut dense = [[Mat3::zeros(); 4]; 4];
+        for (i, d) in [1.0, 2.0, 3.0, 4.0].into_iter().enumerate() {
+            dense[i][i] = Mat3::from_diagonal_element(d);
+        }
+        for (k, &(i, j)) in [(0usize, 2usize), (1, 2), (1, 3)].iter().enumerate() {
+            let b = block(k as f64 + 1.0);
+            dense[i][i] += b;
+            dense[j][j] += b;
+            dense[i][j] -= b;
+            dense[j][i] -= b;
+        }
+        for (i, row) in dense.iter().enumerate() {
+            for (j, want) in row.iter().enumerate() {
+                match m.slot(i as u32, j as u32) {
+                    Some(k) => assert_eq!(m.block(k), *want, "({i}, {j})"),
+                    None => assert_eq!(*want, Mat3::zeros(), "({i}, {j}) missing"),
+                }
+            }
+        }
+        // The product, whole and by rows, is the dense one.
+        let x: Vec<Vec3> = (0..4)
+            .map(|i| Vec3::new(1.0 + i as f64, -0.5 * i as f64, 0.25 - i as f64))
+            .collect();
+        let mut y = vec![Vec3::zeros(); 4];
+        m.mul(&x, &mut y);
+        let mut tail = vec![Vec3::zeros(); 2];
+        m.mul_rows(2, &x, &mut tail);
+        for i in 0..4 {
+            let want: Vec3 = (0..4).map(|j| dense[i][j] * x[j]).sum();
+            assert!((y[i] - want).norm() <= 1e-12 * want.norm(), "row {i}");
+            if i >= 2 {
+                assert_eq!(tail[i - 2], y[i], "row {i} alone");
+            }
+        }
+        // A diagonal block is written where it is read.
+        *m.diag_mut(3) += Mat3::identity();
+        assert_eq!(*m.diag_block(3), dense[3][3] + Mat3::identity());
+        assert_eq!(m.block(m.diag_slot(3)), dense[3][3] + Mat3::identity());
+    }
+
+    #[test]
+    #[should_panic(expected = "a pair couples two particles")]
+    fn a_particle_is_no_pair_with_itself() {
+        BlockMatrix::from_couplings(2, &[(0, 1)]).pair_slots(1, 1);
+    }
+
+    #[test]
+    #[should_panic(expected = "times 3 values")]
+    fn a_product_with_a_vector_of_the_wrong_size_is_refused() {
+        let m = BlockMatrix::from_couplings(2, &[(0, 1)]);
+        m.mul(&[Vec3::zeros(); 3], &mut [Vec3::zeros(); 2]);
     }
 }

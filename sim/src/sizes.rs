@@ -58,8 +58,10 @@ pub struct SizeEstimate {
 const PARTICLE_BYTES: u64 = 1024;
 /// Bytes per spring: the spring, its matrix slots, its coupling and the build's sort entries.
 const SPRING_BYTES: u64 = 112;
-/// Bytes per matrix block: the 3x3 block and its column index.
-const BLOCK_BYTES: u64 = 76;
+/// Bytes per matrix block (a slot of the CSR): its column and its block index.
+const BLOCK_BYTES: u64 = 8;
+/// Bytes per stored 3x3 block: one per particle and one per coupled pair (matrix.rs).
+const STORED_BLOCK_BYTES: u64 = 72;
 /// Bytes per block and per node of one multigrid level in f64 (the worst precision), with
 /// its transfer plan; the coarse levels together are counted as one more level 0.
 const MG_BLOCK_BYTES: u64 = 112;
@@ -90,7 +92,8 @@ pub fn estimate_bytes(particles: usize, springs: usize, solver: SolverMemory) ->
     let mut bytes = n
         .saturating_mul(PARTICLE_BYTES)
         .saturating_add(s.saturating_mul(SPRING_BYTES))
-        .saturating_add(blocks.saturating_mul(BLOCK_BYTES));
+        .saturating_add(blocks.saturating_mul(BLOCK_BYTES))
+        .saturating_add(n.saturating_add(s).saturating_mul(STORED_BLOCK_BYTES));
     let solver_bytes = match solver {
         SolverMemory::Multigrid => blocks
             .saturating_mul(MG_BLOCK_BYTES)

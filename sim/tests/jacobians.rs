@@ -72,7 +72,7 @@ fn jacobian_as(
     for i in 0..n {
         for j in 0..n {
             if let Some(k) = m.slot(i as u32, j as u32) {
-                dense[i][j] = *m.block(k);
+                dense[i][j] = m.block(k);
             }
         }
     }

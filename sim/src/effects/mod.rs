@@ -158,8 +158,7 @@ impl Linearization<'_> {
     /// df_i/dx_i = k (a block on particle i only).
     pub fn diag_x(&mut self, i: usize, k: &Mat3) {
         if !self.products_only {
-            let s = self.matrix.diag_slot(i);
-            *self.matrix.block_mut(s) += k * self.cx;
+            *self.matrix.diag_mut(i) += k * self.cx;
         }
         if let Some(w) = self.w {
             self.dfdx_w[i] += k * w[i];
@@ -169,8 +168,7 @@ impl Linearization<'_> {
     /// df_i/dv_i = d.
     pub fn diag_v(&mut self, i: usize, d: &Mat3) {
         if !self.products_only {
-            let s = self.matrix.diag_slot(i);
-            *self.matrix.block_mut(s) += d * self.cv;
+            *self.matrix.diag_mut(i) += d * self.cv;
         }
     }
 
@@ -234,12 +232,11 @@ impl Linearization<'_> {
         }
     }
 
+    /// +b at ii and jj, -b at ij and ji: the one pattern a pair writes, which lets the
+    /// matrix keep a pair's block once (matrix.rs).
     #[inline]
     fn pair(&mut self, slots: &PairSlots, b: &Mat3) {
-        *self.matrix.block_mut(slots.ii as usize) += b;
-        *self.matrix.block_mut(slots.jj as usize) += b;
-        *self.matrix.block_mut(slots.ij as usize) -= b;
-        *self.matrix.block_mut(slots.ji as usize) -= b;
+        self.matrix.add_pair(slots, b);
     }
 }
 

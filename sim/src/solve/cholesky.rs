@@ -141,7 +141,7 @@ impl Cholesky {
             for k in s..e {
                 let j = a.cols()[k] as usize;
                 let sj = c.filter_of(j);
-                let mut blk = *a.block(k);
+                let mut blk = a.block(k);
                 if si.is_some() || sj.is_some() {
                     let id = Mat3::identity();
                     blk = si.unwrap_or(&id) * blk * sj.unwrap_or(&id);

@@ -155,6 +155,13 @@ trait Blk<T: Real>: Copy + Default {
     fn transpose(&self) -> Self;
     /// self += w b.
     fn add_scaled(&mut self, w: T, b: &Self);
+    /// -self, exactly.
+    #[inline(always)]
+    fn negated(&self) -> Self {
+        let mut z = Self::default();
+        z.add_scaled(T::of(-1.0), self);
+        z
+    }
 }
 
 /// Any 3x3 block as three columns of four lanes (the fourth lane of each stays zero), so a
@@ -989,13 +996,21 @@ fn fill_row<T: Real>(
     let mut held = true;
     for k in level.csr.row(i) {
         let j = level.csr.cols[k] as usize;
-        let blk = a.block(k);
         level.a[k] = match (si, c.filter_of(j)) {
             (None, None) => {
-                held &= Block::<T>::holds(blk);
-                Block::<T>::of(blk)
+                // The stored block, converted, then negated for a pair's slot (exact), not
+                // converted from the negated Mat3: fewer instructions.
+                let (b, negated) = a.stored_block(k);
+                held &= Block::<T>::holds(b);
+                let blk = Block::<T>::of(b);
+                if negated {
+                    blk.negated()
+                } else {
+                    blk
+                }
             }
             (si, sj) => {
+                let blk = &a.block(k);
                 let l = si.map_or(*blk, |s| s * blk);
                 let mut f = sj.map_or(l, |s| l * s);
                 if i == j {
@@ -1007,7 +1022,7 @@ fn fill_row<T: Real>(
         };
     }
     let stiffness = if m > 0.0 {
-        a.block(level.csr.diag[i] as usize).trace() / m
+        a.diag_block(i).trace() / m
     } else {
         0.0
     };

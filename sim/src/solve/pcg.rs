@@ -146,7 +146,7 @@ impl Pcg {
         // A V-cycle inverts its own (filtered, f32 or f64) diagonal blocks in its setup.
         let needs_inverses = self.multigrid.is_none();
         for (i, inv) in self.inv_diag.iter_mut().enumerate() {
-            let d = a.block(a.diag_slot(i));
+            let d = a.diag_block(i);
             self.diag_max = self.diag_max.max(d.norm());
             if !needs_inverses {
                 continue;
@@ -168,7 +168,7 @@ impl Pcg {
             // On a constrained particle invert S A_ii S + (I - S): the block as the filtered
             // system sees it.
             for (i, s) in c.constrained() {
-                let d = a.block(a.diag_slot(i));
+                let d = a.diag_block(i);
                 let fd = s * d * s + (Mat3::identity() - s);
                 self.inv_diag[i] = fd.try_inverse().unwrap_or_else(Mat3::identity);
             }
@@ -414,8 +414,7 @@ mod tests {
     fn diagonal(d: [f64; 2]) -> BlockMatrix {
         let mut a = BlockMatrix::from_couplings(2, &[]);
         for (i, di) in d.into_iter().enumerate() {
-            let s = a.diag_slot(i);
-            *a.block_mut(s) = Mat3::identity() * di;
+            *a.diag_mut(i) = Mat3::identity() * di;
         }
         a
     }
@@ -455,14 +454,11 @@ mod tests {
         let pairs: Vec<(u32, u32)> = (0..n as u32 - 1).map(|i| (i, i + 1)).collect();
         let mut a = BlockMatrix::from_couplings(n, &pairs);
         for i in 0..n {
-            let s = a.diag_slot(i);
-            *a.block_mut(s) = Mat3::identity() * 4.0;
+            *a.diag_mut(i) = Mat3::identity() * 4.0;
         }
         for &(i, j) in &pairs {
-            for (p, q) in [(i, j), (j, i)] {
-                let s = a.slot(p, q).expect("a coupling");
-                *a.block_mut(s) = Mat3::identity() * -1.0;
-            }
+            // A_ij = A_ji = -I.
+            a.set_pair(i, j, &Mat3::identity());
         }
         let c = Constraints::new(n, &[]);
         let mut pcg = Pcg::new(n, 1e-300, 10_000, Preconditioner::Jacobi);
