@@ -102,10 +102,10 @@ use serde::{Deserialize, Serialize};
 use super::assemble::{assemble, dfdx_product};
 use super::constraints::Constraints;
 use super::effects::{EffectSet, Projection, Reuse};
-use super::matrix::BlockMatrix;
+use super::matrix::{BlockMatrix, Sym3};
 use super::solve::{LinearSolver, SolveStats};
 use super::state::{dot, try_filled, try_zeros};
-use super::{Mat3, State, StepReport, Vec3};
+use super::{State, StepReport, Vec3};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Hash)]
 #[serde(rename_all = "kebab-case")]
@@ -1072,7 +1072,7 @@ impl Integrator {
             };
             if damping > 0.0 {
                 for i in 0..s.len() {
-                    *matrix.diag_mut(i) += Mat3::identity() * (damping * s.mass[i]);
+                    *matrix.diag_mut(i) += Sym3::diagonal(damping * s.mass[i]);
                 }
             }
             solver.set_tolerance(forcing);

@@ -1,16 +1,17 @@
 //! The system matrix: 3x3 blocks in CSR, both triangles indexed, each coupled pair's block
-//! stored once.
+//! stored once, every block as its six symmetric values.
 //!
 //! Every effect writes a pair (i, j) as the pattern (+B at ii and jj, -B at ij and ji) (see
 //! `Linearization::pair` in effects/mod.rs), so A_ij = A_ji = -B_ij, where B_ij sums what the
 //! effects coupling i and j wrote. The matrix keeps n diagonal blocks and one block B per
-//! pair: a spring's assembly writes three blocks, not four, the memset before it clears n +
+//! pair: a spring's assembly writes three blocks, not four, the fill before it clears n +
 //! pairs blocks, not n + 2 pairs, and the product A x streams each pair's block once from
-//! memory (its second row reads it again from cache at any grid ordering: a row's pairs
-//! reach at most a few grid rows ahead). The CSR keeps both triangles' column indices, and
-//! per slot the index of its block, so the product still visits each row's blocks in column
-//! order and its sums are the same as with four stored blocks, bit for bit: acc - B x is
-//! acc + (-B) x exactly.
+//! memory (on a grid, its second row reads it again from cache: a row's pairs reach a few
+//! grid rows ahead). Every block is exactly symmetric, so each is kept as six values
+//! ([`Sym3`], 48 bytes, not 72). The CSR keeps both triangles' column indices, and per slot
+//! the index of its block, so the product still visits each row's blocks in column order
+//! and its sums are the same as with four full blocks, bit for bit: acc - B x is
+//! acc + (-B) x exactly, and [`Sym3::mul`] sums a row as the full block's product does.
 //!
 //! The structure is built once per scene from the couplings the effects declare; each step
 //! only the values are refilled in place, through indices the effects looked up at bind time.
@@ -27,7 +28,7 @@ pub struct BlockMatrix {
     /// i, n + the pair's number for the others; the two slots of a pair share it).
     index: Vec<u32>,
     /// The n diagonal blocks, then B of each coupled pair (A_ij = A_ji = -B).
-    blocks: Vec<Mat3>,
+    blocks: Vec<Sym3>,
     /// The slot of each row's diagonal block.
     diag: Vec<u32>,
 }
@@ -39,6 +40,101 @@ pub struct PairSlots {
     pub ii: u32,
     pub jj: u32,
     pub pair: u32,
+}
+
+/// A symmetric 3x3 block in six values, 48 bytes where a [`Mat3`] takes 72: the diagonal
+/// (A00, A11, A22) and the off-diagonal (A01, A12, A20). Every block the effects write is
+/// exactly symmetric (a spring's is built from the six products u_r u_c, the others are
+/// multiples of I, of u u^T or of I - u u^T, whose mirrored entries are the same products),
+/// so the matrix keeps only these six; [`Sym3::of`] checks the symmetry in debug builds.
+///
+/// The product sums each row left to right, (A_r0 x0 + A_r1 x1) + A_r2 x2, as nalgebra's
+/// 3x3 product does: the same bits as the full block's product.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Sym3 {
+    pub d: [f64; 3],
+    pub o: [f64; 3],
+}
+
+impl Sym3 {
+    pub const ZERO: Sym3 = Sym3 {
+        d: [0.0; 3],
+        o: [0.0; 3],
+    };
+
+    /// m I.
+    pub fn diagonal(m: f64) -> Self {
+        Sym3 {
+            d: [m; 3],
+            o: [0.0; 3],
+        }
+    }
+
+    /// The symmetric block (xx, yy, zz; xy, yz, zx).
+    #[inline(always)]
+    pub fn new(xx: f64, yy: f64, zz: f64, xy: f64, yz: f64, zx: f64) -> Self {
+        Sym3 {
+            d: [xx, yy, zz],
+            o: [xy, yz, zx],
+        }
+    }
+
+    /// The upper triangle of `m`, which must be symmetric (checked in debug builds).
+    #[inline(always)]
+    pub fn of(m: &Mat3) -> Self {
+        debug_assert!(
+            m[(0, 1)] == m[(1, 0)] && m[(1, 2)] == m[(2, 1)] && m[(2, 0)] == m[(0, 2)],
+            "an unsymmetric block for the system matrix: {m}"
+        );
+        Sym3::new(
+            m[(0, 0)],
+            m[(1, 1)],
+            m[(2, 2)],
+            m[(0, 1)],
+            m[(1, 2)],
+            m[(2, 0)],
+        )
+    }
+
+    /// The full block.
+    pub fn get(&self) -> Mat3 {
+        let ([a, d, f], [b, e, c]) = (self.d, self.o);
+        #[rustfmt::skip]
+        let m = Mat3::new(
+            a, b, c,
+            b, d, e,
+            c, e, f,
+        );
+        m
+    }
+
+    /// self x, each row summed left to right.
+    #[inline(always)]
+    pub fn mul(&self, x: &Vec3) -> Vec3 {
+        let ([a, d, f], [b, e, c]) = (self.d, self.o);
+        Vec3::new(
+            a * x.x + b * x.y + c * x.z,
+            b * x.x + d * x.y + e * x.z,
+            c * x.x + e * x.y + f * x.z,
+        )
+    }
+}
+
+impl std::ops::AddAssign<&Sym3> for Sym3 {
+    #[inline(always)]
+    fn add_assign(&mut self, b: &Sym3) {
+        for k in 0..3 {
+            self.d[k] += b.d[k];
+            self.o[k] += b.o[k];
+        }
+    }
+}
+
+impl std::ops::AddAssign<Sym3> for Sym3 {
+    #[inline(always)]
+    fn add_assign(&mut self, b: Sym3) {
+        *self += &b;
+    }
 }
 
 impl BlockMatrix {
@@ -116,7 +212,7 @@ impl BlockMatrix {
                 };
             }
         }
-        m.blocks = try_filled(stored as usize, Mat3::zeros(), &what("blocks"))?;
+        m.blocks = try_filled(stored as usize, Sym3::ZERO, &what("blocks"))?;
         Ok(m)
     }
 
@@ -172,41 +268,41 @@ impl BlockMatrix {
     #[inline]
     pub fn block(&self, slot: usize) -> Mat3 {
         match self.stored_block(slot) {
-            (b, false) => *b,
-            (b, true) => -b,
+            (b, false) => b.get(),
+            (b, true) => -b.get(),
         }
     }
 
     /// The block stored for slot `slot`, and whether A's block there is its negation (a
     /// pair's slot) rather than itself (a diagonal slot).
     #[inline]
-    pub fn stored_block(&self, slot: usize) -> (&Mat3, bool) {
+    pub fn stored_block(&self, slot: usize) -> (&Sym3, bool) {
         let b = self.index[slot] as usize;
         (&self.blocks[b], b >= self.n)
     }
 
     /// Diagonal block i.
     #[inline]
-    pub fn diag_block(&self, i: usize) -> &Mat3 {
-        &self.blocks[i]
+    pub fn diag_block(&self, i: usize) -> Mat3 {
+        self.blocks[i].get()
     }
 
     /// Diagonal block i, to write.
     #[inline]
-    pub fn diag_mut(&mut self, i: usize) -> &mut Mat3 {
+    pub fn diag_mut(&mut self, i: usize) -> &mut Sym3 {
         &mut self.blocks[i]
     }
 
     /// Adds b to a pair's three blocks: A_ii and A_jj gain b, A_ij and A_ji lose it.
     #[inline]
-    pub fn add_pair(&mut self, slots: &PairSlots, b: &Mat3) {
+    pub fn add_pair(&mut self, slots: &PairSlots, b: &Sym3) {
         self.blocks[slots.ii as usize] += b;
         self.blocks[slots.jj as usize] += b;
         self.blocks[slots.pair as usize] += b;
     }
 
     /// Sets A_ij = A_ji = -b, for a coupled pair i != j (tests, hand-built systems).
-    pub fn set_pair(&mut self, i: u32, j: u32, b: &Mat3) {
+    pub fn set_pair(&mut self, i: u32, j: u32, b: &Sym3) {
         let p = self.pair_slots(i, j).pair as usize;
         self.blocks[p] = *b;
     }
@@ -215,9 +311,9 @@ impl BlockMatrix {
     pub fn reset_to_mass(&mut self, mass: &[f64]) {
         let (diag, pairs) = self.blocks.split_at_mut(self.n);
         for (d, &m) in diag.iter_mut().zip(mass) {
-            *d = Mat3::from_diagonal_element(m);
+            *d = Sym3::diagonal(m);
         }
-        pairs.fill(Mat3::zeros());
+        pairs.fill(Sym3::ZERO);
     }
 
     /// y = A x.
@@ -242,7 +338,9 @@ impl BlockMatrix {
         let pairs = |acc: &mut Vec3, index: &[u32], cols: &[u32]| {
             for (&p, &j) in index.iter().zip(cols) {
                 unsafe {
-                    *acc -= blocks.get_unchecked(p as usize) * x.get_unchecked(j as usize);
+                    *acc -= blocks
+                        .get_unchecked(p as usize)
+                        .mul(x.get_unchecked(j as usize));
                 }
             }
         };
@@ -254,7 +352,7 @@ impl BlockMatrix {
             );
             let mut acc = Vec3::zeros();
             pairs(&mut acc, &self.index[a..d], &self.cols[a..d]);
-            acc += blocks[i] * x[i];
+            acc += blocks[i].mul(&x[i]);
             pairs(&mut acc, &self.index[d + 1..b], &self.cols[d + 1..b]);
             *yi = acc;
         }
@@ -281,7 +379,7 @@ impl BlockMatrix {
     pub fn mul_bytes(&self) -> usize {
         let (slots, stored) = (self.cols.len(), self.blocks.len());
         slots * (4 + 4 + std::mem::size_of::<Vec3>())
-            + stored * std::mem::size_of::<Mat3>()
+            + stored * std::mem::size_of::<Sym3>()
             + self.n * (4 + 2 * std::mem::size_of::<Vec3>())
     }
 }
@@ -290,9 +388,34 @@ impl BlockMatrix {
 mod tests {
     use super::*;
 
-    /// A 3x3 block whose nine values are distinct and depend on `seed`.
-    fn block(seed: f64) -> Mat3 {
-        Mat3::from_fn(|r, c| seed + 0.5 * r as f64 - 0.25 * c as f64 + 0.125 * (r * c) as f64)
+    /// A symmetric 3x3 block whose six values are distinct and depend on `seed`.
+    fn block(seed: f64) -> Sym3 {
+        Sym3::new(
+            seed,
+            seed + 0.5,
+            seed - 0.25,
+            0.125 * seed + 1.0,
+            -0.375,
+            0.75 * seed,
+        )
+    }
+
+    #[test]
+    fn a_symmetric_block_is_its_matrix_and_multiplies_like_it_bit_for_bit() {
+        #[rustfmt::skip]
+        let m = Mat3::new(
+            4.0, -1.5, 0.1,
+            -1.5, 3.0, 2.0 / 3.0,
+            0.1, 2.0 / 3.0, 5.5,
+        );
+        let s = Sym3::of(&m);
+        assert_eq!(s.get(), m);
+        for x in [Vec3::new(0.3, -1.0 / 7.0, 1e5), Vec3::new(-2.5, 1e-9, 3.0)] {
+            assert_eq!(s.mul(&x), m * x, "{x}");
+        }
+        let mut t = Sym3::diagonal(2.0);
+        t += &s;
+        assert_eq!(t.get(), m + Mat3::identity() * 2.0);
     }
 
     #[test]
@@ -320,7 +443,7 @@ mod tests {
             dense[i][i] = Mat3::from_diagonal_element(d);
         }
         for (k, &(i, j)) in [(0usize, 2usize), (1, 2), (1, 3)].iter().enumerate() {
-            let b = block(k as f64 + 1.0);
+            let b = block(k as f64 + 1.0).get();
             dense[i][i] += b;
             dense[j][j] += b;
             dense[i][j] -= b;
@@ -350,8 +473,8 @@ mod tests {
             }
         }
         // A diagonal block is written where it is read.
-        *m.diag_mut(3) += Mat3::identity();
-        assert_eq!(*m.diag_block(3), dense[3][3] + Mat3::identity());
+        *m.diag_mut(3) += Sym3::diagonal(1.0);
+        assert_eq!(m.diag_block(3), dense[3][3] + Mat3::identity());
         assert_eq!(m.block(m.diag_slot(3)), dense[3][3] + Mat3::identity());
     }
 

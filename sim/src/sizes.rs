@@ -60,8 +60,9 @@ const PARTICLE_BYTES: u64 = 1024;
 const SPRING_BYTES: u64 = 112;
 /// Bytes per matrix block (a slot of the CSR): its column and its block index.
 const BLOCK_BYTES: u64 = 8;
-/// Bytes per stored 3x3 block: one per particle and one per coupled pair (matrix.rs).
-const STORED_BLOCK_BYTES: u64 = 72;
+/// Bytes per stored 3x3 block (six symmetric values): one per particle and one per coupled
+/// pair (matrix.rs).
+const STORED_BLOCK_BYTES: u64 = 48;
 /// Bytes per block and per node of one multigrid level in f64 (the worst precision), with
 /// its transfer plan; the coarse levels together are counted as one more level 0.
 const MG_BLOCK_BYTES: u64 = 112;

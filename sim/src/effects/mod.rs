@@ -14,7 +14,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::matrix::{BlockMatrix, PairSlots};
+use super::matrix::{BlockMatrix, PairSlots, Sym3};
 use super::state::State;
 use super::{Mat3, Vec3};
 
@@ -90,6 +90,12 @@ pub trait Effect: Send + std::any::Any {
 }
 
 /// What the effects write into while the system is assembled.
+///
+/// Every block an effect hands over (k and d below) must be exactly symmetric, mirrored
+/// entries equal to the bit: the matrix keeps six values a block ([`Sym3`]), and debug
+/// builds (the README's test run) check each block. A Jacobian of a conservative force
+/// (a Hessian) and a damping matrix are symmetric in exact arithmetic; build them from
+/// symmetric pieces (multiples of I, of u u^T, of I - u u^T) so that they stay so.
 pub struct Linearization<'a> {
     pub f: &'a mut [Vec3],
     pub matrix: &'a mut BlockMatrix,
@@ -158,7 +164,7 @@ impl Linearization<'_> {
     /// df_i/dx_i = k (a block on particle i only).
     pub fn diag_x(&mut self, i: usize, k: &Mat3) {
         if !self.products_only {
-            *self.matrix.diag_mut(i) += k * self.cx;
+            *self.matrix.diag_mut(i) += Sym3::of(&(k * self.cx));
         }
         if let Some(w) = self.w {
             self.dfdx_w[i] += k * w[i];
@@ -168,14 +174,14 @@ impl Linearization<'_> {
     /// df_i/dv_i = d.
     pub fn diag_v(&mut self, i: usize, d: &Mat3) {
         if !self.products_only {
-            *self.matrix.diag_mut(i) += d * self.cv;
+            *self.matrix.diag_mut(i) += Sym3::of(&(d * self.cv));
         }
     }
 
     /// A pair interaction with df_i/dx_i = k = df_j/dx_j and df_i/dx_j = -k = df_j/dx_i.
     pub fn pair_x(&mut self, i: usize, j: usize, slots: &PairSlots, k: &Mat3) {
         if !self.products_only {
-            self.pair(slots, &(k * self.cx));
+            self.pair(slots, &Sym3::of(&(k * self.cx)));
         }
         if let Some(w) = self.w {
             let kw = k * (w[i] - w[j]);
@@ -188,7 +194,7 @@ impl Linearization<'_> {
     #[inline(always)]
     pub fn pair_xv(&mut self, i: usize, j: usize, slots: &PairSlots, k: &Mat3, d: &Mat3) {
         if !self.products_only {
-            self.pair(slots, &(k * self.cx + d * self.cv));
+            self.pair(slots, &Sym3::of(&(k * self.cx + d * self.cv)));
         }
         if let Some(w) = self.w {
             let kw = k * (w[i] - w[j]);
@@ -216,13 +222,7 @@ impl Linearization<'_> {
             let (a, b) = (kt * self.cx, ku * self.cx + dv * self.cv);
             let (xx, yy, zz) = (u.x * u.x * b + a, u.y * u.y * b + a, u.z * u.z * b + a);
             let (xy, xz, yz) = (u.x * u.y * b, u.x * u.z * b, u.y * u.z * b);
-            #[rustfmt::skip]
-            let m = Mat3::new(
-                xx, xy, xz,
-                xy, yy, yz,
-                xz, yz, zz,
-            );
-            self.pair(slots, &m);
+            self.pair(slots, &Sym3::new(xx, yy, zz, xy, yz, xz));
         }
         if let Some(w) = self.w {
             let dw = w[i] - w[j];
@@ -235,7 +235,7 @@ impl Linearization<'_> {
     /// +b at ii and jj, -b at ij and ji: the one pattern a pair writes, which lets the
     /// matrix keep a pair's block once (matrix.rs).
     #[inline]
-    fn pair(&mut self, slots: &PairSlots, b: &Mat3) {
+    fn pair(&mut self, slots: &PairSlots, b: &Sym3) {
         self.matrix.add_pair(slots, b);
     }
 }

@@ -28,7 +28,7 @@ use std::ops::{Add, AddAssign, Mul, Sub};
 use wide::{f32x4, f64x4};
 
 use crate::constraints::Constraints;
-use crate::matrix::BlockMatrix;
+use crate::matrix::{BlockMatrix, Sym3};
 use crate::state::{try_filled, try_with_capacity};
 use crate::{Mat3, Vec3};
 
@@ -155,6 +155,10 @@ trait Blk<T: Real>: Copy + Default {
     fn transpose(&self) -> Self;
     /// self += w b.
     fn add_scaled(&mut self, w: T, b: &Self);
+    /// An exactly symmetric block (always held by either kind).
+    fn of_sym(s: &Sym3) -> Self {
+        Self::of(&s.get())
+    }
     /// -self, exactly.
     #[inline(always)]
     fn negated(&self) -> Self {
@@ -244,6 +248,15 @@ impl<T: Real> Blk<T> for Sym<T> {
         Sym {
             d: T::pack([f(0, 0), f(1, 1), f(2, 2), T::default()]),
             o: T::pack([f(0, 1), f(1, 2), f(2, 0), T::default()]),
+        }
+    }
+
+    #[inline(always)]
+    fn of_sym(s: &Sym3) -> Self {
+        let f = |v: [f64; 3]| T::pack([T::of(v[0]), T::of(v[1]), T::of(v[2]), T::default()]);
+        Sym {
+            d: f(s.d),
+            o: f(s.o),
         }
     }
 
@@ -1001,8 +1014,7 @@ fn fill_row<T: Real>(
                 // The stored block, converted, then negated for a pair's slot (exact), not
                 // converted from the negated Mat3: fewer instructions.
                 let (b, negated) = a.stored_block(k);
-                held &= Block::<T>::holds(b);
-                let blk = Block::<T>::of(b);
+                let blk = Block::<T>::of_sym(b);
                 if negated {
                     blk.negated()
                 } else {

@@ -409,12 +409,13 @@ pub fn exact_rounding_floor(a: &BlockMatrix, x: &[Vec3], b_norm: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::matrix::Sym3;
 
     /// Two particles without couplings, each block `d` times the identity.
     fn diagonal(d: [f64; 2]) -> BlockMatrix {
         let mut a = BlockMatrix::from_couplings(2, &[]);
         for (i, di) in d.into_iter().enumerate() {
-            *a.diag_mut(i) = Mat3::identity() * di;
+            *a.diag_mut(i) = Sym3::diagonal(di);
         }
         a
     }
@@ -454,11 +455,11 @@ mod tests {
         let pairs: Vec<(u32, u32)> = (0..n as u32 - 1).map(|i| (i, i + 1)).collect();
         let mut a = BlockMatrix::from_couplings(n, &pairs);
         for i in 0..n {
-            *a.diag_mut(i) = Mat3::identity() * 4.0;
+            *a.diag_mut(i) = Sym3::diagonal(4.0);
         }
         for &(i, j) in &pairs {
             // A_ij = A_ji = -I.
-            a.set_pair(i, j, &Mat3::identity());
+            a.set_pair(i, j, &Sym3::diagonal(1.0));
         }
         let c = Constraints::new(n, &[]);
         let mut pcg = Pcg::new(n, 1e-300, 10_000, Preconditioner::Jacobi);
