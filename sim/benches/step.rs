@@ -197,7 +197,7 @@ fn floor_table(rows: &[(&str, &str, &str, Row)]) {
     }
     println!();
     println!("## Where a multigrid CG iteration's bytes go, and the solve's streaming floor (one thread)");
-    println!("| case | A p MB | vector passes MB | V-cycle MB by level, finest first (nodes, blocks a node) | MB/CG iteration | solve after setup ms | floor ms: (iterations + 1) x MB / stream | solve / floor |");
+    println!("| case | A p MB | vector passes MB | V-cycle MB by level, finest first (nodes, stored blocks a node) | MB/CG iteration | solve after setup ms | floor ms: (iterations + 1) x MB / stream | solve / floor |");
     println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
     for r in mg {
         let Some((product, passes, levels)) = &r.split else {

@@ -225,6 +225,12 @@ impl BlockMatrix {
         self.cols.len()
     }
 
+    /// Per slot, the index of its stored block: the row for a diagonal slot, n + the pair's
+    /// number for the others (a pair's two slots share it).
+    pub fn block_index(&self) -> &[u32] {
+        &self.index
+    }
+
     /// The blocks kept: n diagonal ones and one per coupled pair.
     pub fn stored_block_count(&self) -> usize {
         self.blocks.len()

@@ -13,8 +13,12 @@
 //! The hierarchy is kept in f32 while the system is mild enough (the diagonal at most
 //! [`F32_STIFFNESS_LIMIT`] times the mass) and every block of level 0 is exactly symmetric:
 //! a preconditioner needs no more digits, and an f32 block is then its diagonal and three
-//! off-diagonal values in two four-lane registers ([`Sym`]), 32 bytes (72 in the f64 system), a
-//! product three register multiplies and two shuffles. The V-cycle and the setup stream
+//! off-diagonal values in two four-lane registers ([`Sym`]), 32 bytes (48 in the f64 system), a
+//! product three register multiplies and two shuffles. A symmetric block of (j, i) is the
+//! block of (i, j), so a level keeps one block per pair, as the system matrix does, and its
+//! two slots index it ([`Csr::index`]): the sweeps and the Galerkin products stream half the
+//! blocks, the setup fills and sums half (a 316 x 316 cloth step 9% faster, its setup 29 ->
+//! 21 ms; docs/performance.md). The V-cycle and the setup stream
 //! these blocks (at 100k particles, bound by memory): with them a cloth-100 step takes 12%
 //! (32 x 32) to 25% (100 x 100) less time than with 48-byte blocks of three padded columns
 //! (docs/performance.md). A stiffer system switches the hierarchy to f64 (the same symmetric
@@ -141,6 +145,10 @@ type Block<T> = <T as Real>::Block;
 
 /// What the levels do with a block: the sweeps' products, the Galerkin sums, the conversions.
 trait Blk<T: Real>: Copy + Default {
+    /// Whether the block of (j, i) is the block of (i, j) itself, so that a level keeps one
+    /// block for both slots of a pair ([`Csr::index`]): true of a symmetric block, false of
+    /// columns (there the block of (j, i) is the transpose).
+    const SHARED: bool;
     /// Whether `m` is stored exactly (else [`Blk::of`] keeps an approximation of it).
     fn holds(m: &Mat3) -> bool;
     fn of(m: &Mat3) -> Self;
@@ -174,6 +182,8 @@ trait Blk<T: Real>: Copy + Default {
 struct Cols<T: Real>([T::X4; 3]);
 
 impl<T: Real> Blk<T> for Cols<T> {
+    const SHARED: bool = false;
+
     fn holds(_: &Mat3) -> bool {
         true
     }
@@ -236,6 +246,8 @@ struct Sym<T: Real> {
 }
 
 impl<T: Real> Blk<T> for Sym<T> {
+    const SHARED: bool = true;
+
     fn holds(m: &Mat3) -> bool {
         m[(0, 1)] == m[(1, 0)] && m[(1, 2)] == m[(2, 1)] && m[(2, 0)] == m[(0, 2)]
     }
@@ -338,12 +350,21 @@ struct Csr {
     rows: Vec<u32>,
     cols: Vec<u32>,
     diag: Vec<u32>,
+    /// Per slot, the index of its block among the level's stored blocks. Shared blocks
+    /// ([`Blk::SHARED`]): the BlockMatrix's own numbering, each diagonal block and each
+    /// pair's one block, so the two slots of a pair read one block (the sweeps and the
+    /// Galerkin product stream half the blocks, and the setup computes half); columns: the
+    /// slot itself.
+    index: Vec<u32>,
+    /// How many blocks the level stores.
+    stored: usize,
     /// The largest j - i over the blocks (i, j): how far ahead of its row a row reaches.
     reach: usize,
 }
 
 impl Csr {
-    fn of(m: &BlockMatrix) -> Result<Self, String> {
+    /// The structure of `m`, its pairs' blocks shared between their two slots or not.
+    fn of(m: &BlockMatrix, shared: bool) -> Result<Self, String> {
         let what = format!("a multigrid level's structure ({} nodes)", m.dim());
         let mut rows = try_with_capacity(m.row_start().len(), &what)?;
         rows.extend_from_slice(m.row_start());
@@ -356,12 +377,34 @@ impl Csr {
         cols.extend_from_slice(m.cols());
         let mut diag = try_with_capacity(m.dim(), &what)?;
         diag.extend((0..m.dim()).map(|i| m.diag_slot(i) as u32));
+        let mut index = try_with_capacity(m.cols().len(), &what)?;
+        let stored = if shared {
+            index.extend_from_slice(m.block_index());
+            m.stored_block_count()
+        } else {
+            index.extend(0..m.cols().len() as u32);
+            m.cols().len()
+        };
+        // The sweeps index blocks and x without bounds checks (row_sub): every index and
+        // every column is checked here, once.
+        assert!(
+            index.iter().all(|&k| (k as usize) < stored)
+                && cols.iter().all(|&j| (j as usize) < m.dim()),
+            "a multigrid level's structure indexes outside its blocks or nodes"
+        );
         Ok(Csr {
             rows,
             cols,
             diag,
+            index,
+            stored,
             reach,
         })
+    }
+
+    /// The stored block of row i's diagonal.
+    fn diag_block(&self, i: usize) -> usize {
+        self.index[self.diag[i] as usize] as usize
     }
 
     fn row(&self, i: usize) -> std::ops::Range<usize> {
@@ -482,6 +525,8 @@ enum Hierarchy {
 #[derive(Clone, Copy, Debug)]
 pub struct LevelBytes {
     pub nodes: usize,
+    /// The blocks the level stores (a pair's two slots share one when the blocks are
+    /// symmetric).
     pub blocks: usize,
     pub bytes: usize,
 }
@@ -624,10 +669,10 @@ impl<T: Real> Levels<T> {
             return Ok(None);
         }
         let mut levels = Vec::new();
-        let mut csr = Csr::of(a)?;
+        let mut csr = Csr::of(a, Block::<T>::SHARED)?;
         let (mut nx, mut ny, mut fine_n) = (grid.nx, grid.ny, n);
         loop {
-            let (depth, blocks) = (levels.len(), csr.cols.len());
+            let (depth, blocks) = (levels.len(), csr.stored);
             let what = |part: &str| {
                 format!("multigrid level {depth} ({fine_n} nodes, {blocks} blocks): {part}")
             };
@@ -707,7 +752,8 @@ impl<T: Real> Levels<T> {
                 // rows; b, x and r (x written twice, read by both sweeps); restriction and
                 // prolongation read the parents and the vectors on both levels.
                 Some(t) => {
-                    let sweeps = 2 * (l.a.len() * (block + 4) + l.n * (block + 8));
+                    let sweeps =
+                        2 * (l.csr.cols.len() * (4 + 4) + l.a.len() * block + l.n * (block + 8));
                     let vectors = 8 * l.n * v4;
                     let transfer =
                         2 * (t.parents.len() * size_of::<(u32, T)>() + l.n * (4 + 2 * v4));
@@ -751,7 +797,7 @@ impl<T: Real> Levels<T> {
                     stiffness = stiffness.max(k);
                     held &= row_held;
                 }
-                let d = level.a[level.csr.diag[i] as usize].get();
+                let d = level.a[level.csr.diag_block(i)].get();
                 level.dinv[i] = Block::<T>::of(&d.try_inverse().unwrap_or_else(Mat3::identity));
                 if let (Some(t), Some(coarse)) = (level.down.as_mut(), coarse.as_deref_mut()) {
                     galerkin_row(t, &level.csr, &level.a, coarse, i);
@@ -774,7 +820,7 @@ impl<T: Real> Levels<T> {
         for i in 0..bottom.n {
             for k in bottom.csr.row(i) {
                 let j = bottom.csr.cols[k] as usize;
-                let blk = bottom.a[k].get();
+                let blk = bottom.a[bottom.csr.index[k] as usize].get();
                 for r in 0..3 {
                     for q in 0..3 {
                         self.dense[(3 * i + r) * n + 3 * j + q] = blk[(r, q)];
@@ -938,6 +984,7 @@ impl<T: Real> Transfer<T> {
             gather_start.push(gather.len() as u32);
         }
         let coarse = BlockMatrix::try_from_couplings(coarse_n, &pairs)?;
+        let coarse_csr = Csr::of(&coarse, Block::<T>::SHARED)?;
         // The scatter of the upper triangle, row by row in the order `pairs` was made (each
         // local accumulator, each parent of the row).
         let mut scatter_start = try_with_capacity(node_parents.len() + 1, &what)?;
@@ -952,22 +999,30 @@ impl<T: Real> Transfer<T> {
                     let (ic, jc) = pairs[at];
                     at += 1;
                     if ic <= jc {
-                        let slot = coarse.slot(ic, jc).expect("declared") as u32;
+                        let slot = coarse.slot(ic, jc).expect("declared");
+                        let stored = coarse_csr.index[slot];
                         if scatter.len() == scatter.capacity() {
                             scatter
                                 .try_reserve(scatter.len().max(64))
                                 .map_err(|_| format!("out of memory: {what}"))?;
                         }
                         let weight = weight_index(&mut weights, w) as u16;
-                        scatter.push((slot, l as u16, weight));
+                        scatter.push((stored, l as u16, weight));
                     }
                 }
             }
             scatter_start.push(scatter.len() as u32);
         }
         debug_assert_eq!(at, pairs.len());
-        let mut mirror = try_with_capacity(coarse.block_count() / 2, &what)?;
-        for r in 0..coarse_n {
+        // Shared blocks: a block below the diagonal is the one above. Columns: its transpose,
+        // copied after the scatter.
+        let below = if Block::<T>::SHARED {
+            0
+        } else {
+            coarse.block_count() / 2
+        };
+        let mut mirror = try_with_capacity(below, &what)?;
+        for r in (0..coarse_n).filter(|_| !Block::<T>::SHARED) {
             let (a, b) = (
                 coarse.row_start()[r] as usize,
                 coarse.row_start()[r + 1] as usize,
@@ -992,12 +1047,13 @@ impl<T: Real> Transfer<T> {
             mirror,
             acc: try_filled(max_local, Block::<T>::default(), &what)?,
         };
-        Ok(Some((transfer, Csr::of(&coarse)?)))
+        Ok(Some((transfer, coarse_csr)))
     }
 }
 
-/// Row i of level 0 = S A S + (I - S), in T. Returns trace(A_ii) / m_i (0 for no mass), and
-/// whether T's blocks hold the row exactly ([`Blk::holds`]).
+/// Row i of level 0 = S A S + (I - S), in T (with shared blocks, the part on and above the
+/// diagonal). Returns trace(A_ii) / m_i (0 for no mass), and whether T's blocks hold the row
+/// exactly ([`Blk::holds`]).
 fn fill_row<T: Real>(
     level: &mut Level<T>,
     a: &BlockMatrix,
@@ -1009,7 +1065,12 @@ fn fill_row<T: Real>(
     let mut held = true;
     for k in level.csr.row(i) {
         let j = level.csr.cols[k] as usize;
-        level.a[k] = match (si, c.filter_of(j)) {
+        // A shared block of (i, j), j < i, is the one row j wrote for (j, i): S_j A_ji S_i
+        // is the transpose of S_i A_ij S_j, and equal to it when held.
+        if Block::<T>::SHARED && j < i {
+            continue;
+        }
+        level.a[level.csr.index[k] as usize] = match (si, c.filter_of(j)) {
             (None, None) => {
                 // The stored block, converted, then negated for a pair's slot (exact), not
                 // converted from the negated Mat3: fewer instructions.
@@ -1057,10 +1118,10 @@ fn galerkin_row<T: Real>(
     let locals = (t.local_start[i + 1] - t.local_start[i]) as usize;
     let acc = &mut t.acc[..locals];
     acc.fill(Block::<T>::default());
-    let (row, weights) = (&a[csr.row(i)], &t.weights);
+    let (row, weights) = (&csr.index[csr.row(i)], &t.weights);
     for &g in &t.gather[g0..g1] {
         let (k, at, w) = Gather::unpack(g);
-        acc[at].add_scaled(weights[w], &row[k]);
+        acc[at].add_scaled(weights[w], &a[row[k] as usize]);
     }
     let (s0, s1) = (t.scatter_start[i] as usize, t.scatter_start[i + 1] as usize);
     for &(slot, l, w) in &t.scatter[s0..s1] {
@@ -1081,7 +1142,7 @@ fn presmooth_and_residual<T: Real>(f: &mut Level<T>) {
     let lag = csr.reach;
     for i in 0..f.n {
         let (r0, d) = (csr.rows[i] as usize, csr.diag[i] as usize);
-        x[i] = dinv[i].mul(&row_sub(b[i], &a[r0..d], &csr.cols[r0..d], x));
+        x[i] = dinv[i].mul(&row_sub(b[i], a, &csr.index[r0..d], &csr.cols[r0..d], x));
         if i >= lag {
             r[i - lag] = upper_residual(csr, a, i - lag, x);
         }
@@ -1092,13 +1153,19 @@ fn presmooth_and_residual<T: Real>(f: &mut Level<T>) {
     }
 }
 
-/// s - sum_k blocks[k] x[cols[k]]: a row's part of a sweep (the blocks and their columns as
-/// zipped slices, so only the gather from x is bounds-checked).
+/// s - sum_k A_k x[cols[k]], A_k = blocks[index[k]]: a row's part of a sweep (its block
+/// indices and columns as zipped slices).
 #[inline(always)]
-fn row_sub<T: Real>(s: V4<T>, blocks: &[Block<T>], cols: &[u32], x: &[V4<T>]) -> V4<T> {
+fn row_sub<T: Real>(
+    s: V4<T>,
+    blocks: &[Block<T>],
+    index: &[u32],
+    cols: &[u32],
+    x: &[V4<T>],
+) -> V4<T> {
     let mut s = s;
-    for (blk, &j) in blocks.iter().zip(cols) {
-        s = blk.sub_mul(&s, &x[j as usize]);
+    for (&k, &j) in index.iter().zip(cols) {
+        s = blocks[k as usize].sub_mul(&s, &x[j as usize]);
     }
     s
 }
@@ -1107,7 +1174,7 @@ fn row_sub<T: Real>(s: V4<T>, blocks: &[Block<T>], cols: &[u32], x: &[V4<T>]) ->
 #[inline(always)]
 fn upper_residual<T: Real>(csr: &Csr, a: &[Block<T>], i: usize, x: &[V4<T>]) -> V4<T> {
     let (d, r1) = (csr.diag[i] as usize + 1, csr.rows[i + 1] as usize);
-    row_sub(V4::default(), &a[d..r1], &csr.cols[d..r1], x)
+    row_sub(V4::default(), a, &csr.index[d..r1], &csr.cols[d..r1], x)
 }
 
 /// A backward block Gauss-Seidel sweep, x_i = D_i^-1 (b_i - sum_{j != i} A_ij x_j) for i from
@@ -1121,8 +1188,8 @@ fn backward_gauss_seidel<T: Real>(f: &mut Level<T>) {
             csr.diag[i] as usize,
             csr.rows[i + 1] as usize,
         );
-        let s = row_sub(b[i], &a[r0..d], &csr.cols[r0..d], x);
-        let s = row_sub(s, &a[d + 1..r1], &csr.cols[d + 1..r1], x);
+        let s = row_sub(b[i], a, &csr.index[r0..d], &csr.cols[r0..d], x);
+        let s = row_sub(s, a, &csr.index[d + 1..r1], &csr.cols[d + 1..r1], x);
         x[i] = dinv[i].mul(&s);
     }
 }
@@ -1130,6 +1197,7 @@ fn backward_gauss_seidel<T: Real>(f: &mut Level<T>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::constraints::Constraint;
 
     /// The symmetric block, in f32 and f64: what it holds, its round trip, its product
     /// against the f64 matrix (to the precision's rounding) and its weighted sum; the fourth
@@ -1181,6 +1249,86 @@ mod tests {
         assert_eq!(Gather::pack(4096, 0, 0), None);
         assert_eq!(Gather::pack(0, 4096, 0), None);
         assert_eq!(Gather::pack(0, 0, 256), None);
+    }
+
+    /// An SPD system on an nx x ny grid: each node coupled to its right, lower and
+    /// lower-right neighbours by a symmetric pair block (distinct values), the diagonal the
+    /// mass plus its pairs' blocks.
+    fn grid_system(nx: usize, ny: usize) -> BlockMatrix {
+        let mut pairs = Vec::new();
+        for j in 0..ny {
+            for i in 0..nx {
+                let p = (j * nx + i) as u32;
+                if i + 1 < nx {
+                    pairs.push((p, p + 1));
+                }
+                if j + 1 < ny {
+                    pairs.push((p, p + nx as u32));
+                    if i + 1 < nx {
+                        pairs.push((p, p + nx as u32 + 1));
+                    }
+                }
+            }
+        }
+        let mut a = BlockMatrix::from_couplings(nx * ny, &pairs);
+        a.reset_to_mass(&vec![0.5; nx * ny]);
+        for (k, &(i, j)) in pairs.iter().enumerate() {
+            let t = k as f64 * 0.37;
+            let u = Vec3::new(t.cos(), t.sin(), 0.3).normalize();
+            let b = Sym3::of(&(Mat3::identity() * 0.2 + u * u.transpose() * (1.0 + t.sin())));
+            a.add_pair(&a.pair_slots(i, j), &b);
+        }
+        a
+    }
+
+    /// A hierarchy whose pairs share one symmetric block gives the V-cycle of one that keeps
+    /// a block per slot (columns, transposes below the diagonal), pins included: f64 against
+    /// f64 to rounding, f32 to f32's.
+    #[test]
+    fn shared_symmetric_levels_give_the_cycle_of_levels_with_a_block_per_slot() {
+        let (nx, ny) = (13usize, 11usize);
+        let n = nx * ny;
+        let a = grid_system(nx, ny);
+        let c = Constraints::new(n, &[(0, Constraint::Pin), (nx - 1, Constraint::Pin)]);
+        let grid = GridHint { nx, ny, offset: 0 };
+        let mass = vec![0.5; n];
+        let r: Vec<Vec3> = (0..n)
+            .map(|i| {
+                let t = i as f64;
+                Vec3::new((0.7 * t).sin(), (1.3 * t).cos(), 0.1 * t - 3.0)
+            })
+            .collect();
+        let mut r_filtered = r.clone();
+        c.filter(&mut r_filtered);
+        fn cycle<T: Real>(
+            a: &BlockMatrix,
+            c: &Constraints,
+            grid: GridHint,
+            mass: &[f64],
+            r: &[Vec3],
+        ) -> (Vec<Vec3>, usize) {
+            let mut l = Levels::<T>::new(a, grid).unwrap().expect("a hierarchy");
+            let (_, held) = l.setup(a, c, mass);
+            assert!(held);
+            let mut z = vec![Vec3::zeros(); r.len()];
+            l.apply(r, &mut z);
+            (z, l.levels[0].a.len())
+        }
+        let (cols, cols_blocks) = cycle::<Any64>(&a, &c, grid, &mass, &r_filtered);
+        let (shared, shared_blocks) = cycle::<f64>(&a, &c, grid, &mass, &r_filtered);
+        let (single, _) = cycle::<f32>(&a, &c, grid, &mass, &r_filtered);
+        assert_eq!(cols_blocks, a.block_count());
+        assert_eq!(shared_blocks, a.stored_block_count());
+        assert!(shared_blocks < cols_blocks);
+        let scale = cols.iter().map(|v| v.norm()).fold(0.0, f64::max);
+        assert!(scale > 0.0);
+        for i in 0..n {
+            assert!((shared[i] - cols[i]).norm() <= 1e-12 * scale, "node {i}");
+            assert!((single[i] - cols[i]).norm() <= 1e-5 * scale, "node {i}");
+        }
+        // The pins stay out of the correction.
+        assert_eq!(shared[0], Vec3::zeros());
+        assert_eq!(shared[nx - 1], Vec3::zeros());
     }
 
     #[test]
