@@ -588,6 +588,9 @@ pub struct Integrator {
     v0: Vec<Vec3>,
     x_hat: Vec<Vec3>,
     v_hat: Vec<Vec3>,
+    /// The potential energy at the state the last [`Integrator::step_as`] left, when its
+    /// estimate evaluated the force there (one pass gives both: [`Integrator::end_potential`]).
+    end_potential: Option<f64>,
     /// The state one step back, and the h it was stepped with (BDF2's history).
     x_prev: Vec<Vec3>,
     v_prev: Vec<Vec3>,
@@ -635,6 +638,7 @@ impl Integrator {
             x_prev: z()?,
             v_prev: z()?,
             prev_h: None,
+            end_potential: None,
             bdf2_ratio: None,
             stage: State {
                 x: z()?,
@@ -653,10 +657,19 @@ impl Integrator {
     /// Forgets the history (BDF2) and the warm start: after a reset, a load or a refused step.
     pub fn forget(&mut self) {
         self.prev_h = None;
+        self.end_potential = None;
         self.dv.fill(Vec3::zeros());
         for k in self.kv.iter_mut() {
             k.fill(Vec3::zeros());
         }
+    }
+
+    /// The potential energy at the state the last step left (`EffectSet::potential` there,
+    /// bit for bit), if the step's estimate evaluated the force at it (implicit and explicit
+    /// Euler, the Newton methods' trapezoidal estimate); None otherwise. Valid until the state
+    /// or the effects change: the caller reads it right after the step.
+    pub fn end_potential(&self) -> Option<f64> {
+        self.end_potential
     }
 
     /// Gives BDF2 one step of history: the state one step of `h` before the current one
@@ -694,6 +707,7 @@ impl Integrator {
         s: &mut State,
         h: f64,
     ) -> StepReport {
+        self.end_potential = None;
         if self.estimate == Estimate::Doubling && kind.doubles() {
             return self.doubled(kind, m, solver, matrix, s, h);
         }
@@ -810,7 +824,13 @@ impl Integrator {
     /// explicit Euler is Heun's, Hairer, Norsett & Wanner I, II.4). Needs a0 (the
     /// acceleration at y0) and x0, v0; evaluates a1 at y1.
     fn trapezoid_difference(&mut self, m: &Model, s: &State, h: f64) {
-        Self::acceleration(m, s, &mut self.f, &mut self.a1);
+        self.f.fill(Vec3::zeros());
+        let potential = m.effects.add_force_and_potential(s, &mut self.f);
+        for ((a, fi), mass) in self.a1.iter_mut().zip(&self.f).zip(&s.mass) {
+            *a = fi / *mass;
+        }
+        m.constraints.filter(&mut self.a1);
+        self.end_potential = Some(potential);
         for i in 0..s.len() {
             self.ex[i] = s.x[i] - self.x0[i] - (self.v0[i] + s.v[i]) * (0.5 * h);
             self.ev[i] = s.v[i] - self.v0[i] - (self.a0[i] + self.a1[i]) * (0.5 * h);

@@ -247,7 +247,7 @@ impl Simulation {
         report.over_stability_limit = self
             .explicit_step_limit()
             .is_some_and(|limit| self.dt > limit);
-        let mut energy = self.energy();
+        let mut energy = self.energy_after_step();
         let mut verdict = self.judge(kind, energy, &report);
         let first = verdict;
         if refuse && refusable(verdict) {
@@ -277,7 +277,7 @@ impl Simulation {
                 report.error_estimate = retry.error_estimate;
                 report.converged = retry.converged;
                 report.at_rounding_floor = retry.at_rounding_floor;
-                energy = self.energy();
+                energy = self.energy_after_step();
                 verdict = self.judge(retry_kind, energy, &retry);
             }
             self.integrator.forget();
@@ -732,6 +732,23 @@ impl Simulation {
 
     pub fn energy(&self) -> f64 {
         self.state.kinetic_energy() + self.effects.potential(&self.state)
+    }
+
+    /// [`Simulation::energy`] right after a step, taking the potential the step's estimate
+    /// computed at this state where it did (the same value: one pass over the springs
+    /// fewer).
+    fn energy_after_step(&self) -> f64 {
+        match self.integrator.end_potential() {
+            Some(p) => {
+                debug_assert_eq!(
+                    p.to_bits(),
+                    self.effects.potential(&self.state).to_bits(),
+                    "the step's potential is not the state's"
+                );
+                self.state.kinetic_energy() + p
+            }
+            None => self.energy(),
+        }
     }
 
     /// Back to the scene's initial state, time 0, drags kept.

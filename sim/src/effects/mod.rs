@@ -54,6 +54,14 @@ pub trait Effect: Send + std::any::Any {
         0.0
     }
 
+    /// [`Effect::add_force`], returning [`Effect::potential`] at the same state, bit for
+    /// bit. An effect whose two passes share their geometry (the springs: each spring's
+    /// length) overrides it to make one pass.
+    fn add_force_and_potential(&self, s: &State, f: &mut [Vec3]) -> f64 {
+        self.add_force(s, f);
+        self.potential(s)
+    }
+
     /// A magnitude of the potential's terms, sum |U_term|, for rounding floors: what the
     /// computed potential is accurate to a few eps of. The default, |U|, is right for sums of
     /// non-negative terms; a linear potential (gravity, constant forces) overrides it.
@@ -281,6 +289,12 @@ impl EffectSet {
 
     pub fn potential(&self, s: &State) -> f64 {
         self.each().map(|e| e.potential(s)).sum()
+    }
+
+    /// [`EffectSet::add_force`], returning [`EffectSet::potential`] at the same state (the
+    /// same sum, bit for bit), in one pass where an effect can.
+    pub fn add_force_and_potential(&self, s: &State, f: &mut [Vec3]) -> f64 {
+        self.each().map(|e| e.add_force_and_potential(s, f)).sum()
     }
 
     pub fn potential_magnitude(&self, s: &State) -> f64 {

@@ -348,19 +348,27 @@ impl Springs {
 
     /// Force on particle i (f_j is its negative).
     fn force(s: &Spring, st: &State) -> Vec3 {
+        Self::force_and_length(s, st).0
+    }
+
+    /// The spring's force and its length |x_i - x_j|.
+    #[inline(always)]
+    fn force_and_length(s: &Spring, st: &State) -> (Vec3, f64) {
         let (d, l, u) = direction(s, &st.x);
         if s.rest == 0.0 {
             // A zero-length spring is linear: f = -k d, defined even when l = 0.
             let dv = st.v[s.i] - st.v[s.j];
-            return -d * s.k - u.map_or(Vec3::zeros(), |u| u * (s.damping * dv.dot(&u)));
+            let f = -d * s.k - u.map_or(Vec3::zeros(), |u| u * (s.damping * dv.dot(&u)));
+            return (f, l);
         }
-        match u {
+        let f = match u {
             Some(u) => {
                 let dv = st.v[s.i] - st.v[s.j];
                 -u * (s.k * (l - s.rest) + s.damping * dv.dot(&u))
             }
             None => Vec3::zeros(),
-        }
+        };
+        (f, l)
     }
 }
 
@@ -375,6 +383,20 @@ impl Effect for Springs {
             f[s.i] += fi;
             f[s.j] -= fi;
         }
+    }
+
+    /// One pass: each spring's length serves its force and its energy. The sum runs in the
+    /// springs' order from the same start as [`Springs::potential`]'s, so it is that sum.
+    fn add_force_and_potential(&self, st: &State, f: &mut [Vec3]) -> f64 {
+        // -0.0: where `Iterator::sum` of f64 starts.
+        let mut energy = -0.0;
+        for s in &self.springs {
+            let (fi, l) = Self::force_and_length(s, st);
+            f[s.i] += fi;
+            f[s.j] -= fi;
+            energy += 0.5 * s.k * (l - s.rest).powi(2);
+        }
+        energy
     }
 
     fn linearize(&self, st: &State, lin: &mut Linearization) {
