@@ -31,15 +31,23 @@ pub struct BlockMatrix {
     blocks: Vec<Sym3>,
     /// The slot of each row's diagonal block.
     diag: Vec<u32>,
+    /// Per pair, whether an effect writes it first in every assembly ([`BlockMatrix::claim_pair`]):
+    /// such a block is set, not added to, by that writer, and the fill before an assembly
+    /// skips it.
+    claimed: Vec<bool>,
+    /// How many pairs are not claimed (the fill zeroes those).
+    unclaimed: usize,
 }
 
 /// Where a coupled pair (i, j) writes: its two diagonal blocks and its pair block B (A_ij =
-/// A_ji = -B), as indices into the matrix's stored blocks.
+/// A_ji = -B), as indices into the matrix's stored blocks; `first` when this writer claimed
+/// the pair block ([`BlockMatrix::claim_pair`]) and so sets it rather than adding to it.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct PairSlots {
     pub ii: u32,
     pub jj: u32,
     pub pair: u32,
+    pub first: bool,
 }
 
 /// A symmetric 3x3 block in six values, 48 bytes where a [`Mat3`] takes 72: the diagonal
@@ -189,6 +197,8 @@ impl BlockMatrix {
             index: try_filled(slots, 0u32, &what("block indices"))?,
             blocks: Vec::new(),
             diag: Vec::new(),
+            claimed: Vec::new(),
+            unclaimed: 0,
         };
         let mut diag = try_with_capacity(n, &what("diagonal"))?;
         diag.extend((0..n as u32).map(|i| m.slot(i, i).expect("diagonal present") as u32));
@@ -213,6 +223,8 @@ impl BlockMatrix {
             }
         }
         m.blocks = try_filled(stored as usize, Sym3::ZERO, &what("blocks"))?;
+        m.unclaimed = stored as usize - n;
+        m.claimed = try_filled(m.unclaimed, false, &what("pair claims"))?;
         Ok(m)
     }
 
@@ -267,7 +279,30 @@ impl BlockMatrix {
             ii: i,
             jj: j,
             pair: self.index[k],
+            first: false,
         }
+    }
+
+    /// [`BlockMatrix::pair_slots`] for an effect that will write the pair in every assembly
+    /// (every one that is not products-only): the first to claim a pair gets `first`, sets
+    /// its block, and spares the fill before the assembly from zeroing it; later claimants
+    /// add. The effects claim at bind time in the order they are assembled in
+    /// ([`crate::effects::EffectSet::bind`], which first releases every claim).
+    pub fn claim_pair(&mut self, i: u32, j: u32) -> PairSlots {
+        let mut slots = self.pair_slots(i, j);
+        let claim = &mut self.claimed[slots.pair as usize - self.n];
+        if !*claim {
+            *claim = true;
+            self.unclaimed -= 1;
+            slots.first = true;
+        }
+        slots
+    }
+
+    /// Forgets every claim: the fill zeroes every pair block again.
+    pub fn release_claims(&mut self) {
+        self.claimed.fill(false);
+        self.unclaimed = self.claimed.len();
     }
 
     /// Block (i, j) of A at slot `slot`: the diagonal block, or -B of the slot's pair.
@@ -304,7 +339,11 @@ impl BlockMatrix {
     pub fn add_pair(&mut self, slots: &PairSlots, b: &Sym3) {
         self.blocks[slots.ii as usize] += b;
         self.blocks[slots.jj as usize] += b;
-        self.blocks[slots.pair as usize] += b;
+        if slots.first {
+            self.blocks[slots.pair as usize] = *b;
+        } else {
+            self.blocks[slots.pair as usize] += b;
+        }
     }
 
     /// Sets A_ij = A_ji = -b, for a coupled pair i != j (tests, hand-built systems).
@@ -313,13 +352,20 @@ impl BlockMatrix {
         self.blocks[p] = *b;
     }
 
-    /// Sets the diagonal to the mass matrix and every other block to zero.
+    /// Sets the diagonal to the mass matrix and every pair block nobody claimed to zero (a
+    /// claimed one is set by its first writer: [`BlockMatrix::claim_pair`]).
     pub fn reset_to_mass(&mut self, mass: &[f64]) {
         let (diag, pairs) = self.blocks.split_at_mut(self.n);
         for (d, &m) in diag.iter_mut().zip(mass) {
             *d = Sym3::diagonal(m);
         }
-        pairs.fill(Sym3::ZERO);
+        if self.unclaimed == pairs.len() {
+            pairs.fill(Sym3::ZERO);
+        } else if self.unclaimed > 0 {
+            for (b, _) in pairs.iter_mut().zip(&self.claimed).filter(|(_, &c)| !c) {
+                *b = Sym3::ZERO;
+            }
+        }
     }
 
     /// y = A x.
@@ -482,6 +528,43 @@ mod tests {
         *m.diag_mut(3) += Sym3::diagonal(1.0);
         assert_eq!(m.diag_block(3), dense[3][3] + Mat3::identity());
         assert_eq!(m.block(m.diag_slot(3)), dense[3][3] + Mat3::identity());
+    }
+
+    /// A claimed pair's first writer sets its block and later ones add, so an assembly
+    /// without zeroing it gives the same matrix; an unclaimed pair is still zeroed.
+    #[test]
+    fn a_claimed_pair_is_set_by_its_first_writer_and_the_rest_still_zeroed() {
+        let mut m = BlockMatrix::from_couplings(3, &[(0, 1), (1, 2), (0, 2)]);
+        // Two writers of (0, 1), one of (1, 2); (0, 2) is written now and then, unclaimed.
+        let writers = [m.claim_pair(0, 1), m.claim_pair(1, 0), m.claim_pair(1, 2)];
+        assert_eq!(writers.map(|w| w.first), [true, false, true]);
+        let stray = m.pair_slots(0, 2);
+        assert!(!stray.first);
+        for round in 0..3 {
+            m.reset_to_mass(&[1.0; 3]);
+            let seed = |k: usize| round as f64 * 10.0 + k as f64;
+            for (k, w) in writers.iter().enumerate() {
+                m.add_pair(w, &block(seed(k)));
+            }
+            if round == 1 {
+                m.add_pair(&stray, &block(-5.0));
+            }
+            let slot = |i, j| m.slot(i, j).unwrap();
+            let mut b01 = block(seed(0));
+            b01 += &block(seed(1));
+            assert_eq!(m.block(slot(0, 1)), -b01.get(), "round {round}");
+            assert_eq!(m.block(slot(2, 1)), -block(seed(2)).get(), "round {round}");
+            let b02 = if round == 1 {
+                block(-5.0).get()
+            } else {
+                Mat3::zeros()
+            };
+            assert_eq!(m.block(slot(0, 2)), -b02, "round {round}");
+        }
+        // Released, every pair is zeroed again.
+        m.release_claims();
+        m.reset_to_mass(&[1.0; 3]);
+        assert_eq!(m.block(m.slot(0, 1).unwrap()), Mat3::zeros());
     }
 
     #[test]

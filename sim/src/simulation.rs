@@ -96,9 +96,9 @@ impl Simulation {
         let mut effects = EffectSet::new(effects);
         effects.drag_forces.forces.reserve(MAX_DRAGS);
         effects.drag_springs.springs.reserve(MAX_DRAGS);
-        let matrix = BlockMatrix::try_from_couplings(state.len(), &effects.couplings())
+        let mut matrix = BlockMatrix::try_from_couplings(state.len(), &effects.couplings())
             .map_err(|m| scene_error("particles", m))?;
-        effects.bind(&matrix);
+        effects.bind(&mut matrix);
         let (tol, cap) = (solver_spec.tolerance, solver_spec.max_iterations);
         let mut solver = match (solver_spec.kind, preconditioner) {
             (SolverKind::Pcg, Preconditioner::Multigrid) => {

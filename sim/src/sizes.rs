@@ -56,8 +56,9 @@ pub struct SizeEstimate {
 /// Bytes per particle: the state and its two copies, the integrator's 22 vectors, PCG's four
 /// vectors and inverse diagonal blocks, and the per-particle bookkeeping.
 const PARTICLE_BYTES: u64 = 1024;
-/// Bytes per spring: the spring, its matrix slots, its coupling and the build's sort entries.
-const SPRING_BYTES: u64 = 112;
+/// Bytes per spring: the spring, its matrix slots and its pair's claim, its coupling and the
+/// build's sort entries.
+const SPRING_BYTES: u64 = 120;
 /// Bytes per matrix block (a slot of the CSR): its column and its block index.
 const BLOCK_BYTES: u64 = 8;
 /// Bytes per stored 3x3 block (six symmetric values): one per particle and one per coupled

@@ -51,7 +51,7 @@ fn jacobian_as(
     let mut pairs = Vec::new();
     e.couplings(&mut pairs);
     let mut m = BlockMatrix::from_couplings(n, &pairs);
-    e.bind(&m);
+    e.bind(&mut m);
     m.reset_to_mass(&vec![0.0; n]);
     let mut f = vec![Vec3::zeros(); n];
     let mut dw = vec![Vec3::zeros(); n];
@@ -124,7 +124,7 @@ fn check_as(name: &str, mut e: Box<dyn Effect>, s: &State, wrt: &[bool], project
     let mut pairs = Vec::new();
     e.couplings(&mut pairs);
     let mut m = BlockMatrix::from_couplings(n, &pairs);
-    e.bind(&m);
+    e.bind(&mut m);
     let w: Vec<Vec3> = (0..n)
         .map(|i| Vec3::new(1.0, -0.5 * i as f64, 0.25))
         .collect();
@@ -312,7 +312,7 @@ fn a_replayed_spring_product_equals_the_recomputed_one_bit_for_bit() {
     let mut pairs = Vec::new();
     e.couplings(&mut pairs);
     let mut m = BlockMatrix::from_couplings(n, &pairs);
-    e.bind(&m);
+    e.bind(&mut m);
     let w0: Vec<Vec3> = (0..n).map(|i| Vec3::new(0.3, i as f64, -0.1)).collect();
     let w1: Vec<Vec3> = (0..n)
         .map(|i| Vec3::new(1.0 / (1.0 + i as f64), -0.5 * i as f64, 0.25))

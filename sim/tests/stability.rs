@@ -93,8 +93,8 @@ impl Harness {
         let initial = scene.initial_state();
         let n = initial.len();
         let mut effects = EffectSet::new(scene.effects(&initial));
-        let matrix = BlockMatrix::from_couplings(n, &effects.couplings());
-        effects.bind(&matrix);
+        let mut matrix = BlockMatrix::from_couplings(n, &effects.couplings());
+        effects.bind(&mut matrix);
         let z = vec![Vec3::zeros(); n];
         let energy_scale = sim.energy().abs() + sim.state().kinetic_energy();
         Harness {

@@ -89,8 +89,9 @@ pub trait Effect: Send + std::any::Any {
     /// Off-diagonal couplings (i, j) this effect's Jacobians need. Diagonals always exist.
     fn couplings(&self, _out: &mut Vec<(u32, u32)>) {}
 
-    /// Called once the matrix structure exists: look up and keep the slots of the blocks.
-    fn bind(&mut self, _m: &BlockMatrix) {}
+    /// Called once the matrix structure exists: look up and keep the slots of the blocks. An
+    /// effect that writes a pair in every assembly claims it ([`BlockMatrix::claim_pair`]).
+    fn bind(&mut self, _m: &mut BlockMatrix) {}
 
     fn rates(&self, _s: &State) -> Rates {
         Rates::default()
@@ -324,7 +325,10 @@ impl EffectSet {
         out
     }
 
-    pub fn bind(&mut self, m: &BlockMatrix) {
+    /// Binds the scene's effects in their assembly order, every earlier claim released (the
+    /// drags write no pairs).
+    pub fn bind(&mut self, m: &mut BlockMatrix) {
+        m.release_claims();
         for e in &mut self.scene {
             e.bind(m);
         }

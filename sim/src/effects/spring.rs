@@ -452,11 +452,12 @@ impl Effect for Springs {
         out.extend(self.springs.iter().map(|s| (s.i as u32, s.j as u32)));
     }
 
-    fn bind(&mut self, m: &BlockMatrix) {
+    fn bind(&mut self, m: &mut BlockMatrix) {
+        // Every assembly writes every spring's pair (pair_axis or pair_xv, zeros included).
         self.slots = self
             .springs
             .iter()
-            .map(|s| m.pair_slots(s.i as u32, s.j as u32))
+            .map(|s| m.claim_pair(s.i as u32, s.j as u32))
             .collect();
         // Room for an assembly's axes now, so that the steady-state step allocates nothing.
         *self.kept.get_mut() = Kept {
