@@ -962,16 +962,18 @@ impl Integrator {
             converged: true,
             ..Default::default()
         };
-        let gamma = self.begin(s, h, false);
-        for i in 0..s.len() {
-            self.w[i] = (self.x_hat[i] - self.x0[i]) / gamma + self.v0[i];
-        }
+        // Backward Euler's x_hat = x0 and v_hat = v0 (begin without BDF2), so w = v0 and
+        // M (v_hat - v0) = 0: the start is copied once and read in their place.
+        self.x0.copy_from_slice(&s.x);
+        self.v0.copy_from_slice(&s.v);
+        self.bdf2_ratio = None;
+        let gamma = h;
         let t = Instant::now();
         assemble(
             m.effects,
             s,
             gamma,
-            Some(&self.w),
+            Some(&self.v0),
             None,
             Projection::Clamp,
             Reuse::Fresh,
@@ -980,8 +982,7 @@ impl Integrator {
             &mut self.dfdx_w,
         );
         for i in 0..s.len() {
-            self.b[i] = (self.v_hat[i] - self.v0[i]) * s.mass[i]
-                + (self.f[i] + self.dfdx_w[i] * gamma) * gamma;
+            self.b[i] = (self.f[i] + self.dfdx_w[i] * gamma) * gamma;
         }
         let t_solve = Instant::now();
         report.assemble_seconds += (t_solve - t).as_secs_f64();
@@ -994,7 +995,11 @@ impl Integrator {
             self.a0[i] = self.f[i] / s.mass[i];
         }
         m.constraints.filter(&mut self.a0);
-        self.update(s, gamma);
+        // v1 = v0 + dv, x1 = x0 + h v1 ([`Integrator::update`] with x_hat = x0).
+        for i in 0..s.len() {
+            s.v[i] = self.v0[i] + self.dv[i];
+            s.x[i] = self.x0[i] + s.v[i] * gamma;
+        }
         self.trapezoid_difference(m, s, h);
         self.end(h);
         report
