@@ -273,15 +273,12 @@ impl<T: Real> Blk<T> for Sym<T> {
     }
 
     fn get(&self) -> Mat3 {
-        let ([a, d, f, _], [b, e, c, _]) = (T::lanes(self.d), T::lanes(self.o));
-        let [a, b, c, d, e, f] = [a, b, c, d, e, f].map(T::get);
-        #[rustfmt::skip]
-        let m = Mat3::new(
-            a, b, c,
-            b, d, e,
-            c, e, f,
-        );
-        m
+        let (d, o) = (T::lanes(self.d), T::lanes(self.o));
+        Sym3 {
+            d: [d[0].get(), d[1].get(), d[2].get()],
+            o: [o[0].get(), o[1].get(), o[2].get()],
+        }
+        .get()
     }
 
     /// Each rotation keeps its fourth lane in place (zero in x and in O), so it is one
@@ -1251,10 +1248,9 @@ mod tests {
         assert_eq!(Gather::pack(0, 0, 256), None);
     }
 
-    /// An SPD system on an nx x ny grid: each node coupled to its right, lower and
-    /// lower-right neighbours by a symmetric pair block (distinct values), the diagonal the
-    /// mass plus its pairs' blocks.
-    fn grid_system(nx: usize, ny: usize) -> BlockMatrix {
+    /// The couplings of an nx x ny grid: each node to its right and lower neighbours, and
+    /// with `diagonal` to its lower-right one.
+    fn grid_pairs(nx: usize, ny: usize, diagonal: bool) -> Vec<(u32, u32)> {
         let mut pairs = Vec::new();
         for j in 0..ny {
             for i in 0..nx {
@@ -1264,12 +1260,20 @@ mod tests {
                 }
                 if j + 1 < ny {
                     pairs.push((p, p + nx as u32));
-                    if i + 1 < nx {
+                    if diagonal && i + 1 < nx {
                         pairs.push((p, p + nx as u32 + 1));
                     }
                 }
             }
         }
+        pairs
+    }
+
+    /// An SPD system on an nx x ny grid: each node coupled to its right, lower and
+    /// lower-right neighbours by a symmetric pair block (distinct values), the diagonal the
+    /// mass plus its pairs' blocks.
+    fn grid_system(nx: usize, ny: usize) -> BlockMatrix {
+        let pairs = grid_pairs(nx, ny, true);
         let mut a = BlockMatrix::from_couplings(nx * ny, &pairs);
         a.reset_to_mass(&vec![0.5; nx * ny]);
         for (k, &(i, j)) in pairs.iter().enumerate() {
@@ -1336,18 +1340,7 @@ mod tests {
         // A 9 x 6 grid with 4-neighbour couplings: the bilinear P of every level has the
         // weights 1, 1/2 and 1/4 and no others, each stored once.
         let (nx, ny) = (9usize, 6usize);
-        let mut pairs = Vec::new();
-        for j in 0..ny {
-            for i in 0..nx {
-                let p = (j * nx + i) as u32;
-                if i + 1 < nx {
-                    pairs.push((p, p + 1));
-                }
-                if j + 1 < ny {
-                    pairs.push((p, p + nx as u32));
-                }
-            }
-        }
+        let pairs = grid_pairs(nx, ny, false);
         let a = BlockMatrix::from_couplings(nx * ny, &pairs);
         let grid = GridHint { nx, ny, offset: 0 };
         let levels = Levels::<f32>::new(&a, grid).unwrap().expect("a hierarchy");
