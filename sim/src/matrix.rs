@@ -4,8 +4,9 @@
 //! Every effect writes a pair (i, j) as the pattern (+B at ii and jj, -B at ij and ji) (see
 //! `Linearization::pair` in effects/mod.rs), so A_ij = A_ji = -B_ij, where B_ij sums what the
 //! effects coupling i and j wrote. The matrix keeps n diagonal blocks and one block B per
-//! pair: a spring's assembly writes three blocks, not four, the fill before it clears n +
-//! pairs blocks, not n + 2 pairs, and the product A x streams each pair's block once from
+//! pair: a spring's assembly writes three blocks, not four (and sets its pair's block, which
+//! it claimed, so the fill before the assembly skips it: [`BlockMatrix::claim_pair`]), and
+//! the product A x streams each pair's block once from
 //! memory (on a grid, its second row reads it again from cache: a row's pairs reach a few
 //! grid rows ahead). Every block is exactly symmetric, so each is kept as six values
 //! ([`Sym3`], 48 bytes, not 72). The CSR keeps both triangles' column indices, and per slot
