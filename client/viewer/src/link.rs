@@ -140,8 +140,13 @@ fn run(ns: &str, shared: &Mutex<Shared>, rx: &Receiver<Cmd>, quit: &AtomicBool, 
                     let mut s = lock(shared);
                     s.conn = Conn::Connected;
                     s.sessions += 1;
-                    // A new server may have another scene: forget the old one.
+                    // A new server may have another scene: forget the old one, and the old
+                    // server's state and stats, so that nothing (the view, its probe, a
+                    // press) takes the last server's particles for this one's before its
+                    // first state arrives.
                     s.scene = None;
+                    s.state = None;
+                    s.stats = None;
                 }
                 notify(false);
                 // Commands sent while disconnected are stale (a drag long released).

@@ -382,8 +382,8 @@ impl Csr {
             index.extend(0..m.cols().len() as u32);
             m.cols().len()
         };
-        // The sweeps index blocks and x without bounds checks (row_sub): every index and
-        // every column is checked here, once.
+        // Every index and column in range, checked once here: a structure that is not fails
+        // when the hierarchy is built, not in a sweep.
         assert!(
             index.iter().all(|&k| (k as usize) < stored)
                 && cols.iter().all(|&j| (j as usize) < m.dim()),
