@@ -155,8 +155,63 @@ fn live_server(config: &iceoryx2::config::Config) -> Option<u128> {
     alive
 }
 
-fn server_alive(config: &iceoryx2::config::Config) -> bool {
-    live_server(config).is_some()
+/// Whether the node of id `id` is listed in a state iceoryx2 cannot tell (inaccessible,
+/// undefined): not known dead.
+fn unreadable(config: &iceoryx2::config::Config, id: u128) -> bool {
+    let mut found = false;
+    let _ = Node::<S>::list(config, |state| {
+        if let NodeState::Inaccessible(node) | NodeState::Undefined(node) = &state {
+            if node.value() == id {
+                found = true;
+                return CallbackProgression::Stop;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    found
+}
+
+/// What one check of the namespace's server finds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Seen {
+    /// A live node of the server's name, of this id.
+    Alive(u128),
+    /// Not seen alive, but not judged gone: a node iceoryx2 cannot read with the id last seen
+    /// alive, or a first miss.
+    Unsure,
+    Gone,
+}
+
+/// The server as its bridge judges it, the way the clients judge a local one (docs/client.md):
+/// gone only when two checks in a row find no live node of the server's name, and a node
+/// iceoryx2 cannot read with the id last seen alive counts as there. A bridge that took one
+/// miss for a death told every remote client "the server went away" while the server ran on
+/// (the README's test run and a fresh-clone CI run, in keel-bridge's tls test).
+#[derive(Default)]
+struct ServerWatch {
+    last: Option<u128>,
+    missed: bool,
+}
+
+impl ServerWatch {
+    fn check(&mut self, config: &iceoryx2::config::Config) -> Seen {
+        match live_server(config) {
+            Some(id) => {
+                self.last = Some(id);
+                self.missed = false;
+                Seen::Alive(id)
+            }
+            None if self.last.is_some_and(|id| unreadable(config, id)) => {
+                self.missed = false;
+                Seen::Unsure
+            }
+            None if !std::mem::replace(&mut self.missed, true) => Seen::Unsure,
+            None => {
+                *self = ServerWatch::default();
+                Seen::Gone
+            }
+        }
+    }
 }
 
 fn out(ns: &Namespace, session: &Session, latest: &Mutex<Latest>) -> Result<(), String> {
@@ -213,6 +268,7 @@ fn out(ns: &Namespace, session: &Session, latest: &Mutex<Latest>) -> Result<(), 
         .map_err(zerr("bye publisher"))?;
 
     let mut server_seen = false;
+    let mut watch = ServerWatch::default();
     let mut last_alive_check = Instant::now();
     while !stopping() {
         let mut bye = false;
@@ -239,13 +295,15 @@ fn out(ns: &Namespace, session: &Session, latest: &Mutex<Latest>) -> Result<(), 
             let _ = pub_stats.put(z).wait();
             server_seen = true;
         }
-        // A killed server sends no BYE: its node is found dead instead.
+        // A killed server sends no BYE: its node is found dead instead (two checks, 100 ms
+        // apart).
         if server_seen && !bye && last_alive_check.elapsed() >= Duration::from_millis(100) {
             last_alive_check = Instant::now();
-            bye = !server_alive(&config);
+            bye = watch.check(&config) == Seen::Gone;
         }
         if bye && server_seen {
             server_seen = false;
+            watch = ServerWatch::default();
             *latest.lock().expect("latest") = Latest::default();
             let _ = pub_bye.put(ZBytes::from(Vec::new())).wait();
             eprintln!("keel-bridge: the server of `{ns}` is gone");
@@ -348,6 +406,10 @@ fn forward(
         Ok(p)
     };
     let mut server = live_server(config);
+    let mut watch = ServerWatch {
+        last: server,
+        missed: false,
+    };
     let mut pending = send()?;
     let mut last_check = Instant::now();
     loop {
@@ -369,12 +431,12 @@ fn forward(
         let _ = replies.timed_wait(|_| {}, Duration::from_millis(50));
         if last_check.elapsed() > Duration::from_millis(250) {
             last_check = Instant::now();
-            match live_server(config) {
-                None => return Err("the server died before it answered".into()),
+            match watch.check(config) {
+                Seen::Gone => return Err("the server died before it answered".into()),
                 // Another server than the one sent to (a restart): the request may sit with
                 // the dead one's port; the new one gets it again.
-                now if now != server => {
-                    server = now;
+                Seen::Alive(now) if Some(now) != server => {
+                    server = Some(now);
                     pending = send()?;
                 }
                 _ => {}
