@@ -42,11 +42,19 @@ enum Kind {
 enum Msg {
     /// A sample as the server's bridge put it.
     Live(Kind, ZBytes),
-    /// The server is gone (its BYE, or its bridge left).
+    /// The server is gone: its bridge said so (the server's BYE, or its node found dead).
     Bye,
+    /// The server's bridge left the link (its liveliness token went): the server is taken
+    /// for gone unless the bridge is back within [`LINK_GRACE`].
+    Left,
     /// The server's bridge is there (again): ask it for the latest samples.
     Joined,
 }
+
+/// How long the server's bridge may be off the link before this host's clients are told the
+/// server is gone. A token that goes and comes back within it (a transient loss of the
+/// link) ends nobody; the clients see no states meanwhile.
+pub const LINK_GRACE: Duration = Duration::from_secs(2);
 
 pub fn start(ns: &Namespace, session: &Session) -> Result<Vec<JoinHandle<()>>, String> {
     let zerr = |what: &'static str| move |e: zenoh::Error| format!("zenoh {what}: {e}");
@@ -86,7 +94,7 @@ pub fn start(ns: &Namespace, session: &Session) -> Result<Vec<JoinHandle<()>>, S
         .callback(move |s| {
             let _ = t.send(match s.kind() {
                 SampleKind::Put => Msg::Joined,
-                SampleKind::Delete => Msg::Bye,
+                SampleKind::Delete => Msg::Left,
             });
         })
         .wait()
@@ -273,14 +281,39 @@ fn mirror(ns: &Namespace, session: &Session, rx: mpsc::Receiver<Msg>) -> Result<
     };
     let latest_key = key(ns, "latest/*");
     let mut last_update = Instant::now();
+    // Since when the server's bridge is off the link, while within LINK_GRACE.
+    let mut left: Option<Instant> = None;
     while !stopping() {
+        if left.is_some_and(|t| t.elapsed() >= LINK_GRACE) {
+            left = None;
+            eprintln!(
+                "keel-bridge: the server's bridge of `{ns}` has been off the link for {LINK_GRACE:?}: \
+                 the server is gone for this host's clients"
+            );
+            m.last_state = None;
+            m.notify(update::BYE);
+        }
         match rx.recv_timeout(Duration::from_millis(50)) {
             Ok(Msg::Live(kind, z)) => m.publish(kind, &z, false)?,
             Ok(Msg::Bye) => {
+                left = None;
+                eprintln!("keel-bridge: the server's bridge of `{ns}` says the server is gone");
                 m.last_state = None;
                 m.notify(update::BYE);
             }
+            Ok(Msg::Left) => {
+                if left.is_none() {
+                    eprintln!(
+                        "keel-bridge: the server's bridge of `{ns}` left the link; waiting up to \
+                         {LINK_GRACE:?} for it"
+                    );
+                    left = Some(Instant::now());
+                }
+            }
             Ok(Msg::Joined) => {
+                if left.take().is_some() {
+                    eprintln!("keel-bridge: the server's bridge of `{ns}` is back on the link");
+                }
                 m.last_state = None;
                 let replies = session
                     .get(&latest_key)

@@ -1,11 +1,13 @@
 //! Keel across two "hosts" (two iceoryx2 domains on this machine) through two real
 //! keel-bridge processes over real Zenoh on 127.0.0.1: the real server on host A, the real
 //! `keel` CLI on host B. The server's own view (an in-process client on host A) checks what
-//! host B did. Assertions count ticks and steps, never wall time.
+//! host B did. Assertions count ticks and steps, never wall time, but for one lower bound: a
+//! client is not told its server is gone before the link grace (slowness only makes it later).
 
 mod common;
 
 use std::process::Stdio;
+use std::time::{Duration, Instant};
 
 use common::*;
 use keel_tests::{free_particles, namespace, scene, scene_file, stderr, Server};
@@ -528,4 +530,49 @@ fn a_bridge_listens_only_where_it_is_told() {
         Vec::<u16>::new(),
         "the client side listens"
     );
+}
+
+/// The server's bridge killed: its liveliness token goes, and a client on host B is told the
+/// server is gone once the bridge has been off the link for the grace (2 s), not at once; the
+/// client bridge's log says what it saw.
+#[test]
+fn a_killed_servers_bridge_ends_the_remote_clients_after_the_link_grace() {
+    let ns = namespace("rgrace");
+    let b = domain("rgrace");
+    let (mut a, bb) = insecure_pair(&ns, &b);
+    let _server = Server::start_in(
+        &ns,
+        &["--scene", scene("particle-on-line.toml").to_str().unwrap()],
+    );
+    wait_remote_status(&b, &ns);
+    let mut watch = spawn_keel_in(&b, &ns, &["watch"], Stdio::null());
+    // It streams (a watch that ended already would have failed here).
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(watch.try_wait().unwrap().is_none(), "the watch ended early");
+    a.kill();
+    let killed = Instant::now();
+    let status = loop {
+        if let Some(st) = watch.try_wait().unwrap() {
+            break st;
+        }
+        assert!(
+            killed.elapsed() < Duration::from_secs(20),
+            "the remote watch did not end; its bridge: {}",
+            bb.log()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let after = killed.elapsed();
+    assert!(
+        !status.success(),
+        "the watch ended well with its server gone"
+    );
+    assert!(
+        after >= Duration::from_millis(1900),
+        "told gone after {after:?}, within the grace; its bridge: {}",
+        bb.log()
+    );
+    let log = bb.log();
+    assert!(log.contains("left the link"), "{log}");
+    assert!(log.contains("off the link for"), "{log}");
 }

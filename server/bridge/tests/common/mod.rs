@@ -129,6 +129,15 @@ impl Drop for Bridge {
         if let Some(d) = &self.domain {
             remove_domain_files(&format!("keel-{d}.{}.", self.ns));
         }
+        // A failing test shows what its bridges logged (the log goes with the bridge).
+        if std::thread::panicking() {
+            eprintln!(
+                "keel-tests: the bridge of `{}` on host {} logged:\n{}",
+                self.ns,
+                self.domain.as_deref().unwrap_or("A"),
+                self.log()
+            );
+        }
         let _ = std::fs::remove_file(&self.log);
     }
 }
