@@ -1,0 +1,137 @@
+//! A V-cycle, PCG's preconditioner application: on each level a forward block Gauss-Seidel
+//! sweep from zero fused with the residual, the restriction, the coarser level's cycle, the
+//! prolongation and a backward sweep; the dense bottom solved by forward and backward
+//! substitution. Forward and backward sweeps make the cycle a fixed symmetric operator,
+//! which CG needs.
+
+use super::*;
+
+impl<T: Real> Levels<T> {
+    pub(super) fn solve_bottom(&mut self) {
+        let n = self.dense_n;
+        let level = self.levels.last_mut().unwrap();
+        let (d, x, b) = (&self.dense, &mut level.x, &level.b);
+        let mut y = [0.0f64; 3 * BOTTOM_NODES];
+        for i in 0..n {
+            let mut s = T::lanes(b[i / 3].0)[i % 3].get();
+            for (a, yk) in d[i * n..i * n + i].iter().zip(&y[..i]) {
+                s -= a * yk;
+            }
+            y[i] = s / d[i * n + i];
+        }
+        for i in (0..n).rev() {
+            let mut s = y[i];
+            // Column i below the diagonal: d[k n + i] for k > i.
+            let column = d[i..].iter().skip((i + 1) * n).step_by(n);
+            for (a, yk) in column.zip(&y[i + 1..n]) {
+                s -= a * yk;
+            }
+            y[i] = s / d[i * n + i];
+        }
+        for (i, xi) in x.iter_mut().enumerate() {
+            *xi = V4::of(&Vec3::new(y[3 * i], y[3 * i + 1], y[3 * i + 2]));
+        }
+    }
+
+    pub(super) fn apply(&mut self, r: &[Vec3], z: &mut [Vec3]) {
+        for (b, ri) in self.levels[0].b.iter_mut().zip(r) {
+            *b = V4::of(ri);
+        }
+        self.cycle(0);
+        for (zi, x) in z.iter_mut().zip(&self.levels[0].x) {
+            *zi = x.get();
+        }
+    }
+
+    pub(super) fn cycle(&mut self, l: usize) {
+        if l + 1 == self.levels.len() {
+            self.solve_bottom();
+            return;
+        }
+        let (fine, coarse) = self.levels.split_at_mut(l + 1);
+        let (f, cl) = (&mut fine[l], &mut coarse[0]);
+        presmooth_and_residual(f);
+        let t = f.down.as_ref().unwrap();
+        cl.b.fill(V4::default());
+        for (i, ri) in f.r.iter().enumerate() {
+            for &(ic, w) in t.parents_of(i) {
+                cl.b[ic as usize].add_scaled(w, ri);
+            }
+        }
+        self.cycle(l + 1);
+        let (fine, coarse) = self.levels.split_at_mut(l + 1);
+        let (f, cl) = (&mut fine[l], &coarse[0]);
+        let t = f.down.as_ref().unwrap();
+        for (i, xi) in f.x.iter_mut().enumerate() {
+            for &(ic, w) in t.parents_of(i) {
+                xi.add_scaled(w, &cl.x[ic as usize]);
+            }
+        }
+        backward_gauss_seidel(f);
+    }
+}
+
+/// A forward block Gauss-Seidel sweep from x = 0, and the residual r = b - A x after it.
+///
+/// From a zero guess the sweep only needs the lower triangle (x_j = 0 for j > i when row i is
+/// updated), and then D x_i = s_i (the row's right-hand side), so the residual is just
+/// r_i = -sum_{j > i} A_ij x_j: the two together cost one pass over the matrix, not two.
+/// The residual of row i - reach is taken right after row i is swept (its x_j are all known
+/// then), while that row is still in cache: the matrix streams from memory once.
+pub(super) fn presmooth_and_residual<T: Real>(f: &mut Level<T>) {
+    let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
+    let (b, x, r) = (&f.b, &mut f.x, &mut f.r);
+    let lag = csr.reach;
+    for i in 0..f.n {
+        let (r0, d) = (csr.rows[i] as usize, csr.diag[i] as usize);
+        x[i] = dinv[i].mul(&row_sub(b[i], a, &csr.index[r0..d], &csr.cols[r0..d], x));
+        if i >= lag {
+            r[i - lag] = upper_residual(csr, a, i - lag, x);
+        }
+    }
+    let tail = f.n.saturating_sub(lag);
+    for (i, ri) in r.iter_mut().enumerate().skip(tail) {
+        *ri = upper_residual(csr, a, i, x);
+    }
+}
+
+/// s - sum_k A_k x[cols[k]], A_k = blocks[index[k]]: a row's part of a sweep (its block
+/// indices and columns as zipped slices).
+#[inline(always)]
+pub(super) fn row_sub<T: Real>(
+    s: V4<T>,
+    blocks: &[Block<T>],
+    index: &[u32],
+    cols: &[u32],
+    x: &[V4<T>],
+) -> V4<T> {
+    let mut s = s;
+    for (&k, &j) in index.iter().zip(cols) {
+        s = blocks[k as usize].sub_mul(&s, &x[j as usize]);
+    }
+    s
+}
+
+/// -sum_{j > i} A_ij x_j: row i's residual after a forward sweep from zero.
+#[inline(always)]
+pub(super) fn upper_residual<T: Real>(csr: &Csr, a: &[Block<T>], i: usize, x: &[V4<T>]) -> V4<T> {
+    let (d, r1) = (csr.diag[i] as usize + 1, csr.rows[i + 1] as usize);
+    row_sub(V4::default(), a, &csr.index[d..r1], &csr.cols[d..r1], x)
+}
+
+/// A backward block Gauss-Seidel sweep, x_i = D_i^-1 (b_i - sum_{j != i} A_ij x_j) for i from
+/// last to first.
+pub(super) fn backward_gauss_seidel<T: Real>(f: &mut Level<T>) {
+    let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
+    let (b, x) = (&f.b, &mut f.x);
+    for i in (0..f.n).rev() {
+        let (r0, d, r1) = (
+            csr.rows[i] as usize,
+            csr.diag[i] as usize,
+            csr.rows[i + 1] as usize,
+        );
+        let s = row_sub(b[i], a, &csr.index[r0..d], &csr.cols[r0..d], x);
+        let s = row_sub(s, a, &csr.index[d + 1..r1], &csr.cols[d + 1..r1], x);
+        x[i] = dinv[i].mul(&s);
+    }
+}

@@ -1,0 +1,547 @@
+//! Geometric multigrid V-cycle as a PCG preconditioner, for grid scenes (the cloth).
+//!
+//! Levels coarsen the nx x ny grid by two in each direction that still has three nodes or
+//! more (keeping both edges; a thin grid goes on coarsening along its long side alone) until a
+//! level has at most [`BOTTOM_NODES`] nodes, with
+//! bilinear prolongation P (scalar weights times I3) and Galerkin coarse operators
+//! A_c = P^T A_f P. Level 0 is a copy of the filtered system A_f = S A S + (I - S), so pins
+//! and other constraints are seen by every level and no sweep needs to filter. Smoothing is
+//! one symmetric block Gauss-Seidel sweep (forward before, fused with the residual; backward
+//! after); the bottom level is solved by a dense Cholesky. With a zero initial guess this
+//! V-cycle is a fixed symmetric positive definite operator, which CG needs.
+//!
+//! The hierarchy is kept in f32 while the system is mild enough (the diagonal at most
+//! [`F32_STIFFNESS_LIMIT`] times the mass) and every block of level 0 is exactly symmetric:
+//! a preconditioner needs no more digits, and an f32 block is then its diagonal and three
+//! off-diagonal values in two four-lane registers ([`Sym`]), 32 bytes (48 in the f64 system), a
+//! product three register multiplies and two shuffles. A symmetric block of (j, i) is the
+//! block of (i, j), so a level keeps one block per pair, as the system matrix does, and its
+//! two slots index it ([`Csr::index`]): the sweeps and the Galerkin products stream half the
+//! blocks, the setup fills and sums half (a 316 x 316 cloth step 9% faster, its setup 29 ->
+//! 21 ms; docs/performance.md). The V-cycle and the setup stream
+//! these blocks (at 100k particles, bound by memory): with them a cloth-100 step takes 12%
+//! (32 x 32) to 25% (100 x 100) less time than with 48-byte blocks of three padded columns
+//! (docs/performance.md). A stiffer system switches the hierarchy to f64 (the same symmetric
+//! form, 64 bytes a block), a filter that projects (a line or plane constraint: S_i A_ij S_j
+//! is not symmetric) to f64 in three columns ([`Any64`], 96 bytes), for good (once, at the
+//! setup that sees it). Structures and the Galerkin plans are built once per scene; each
+//! step refills values in place: no allocation.
+//!
+//! The files, by when they run: `plan.rs` once per scene (the coarse grids, the structures,
+//! the Galerkin plans, the buffers), `setup.rs` every step (level 0, the smoother inverses,
+//! the Galerkin products, the bottom's factor), `cycle.rs` every CG iteration (the V-cycle),
+//! and `blocks.rs` the arithmetic of the blocks and vectors all three run in. This file
+//! declares the types, each with why it is laid out so, and the public [`Multigrid`].
+
+use std::ops::{Add, AddAssign, Mul, Sub};
+
+use wide::{f32x4, f64x4};
+
+use crate::constraints::Constraints;
+use crate::matrix::{BlockMatrix, Sym3};
+use crate::state::{try_filled, try_with_capacity};
+use crate::{Mat3, Vec3};
+
+mod blocks;
+mod cycle;
+mod plan;
+mod setup;
+
+/// Where the grid is among the particles: particle `offset + j nx + i` is node (i, j).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct GridHint {
+    pub nx: usize,
+    pub ny: usize,
+    pub offset: usize,
+}
+
+/// Stop coarsening at this many nodes; solve the bottom densely. The dense bottom is never
+/// larger than this: a grid that cannot coarsen below it gets no hierarchy (block-Jacobi).
+pub const BOTTOM_NODES: usize = 40;
+
+/// Largest trace(A_ii) / m_i kept in f32. Rounding the operator to f32 perturbs it by about
+/// 6e-8 of its size; at this ratio that stays a few percent of the mass term, so every level
+/// remains positive definite.
+pub const F32_STIFFNESS_LIMIT: f64 = 1e5;
+
+/// The scalar a hierarchy is stored in, its four-lane vector and its block: f32 and f64
+/// hierarchies store each block in the symmetric form [`Sym`] (32 and 64 bytes), [`Any64`]
+/// ones (f64 too) as three columns, [`Cols`] (96 bytes), which hold any block.
+trait Real: Copy + Default + 'static {
+    type X4: Copy
+        + Default
+        + Add<Output = Self::X4>
+        + Sub<Output = Self::X4>
+        + Mul<Output = Self::X4>
+        + AddAssign;
+    type Block: Blk<Self>;
+    fn of(x: f64) -> Self;
+    fn get(self) -> f64;
+    fn splat(x: Self) -> Self::X4;
+    fn pack(a: [Self; 4]) -> Self::X4;
+    fn lanes(x: Self::X4) -> [Self; 4];
+}
+
+/// f64 for a hierarchy whose level 0 has an unsymmetric block (a line or plane filter):
+/// its blocks are three columns, [`Cols`].
+#[derive(Clone, Copy, Default)]
+struct Any64(f64);
+
+/// A 3-vector in four lanes (the fourth stays zero).
+#[derive(Clone, Copy, Default)]
+struct V4<T: Real>(T::X4);
+
+/// A 3x3 block in a hierarchy's storage.
+type Block<T> = <T as Real>::Block;
+
+/// What the levels do with a block: the sweeps' products, the Galerkin sums, the conversions.
+trait Blk<T: Real>: Copy + Default {
+    /// Whether the block of (j, i) is the block of (i, j) itself, so that a level keeps one
+    /// block for both slots of a pair ([`Csr::index`]): true of a symmetric block, false of
+    /// columns (there the block of (j, i) is the transpose).
+    const SHARED: bool;
+    /// Whether `m` is stored exactly (else [`Blk::of`] keeps an approximation of it).
+    fn holds(m: &Mat3) -> bool;
+    fn of(m: &Mat3) -> Self;
+    fn get(&self) -> Mat3;
+    /// self x.
+    fn mul(&self, x: &V4<T>) -> V4<T>;
+    /// s - self x.
+    #[inline(always)]
+    fn sub_mul(&self, s: &V4<T>, x: &V4<T>) -> V4<T> {
+        V4(s.0 - self.mul(x).0)
+    }
+    fn transpose(&self) -> Self;
+    /// self += w b.
+    fn add_scaled(&mut self, w: T, b: &Self);
+    /// An exactly symmetric block (always held by either kind).
+    fn of_sym(s: &Sym3) -> Self {
+        Self::of(&s.get())
+    }
+    /// -self, exactly.
+    #[inline(always)]
+    fn negated(&self) -> Self {
+        let mut z = Self::default();
+        z.add_scaled(T::of(-1.0), self);
+        z
+    }
+}
+
+/// Any 3x3 block as three columns of four lanes (the fourth lane of each stays zero), so a
+/// block-vector product is three whole-register multiplies and adds.
+#[derive(Clone, Copy, Default)]
+struct Cols<T: Real>([T::X4; 3]);
+
+/// An exactly symmetric 3x3 block in two vectors of four lanes, 32 bytes in f32 and 64 in
+/// f64 where [`Cols`] takes 48 and 96: the diagonal (A00, A11, A22) and the off-diagonal
+/// (A01, A12, A20). Every block of a hierarchy in f32 or f64 is one: a spring's block is
+/// built exactly symmetric (`Linearization::pair_axis`), every other effect's too, a pin's
+/// filter keeps or zeroes a block whole, and a Galerkin block is a weighted sum of them. A
+/// filter that projects (a particle on a line or plane) makes S_i A_ij S_j unsymmetric: the
+/// setup that meets one moves the hierarchy to [`Any64`] ([`Multigrid::setup`]).
+///
+/// The product is y = D x + O (x1, x2, x0) + O' (x2, x0, x1), O' = (A02, A10, A21) being O
+/// rotated: two rotations of x and one of O, where three columns need three broadcasts of
+/// x, so as many shuffles for a third fewer bytes. The sums run in another order than
+/// [`Cols`]' (lane 1 adds A11 x1 first, not A10 x0), so the V-cycle rounds differently
+/// from one over columns, within the precision's rounding.
+#[derive(Clone, Copy, Default)]
+struct Sym<T: Real> {
+    d: T::X4,
+    o: T::X4,
+}
+
+/// A level's block-sparse structure (CSR, both triangles, diagonal present).
+struct Csr {
+    rows: Vec<u32>,
+    cols: Vec<u32>,
+    diag: Vec<u32>,
+    /// Per slot, the index of its block among the level's stored blocks. Shared blocks
+    /// ([`Blk::SHARED`]): the BlockMatrix's own numbering, each diagonal block and each
+    /// pair's one block, so the two slots of a pair read one block (the sweeps and the
+    /// Galerkin product stream half the blocks, and the setup computes half); columns: the
+    /// slot itself.
+    index: Vec<u32>,
+    /// How many blocks the level stores.
+    stored: usize,
+    /// The largest j - i over the blocks (i, j): how far ahead of its row a row reaches.
+    reach: usize,
+}
+
+/// One level's transfer to the next coarser one, and the plan of its Galerkin product.
+///
+/// A_c = P^T A P is computed a fine row at a time: row i of A P gathers into a few local
+/// accumulators (one per coarse column it reaches), which are then scattered, weighted, into
+/// the coarse rows of i's parents. A P never goes to memory. A_c is symmetric: only its upper
+/// triangle is accumulated, and each block below the diagonal is then the transpose of its
+/// mirror (half the scatter, and A_c exactly symmetric).
+///
+/// Both halves of a row's product are flat lists (the plan is made once per scene, the
+/// product every step): the gather walks one list of (block, accumulator, weight), not the
+/// row's blocks and then each column's parents, and the scatter one of (coarse slot,
+/// accumulator, weight). Same operations in the same order as the nested walk, so the same
+/// sums, in a fifth fewer instructions at 32 x 32 (docs/performance.md). A gather entry is
+/// one packed u32 and a weight a byte's index into the level's few distinct weights
+/// (bilinear P has three: 1, 1/2, 1/4), so the plan streams 4 bytes a gather, not 8: at 100k
+/// particles the setup is bound by memory, and 8-byte entries made it 10% slower there.
+struct Transfer<T: Real> {
+    /// The parents of fine node i are `parents[parent_start[i]..parent_start[i + 1]]`.
+    parent_start: Vec<u32>,
+    parents: Vec<(u32, T)>,
+    /// Row i's local accumulators are `local_start[i]..local_start[i + 1]` (as counts).
+    local_start: Vec<u32>,
+    /// The distinct weights of P, which the gather and the scatter index.
+    weights: Vec<T>,
+    /// Row i's gather is `gather[gather_start[i]..gather_start[i + 1]]`: for each block of the
+    /// row and each parent of its column, in order, (the block's offset in the row, the local
+    /// accumulator, the parent's weight), packed by [`Gather`].
+    gather_start: Vec<u32>,
+    gather: Vec<u32>,
+    /// Row i's scatter is `scatter[scatter_start[i]..scatter_start[i + 1]]`: (coarse slot,
+    /// local accumulator, the weight of the row's parent), for the coarse blocks on and above
+    /// the diagonal only.
+    scatter_start: Vec<u32>,
+    scatter: Vec<(u32, u16, u16)>,
+    /// (slot below the diagonal, slot of its transpose above it) of every coarse block below.
+    mirror: Vec<(u32, u32)>,
+    /// The local accumulators, as many as the row that reaches most coarse columns needs.
+    acc: Vec<Block<T>>,
+}
+
+/// A gather entry packed in a u32: the block's offset in its row (12 bits), the local
+/// accumulator (12 bits), the weight's index (8 bits).
+struct Gather;
+
+struct Level<T: Real> {
+    n: usize,
+    csr: Csr,
+    a: Vec<Block<T>>,
+    dinv: Vec<Block<T>>,
+    x: Vec<V4<T>>,
+    b: Vec<V4<T>>,
+    r: Vec<V4<T>>,
+    down: Option<Transfer<T>>,
+}
+
+/// The levels in one precision, and the bottom's dense factor (3m x 3m, row-major).
+struct Levels<T: Real> {
+    levels: Vec<Level<T>>,
+    dense: Vec<f64>,
+    dense_n: usize,
+}
+
+enum Hierarchy {
+    Single(Levels<f32>),
+    Double(Levels<f64>),
+    DoubleAny(Levels<Any64>),
+}
+
+/// One level's share of a V-cycle's bytes ([`Multigrid::level_bytes`]).
+#[derive(Clone, Copy, Debug)]
+pub struct LevelBytes {
+    pub nodes: usize,
+    /// The blocks the level stores (a pair's two slots share one when the blocks are
+    /// symmetric).
+    pub blocks: usize,
+    pub bytes: usize,
+}
+
+pub struct Multigrid {
+    hierarchy: Hierarchy,
+    /// Set when the f64 rebuild could not be had (out of memory): the f32 hierarchy stays.
+    f64_refused: bool,
+    grid: GridHint,
+    /// Level 0's masses, to tell when the system is too stiff for f32.
+    mass: Vec<f64>,
+}
+
+impl Multigrid {
+    /// Builds the hierarchy for the system matrix `a` over a grid (in f32 until a setup finds
+    /// the system too stiff for it). None when the grid is too small to coarsen (or cannot be
+    /// coarsened to [`BOTTOM_NODES`]); an error when its buffers cannot be allocated (naming
+    /// the level's size and the bytes asked for).
+    pub fn new(a: &BlockMatrix, grid: GridHint, mass: &[f64]) -> Result<Option<Self>, String> {
+        let Some(levels) = Levels::<f32>::new(a, grid)? else {
+            return Ok(None);
+        };
+        let mut m = try_with_capacity(mass.len(), "the multigrid's masses")?;
+        m.extend_from_slice(mass);
+        Ok(Some(Multigrid {
+            hierarchy: Hierarchy::Single(levels),
+            f64_refused: false,
+            grid,
+            mass: m,
+        }))
+    }
+
+    pub fn level_count(&self) -> usize {
+        match &self.hierarchy {
+            Hierarchy::Single(h) => h.levels.len(),
+            Hierarchy::Double(h) => h.levels.len(),
+            Hierarchy::DoubleAny(h) => h.levels.len(),
+        }
+    }
+
+    /// The node count of each level, finest first (level 0 counts every particle).
+    pub fn level_sizes(&self) -> Vec<usize> {
+        match &self.hierarchy {
+            Hierarchy::Single(h) => h.levels.iter().map(|l| l.n).collect(),
+            Hierarchy::Double(h) => h.levels.iter().map(|l| l.n).collect(),
+            Hierarchy::DoubleAny(h) => h.levels.iter().map(|l| l.n).collect(),
+        }
+    }
+
+    /// "f32" or "f64": the precision the hierarchy is in now.
+    pub fn precision(&self) -> &'static str {
+        match &self.hierarchy {
+            Hierarchy::Single(_) => "f32",
+            Hierarchy::Double(_) | Hierarchy::DoubleAny(_) => "f64",
+        }
+    }
+
+    pub fn grid(&self) -> GridHint {
+        self.grid
+    }
+
+    /// Bytes one V-cycle (`apply`) reads and writes, for bandwidth figures.
+    pub fn cycle_bytes(&self) -> usize {
+        match &self.hierarchy {
+            Hierarchy::Single(h) => h.cycle_bytes(),
+            Hierarchy::Double(h) => h.cycle_bytes(),
+            Hierarchy::DoubleAny(h) => h.cycle_bytes(),
+        }
+    }
+
+    /// Of [`Multigrid::cycle_bytes`], each level's part, finest first: (nodes, blocks,
+    /// bytes). The rest of the cycle's bytes are r's conversion in and z's out on level 0.
+    pub fn level_bytes(&self) -> Vec<LevelBytes> {
+        match &self.hierarchy {
+            Hierarchy::Single(h) => h.level_bytes(),
+            Hierarchy::Double(h) => h.level_bytes(),
+            Hierarchy::DoubleAny(h) => h.level_bytes(),
+        }
+    }
+
+    /// Per step: the filtered copy of A, Galerkin products down the hierarchy, smoother
+    /// inverses, bottom factor.
+    pub fn setup(&mut self, a: &BlockMatrix, c: &Constraints) {
+        // A move to f64 (too stiff for f32) or to f64 columns (a block the symmetric form
+        // does not hold: a line or plane filter) rebuilds the hierarchy once (this allocates;
+        // it is not the steady state). If the memory cannot be had, the hierarchy stays as it
+        // is (a weaker preconditioner, not an abort).
+        let held = match &mut self.hierarchy {
+            Hierarchy::Single(h) => {
+                let (stiffness, held) = h.setup(a, c, &self.mass);
+                if (stiffness <= F32_STIFFNESS_LIMIT && held) || self.f64_refused {
+                    return;
+                }
+                held
+            }
+            Hierarchy::Double(h) => {
+                let (_, held) = h.setup(a, c, &self.mass);
+                if held || self.f64_refused {
+                    return;
+                }
+                false
+            }
+            Hierarchy::DoubleAny(h) => {
+                h.setup(a, c, &self.mass);
+                return;
+            }
+        };
+        let rebuilt = if held {
+            Levels::<f64>::new(a, self.grid).map(|l| l.map(Hierarchy::Double))
+        } else {
+            Levels::<Any64>::new(a, self.grid).map(|l| l.map(Hierarchy::DoubleAny))
+        };
+        match rebuilt {
+            // Set up the new hierarchy (an f64 one whose blocks turn out unsymmetric moves on
+            // to f64 columns there: at most two rebuilds).
+            Ok(Some(h)) => {
+                self.hierarchy = h;
+                self.setup(a, c);
+            }
+            _ => self.f64_refused = true,
+        }
+    }
+
+    /// z = V-cycle(r) on the filtered system (r filtered).
+    pub fn apply(&mut self, c: &Constraints, r: &[Vec3], z: &mut [Vec3]) {
+        match &mut self.hierarchy {
+            Hierarchy::Single(h) => h.apply(r, z),
+            Hierarchy::Double(h) => h.apply(r, z),
+            Hierarchy::DoubleAny(h) => h.apply(r, z),
+        }
+        c.filter(z);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::constraints::Constraint;
+
+    /// The symmetric block, in f32 and f64: what it holds, its round trip, its product
+    /// against the f64 matrix (to the precision's rounding) and its weighted sum; the fourth
+    /// lane stays zero.
+    fn symmetric_block_behaves<T: Real>(eps: f64) {
+        #[rustfmt::skip]
+        let m = Mat3::new(
+            4.0, -1.5, 0.25,
+            -1.5, 3.0, 2.0,
+            0.25, 2.0, 5.5,
+        );
+        assert!(Sym::<T>::holds(&m));
+        let mut skew = m;
+        skew[(2, 0)] += 1e-12;
+        assert!(!Sym::<T>::holds(&skew));
+        let b = Sym::<T>::of(&m);
+        assert_eq!(b.get(), m);
+        assert_eq!(b.transpose().get(), m);
+        for x in [
+            Vec3::new(1.0, 0.0, 0.0),
+            Vec3::new(0.0, 1.0, 0.0),
+            Vec3::new(0.0, 0.0, 1.0),
+            Vec3::new(0.3, -2.0, 7.0),
+        ] {
+            let y = b.mul(&V4::of(&x));
+            assert_eq!(T::lanes(y.0)[3].get(), 0.0);
+            let want = m * x;
+            assert!((y.get() - want).norm() <= eps * want.norm(), "{x:?}");
+            let s = b.sub_mul(&V4::of(&want), &V4::of(&x));
+            assert!(s.get().norm() <= eps * want.norm());
+        }
+        let mut sum = Sym::<T>::of(&m);
+        sum.add_scaled(T::of(0.5), &Sym::<T>::of(&(m * 2.0)));
+        assert_eq!(sum.get(), m * 2.0);
+    }
+
+    #[test]
+    fn a_symmetric_block_multiplies_like_its_matrix_and_refuses_an_unsymmetric_one() {
+        symmetric_block_behaves::<f32>(1e-6);
+        symmetric_block_behaves::<f64>(1e-15);
+    }
+
+    #[test]
+    fn a_gather_entry_unpacks_to_what_was_packed_and_refuses_what_does_not_fit() {
+        for (offset, at, weight) in [(0, 0, 0), (12, 48, 2), (4095, 4095, 255), (1, 4095, 0)] {
+            let g = Gather::pack(offset, at, weight).expect("fits");
+            assert_eq!(Gather::unpack(g), (offset, at, weight));
+        }
+        assert_eq!(Gather::pack(4096, 0, 0), None);
+        assert_eq!(Gather::pack(0, 4096, 0), None);
+        assert_eq!(Gather::pack(0, 0, 256), None);
+    }
+
+    /// The couplings of an nx x ny grid: each node to its right and lower neighbours, and
+    /// with `diagonal` to its lower-right one.
+    fn grid_pairs(nx: usize, ny: usize, diagonal: bool) -> Vec<(u32, u32)> {
+        let mut pairs = Vec::new();
+        for j in 0..ny {
+            for i in 0..nx {
+                let p = (j * nx + i) as u32;
+                if i + 1 < nx {
+                    pairs.push((p, p + 1));
+                }
+                if j + 1 < ny {
+                    pairs.push((p, p + nx as u32));
+                    if diagonal && i + 1 < nx {
+                        pairs.push((p, p + nx as u32 + 1));
+                    }
+                }
+            }
+        }
+        pairs
+    }
+
+    /// An SPD system on an nx x ny grid: each node coupled to its right, lower and
+    /// lower-right neighbours by a symmetric pair block (distinct values), the diagonal the
+    /// mass plus its pairs' blocks.
+    fn grid_system(nx: usize, ny: usize) -> BlockMatrix {
+        let pairs = grid_pairs(nx, ny, true);
+        let mut a = BlockMatrix::from_couplings(nx * ny, &pairs);
+        a.reset_to_mass(&vec![0.5; nx * ny]);
+        for (k, &(i, j)) in pairs.iter().enumerate() {
+            let t = k as f64 * 0.37;
+            let u = Vec3::new(t.cos(), t.sin(), 0.3).normalize();
+            let b = Sym3::of(&(Mat3::identity() * 0.2 + u * u.transpose() * (1.0 + t.sin())));
+            a.add_pair(&a.pair_slots(i, j), &b);
+        }
+        a
+    }
+
+    /// A hierarchy whose pairs share one symmetric block gives the V-cycle of one that keeps
+    /// a block per slot (columns, transposes below the diagonal), pins included: f64 against
+    /// f64 to rounding, f32 to f32's.
+    #[test]
+    fn shared_symmetric_levels_give_the_cycle_of_levels_with_a_block_per_slot() {
+        let (nx, ny) = (13usize, 11usize);
+        let n = nx * ny;
+        let a = grid_system(nx, ny);
+        let c = Constraints::new(n, &[(0, Constraint::Pin), (nx - 1, Constraint::Pin)]);
+        let grid = GridHint { nx, ny, offset: 0 };
+        let mass = vec![0.5; n];
+        let r: Vec<Vec3> = (0..n)
+            .map(|i| {
+                let t = i as f64;
+                Vec3::new((0.7 * t).sin(), (1.3 * t).cos(), 0.1 * t - 3.0)
+            })
+            .collect();
+        let mut r_filtered = r.clone();
+        c.filter(&mut r_filtered);
+        fn cycle<T: Real>(
+            a: &BlockMatrix,
+            c: &Constraints,
+            grid: GridHint,
+            mass: &[f64],
+            r: &[Vec3],
+        ) -> (Vec<Vec3>, usize) {
+            let mut l = Levels::<T>::new(a, grid).unwrap().expect("a hierarchy");
+            let (_, held) = l.setup(a, c, mass);
+            assert!(held);
+            let mut z = vec![Vec3::zeros(); r.len()];
+            l.apply(r, &mut z);
+            (z, l.levels[0].a.len())
+        }
+        let (cols, cols_blocks) = cycle::<Any64>(&a, &c, grid, &mass, &r_filtered);
+        let (shared, shared_blocks) = cycle::<f64>(&a, &c, grid, &mass, &r_filtered);
+        let (single, _) = cycle::<f32>(&a, &c, grid, &mass, &r_filtered);
+        assert_eq!(cols_blocks, a.block_count());
+        assert_eq!(shared_blocks, a.stored_block_count());
+        assert!(shared_blocks < cols_blocks);
+        let scale = cols.iter().map(|v| v.norm()).fold(0.0, f64::max);
+        assert!(scale > 0.0);
+        for i in 0..n {
+            assert!((shared[i] - cols[i]).norm() <= 1e-12 * scale, "node {i}");
+            assert!((single[i] - cols[i]).norm() <= 1e-5 * scale, "node {i}");
+        }
+        // The pins stay out of the correction.
+        assert_eq!(shared[0], Vec3::zeros());
+        assert_eq!(shared[nx - 1], Vec3::zeros());
+    }
+
+    #[test]
+    fn a_grid_levels_plan_indexes_the_three_bilinear_weights() {
+        // A 9 x 6 grid with 4-neighbour couplings: the bilinear P of every level has the
+        // weights 1, 1/2 and 1/4 and no others, each stored once.
+        let (nx, ny) = (9usize, 6usize);
+        let pairs = grid_pairs(nx, ny, false);
+        let a = BlockMatrix::from_couplings(nx * ny, &pairs);
+        let grid = GridHint { nx, ny, offset: 0 };
+        let levels = Levels::<f32>::new(&a, grid).unwrap().expect("a hierarchy");
+        let transfers: Vec<_> = levels
+            .levels
+            .iter()
+            .filter_map(|l| l.down.as_ref())
+            .collect();
+        assert!(!transfers.is_empty());
+        for t in transfers {
+            let mut w = t.weights.clone();
+            w.sort_by(|a, b| b.total_cmp(a));
+            assert_eq!(w, vec![1.0, 0.5, 0.25]);
+            for &g in &t.gather {
+                assert!(Gather::unpack(g).2 < t.weights.len());
+            }
+        }
+    }
+}
