@@ -121,20 +121,24 @@ fn remote_pause_step_5_resume_advances_exactly_5_ticks() {
 
 #[test]
 fn a_remote_watch_sees_the_cloth_at_the_servers_rate_and_a_late_joiner_gets_it_at_once() {
-    let server = Server::with_scene("rwatch", &scene("cloth.toml"), &[]);
+    // At 20 Hz, not the default 60: a state every 50 ms leaves the bridges and the watcher
+    // time to keep up on a loaded machine (at 60 Hz one run of the bridge tests beside
+    // callgrind and a release build saw more than 5 of 120 states missed). What is checked
+    // is that the link forwards every state, not how fast the machine is.
+    let server = Server::with_scene("rwatch", &scene("cloth.toml"), &["--rate", "20"]);
     let particles = server.client().ping().unwrap().particle_count;
     let b = domain("rwatch");
     let (_a, _bb) = insecure_pair(&server.ns, &b);
     wait_remote_status(&b, &server.ns);
-    let o = keel_in(&b, &server.ns, "20s", &["watch", "--count", "120"]);
+    let o = keel_in(&b, &server.ns, "20s", &["watch", "--count", "60"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let lines = json_lines(&o);
-    assert_eq!(lines.len(), 120);
+    assert_eq!(lines.len(), 60);
     let ticks: Vec<u64> = lines.iter().map(|l| l["tick"].as_u64().unwrap()).collect();
     assert!(ticks.windows(2).all(|w| w[1] > w[0]), "in order: {ticks:?}");
-    let span = ticks[119] - ticks[0];
+    let span = ticks[59] - ticks[0];
     // Every tick's state, or nearly: a state per tick is the server's rate.
-    assert!(span <= 125, "120 states over {span} ticks: {ticks:?}");
+    assert!(span <= 62, "60 states over {span} ticks: {ticks:?}");
     for l in &lines {
         assert_eq!(l["positions"].as_array().unwrap().len() as u64, particles);
     }
