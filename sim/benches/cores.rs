@@ -55,9 +55,10 @@ fn sum(v: &[f64]) -> f64 {
     acc.iter().sum()
 }
 
-/// GB/s reading `bytes` bytes `passes` times, by one thread and by two (each half), best of
-/// five rounds each.
-fn read(bytes: usize, passes: usize) -> (f64, f64) {
+/// Reading `bytes` bytes `passes` times: GB/s by one thread, by two (each its half, both
+/// done), and each of the two threads' own GB/s on its half (the spawned thread second):
+/// whether one of the two cores is the slower one. Best of five rounds each.
+fn read(bytes: usize, passes: usize) -> (f64, f64, [f64; 2]) {
     let v = vec![1.0f64; bytes / 8];
     let (lo, hi) = v.split_at(v.len() / 2);
     let total = (bytes * passes) as f64;
@@ -71,28 +72,35 @@ fn read(bytes: usize, passes: usize) -> (f64, f64) {
         })
         .fold(0.0, f64::max);
     let barrier = Barrier::new(2);
-    let mut two = 0.0f64;
+    let (mut two, mut each) = (0.0f64, [0.0f64; 2]);
+    let theirs = AtomicU64::new(u64::MAX);
     std::thread::scope(|s| {
         s.spawn(|| {
             for _ in 0..5 {
                 barrier.wait();
+                let t = Instant::now();
                 for _ in 0..passes {
                     black_box(sum(black_box(hi)));
                 }
+                theirs.fetch_min(t.elapsed().as_nanos() as u64, Ordering::Relaxed);
                 barrier.wait();
             }
         });
+        let mut mine = 0.0f64;
         for _ in 0..5 {
             barrier.wait();
             let t = Instant::now();
             for _ in 0..passes {
                 black_box(sum(black_box(lo)));
             }
+            mine = mine.max(total / 2.0 / t.elapsed().as_secs_f64() / 1e9);
             barrier.wait();
             two = two.max(total / t.elapsed().as_secs_f64() / 1e9);
         }
+        each[0] = mine;
     });
-    (one, two)
+    each[1] = total / 2.0 / (theirs.load(Ordering::Relaxed) as f64 * 1e-9) / 1e9;
+    (one, two, each)
 }
 
 fn spin_multiply(n: u64) -> f64 {
@@ -138,11 +146,18 @@ fn main() {
         "round trip between two threads: median {:.0} ns (min {:.0}, max {:.0}; a handoff one way is about half)",
         trips[2], trips[0], trips[4]
     );
-    println!("| buffer | one thread GB/s | two threads GB/s | ratio |");
-    println!("| --- | --- | --- | --- |");
+    println!(
+        "| buffer | one thread GB/s | two threads GB/s | ratio | the first thread's half GB/s (best) | the spawned thread's half GB/s (best) |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- |");
     for (mb, passes) in [(2.7f64, 200), (27.0, 20), (268.0, 3)] {
-        let (one, two) = read((mb * 1e6) as usize / 64 * 64, passes);
-        println!("| {mb} MB | {one:.1} | {two:.1} | {:.2} |", two / one);
+        let (one, two, each) = read((mb * 1e6) as usize / 64 * 64, passes);
+        println!(
+            "| {mb} MB | {one:.1} | {two:.1} | {:.2} | {:.1} | {:.1} |",
+            two / one,
+            each[0],
+            each[1]
+        );
     }
     let (one, two) = compute(300_000_000);
     println!(
