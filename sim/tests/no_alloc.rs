@@ -65,6 +65,16 @@ fn steady_state_steps_do_not_allocate() {
                 "solver.threads=2",
             ],
         ),
+        // Wide enough for the V-cycles to be split between the threads too.
+        (
+            "cloth",
+            &[
+                "cloth.nx=160",
+                "cloth.ny=4",
+                "solver.preconditioner=multigrid",
+                "solver.threads=2",
+            ],
+        ),
         (
             "cloth",
             &[

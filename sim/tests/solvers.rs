@@ -167,19 +167,28 @@ fn a_cloth_on_a_tilted_plane_moves_multigrid_to_f64_and_agrees_with_cholesky() {
 }
 
 /// With its products on two threads PCG takes the same steps: the halves of A p are the
-/// same sums in the same order.
+/// same sums in the same order; and so with the V-cycles on two threads, on a cloth wide
+/// enough for its finest level to be split (160 nodes a row).
 #[test]
 fn two_threads_give_the_same_steps_as_one() {
-    for pc in [
-        "solver.preconditioner=block-jacobi",
-        "solver.preconditioner=multigrid",
+    for (nx, ny, pc) in [
+        (12, 12, "solver.preconditioner=block-jacobi"),
+        (12, 12, "solver.preconditioner=multigrid"),
+        (160, 5, "solver.preconditioner=multigrid"),
     ] {
-        let mut one = cloth(&["cloth.nx=12", "cloth.ny=12", pc]);
-        let mut two = cloth(&["cloth.nx=12", "cloth.ny=12", pc, "solver.threads=2"]);
+        let (nx, ny) = (format!("cloth.nx={nx}"), format!("cloth.ny={ny}"));
+        let mut one = cloth(&[&nx, &ny, pc]);
+        let mut two = cloth(&[&nx, &ny, pc, "solver.threads=2"]);
         for step in 0..10 {
             let (r1, r2) = (one.step(), two.step());
-            assert_eq!(r1.iterations, r2.iterations, "{pc}, step {step}");
-            assert_eq!(one.state().x, two.state().x, "{pc}, step {step}");
+            assert!(r1.converged, "{nx} {ny} {pc}, step {step}: {r1:?}");
+            assert_eq!(r1.iterations, r2.iterations, "{nx} {ny} {pc}, step {step}");
+            let (a, b) = (one.state(), two.state());
+            let differs = (0..a.len()).find(|&i| a.x[i] != b.x[i] || a.v[i] != b.v[i]);
+            assert_eq!(
+                differs, None,
+                "{nx} {ny} {pc}, step {step}: the first particle that differs"
+            );
         }
     }
 }

@@ -100,8 +100,12 @@ impl Pcg {
         Ok(p)
     }
 
-    /// Computes the products A p on two threads (this one and a helper) from now on.
+    /// Computes the products A p, and the V-cycles of a multigrid on a wide enough grid, on
+    /// two threads (this one and a helper) from now on; the results are the same bits.
     pub fn use_second_thread(&mut self) -> std::io::Result<()> {
+        if let Some(mg) = self.multigrid.as_mut() {
+            mg.split_cycles().map_err(std::io::Error::other)?;
+        }
         self.helper = Some(Helper::new()?);
         Ok(())
     }
@@ -177,7 +181,7 @@ impl Pcg {
 
     fn precondition(&mut self, c: &Constraints) {
         if let Some(mg) = self.multigrid.as_mut() {
-            mg.apply(c, &self.r, &mut self.z);
+            mg.apply(c, &self.r, &mut self.z, self.helper.as_mut());
             return;
         }
         for ((z, r), m) in self.z.iter_mut().zip(&self.r).zip(&self.inv_diag) {

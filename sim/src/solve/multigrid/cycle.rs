@@ -8,29 +8,39 @@ use super::*;
 
 impl<T: Real> Levels<T> {
     pub(super) fn solve_bottom(&mut self) {
-        let n = self.dense_n;
         let level = self.levels.last_mut().unwrap();
-        let (d, x, b) = (&self.dense, &mut level.x, &level.b);
-        let mut y = [0.0f64; 3 * BOTTOM_NODES];
-        for i in 0..n {
-            let mut s = T::lanes(b[i / 3].0)[i % 3].get();
-            for (a, yk) in d[i * n..i * n + i].iter().zip(&y[..i]) {
-                s -= a * yk;
-            }
-            y[i] = s / d[i * n + i];
+        solve_dense(&self.dense, self.dense_n, &level.b, &mut level.x);
+    }
+
+    /// z = V-cycle(r) on two threads: the cycle of [`Levels::apply`] to the bit (`split.rs`).
+    /// On one thread when no level is split (all too narrow, or not planned) or the levels
+    /// are too many.
+    pub(super) fn apply_two(&mut self, r: &[Vec3], z: &mut [Vec3], helper: &mut Helper) {
+        let count = self.levels.len();
+        let planned = self.levels.iter().all(|l| l.split.is_some());
+        let shared = self
+            .levels
+            .iter()
+            .any(|l| l.split.as_ref().is_some_and(|s| s.shared()));
+        if count > split::MAX_LEVELS || !planned || !shared {
+            return self.apply(r, z);
         }
-        for i in (0..n).rev() {
-            let mut s = y[i];
-            // Column i below the diagonal: d[k n + i] for k > i.
-            let column = d[i..].iter().skip((i + 1) * n).step_by(n);
-            for (a, yk) in column.zip(&y[i + 1..n]) {
-                s -= a * yk;
-            }
-            y[i] = s / d[i * n + i];
+        assert!(r.len() == self.levels[0].n && z.len() == self.levels[0].n);
+        let mut vecs = [split::Vecs::null(); split::MAX_LEVELS];
+        for (v, l) in vecs.iter_mut().zip(self.levels.iter_mut()) {
+            *v = split::Vecs::of(l);
         }
-        for (i, xi) in x.iter_mut().enumerate() {
-            *xi = V4::of(&Vec3::new(y[3 * i], y[3 * i + 1], y[3 * i + 2]));
-        }
+        self.rendezvous.reset();
+        let cycle = split::Cycle {
+            levels: &self.levels,
+            vecs: &vecs[..count],
+            dense: &self.dense,
+            dense_n: self.dense_n,
+            rendezvous: &self.rendezvous,
+            r,
+            z: z.as_mut_ptr(),
+        };
+        helper.join(|| cycle.run(0), &|| cycle.run(1));
     }
 
     pub(super) fn apply(&mut self, r: &[Vec3], z: &mut [Vec3]) {
@@ -133,5 +143,30 @@ pub(super) fn backward_gauss_seidel<T: Real>(f: &mut Level<T>) {
         let s = row_sub(b[i], a, &csr.index[r0..d], &csr.cols[r0..d], x);
         let s = row_sub(s, a, &csr.index[d + 1..r1], &csr.cols[d + 1..r1], x);
         x[i] = dinv[i].mul(&s);
+    }
+}
+
+/// The bottom's solve: forward and backward substitution with the dense factor `d` (n x n,
+/// lower triangle) of b into x.
+pub(super) fn solve_dense<T: Real>(d: &[f64], n: usize, b: &[V4<T>], x: &mut [V4<T>]) {
+    let mut y = [0.0f64; 3 * BOTTOM_NODES];
+    for i in 0..n {
+        let mut s = T::lanes(b[i / 3].0)[i % 3].get();
+        for (a, yk) in d[i * n..i * n + i].iter().zip(&y[..i]) {
+            s -= a * yk;
+        }
+        y[i] = s / d[i * n + i];
+    }
+    for i in (0..n).rev() {
+        let mut s = y[i];
+        // Column i below the diagonal: d[k n + i] for k > i.
+        let column = d[i..].iter().skip((i + 1) * n).step_by(n);
+        for (a, yk) in column.zip(&y[i + 1..n]) {
+            s -= a * yk;
+        }
+        y[i] = s / d[i * n + i];
+    }
+    for (i, xi) in x.iter_mut().enumerate() {
+        *xi = V4::of(&Vec3::new(y[3 * i], y[3 * i + 1], y[3 * i + 2]));
     }
 }

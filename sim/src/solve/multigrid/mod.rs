@@ -29,8 +29,9 @@
 //!
 //! The files, by when they run: `plan.rs` once per scene (the coarse grids, the structures,
 //! the Galerkin plans, the buffers), `setup.rs` every step (level 0, the smoother inverses,
-//! the Galerkin products, the bottom's factor), `cycle.rs` every CG iteration (the V-cycle),
-//! and `blocks.rs` the arithmetic of the blocks and vectors all three run in. This file
+//! the Galerkin products, the bottom's factor), `cycle.rs` every CG iteration (the V-cycle;
+//! `split.rs` the same cycle on two threads, `solver.threads = 2`, on grids wide enough),
+//! and `blocks.rs` the arithmetic of the blocks and vectors they run in. This file
 //! declares the types, each with why it is laid out so, and the public [`Multigrid`].
 
 use std::ops::{Add, AddAssign, Mul, Sub};
@@ -42,10 +43,13 @@ use crate::matrix::{BlockMatrix, Sym3};
 use crate::state::{try_filled, try_with_capacity};
 use crate::{Mat3, Vec3};
 
+use super::helper::Helper;
+
 mod blocks;
 mod cycle;
 mod plan;
 mod setup;
+mod split;
 
 /// Where the grid is among the particles: particle `offset + j nx + i` is node (i, j).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -221,6 +225,11 @@ struct Level<T: Real> {
     b: Vec<V4<T>>,
     r: Vec<V4<T>>,
     down: Option<Transfer<T>>,
+    /// The level's grid: (nx, ny, offset of node (0, 0)).
+    grid: (usize, usize, usize),
+    /// The level's rows shared between two threads for the V-cycle (`split.rs`), once
+    /// planned.
+    split: Option<split::LevelSplit<T>>,
 }
 
 /// The levels in one precision, and the bottom's dense factor (3m x 3m, row-major).
@@ -228,6 +237,8 @@ struct Levels<T: Real> {
     levels: Vec<Level<T>>,
     dense: Vec<f64>,
     dense_n: usize,
+    /// The two threads' counters of a split V-cycle.
+    rendezvous: split::Rendezvous,
 }
 
 enum Hierarchy {
@@ -253,6 +264,8 @@ pub struct Multigrid {
     grid: GridHint,
     /// Level 0's masses, to tell when the system is too stiff for f32.
     mass: Vec<f64>,
+    /// Levels narrower than this are swept by one thread; None: every cycle on one thread.
+    split_width: Option<usize>,
 }
 
 impl Multigrid {
@@ -271,7 +284,28 @@ impl Multigrid {
             f64_refused: false,
             grid,
             mass: m,
+            split_width: None,
         }))
+    }
+
+    /// Plans the V-cycles for two threads ([`Multigrid::apply`] with a helper): the rows of
+    /// each level at least [`split::MIN_WIDTH`] nodes wide shared between them (`split.rs`);
+    /// the cycle is the same bits. Allocates; an error names what could not be had (the
+    /// cycles then stay on one thread).
+    pub fn split_cycles(&mut self) -> Result<(), String> {
+        self.split_cycles_from(split::MIN_WIDTH)
+    }
+
+    /// [`Multigrid::split_cycles`] from levels `min_width` nodes wide (tests split narrow
+    /// ones).
+    fn split_cycles_from(&mut self, min_width: usize) -> Result<(), String> {
+        match &mut self.hierarchy {
+            Hierarchy::Single(h) => split::plan(&mut h.levels, min_width)?,
+            Hierarchy::Double(h) => split::plan(&mut h.levels, min_width)?,
+            Hierarchy::DoubleAny(h) => split::plan(&mut h.levels, min_width)?,
+        }
+        self.split_width = Some(min_width);
+        Ok(())
     }
 
     pub fn level_count(&self) -> usize {
@@ -359,18 +393,32 @@ impl Multigrid {
             // to f64 columns there: at most two rebuilds).
             Ok(Some(h)) => {
                 self.hierarchy = h;
+                // A plan that cannot be had leaves the new levels' cycles on one thread.
+                if let Some(min) = self.split_width {
+                    let _ = self.split_cycles_from(min);
+                }
                 self.setup(a, c);
             }
             _ => self.f64_refused = true,
         }
     }
 
-    /// z = V-cycle(r) on the filtered system (r filtered).
-    pub fn apply(&mut self, c: &Constraints, r: &[Vec3], z: &mut [Vec3]) {
-        match &mut self.hierarchy {
-            Hierarchy::Single(h) => h.apply(r, z),
-            Hierarchy::Double(h) => h.apply(r, z),
-            Hierarchy::DoubleAny(h) => h.apply(r, z),
+    /// z = V-cycle(r) on the filtered system (r filtered); with a helper on two threads
+    /// when the cycles are planned for them ([`Multigrid::split_cycles`]), to the same bits.
+    pub fn apply(
+        &mut self,
+        c: &Constraints,
+        r: &[Vec3],
+        z: &mut [Vec3],
+        helper: Option<&mut Helper>,
+    ) {
+        match (&mut self.hierarchy, helper) {
+            (Hierarchy::Single(h), Some(t)) => h.apply_two(r, z, t),
+            (Hierarchy::Double(h), Some(t)) => h.apply_two(r, z, t),
+            (Hierarchy::DoubleAny(h), Some(t)) => h.apply_two(r, z, t),
+            (Hierarchy::Single(h), None) => h.apply(r, z),
+            (Hierarchy::Double(h), None) => h.apply(r, z),
+            (Hierarchy::DoubleAny(h), None) => h.apply(r, z),
         }
         c.filter(z);
     }
@@ -518,6 +566,76 @@ mod tests {
         // The pins stay out of the correction.
         assert_eq!(shared[0], Vec3::zeros());
         assert_eq!(shared[nx - 1], Vec3::zeros());
+    }
+
+    /// A V-cycle split between two threads gives the one-thread cycle to the bit: every
+    /// precision, grids of odd and even sides, pins, a grid after other particles, every level
+    /// split (from 2 nodes wide) or only the wide ones, and cycle after cycle (the counters
+    /// start again each time). With no level wide enough the cycle stays on one thread.
+    #[test]
+    fn a_cycle_on_two_threads_gives_the_one_thread_cycle_bit_for_bit() {
+        fn check<T: Real>(nx: usize, ny: usize, offset: usize, min_width: usize) {
+            let n = offset + nx * ny;
+            // Off-grid particles first, coupled to the grid's first node.
+            let mut pairs: Vec<(u32, u32)> = grid_pairs(nx, ny, true)
+                .into_iter()
+                .map(|(i, j)| (i + offset as u32, j + offset as u32))
+                .collect();
+            pairs.extend((0..offset as u32).map(|p| (p, offset as u32)));
+            let mut a = BlockMatrix::from_couplings(n, &pairs);
+            a.reset_to_mass(&vec![0.5; n]);
+            for (k, &(i, j)) in pairs.iter().enumerate() {
+                let t = k as f64 * 0.37;
+                let u = Vec3::new(t.cos(), t.sin(), 0.3).normalize();
+                let b = Mat3::identity() * 0.2 + u * u.transpose() * (1.0 + t.sin());
+                a.add_pair(&a.pair_slots(i, j), &Sym3::of(&b));
+            }
+            let c = Constraints::new(n, &[(offset, Constraint::Pin), (n - 1, Constraint::Pin)]);
+            let grid = GridHint { nx, ny, offset };
+            let mass = vec![0.5; n];
+            let mut one = Levels::<T>::new(&a, grid).unwrap().expect("a hierarchy");
+            let mut two = Levels::<T>::new(&a, grid).unwrap().expect("a hierarchy");
+            split::plan(&mut two.levels, min_width).unwrap();
+            let shared = two
+                .levels
+                .iter()
+                .filter(|l| l.split.as_ref().unwrap().shared());
+            assert_eq!(
+                shared.count() > 0,
+                nx >= min_width,
+                "{nx} wide, split from {min_width}"
+            );
+            one.setup(&a, &c, &mass);
+            two.setup(&a, &c, &mass);
+            let mut helper = Helper::new().unwrap();
+            for round in 0..4 {
+                let mut r: Vec<Vec3> = (0..n)
+                    .map(|i| {
+                        let t = (i + 7 * round) as f64;
+                        Vec3::new((0.7 * t).sin(), (1.3 * t).cos(), 0.1 * t - 3.0)
+                    })
+                    .collect();
+                c.filter(&mut r);
+                let (mut z1, mut z2) = (vec![Vec3::zeros(); n], vec![Vec3::repeat(9.0); n]);
+                one.apply(&r, &mut z1);
+                two.apply_two(&r, &mut z2, &mut helper);
+                assert!(z1.iter().any(|v| *v != Vec3::zeros()));
+                for i in 0..n {
+                    assert_eq!(
+                        z1[i].map(f64::to_bits),
+                        z2[i].map(f64::to_bits),
+                        "{nx} x {ny} at {offset}, split from {min_width}, round {round}, node {i}"
+                    );
+                }
+            }
+        }
+        for (nx, ny, offset) in [(13, 11, 0), (20, 17, 0), (16, 16, 3), (40, 9, 0)] {
+            for min_width in [2, 12, 30] {
+                check::<f32>(nx, ny, offset, min_width);
+                check::<f64>(nx, ny, offset, min_width);
+                check::<Any64>(nx, ny, offset, min_width);
+            }
+        }
     }
 
     #[test]

@@ -135,7 +135,10 @@ impl<T: Real> Levels<T> {
                 format!("multigrid level {depth} ({fine_n} nodes, {blocks} blocks): {part}")
             };
             let zeros = || try_filled(fine_n, V4::default(), &what("vectors"));
+            let offset = if levels.is_empty() { grid.offset } else { 0 };
             let mut level = Level {
+                grid: (nx, ny, offset),
+                split: None,
                 n: fine_n,
                 a: try_filled(blocks, Block::<T>::default(), &what("blocks"))?,
                 dinv: try_filled(fine_n, Block::<T>::default(), &what("inverse diagonal"))?,
@@ -160,7 +163,6 @@ impl<T: Real> Levels<T> {
                 return Ok(None);
             }
             // Level 0 maps grid nodes through the offset; off-grid nodes have no parents.
-            let offset = if levels.is_empty() { grid.offset } else { 0 };
             let mut node_parents: Vec<Vec<(u32, f64)>> =
                 try_filled(fine_n, Vec::new(), &what("prolongation"))?;
             for j in 0..ny {
@@ -195,6 +197,7 @@ impl<T: Real> Levels<T> {
             levels,
             dense: try_filled(dense_n * dense_n, 0.0, "the multigrid's dense bottom")?,
             dense_n,
+            rendezvous: split::Rendezvous::default(),
         }))
     }
 
