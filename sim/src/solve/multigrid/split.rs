@@ -25,15 +25,16 @@
 //! What it buys, and where: the handoffs cost about 150 ns each way on this kind of machine
 //! (`cargo bench -p keel-sim --bench cores`), twice per grid row, so a level gains only where
 //! half a grid row is several microseconds of work. One V-cycle of a grid system, two
-//! threads against one, alternated in one process (docs/performance.md, "Threads"): 0.75-0.88
-//! at 316 x 316, 0.89-0.90 at 200 x 200, 1.00-1.43 at 100 x 100. So a level narrower than
-//! [`MIN_WIDTH`] nodes is all thread 0's, and a hierarchy with no level that wide runs its
-//! cycles on one thread ([`super::Levels::apply_two`]).
+//! threads against one, alternated in one process (docs/performance.md, "Issue 16, two
+//! threads that keep one thread's bits"): 0.75-0.88 at 316 x 316, 0.89-0.90 at 200 x 200,
+//! 1.00-1.43 at 100 x 100. So a level narrower than [`MIN_WIDTH`] nodes is all thread 0's,
+//! and a hierarchy with no level that wide runs its cycles on one thread
+//! ([`super::Levels::apply_two`]).
 //!
-//! Limit cases: nodes off the grid (level 0's
-//! particles outside the cloth) are thread 0's; a thread without rows on a level only meets
-//! the barriers. A panic on either thread sets a flag that turns the other's waits into a
-//! panic too, so a bug ends the solve instead of hanging it.
+//! Limit cases: nodes off the grid (level 0's particles outside the cloth) are thread 0's;
+//! a thread without rows on a level only meets the barriers. A panic on either thread sets a
+//! flag that turns the other's waits into a panic too, so a bug ends the solve instead of
+//! hanging it.
 
 use std::hint::spin_loop;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -297,6 +298,7 @@ impl Me<'_> {
         self.slow_wait(target);
     }
 
+    /// The wait itself, out of line: the sweeps' loops keep only the comparison.
     #[inline(never)]
     fn slow_wait(&mut self, target: u64) {
         while self.seen < target {
@@ -443,11 +445,18 @@ impl<T: Real> Cycle<'_, T> {
         }
     }
 
-    fn presmooth_and_residual(&self, m: &mut Me, l: usize) {
+    /// Level l, its vectors, this thread's share of it, and the sweep's bases (this thread's
+    /// count and the other's before it).
+    fn sweep(&self, m: &mut Me, l: usize) -> (&Level<T>, Vecs<T>, &Share, u64, u64) {
         let (f, v) = (&self.levels[l], self.vecs[l]);
         let split = f.split.as_ref().expect("planned");
         let (sh, other) = (&split.share[m.me], &split.share[1 - m.me]);
         let (mine, theirs) = m.sweep(sh.rows.len(), other.rows.len());
+        (f, v, sh, mine, theirs)
+    }
+
+    fn presmooth_and_residual(&self, m: &mut Me, l: usize) {
+        let (f, v, sh, mine, theirs) = self.sweep(m, l);
         let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
         let residual = |q: usize| {
             let i = sh.rows[q] as usize;
@@ -470,6 +479,9 @@ impl<T: Real> Cycle<'_, T> {
             if sh.fwd_signal[p] {
                 m.publish(mine + p as u64 + 1);
             }
+            // The residuals of the rows whose upper neighbours are all swept, looked for every
+            // 32 rows: a look at the other's count after each row cost a cache miss a row
+            // while the other thread was publishing.
             while p % 32 == 31
                 && q <= p
                 && sh.res_own[q] as usize <= p + 1
@@ -488,10 +500,7 @@ impl<T: Real> Cycle<'_, T> {
     }
 
     fn backward(&self, m: &mut Me, l: usize) {
-        let (f, v) = (&self.levels[l], self.vecs[l]);
-        let split = f.split.as_ref().expect("planned");
-        let (sh, other) = (&split.share[m.me], &split.share[1 - m.me]);
-        let (mine, theirs) = m.sweep(sh.rows.len(), other.rows.len());
+        let (f, v, sh, mine, theirs) = self.sweep(m, l);
         let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
         for (p, &i) in sh.rows.iter().rev().enumerate() {
             let i = i as usize;
