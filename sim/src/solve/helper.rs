@@ -14,7 +14,8 @@ use std::time::{Duration, Instant};
 /// 50 us the helper slept between every two products, and two threads took 0.67-0.73 ms a
 /// 32 x 32 step against 0.53-0.57 ms on one; with 2 ms, 0.54-0.57 against 0.53-0.57, and
 /// 7.45-7.58 against 7.58-7.69 ms at 100 x 100 (alternated rounds, docs/performance.md,
-/// "Threads"). The price: the helper's core spins through a step and 2 ms after it.
+/// "Issue 16, two threads that keep one thread's bits"). The price: the helper's core spins
+/// through a step and 2 ms after it.
 const SPIN: Duration = Duration::from_millis(2);
 
 /// A job for the helper, its lifetime erased: [`Helper::join`] does not return before the
