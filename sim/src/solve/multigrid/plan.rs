@@ -269,8 +269,11 @@ impl<T: Real> Transfer<T> {
         let mut pairs: Vec<(u32, u32)> =
             try_with_capacity(node_parents.len().saturating_mul(16), &what)?;
         let mut max_local = 0;
+        // Per row: all its coarse columns, and each one's accumulator among the kept ones.
+        let mut row_locals: Vec<Vec<Option<u16>>> = try_with_capacity(node_parents.len(), &what)?;
         for (i, row_parents) in node_parents.iter().enumerate() {
             let mut local: Vec<u32> = Vec::new();
+            let row_gather = gather.len();
             if !row_parents.is_empty() {
                 let row = fine.row(i);
                 for k in row.clone() {
@@ -300,9 +303,37 @@ impl<T: Real> Transfer<T> {
                     }
                 }
             }
-            max_local = max_local.max(local.len());
-            local_start.push(local_start.last().unwrap() + local.len() as u32);
+            // Only the upper triangle is scattered, so a column left of every parent of the
+            // row (jc < min ic) is never read: its accumulator and its gathers are dropped.
+            // The kept accumulators get the same adds in the same order (the same bits).
+            let lowest = row_parents
+                .iter()
+                .map(|&(ic, _)| ic)
+                .min()
+                .unwrap_or(u32::MAX);
+            let mut kept = 0u16;
+            let remap: Vec<Option<u16>> = local
+                .iter()
+                .map(|&jc| {
+                    (jc >= lowest).then(|| {
+                        kept += 1;
+                        kept - 1
+                    })
+                })
+                .collect();
+            let mut w = row_gather;
+            for r in row_gather..gather.len() {
+                let (k, at, weight) = Gather::unpack(gather[r]);
+                if let Some(at) = remap[at] {
+                    gather[w] = Gather::pack(k, at as usize, weight).expect("fits as before");
+                    w += 1;
+                }
+            }
+            gather.truncate(w);
+            max_local = max_local.max(kept as usize);
+            local_start.push(local_start.last().unwrap() + kept as u32);
             gather_start.push(gather.len() as u32);
+            row_locals.push(remap);
         }
         let coarse = BlockMatrix::try_from_couplings(coarse_n, &pairs)?;
         let coarse_csr = Csr::of(&coarse, Block::<T>::SHARED)?;
@@ -313,13 +344,17 @@ impl<T: Real> Transfer<T> {
         let mut scatter = try_with_capacity(pairs.len() / 2 + node_parents.len(), &what)?;
         let mut at = 0;
         for (i, row_parents) in node_parents.iter().enumerate() {
-            let locals = (local_start[i + 1] - local_start[i]) as usize;
-            let count = if row_parents.is_empty() { 0 } else { locals };
+            let count = if row_parents.is_empty() {
+                0
+            } else {
+                row_locals[i].len()
+            };
             for l in 0..count {
                 for &(_, w) in row_parents {
                     let (ic, jc) = pairs[at];
                     at += 1;
                     if ic <= jc {
+                        let l = row_locals[i][l].expect("a column right of a parent is kept");
                         let slot = coarse.slot(ic, jc).expect("declared");
                         let stored = coarse_csr.index[slot];
                         if scatter.len() == scatter.capacity() {
