@@ -343,18 +343,14 @@ impl<T: Real> Transfer<T> {
         scatter_start.push(0u32);
         let mut scatter = try_with_capacity(pairs.len() / 2 + node_parents.len(), &what)?;
         let mut at = 0;
-        for (i, row_parents) in node_parents.iter().enumerate() {
-            let count = if row_parents.is_empty() {
-                0
-            } else {
-                row_locals[i].len()
-            };
-            for l in 0..count {
+        // (A row without parents has no columns.)
+        for (row_parents, remap) in node_parents.iter().zip(&row_locals) {
+            for &kept in remap {
                 for &(_, w) in row_parents {
                     let (ic, jc) = pairs[at];
                     at += 1;
                     if ic <= jc {
-                        let l = row_locals[i][l].expect("a column right of a parent is kept");
+                        let l = kept.expect("a column right of a parent is kept");
                         let slot = coarse.slot(ic, jc).expect("declared");
                         let stored = coarse_csr.index[slot];
                         if scatter.len() == scatter.capacity() {
@@ -363,7 +359,7 @@ impl<T: Real> Transfer<T> {
                                 .map_err(|_| format!("out of memory: {what}"))?;
                         }
                         let weight = weight_index(&mut weights, w) as u16;
-                        scatter.push((stored, l as u16, weight));
+                        scatter.push((stored, l, weight));
                     }
                 }
             }
