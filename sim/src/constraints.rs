@@ -91,6 +91,11 @@ impl Constraints {
         }
     }
 
+    /// The particles that have a filter (S != I), in the order they were given.
+    pub fn filtered(&self) -> impl Iterator<Item = usize> + '_ {
+        self.filters.iter().map(|&(i, _)| i)
+    }
+
     pub fn is_pinned(&self, i: usize) -> bool {
         self.filter_of(i).is_some_and(|s| s.norm() == 0.0)
     }

@@ -244,6 +244,12 @@ impl BlockMatrix {
         &self.index
     }
 
+    /// The stored blocks, numbered as [`BlockMatrix::block_index`] numbers them (a pair's
+    /// block is -A_ij).
+    pub fn stored_blocks(&self) -> &[Sym3] {
+        &self.blocks
+    }
+
     /// The blocks kept: n diagonal ones and one per coupled pair.
     pub fn stored_block_count(&self) -> usize {
         self.blocks.len()

@@ -237,6 +237,9 @@ struct Levels<T: Real> {
     levels: Vec<Level<T>>,
     dense: Vec<f64>,
     dense_n: usize,
+    /// Per level-0 row, whether it or a column of it has a filter, as of the last setup
+    /// (the other rows of level 0 are A's blocks converted, [`fill_row`]'s fast path).
+    filtered: Vec<bool>,
     /// The two threads' counters of a split V-cycle.
     rendezvous: split::Rendezvous,
 }
@@ -566,6 +569,39 @@ mod tests {
         // The pins stay out of the correction.
         assert_eq!(shared[0], Vec3::zeros());
         assert_eq!(shared[nx - 1], Vec3::zeros());
+    }
+
+    /// The setup's fast path for rows no filter reaches writes the blocks `fill_row` writes
+    /// there, bit for bit; the rows next to the pins take `fill_row` itself.
+    #[test]
+    fn level_zero_rows_without_filters_are_the_filtered_rows_bits() {
+        fn check<T: Real>() {
+            let (nx, ny) = (9usize, 7usize);
+            let n = nx * ny;
+            let a = grid_system(nx, ny);
+            let c = Constraints::new(n, &[(0, Constraint::Pin), (31, Constraint::Pin)]);
+            let mass = vec![0.5; n];
+            let mut l = Levels::<T>::new(&a, GridHint { nx, ny, offset: 0 })
+                .unwrap()
+                .expect("a hierarchy");
+            l.setup(&a, &c, &mass);
+            assert!(l.filtered.iter().any(|&f| f) && l.filtered.iter().any(|&f| !f));
+            let fast: Vec<Mat3> = l.levels[0].a.iter().map(|b| b.get()).collect();
+            for (i, &m) in mass.iter().enumerate() {
+                setup::fill_row(&mut l.levels[0], &a, &c, i, m);
+            }
+            for (k, b) in l.levels[0].a.iter().enumerate() {
+                let (x, y) = (b.get(), fast[k]);
+                assert!(
+                    x.iter()
+                        .zip(y.iter())
+                        .all(|(p, q)| p.to_bits() == q.to_bits()),
+                    "stored block {k}: {x} against {y}"
+                );
+            }
+        }
+        check::<f32>();
+        check::<f64>();
     }
 
     /// A V-cycle split between two threads gives the one-thread cycle to the bit: every

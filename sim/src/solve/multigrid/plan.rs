@@ -193,10 +193,12 @@ impl<T: Real> Levels<T> {
             return Ok(None);
         }
         let dense_n = 3 * bottom;
+        let filtered = try_filled(levels[0].n, false, "the multigrid's filtered rows")?;
         Ok(Some(Levels {
             levels,
             dense: try_filled(dense_n * dense_n, 0.0, "the multigrid's dense bottom")?,
             dense_n,
+            filtered,
             rendezvous: split::Rendezvous::default(),
         }))
     }

@@ -13,6 +13,16 @@ impl<T: Real> Levels<T> {
     pub(super) fn setup(&mut self, a: &BlockMatrix, c: &Constraints, mass: &[f64]) -> (f64, bool) {
         let mut stiffness = 0.0f64;
         let mut held = true;
+        // The rows a filter reaches: a filtered node's own and its columns' (the structure is
+        // symmetric, so those are the rows that have it as a column).
+        self.filtered.fill(false);
+        let level0 = &self.levels[0];
+        for p in c.filtered().filter(|&p| p < level0.n) {
+            self.filtered[p] = true;
+            for k in level0.csr.row(p) {
+                self.filtered[level0.csr.cols[k] as usize] = true;
+            }
+        }
         for l in 0..self.levels.len() {
             let (fine, rest) = self.levels.split_at_mut(l + 1);
             let level = &mut fine[l];
@@ -23,7 +33,11 @@ impl<T: Real> Levels<T> {
             for i in 0..level.n {
                 if l == 0 {
                     let m = mass.get(i).copied().unwrap_or(0.0);
-                    let (k, row_held) = fill_row(level, a, c, i, m);
+                    let (k, row_held) = if Block::<T>::SHARED && !self.filtered[i] {
+                        (fill_free_row(level, a, i, m), true)
+                    } else {
+                        fill_row(level, a, c, i, m)
+                    };
                     stiffness = stiffness.max(k);
                     held &= row_held;
                 }
@@ -81,6 +95,31 @@ impl<T: Real> Levels<T> {
                 row_i[j] = s / pivot;
             }
         }
+    }
+}
+
+/// Row i of level 0 where neither i nor a column of the row has a filter, with shared
+/// blocks: the row's stored blocks on and above the diagonal, A's own numbering, converted
+/// (a pair's negated). The same blocks [`fill_row`] writes there, with no filter looked up.
+/// Returns trace(A_ii) / m_i (0 for no mass).
+pub(super) fn fill_free_row<T: Real>(
+    level: &mut Level<T>,
+    a: &BlockMatrix,
+    i: usize,
+    m: f64,
+) -> f64 {
+    debug_assert!(Block::<T>::SHARED);
+    let (diag, end) = (level.csr.diag[i] as usize, level.csr.rows[i + 1] as usize);
+    let (blocks, n) = (a.stored_blocks(), a.dim());
+    for &b in &level.csr.index[diag..end] {
+        let b = b as usize;
+        let blk = Block::<T>::of_sym(&blocks[b]);
+        level.a[b] = if b >= n { blk.negated() } else { blk };
+    }
+    if m > 0.0 {
+        a.diag_block(i).trace() / m
+    } else {
+        0.0
     }
 }
 
