@@ -210,6 +210,8 @@ struct Transfer<T: Real> {
     mirror: Vec<(u32, u32)>,
     /// The local accumulators, as many as the row that reaches most coarse columns needs.
     acc: Vec<Block<T>>,
+    /// How many blocks the coarse level stores (what the scatter's slots index).
+    coarse_stored: usize,
 }
 
 /// A gather entry packed in a u32: the block's offset in its row (12 bits), the local

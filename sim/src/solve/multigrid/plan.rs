@@ -389,6 +389,25 @@ impl<T: Real> Transfer<T> {
                 }
             }
         }
+        // Every entry in range, checked once here, so that `galerkin_row` reads without
+        // bounds checks.
+        let weights_n = weights.len();
+        for i in 0..node_parents.len() {
+            let (row, locals) = (fine.row(i).len(), local_start[i + 1] - local_start[i]);
+            let gathers = &gather[gather_start[i] as usize..gather_start[i + 1] as usize];
+            let scatters = &scatter[scatter_start[i] as usize..scatter_start[i + 1] as usize];
+            assert!(
+                gathers.iter().all(|&g| {
+                    let (k, at, w) = Gather::unpack(g);
+                    k < row && at < locals as usize && w < weights_n
+                }) && scatters.iter().all(|&(slot, l, w)| {
+                    (slot as usize) < coarse_csr.stored
+                        && u32::from(l) < locals
+                        && (w as usize) < weights_n
+                }),
+                "a Galerkin plan entry of row {i} out of range"
+            );
+        }
         let transfer = Transfer {
             parent_start,
             parents,
@@ -400,6 +419,7 @@ impl<T: Real> Transfer<T> {
             scatter,
             mirror,
             acc: try_filled(max_local, Block::<T>::default(), &what)?,
+            coarse_stored: coarse_csr.stored,
         };
         Ok(Some((transfer, coarse_csr)))
     }

@@ -191,12 +191,30 @@ pub(super) fn galerkin_row<T: Real>(
     let acc = &mut t.acc[..locals];
     acc.fill(Block::<T>::default());
     let (row, weights) = (&csr.index[csr.row(i)], &t.weights);
+    assert!(
+        a.len() == csr.stored && coarse.len() == t.coarse_stored,
+        "a Galerkin row over blocks its plan was not made for"
+    );
+    // SAFETY (both loops): the plan checked every entry once, when it was made
+    // (`Transfer::plan`): a gather's offset is inside its row, its accumulator inside the
+    // row's, its weight among the weights; a scatter's slot is a coarse block, its
+    // accumulator the row's; and the level's CSR indexes only its `stored` blocks (Csr::of).
+    // The assert above ties the blocks to those counts.
     for &g in &t.gather[g0..g1] {
         let (k, at, w) = Gather::unpack(g);
-        acc[at].add_scaled(weights[w], &a[row[k] as usize]);
+        unsafe {
+            let b = a.get_unchecked(*row.get_unchecked(k) as usize);
+            acc.get_unchecked_mut(at)
+                .add_scaled(*weights.get_unchecked(w), b);
+        }
     }
     let (s0, s1) = (t.scatter_start[i] as usize, t.scatter_start[i + 1] as usize);
     for &(slot, l, w) in &t.scatter[s0..s1] {
-        coarse[slot as usize].add_scaled(weights[w as usize], &acc[l as usize]);
+        unsafe {
+            coarse.get_unchecked_mut(slot as usize).add_scaled(
+                *weights.get_unchecked(w as usize),
+                acc.get_unchecked(l as usize),
+            );
+        }
     }
 }
