@@ -91,24 +91,42 @@ impl<T: Real> Levels<T> {
 pub(super) fn presmooth_and_residual<T: Real>(f: &mut Level<T>) {
     let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
     let (b, x, r) = (&f.b, &mut f.x, &mut f.r);
+    assert_sweepable(csr, a, x);
     let lag = csr.reach;
     for i in 0..f.n {
         let (r0, d) = (csr.rows[i] as usize, csr.diag[i] as usize);
-        x[i] = dinv[i].mul(&row_sub(b[i], a, &csr.index[r0..d], &csr.cols[r0..d], x));
+        // SAFETY (here and below): `assert_sweepable`.
+        let s = unsafe { row_sub(b[i], a, &csr.index[r0..d], &csr.cols[r0..d], x) };
+        x[i] = dinv[i].mul(&s);
         if i >= lag {
-            r[i - lag] = upper_residual(csr, a, i - lag, x);
+            r[i - lag] = unsafe { upper_residual(csr, a, i - lag, x) };
         }
     }
     let tail = f.n.saturating_sub(lag);
     for (i, ri) in r.iter_mut().enumerate().skip(tail) {
-        *ri = upper_residual(csr, a, i, x);
+        *ri = unsafe { upper_residual(csr, a, i, x) };
     }
 }
 
-/// s - sum_k A_k x[cols[k]], A_k = blocks[index[k]]: a row's part of a sweep (its block
-/// indices and columns as zipped slices).
+/// That a level's blocks and x are the ones its CSR indexes: `Csr::of` checked that every
+/// block index is below `stored` and every column below the node count, so with these two
+/// lengths every read of [`row_sub`] is in bounds.
 #[inline(always)]
-pub(super) fn row_sub<T: Real>(
+fn assert_sweepable<T: Real>(csr: &Csr, a: &[Block<T>], x: &[V4<T>]) {
+    assert!(
+        a.len() == csr.stored && x.len() == csr.diag.len(),
+        "a sweep over blocks or a vector its level's structure was not made for"
+    );
+}
+
+/// s - sum_k A_k x[cols[k]], A_k = blocks[index[k]]: a row's part of a sweep (its block
+/// indices and columns as zipped slices), read without bounds checks.
+///
+/// # Safety
+/// Every index[k] < blocks.len() and every cols[k] < x.len(): so for a level's own slices
+/// after [`assert_sweepable`].
+#[inline(always)]
+pub(super) unsafe fn row_sub<T: Real>(
     s: V4<T>,
     blocks: &[Block<T>],
     index: &[u32],
@@ -117,16 +135,32 @@ pub(super) fn row_sub<T: Real>(
 ) -> V4<T> {
     let mut s = s;
     for (&k, &j) in index.iter().zip(cols) {
-        s = blocks[k as usize].sub_mul(&s, &x[j as usize]);
+        // SAFETY: the caller's.
+        let (b, xj) = unsafe {
+            (
+                blocks.get_unchecked(k as usize),
+                x.get_unchecked(j as usize),
+            )
+        };
+        s = b.sub_mul(&s, xj);
     }
     s
 }
 
 /// -sum_{j > i} A_ij x_j: row i's residual after a forward sweep from zero.
+///
+/// # Safety
+/// As [`row_sub`]'s, for the level's `a` and `x`.
 #[inline(always)]
-pub(super) fn upper_residual<T: Real>(csr: &Csr, a: &[Block<T>], i: usize, x: &[V4<T>]) -> V4<T> {
+pub(super) unsafe fn upper_residual<T: Real>(
+    csr: &Csr,
+    a: &[Block<T>],
+    i: usize,
+    x: &[V4<T>],
+) -> V4<T> {
     let (d, r1) = (csr.diag[i] as usize + 1, csr.rows[i + 1] as usize);
-    row_sub(V4::default(), a, &csr.index[d..r1], &csr.cols[d..r1], x)
+    // SAFETY: the caller's.
+    unsafe { row_sub(V4::default(), a, &csr.index[d..r1], &csr.cols[d..r1], x) }
 }
 
 /// A backward block Gauss-Seidel sweep, x_i = D_i^-1 (b_i - sum_{j != i} A_ij x_j) for i from
@@ -134,14 +168,16 @@ pub(super) fn upper_residual<T: Real>(csr: &Csr, a: &[Block<T>], i: usize, x: &[
 pub(super) fn backward_gauss_seidel<T: Real>(f: &mut Level<T>) {
     let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
     let (b, x) = (&f.b, &mut f.x);
+    assert_sweepable(csr, a, x);
     for i in (0..f.n).rev() {
         let (r0, d, r1) = (
             csr.rows[i] as usize,
             csr.diag[i] as usize,
             csr.rows[i + 1] as usize,
         );
-        let s = row_sub(b[i], a, &csr.index[r0..d], &csr.cols[r0..d], x);
-        let s = row_sub(s, a, &csr.index[d + 1..r1], &csr.cols[d + 1..r1], x);
+        // SAFETY (both): `assert_sweepable`.
+        let s = unsafe { row_sub(b[i], a, &csr.index[r0..d], &csr.cols[r0..d], x) };
+        let s = unsafe { row_sub(s, a, &csr.index[d + 1..r1], &csr.cols[d + 1..r1], x) };
         x[i] = dinv[i].mul(&s);
     }
 }
