@@ -208,8 +208,10 @@ struct Transfer<T: Real> {
     scatter: Vec<(u32, u16, u16)>,
     /// (slot below the diagonal, slot of its transpose above it) of every coarse block below.
     mirror: Vec<(u32, u32)>,
-    /// The local accumulators, as many as the row that reaches most coarse columns needs.
-    acc: Vec<Block<T>>,
+    /// Per local accumulator of each row (row i's are `local_start[i]..`): how many gathers
+    /// it sums and how many coarse blocks it is scattered to. A row's gathers and scatters
+    /// are grouped by accumulator, in the accumulators' order.
+    runs: Vec<(u16, u16)>,
     /// How many blocks the coarse level stores (what the scatter's slots index).
     coarse_stored: usize,
 }

@@ -270,7 +270,8 @@ impl<T: Real> Transfer<T> {
         let mut weights: Vec<T> = Vec::new();
         let mut pairs: Vec<(u32, u32)> =
             try_with_capacity(node_parents.len().saturating_mul(16), &what)?;
-        let mut max_local = 0;
+        // Per kept accumulator, row by row: (its gathers, its scatters), filled below.
+        let mut runs: Vec<(u16, u16)> = Vec::new();
         // Per row: all its coarse columns, and each one's accumulator among the kept ones.
         let mut row_locals: Vec<Vec<Option<u16>>> = try_with_capacity(node_parents.len(), &what)?;
         for (i, row_parents) in node_parents.iter().enumerate() {
@@ -332,7 +333,21 @@ impl<T: Real> Transfer<T> {
                 }
             }
             gather.truncate(w);
-            max_local = max_local.max(kept as usize);
+            // Each accumulator's gathers together, in their order (a stable sort): the
+            // product then sums one accumulator in registers and scatters it at once.
+            gather[row_gather..].sort_by_key(|&g| Gather::unpack(g).1);
+            runs.try_reserve(kept as usize)
+                .map_err(|_| format!("out of memory: {what}"))?;
+            for l in 0..kept as usize {
+                let count = gather[row_gather..]
+                    .iter()
+                    .filter(|&&g| Gather::unpack(g).1 == l)
+                    .count();
+                let Ok(count) = u16::try_from(count) else {
+                    return Ok(None);
+                };
+                runs.push((count, 0));
+            }
             local_start.push(local_start.last().unwrap() + kept as u32);
             gather_start.push(gather.len() as u32);
             row_locals.push(remap);
@@ -346,13 +361,14 @@ impl<T: Real> Transfer<T> {
         let mut scatter = try_with_capacity(pairs.len() / 2 + node_parents.len(), &what)?;
         let mut at = 0;
         // (A row without parents has no columns.)
-        for (row_parents, remap) in node_parents.iter().zip(&row_locals) {
+        for (i, (row_parents, remap)) in node_parents.iter().zip(&row_locals).enumerate() {
             for &kept in remap {
                 for &(_, w) in row_parents {
                     let (ic, jc) = pairs[at];
                     at += 1;
                     if ic <= jc {
                         let l = kept.expect("a column right of a parent is kept");
+                        runs[local_start[i] as usize + l as usize].1 += 1;
                         let slot = coarse.slot(ic, jc).expect("declared");
                         let stored = coarse_csr.index[slot];
                         if scatter.len() == scatter.capacity() {
@@ -396,15 +412,22 @@ impl<T: Real> Transfer<T> {
             let (row, locals) = (fine.row(i).len(), local_start[i + 1] - local_start[i]);
             let gathers = &gather[gather_start[i] as usize..gather_start[i + 1] as usize];
             let scatters = &scatter[scatter_start[i] as usize..scatter_start[i + 1] as usize];
+            let counts = &runs[local_start[i] as usize..local_start[i + 1] as usize];
+            let (gn, sn) = counts
+                .iter()
+                .fold((0, 0), |(g, s), &(a, b)| (g + a as usize, s + b as usize));
             assert!(
-                gathers.iter().all(|&g| {
-                    let (k, at, w) = Gather::unpack(g);
-                    k < row && at < locals as usize && w < weights_n
-                }) && scatters.iter().all(|&(slot, l, w)| {
-                    (slot as usize) < coarse_csr.stored
-                        && u32::from(l) < locals
-                        && (w as usize) < weights_n
-                }),
+                gn == gathers.len()
+                    && sn == scatters.len()
+                    && gathers.iter().all(|&g| {
+                        let (k, at, w) = Gather::unpack(g);
+                        k < row && at < locals as usize && w < weights_n
+                    })
+                    && scatters.iter().all(|&(slot, l, w)| {
+                        (slot as usize) < coarse_csr.stored
+                            && u32::from(l) < locals
+                            && (w as usize) < weights_n
+                    }),
                 "a Galerkin plan entry of row {i} out of range"
             );
         }
@@ -418,7 +441,7 @@ impl<T: Real> Transfer<T> {
             scatter_start,
             scatter,
             mirror,
-            acc: try_filled(max_local, Block::<T>::default(), &what)?,
+            runs,
             coarse_stored: coarse_csr.stored,
         };
         Ok(Some((transfer, coarse_csr)))

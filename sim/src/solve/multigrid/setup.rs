@@ -43,7 +43,7 @@ impl<T: Real> Levels<T> {
                 }
                 let d = level.a[level.csr.diag_block(i)].get();
                 level.dinv[i] = Block::<T>::of(&d.try_inverse().unwrap_or_else(Mat3::identity));
-                if let (Some(t), Some(coarse)) = (level.down.as_mut(), coarse.as_deref_mut()) {
+                if let (Some(t), Some(coarse)) = (level.down.as_ref(), coarse.as_deref_mut()) {
                     galerkin_row(t, &level.csr, &level.a, coarse, i);
                 }
             }
@@ -174,47 +174,53 @@ pub(super) fn fill_row<T: Real>(
     (stiffness, held)
 }
 
-/// Row i's part of A_c = P^T A P: row i of A P into the local accumulators, then each,
-/// weighted, into the coarse rows of i's parents (on and above the diagonal).
+/// Row i's part of A_c = P^T A P: for each coarse column the row reaches, its entry of row
+/// i of A P summed in registers, then added, weighted, into the coarse rows of i's parents
+/// (on and above the diagonal). Each accumulator gets its adds in the plan's order and each
+/// coarse block at most one add a row, in row order: the sums of a gather into memory
+/// followed by a scatter, bit for bit.
 pub(super) fn galerkin_row<T: Real>(
-    t: &mut Transfer<T>,
+    t: &Transfer<T>,
     csr: &Csr,
     a: &[Block<T>],
     coarse: &mut [Block<T>],
     i: usize,
 ) {
-    let (g0, g1) = (t.gather_start[i] as usize, t.gather_start[i + 1] as usize);
-    if g0 == g1 {
-        return;
-    }
-    let locals = (t.local_start[i + 1] - t.local_start[i]) as usize;
-    let acc = &mut t.acc[..locals];
-    acc.fill(Block::<T>::default());
+    let (mut g, mut s) = (t.gather_start[i] as usize, t.scatter_start[i] as usize);
+    let runs = &t.runs[t.local_start[i] as usize..t.local_start[i + 1] as usize];
     let (row, weights) = (&csr.index[csr.row(i)], &t.weights);
     assert!(
         a.len() == csr.stored && coarse.len() == t.coarse_stored,
         "a Galerkin row over blocks its plan was not made for"
     );
-    // SAFETY (both loops): the plan checked every entry once, when it was made
-    // (`Transfer::plan`): a gather's offset is inside its row, its accumulator inside the
-    // row's, its weight among the weights; a scatter's slot is a coarse block, its
-    // accumulator the row's; and the level's CSR indexes only its `stored` blocks (Csr::of).
-    // The assert above ties the blocks to those counts.
-    for &g in &t.gather[g0..g1] {
-        let (k, at, w) = Gather::unpack(g);
-        unsafe {
-            let b = a.get_unchecked(*row.get_unchecked(k) as usize);
-            acc.get_unchecked_mut(at)
-                .add_scaled(*weights.get_unchecked(w), b);
+    // SAFETY (every unchecked read): the plan checked every entry once, when it was made
+    // (`Transfer::plan`): a row's runs count exactly its gathers and scatters, a gather's
+    // offset is inside its row and its weight among the weights, a scatter's slot is a
+    // coarse block; and the level's CSR indexes only its `stored` blocks (Csr::of). The
+    // assert above ties the blocks to those counts.
+    for &(gn, sn) in runs {
+        let mut sum = Block::<T>::default();
+        let (gathers, scatters) = unsafe {
+            (
+                t.gather.get_unchecked(g..g + gn as usize),
+                t.scatter.get_unchecked(s..s + sn as usize),
+            )
+        };
+        for &e in gathers {
+            let (k, _, w) = Gather::unpack(e);
+            unsafe {
+                let b = a.get_unchecked(*row.get_unchecked(k) as usize);
+                sum.add_scaled(*weights.get_unchecked(w), b);
+            }
         }
-    }
-    let (s0, s1) = (t.scatter_start[i] as usize, t.scatter_start[i + 1] as usize);
-    for &(slot, l, w) in &t.scatter[s0..s1] {
-        unsafe {
-            coarse.get_unchecked_mut(slot as usize).add_scaled(
-                *weights.get_unchecked(w as usize),
-                acc.get_unchecked(l as usize),
-            );
+        for &(slot, _, w) in scatters {
+            unsafe {
+                coarse
+                    .get_unchecked_mut(slot as usize)
+                    .add_scaled(*weights.get_unchecked(w as usize), &sum);
+            }
         }
+        g += gn as usize;
+        s += sn as usize;
     }
 }
