@@ -110,11 +110,25 @@ pub(super) fn fill_free_row<T: Real>(
 ) -> f64 {
     debug_assert!(Block::<T>::SHARED);
     let (diag, end) = (level.csr.diag[i] as usize, level.csr.rows[i + 1] as usize);
-    let (blocks, n) = (a.stored_blocks(), a.dim());
-    for &b in &level.csr.index[diag..end] {
-        let b = b as usize;
-        let blk = Block::<T>::of_sym(&blocks[b]);
-        level.a[b] = if b >= n { blk.negated() } else { blk };
+    let blocks = a.stored_blocks();
+    level.a[i] = Block::<T>::of_sym(&blocks[i]);
+    // The matrix numbers the pairs in the order of their upper slots, row by row
+    // (`BlockMatrix::try_from_couplings`), so row i's pairs right of the diagonal are the
+    // consecutive stored blocks from the first one's: two zipped slices.
+    if diag + 1 < end {
+        let first = level.csr.index[diag + 1] as usize;
+        let count = end - diag - 1;
+        debug_assert!(
+            (0..count).all(|k| level.csr.index[diag + 1 + k] as usize == first + k),
+            "row {i}'s pairs are not consecutive stored blocks"
+        );
+        let (to, from) = (
+            &mut level.a[first..first + count],
+            &blocks[first..first + count],
+        );
+        for (t, b) in to.iter_mut().zip(from) {
+            *t = Block::<T>::of_sym(b).negated();
+        }
     }
     if m > 0.0 {
         a.diag_block(i).trace() / m
