@@ -9,7 +9,9 @@
 //!
 //! cargo bench -p keel-sim --bench step [-- FILTER]   (FILTER matches a row's label, its end
 //! if it ends in '$';
-//! `strain` runs the correctness check against h/10; KEEL_BENCH_STEPS=N measures exactly N
+//! `strain` runs the correctness check against h/10; `bits` prints a hash of the states of
+//! 40 steps of five multigrid cloths (a change that should keep every bit keeps every hash:
+//! run it before and after); KEEL_BENCH_STEPS=N measures exactly N
 //! steps per row, e.g. for `valgrind --tool=callgrind`; KEEL_BENCH_SETS="key=value ..." adds
 //! scene overrides to every cloth row)
 
@@ -597,6 +599,7 @@ fn main() {
 
     newton_table(&want);
     rosenbrock_table(&want);
+    bits_table(&want);
 
     if want("strain") {
         println!();
@@ -641,6 +644,68 @@ fn main() {
                 );
             }
         }
+    }
+}
+
+/// `bits`: a hash (FNV-1a over the bits of every x and v after each step) of 40 steps of
+/// cloth-100 with multigrid in each of its forms: f32 on an even and an odd grid, f64 (a
+/// system too stiff for f32), a level split between two threads, and rodas4's stages. Not a
+/// check: equal hashes before and after a change say it kept every bit of these runs, which
+/// docs/stability.md's tables (no multigrid among them) do not.
+fn bits_table(want: &dyn Fn(&str) -> bool) {
+    let configs: [(&str, &[&str]); 5] = [
+        ("32x32, f32", &["cloth.nx=32", "cloth.ny=32"]),
+        ("41x23, f32", &["cloth.nx=41", "cloth.ny=23"]),
+        (
+            "32x32, f64 (stretch and shear 1e5 N/m)",
+            &[
+                "cloth.nx=32",
+                "cloth.ny=32",
+                "cloth.stretch=1e5",
+                "cloth.shear=1e5",
+            ],
+        ),
+        (
+            "160x5, 2 threads (a split level)",
+            &["cloth.nx=160", "cloth.ny=5", "solver.threads=2"],
+        ),
+        (
+            "24x24, rodas4",
+            &["cloth.nx=24", "cloth.ny=24", "integrator.method=rodas4"],
+        ),
+    ];
+    let label = |name: &str| format!("bits | cloth-100 at {name}");
+    if !configs.iter().any(|(name, _)| want(&label(name))) {
+        return;
+    }
+    println!();
+    println!("## Bits: a hash of 40 steps' states (multigrid, the scene's tolerance)");
+    println!("| case | precision | hash | CG iterations | unconverged steps |");
+    println!("| --- | --- | --- | --- | --- |");
+    for (name, sets) in configs {
+        if !want(&label(name)) {
+            continue;
+        }
+        let mut sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        sets.push("solver.preconditioner=multigrid".into());
+        let mut sim = scene("cloth-100", &sets).build().unwrap();
+        let (mut hash, mut iterations, mut unconverged) = (0xcbf29ce484222325u64, 0, 0);
+        for _ in 0..40 {
+            let r = sim.step();
+            iterations += r.iterations;
+            unconverged += usize::from(!r.converged);
+            let st = sim.state();
+            for (x, v) in st.x.iter().zip(&st.v) {
+                for b in x.iter().chain(v.iter()).map(|c| c.to_bits()) {
+                    hash = (hash ^ b).wrapping_mul(0x100000001b3);
+                }
+            }
+        }
+        let precision = sim.solver().multigrid_precision().unwrap_or("-");
+        println!(
+            "| {} | {precision} | {hash:016x} | {iterations} | {unconverged} |",
+            label(name)
+        );
     }
 }
 

@@ -174,20 +174,23 @@ struct Csr {
 
 /// One level's transfer to the next coarser one, and the plan of its Galerkin product.
 ///
-/// A_c = P^T A P is computed a fine row at a time: row i of A P gathers into a few local
-/// accumulators (one per coarse column it reaches), which are then scattered, weighted, into
-/// the coarse rows of i's parents. A P never goes to memory. A_c is symmetric: only its upper
-/// triangle is accumulated, and each block below the diagonal is then the transpose of its
-/// mirror (half the scatter, and A_c exactly symmetric).
+/// A_c = P^T A P is computed a fine row at a time: row i of A P, one entry per coarse column
+/// it reaches (a local accumulator, summed in registers), each scattered, weighted, into the
+/// coarse rows of i's parents as soon as it is summed. A P never goes to memory. A_c is
+/// symmetric: only its upper triangle is accumulated, and each block below the diagonal is
+/// then the transpose of its mirror (half the scatter, and A_c exactly symmetric). So a
+/// coarse column left of every parent of the row is never needed, and the plan leaves it out.
 ///
 /// Both halves of a row's product are flat lists (the plan is made once per scene, the
-/// product every step): the gather walks one list of (block, accumulator, weight), not the
-/// row's blocks and then each column's parents, and the scatter one of (coarse slot,
-/// accumulator, weight). Same operations in the same order as the nested walk, so the same
-/// sums, in a fifth fewer instructions at 32 x 32 (docs/performance.md). A gather entry is
-/// one packed u32 and a weight a byte's index into the level's few distinct weights
-/// (bilinear P has three: 1, 1/2, 1/4), so the plan streams 4 bytes a gather, not 8: at 100k
-/// particles the setup is bound by memory, and 8-byte entries made it 10% slower there.
+/// product every step): the gather walks one list of (block, accumulator, weight), grouped by
+/// accumulator, not the row's blocks and then each column's parents, and the scatter one of
+/// (coarse slot, accumulator, weight); `runs` counts each accumulator's share of both. Each
+/// accumulator and each coarse block gets the adds of the nested walk in its order, so the
+/// same sums, in far fewer instructions (docs/performance.md). A gather entry is one packed
+/// u32 and a weight a byte's index into the level's few distinct weights (bilinear P has
+/// three: 1, 1/2, 1/4), so the plan streams 4 bytes a gather, not 8: at 100k particles the
+/// setup is bound by memory, and 8-byte entries made it 10% slower there. Every entry is
+/// checked once, when the plan is made, and `galerkin_row` reads without bounds checks.
 struct Transfer<T: Real> {
     /// The parents of fine node i are `parents[parent_start[i]..parent_start[i + 1]]`.
     parent_start: Vec<u32>,
@@ -197,8 +200,9 @@ struct Transfer<T: Real> {
     /// The distinct weights of P, which the gather and the scatter index.
     weights: Vec<T>,
     /// Row i's gather is `gather[gather_start[i]..gather_start[i + 1]]`: for each block of the
-    /// row and each parent of its column, in order, (the block's offset in the row, the local
-    /// accumulator, the parent's weight), packed by [`Gather`].
+    /// row and each parent of its column that is a kept accumulator, (the block's offset in
+    /// the row, the local accumulator, the parent's weight), packed by [`Gather`]; grouped by
+    /// accumulator, each group in the row's order.
     gather_start: Vec<u32>,
     gather: Vec<u32>,
     /// Row i's scatter is `scatter[scatter_start[i]..scatter_start[i + 1]]`: (coarse slot,
