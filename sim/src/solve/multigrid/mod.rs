@@ -245,8 +245,9 @@ struct Levels<T: Real> {
     levels: Vec<Level<T>>,
     dense: Vec<f64>,
     dense_n: usize,
-    /// Per level-0 row, whether it or a column of it has a filter, as of the last setup
-    /// (the other rows of level 0 are A's blocks converted, [`fill_row`]'s fast path).
+    /// Per level-0 row, whether it or a column of it has a filter, as of the last setup:
+    /// such a row takes `setup::fill_row`, every other one `setup::fill_free_row` (A's
+    /// blocks converted, no filter looked up).
     filtered: Vec<bool>,
     /// The two threads' counters of a split V-cycle.
     rendezvous: split::Rendezvous,
