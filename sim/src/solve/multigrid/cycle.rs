@@ -1,8 +1,29 @@
-//! A V-cycle, PCG's preconditioner application: on each level a forward block Gauss-Seidel
-//! sweep from zero fused with the residual, the restriction, the coarser level's cycle, the
-//! prolongation and a backward sweep; the dense bottom solved by forward and backward
-//! substitution. Forward and backward sweeps make the cycle a fixed symmetric operator,
-//! which CG needs.
+//! A V-cycle, PCG's preconditioner application. On each level: a symmetric block
+//! Gauss-Seidel smoothing from zero (a forward sweep, then a backward one) fused with the
+//! residual, the restriction, the coarser level's cycle, the prolongation, and a symmetric
+//! smoothing again (forward, then backward); the dense bottom solved by forward and backward
+//! substitution.
+//!
+//! Why this order: CG needs the cycle to be a fixed symmetric operator, so the smoothing after
+//! the coarse correction is the adjoint of the one before it: before, F then B; after, the
+//! adjoint of B (an F) then that of F (a B). Why symmetric sweeps on both sides, not one sweep each: two sweeps a side cut the
+//! CG iterations of a cloth step by about a third (cloth-100, tol 1e-2: 3.1 -> 2.2 a step at
+//! 100 x 100, 2.0 -> 1.3 at 32 x 32; docs/performance.md), and with the two sums below a
+//! level's smoothing reads its matrix three times a cycle, where one sweep a side read it
+//! twice.
+//!
+//! The two sums that make a second sweep cheap: a forward sweep keeps each row's
+//! t_i = b_i - sum_{j<i} A_ij x_j (lower neighbours new), so the backward sweep after it needs
+//! only the upper part, x_i = D_i^-1 (t_i - sum_{j>i} A_ij x_j). And after a forward sweep
+//! from zero and a backward one, b - A x is the lower part applied to the backward sweep's
+//! change d = x_backward - x_forward: r_i = -sum_{j<i} A_ij d_j (the backward row's upper sum
+//! and D x_i cancel against t_i). So the presmoothing reads each row's lower blocks for the
+//! forward sweep, its upper ones for the backward sweep and its lower ones again for the
+//! residual, the last `reach` rows behind the backward sweep, while they are in cache.
+//!
+//! Limit cases: a level of one row (no neighbours) gives x = D^-1 b and r = 0; the bottom
+//! (at most `BOTTOM_NODES` nodes) is solved exactly, so a two-level cycle's coarse correction
+//! is exact.
 
 use super::*;
 
@@ -77,34 +98,68 @@ impl<T: Real> Levels<T> {
                 xi.add_scaled(w, &cl.x[ic as usize]);
             }
         }
-        backward_gauss_seidel(f);
+        postsmooth(f);
     }
 }
 
-/// A forward block Gauss-Seidel sweep from x = 0, and the residual r = b - A x after it.
+/// The smoothing before the coarse correction: a forward block Gauss-Seidel sweep from
+/// x = 0, a backward sweep, and the residual r = b - A x after them.
 ///
-/// From a zero guess the sweep only needs the lower triangle (x_j = 0 for j > i when row i is
-/// updated), and then D x_i = s_i (the row's right-hand side), so the residual is just
-/// r_i = -sum_{j > i} A_ij x_j: the two together cost one pass over the matrix, not two.
-/// The residual of row i - reach is taken right after row i is swept (its x_j are all known
-/// then), while that row is still in cache: the matrix streams from memory once.
+/// From a zero guess the forward sweep needs only the lower triangle, and keeps
+/// t_i = b_i - sum_{j<i} A_ij x_j; the backward sweep needs only the upper one,
+/// x_i = D_i^-1 (t_i - sum_{j>i} A_ij x_j), and leaves in t_i the row's change d_i; the
+/// residual is then r_i = -sum_{j<i} A_ij d_j (the module's header). Row k's residual needs
+/// the changes of rows k - reach.. k - 1, so it is taken right after the backward sweep has
+/// done row k - reach, while those rows are still in cache.
 pub(super) fn presmooth_and_residual<T: Real>(f: &mut Level<T>) {
     let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
-    let (b, x, r) = (&f.b, &mut f.x, &mut f.r);
+    let (b, x, t, r) = (&f.b, &mut f.x, &mut f.t, &mut f.r);
     assert_sweepable(csr, a, x);
-    let lag = csr.reach;
-    for i in 0..f.n {
+    let n = f.n;
+    assert!(t.len() == n && r.len() == n && b.len() == n);
+    for i in 0..n {
         let (r0, d) = (csr.rows[i] as usize, csr.diag[i] as usize);
         // SAFETY (here and below): `assert_sweepable`.
         let s = unsafe { row_sub(b[i], a, &csr.index[r0..d], &csr.cols[r0..d], x) };
+        t[i] = s;
         x[i] = dinv[i].mul(&s);
-        if i >= lag {
-            r[i - lag] = unsafe { upper_residual(csr, a, i - lag, x) };
+    }
+    let lag = csr.reach;
+    for i in (0..n).rev() {
+        let s = unsafe { upper_sub(csr, a, i, t[i], x) };
+        let xi = dinv[i].mul(&s);
+        t[i] = V4(xi.0 - x[i].0);
+        x[i] = xi;
+        if i + lag < n {
+            r[i + lag] = unsafe { lower_residual(csr, a, i + lag, t) };
         }
     }
-    let tail = f.n.saturating_sub(lag);
-    for (i, ri) in r.iter_mut().enumerate().skip(tail) {
-        *ri = unsafe { upper_residual(csr, a, i, x) };
+    for (k, rk) in r.iter_mut().enumerate().take(lag.min(n)) {
+        *rk = unsafe { lower_residual(csr, a, k, t) };
+    }
+}
+
+/// The smoothing after the coarse correction, the adjoint of [`presmooth_and_residual`]'s: a
+/// forward block Gauss-Seidel sweep, x_i = D_i^-1 (b_i - sum_{j<i} A_ij x_j - sum_{j>i} A_ij
+/// x_j), keeping t_i = b_i - sum_{j<i} A_ij x_j, then a backward one from t over the upper
+/// triangle alone.
+pub(super) fn postsmooth<T: Real>(f: &mut Level<T>) {
+    let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
+    let (b, x, t) = (&f.b, &mut f.x, &mut f.t);
+    assert_sweepable(csr, a, x);
+    let n = f.n;
+    assert!(t.len() == n && b.len() == n);
+    for i in 0..n {
+        let (r0, d) = (csr.rows[i] as usize, csr.diag[i] as usize);
+        // SAFETY (here and below): `assert_sweepable`.
+        let s = unsafe { row_sub(b[i], a, &csr.index[r0..d], &csr.cols[r0..d], x) };
+        t[i] = s;
+        let s = unsafe { upper_sub(csr, a, i, s, x) };
+        x[i] = dinv[i].mul(&s);
+    }
+    for i in (0..n).rev() {
+        let s = unsafe { upper_sub(csr, a, i, t[i], x) };
+        x[i] = dinv[i].mul(&s);
     }
 }
 
@@ -147,39 +202,38 @@ pub(super) unsafe fn row_sub<T: Real>(
     s
 }
 
-/// -sum_{j > i} A_ij x_j: row i's residual after a forward sweep from zero.
+/// s - sum_{j > i} A_ij x_j: row i's upper part.
 ///
 /// # Safety
-/// As [`row_sub`]'s, for the level's `a` and `x`.
+/// As [`row_sub`]'s, for the level's `a` and a vector of its length.
 #[inline(always)]
-pub(super) unsafe fn upper_residual<T: Real>(
+pub(super) unsafe fn upper_sub<T: Real>(
     csr: &Csr,
     a: &[Block<T>],
     i: usize,
+    s: V4<T>,
     x: &[V4<T>],
 ) -> V4<T> {
     let (d, r1) = (csr.diag[i] as usize + 1, csr.rows[i + 1] as usize);
     // SAFETY: the caller's.
-    unsafe { row_sub(V4::default(), a, &csr.index[d..r1], &csr.cols[d..r1], x) }
+    unsafe { row_sub(s, a, &csr.index[d..r1], &csr.cols[d..r1], x) }
 }
 
-/// A backward block Gauss-Seidel sweep, x_i = D_i^-1 (b_i - sum_{j != i} A_ij x_j) for i from
-/// last to first.
-pub(super) fn backward_gauss_seidel<T: Real>(f: &mut Level<T>) {
-    let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
-    let (b, x) = (&f.b, &mut f.x);
-    assert_sweepable(csr, a, x);
-    for i in (0..f.n).rev() {
-        let (r0, d, r1) = (
-            csr.rows[i] as usize,
-            csr.diag[i] as usize,
-            csr.rows[i + 1] as usize,
-        );
-        // SAFETY (both): `assert_sweepable`.
-        let s = unsafe { row_sub(b[i], a, &csr.index[r0..d], &csr.cols[r0..d], x) };
-        let s = unsafe { row_sub(s, a, &csr.index[d + 1..r1], &csr.cols[d + 1..r1], x) };
-        x[i] = dinv[i].mul(&s);
-    }
+/// -sum_{j < i} A_ij d_j: row i's residual after the presmoothing, from the backward sweep's
+/// changes d.
+///
+/// # Safety
+/// As [`row_sub`]'s, for the level's `a` and a vector of its length.
+#[inline(always)]
+pub(super) unsafe fn lower_residual<T: Real>(
+    csr: &Csr,
+    a: &[Block<T>],
+    i: usize,
+    d: &[V4<T>],
+) -> V4<T> {
+    let (r0, di) = (csr.rows[i] as usize, csr.diag[i] as usize);
+    // SAFETY: the caller's.
+    unsafe { row_sub(V4::default(), a, &csr.index[r0..di], &csr.cols[r0..di], d) }
 }
 
 /// The bottom's solve: forward and backward substitution with the dense factor `d` (n x n,

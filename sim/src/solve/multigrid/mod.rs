@@ -6,8 +6,9 @@
 //! bilinear prolongation P (scalar weights times I3) and Galerkin coarse operators
 //! A_c = P^T A_f P. Level 0 is a copy of the filtered system A_f = S A S + (I - S), so pins
 //! and other constraints are seen by every level and no sweep needs to filter. Smoothing is
-//! one symmetric block Gauss-Seidel sweep (forward before, fused with the residual; backward
-//! after); the bottom level is solved by a dense Cholesky. With a zero initial guess this
+//! a symmetric block Gauss-Seidel sweep on each side of the coarse correction (a forward and
+//! a backward sweep before, fused with the residual; the same after), three passes over a
+//! level's blocks a cycle (cycle.rs); the bottom level is solved by a dense Cholesky. With a zero initial guess this
 //! V-cycle is a fixed symmetric positive definite operator, which CG needs.
 //!
 //! The hierarchy is kept in f32 while the system is mild enough (the diagonal at most
@@ -232,6 +233,9 @@ struct Level<T: Real> {
     x: Vec<V4<T>>,
     b: Vec<V4<T>>,
     r: Vec<V4<T>>,
+    /// A smoothing's forward sums b_i - sum_{j<i} A_ij x_j, then the presmoothing's changes
+    /// (cycle.rs).
+    t: Vec<V4<T>>,
     down: Option<Transfer<T>>,
     /// The level's grid: (nx, ny, offset of node (0, 0)).
     grid: (usize, usize, usize),
@@ -680,6 +684,86 @@ mod tests {
                 check::<f64>(nx, ny, offset, min_width);
                 check::<Any64>(nx, ny, offset, min_width);
             }
+        }
+    }
+
+    /// The V-cycle is the fixed symmetric positive operator M that CG needs:
+    /// <M r1, r2> = <r1, M r2> to the precision's rounding and <M r, r> > 0, in every
+    /// precision, with pins. (With the smoothing after the coarse correction in the order of
+    /// the one before it, B then F, the two products differ by 1e-3 of their scale: tried.)
+    /// And as an iteration x += M (b - A x) it converges, by at least 3x a cycle on these
+    /// grids (one sweep a side, the cycle before symmetric smoothing, fell to 2.6x on the
+    /// third cycle at 32 x 32).
+    #[test]
+    fn the_cycle_is_a_symmetric_positive_operator_that_converges() {
+        fn check<T: Real>(nx: usize, ny: usize, asymmetry: f64) {
+            let n = nx * ny;
+            let pairs = grid_pairs(nx, ny, true);
+            let mut a = BlockMatrix::from_couplings(n, &pairs);
+            a.reset_to_mass(&vec![0.5; n]);
+            for (k, &(i, j)) in pairs.iter().enumerate() {
+                let t = k as f64 * 0.37;
+                let u = Vec3::new(t.cos(), t.sin(), 0.3).normalize();
+                let b = Mat3::identity() * 20.0 + u * u.transpose() * (100.0 + 50.0 * t.sin());
+                a.add_pair(&a.pair_slots(i, j), &Sym3::of(&b));
+            }
+            let c = Constraints::new(n, &[(0, Constraint::Pin), (n - 1, Constraint::Pin)]);
+            let grid = GridHint { nx, ny, offset: 0 };
+            let mut l = Levels::<T>::new(&a, grid).unwrap().expect("a hierarchy");
+            l.setup(&a, &c, &vec![0.5; n]);
+            let vector = |seed: f64| -> Vec<Vec3> {
+                let mut r: Vec<Vec3> = (0..n)
+                    .map(|i| {
+                        let t = i as f64 + seed;
+                        Vec3::new((0.7 * t).sin(), (1.3 * t).cos(), (0.1 * t).sin() - 0.2)
+                    })
+                    .collect();
+                c.filter(&mut r);
+                r
+            };
+            let dot = |p: &[Vec3], q: &[Vec3]| p.iter().zip(q).map(|(x, y)| x.dot(y)).sum::<f64>();
+            let norm = |p: &[Vec3]| dot(p, p).sqrt();
+            let (r1, r2) = (vector(0.0), vector(5.5));
+            let (mut z1, mut z2) = (vec![Vec3::zeros(); n], vec![Vec3::zeros(); n]);
+            l.apply(&r1, &mut z1);
+            l.apply(&r2, &mut z2);
+            let (p, q) = (dot(&z1, &r2), dot(&r1, &z2));
+            let scale = norm(&z1) * norm(&r2);
+            assert!(
+                (p - q).abs() <= asymmetry * scale,
+                "{nx} x {ny}: <M r1, r2> = {p}, <r1, M r2> = {q}, scale {scale}"
+            );
+            assert!(dot(&z1, &r1) > 0.0 && dot(&z2, &r2) > 0.0);
+            // x += M (b - A x), from zero: the residual falls by 3x a cycle or more.
+            let b = r1;
+            let (mut x, mut r, mut z, mut ax) = (
+                vec![Vec3::zeros(); n],
+                b.clone(),
+                vec![Vec3::zeros(); n],
+                vec![Vec3::zeros(); n],
+            );
+            for cycle in 0..4 {
+                let before = norm(&r);
+                l.apply(&r, &mut z);
+                for (xi, zi) in x.iter_mut().zip(&z) {
+                    *xi += zi;
+                }
+                a.mul(&x, &mut ax);
+                for ((ri, bi), ai) in r.iter_mut().zip(&b).zip(&ax) {
+                    *ri = bi - ai;
+                }
+                c.filter(&mut r);
+                assert!(
+                    norm(&r) * 3.0 <= before,
+                    "{nx} x {ny}, cycle {cycle}: residual {before} -> {}",
+                    norm(&r)
+                );
+            }
+        }
+        for (nx, ny) in [(17, 13), (32, 32)] {
+            check::<f32>(nx, ny, 1e-5);
+            check::<f64>(nx, ny, 1e-12);
+            check::<Any64>(nx, ny, 1e-12);
         }
     }
 

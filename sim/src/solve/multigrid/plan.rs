@@ -145,6 +145,7 @@ impl<T: Real> Levels<T> {
                 x: zeros()?,
                 b: zeros()?,
                 r: zeros()?,
+                t: zeros()?,
                 csr,
                 down: None,
             };
@@ -211,13 +212,16 @@ impl<T: Real> Levels<T> {
                 // The bottom: forward and backward substitution read the dense factor's
                 // lower triangle once each.
                 None => self.dense_n * self.dense_n * 8 + 2 * l.n * v4,
-                // Two sweeps over the blocks, their columns and the inverse diagonal; the
-                // rows; b, x and r (x written twice, read by both sweeps); restriction and
-                // prolongation read the parents and the vectors on both levels.
+                // The smoothings (cycle.rs) read the blocks and their columns three times
+                // (before: the lower slots, the upper ones, the lower ones again for the
+                // residual; after: whole rows, then the upper slots), the inverse diagonal
+                // and the rows four times (a sweep each); b, x, t and r 16 times (reads and
+                // writes); restriction and prolongation read the parents and the vectors on
+                // both levels.
                 Some(t) => {
-                    let sweeps =
-                        2 * (l.csr.cols.len() * (4 + 4) + l.a.len() * block + l.n * (block + 8));
-                    let vectors = 8 * l.n * v4;
+                    let sweeps = 3 * (l.csr.cols.len() * (4 + 4) + l.a.len() * block)
+                        + 4 * l.n * (block + 8);
+                    let vectors = 16 * l.n * v4;
                     let transfer =
                         2 * (t.parents.len() * size_of::<(u32, T)>() + l.n * (4 + 2 * v4));
                     sweeps + vectors + transfer

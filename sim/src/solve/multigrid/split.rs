@@ -1,16 +1,17 @@
 //! Two threads in one V-cycle (`solver.threads = 2`), computing the one-thread cycle's bits.
 //!
-//! Why the bits are the same. A forward block Gauss-Seidel sweep from zero sets
-//! x_i = D_i^-1 (b_i - sum_{j<i} A_ij x_j), each sum in the row's column order: row i reads
-//! its lower neighbours' new values and nothing else, so any order of the rows that puts
-//! every row after its lower neighbours computes the same values to the bit. The backward
-//! sweep, x_i = D_i^-1 (b_i - sum_{j<i} A_ij x_j - sum_{j>i} A_ij x_j), reads its upper
-//! neighbours' new values and its lower neighbours' old ones: every row after its upper
-//! neighbours (a lower neighbour, which waits for this row, is then still old when it is
-//! read). The residual after the forward sweep, r_i = -sum_{j>i} A_ij x_j, needs the upper
-//! neighbours' new values. Restriction sums each coarse b over its fine rows in their
-//! order, prolongation adds each fine x's parents in theirs: each row summed by one thread,
-//! in that order, gives the one-thread sums.
+//! Why the bits are the same. Each row of a sweep is computed from its own sums in its row's
+//! column order (cycle.rs); only which values of x it reads matters. A forward block
+//! Gauss-Seidel row reads its lower neighbours' new values and its upper neighbours' values
+//! from before the sweep; a backward row its upper neighbours' new values (from the forward
+//! sum t, cycle.rs, it reads nothing else). So any order of the rows in which every row comes
+//! after its lower neighbours computes a forward sweep's values to the bit: an upper neighbour
+//! of row i waits for row i, so it is still old when row i reads it. Likewise any order that
+//! puts every row after its upper neighbours computes a backward sweep's. The presmoothing's
+//! residual reads the backward sweep's changes of a row's lower neighbours, all done once the
+//! sweep is. Restriction sums each coarse b over its fine rows in their order, prolongation
+//! adds each fine x's parents in theirs: each row summed by one thread, in that order, gives
+//! the one-thread sums.
 //!
 //! How the rows are shared. On each level thread 1 owns the right half of every grid row
 //! (columns nx/2 and up) and thread 0 the rest. Each thread sweeps its rows in the
@@ -19,8 +20,9 @@
 //! only after a row the other waits for, and at the end of a sweep, so the two cores share a
 //! cache line a few times per grid row, not per node. On a grid this is a wavefront: thread
 //! 1 sweeps the right half of row r while thread 0 sweeps the left half of row r + 1, and
-//! the handoffs are the nodes at the middle column. Between a level's sweeps and its
-//! transfers both threads meet (a two-thread barrier); the dense bottom is thread 0's.
+//! the handoffs are the nodes at the middle column. Between a level's sweeps, before its
+//! residual and around its transfers both threads meet (a two-thread barrier); the dense
+//! bottom is thread 0's.
 //!
 //! What it buys, and where: the handoffs cost about 150 ns each way on this kind of machine
 //! (`cargo bench -p keel-sim --bench cores`), twice per grid row, so a level gains only where
@@ -60,10 +62,6 @@ struct Share {
     fwd_wait: Vec<u32>,
     /// Forward sweep: publish the count after this row (the other thread waits for it).
     fwd_signal: Vec<bool>,
-    /// The residual of row p needs this many of the own rows swept, and `res_wait[p]` of the
-    /// other's.
-    res_own: Vec<u32>,
-    res_wait: Vec<u32>,
     /// Backward sweep, per row in backward order (`rows` reversed): the other's rows needed.
     bwd_wait: Vec<u32>,
     bwd_signal: Vec<bool>,
@@ -145,8 +143,6 @@ fn shares(csr: &Csr, owner: &[u8]) -> Result<[Share; 2], String> {
             rows: Vec::new(),
             fwd_wait: try_filled(len[t], 0, what)?,
             fwd_signal: try_filled(len[t], false, what)?,
-            res_own: try_filled(len[t], 0, what)?,
-            res_wait: try_filled(len[t], 0, what)?,
             bwd_wait: try_filled(len[t], 0, what)?,
             bwd_signal: try_filled(len[t], false, what)?,
         })
@@ -156,25 +152,22 @@ fn shares(csr: &Csr, owner: &[u8]) -> Result<[Share; 2], String> {
         let o = 1 - t;
         for (p, &i) in rows[t].iter().enumerate() {
             let i = i as usize;
-            let (mut fwd, mut res_own, mut res, mut bwd) = (0u32, p as u32 + 1, 0u32, 0u32);
+            let (mut fwd, mut bwd) = (0u32, 0u32);
             for k in csr.row(i) {
                 let j = csr.cols[k] as usize;
-                let theirs = owner[j] as usize != t;
-                if j < i && theirs {
+                if owner[j] as usize == t {
+                    continue;
+                }
+                if j < i {
                     fwd = fwd.max(pos[j] + 1);
-                } else if j > i && theirs {
-                    res = res.max(pos[j] + 1);
+                } else if j > i {
                     // The other sweeps backward: its row j comes at len - 1 - pos[j].
                     bwd = bwd.max(len[o] as u32 - pos[j]);
-                } else if j > i {
-                    res_own = res_own.max(pos[j] + 1);
                 }
             }
             share[t].fwd_wait[p] = fwd;
-            share[t].res_own[p] = res_own;
-            share[t].res_wait[p] = res;
             share[t].bwd_wait[len[t] - 1 - p] = bwd;
-            for (need, forward) in [(fwd, true), (res, true), (bwd, false)] {
+            for (need, forward) in [(fwd, true), (bwd, false)] {
                 if need > 0 {
                     let q = need as usize - 1;
                     let signal = if forward {
@@ -236,6 +229,7 @@ pub struct Vecs<T: Real> {
     pub x: *mut V4<T>,
     pub b: *mut V4<T>,
     pub r: *mut V4<T>,
+    pub t: *mut V4<T>,
 }
 
 impl<T: Real> Vecs<T> {
@@ -244,6 +238,7 @@ impl<T: Real> Vecs<T> {
             x: l.x.as_mut_ptr(),
             b: l.b.as_mut_ptr(),
             r: l.r.as_mut_ptr(),
+            t: l.t.as_mut_ptr(),
         }
     }
 
@@ -252,6 +247,7 @@ impl<T: Real> Vecs<T> {
             x: std::ptr::null_mut(),
             b: std::ptr::null_mut(),
             r: std::ptr::null_mut(),
+            t: std::ptr::null_mut(),
         }
     }
 }
@@ -308,15 +304,6 @@ impl Me<'_> {
                 spin_loop();
             }
         }
-    }
-
-    /// Whether the other thread's count has reached `target` (one look, no wait).
-    #[inline(always)]
-    fn reached(&mut self, target: u64) -> bool {
-        if self.seen < target {
-            self.seen = self.rv.done[1 - self.me].0.load(Ordering::Acquire);
-        }
-        self.seen >= target
     }
 
     #[inline(always)]
@@ -436,7 +423,7 @@ impl<T: Real> Cycle<'_, T> {
                 }
             }
             m.meet();
-            self.backward(&mut m, l);
+            self.postsmooth(&mut m, l);
             m.meet();
         }
         for &i in &split(0).share[me].rows {
@@ -455,67 +442,93 @@ impl<T: Real> Cycle<'_, T> {
         (f, v, sh, mine, theirs)
     }
 
+    /// cycle.rs's `presmooth_and_residual`: the forward sweep from zero (keeping the sums t),
+    /// the backward sweep over the upper blocks (leaving the changes in t), and, once both
+    /// threads are done, the residual of this thread's rows from their lower neighbours'
+    /// changes.
     fn presmooth_and_residual(&self, m: &mut Me, l: usize) {
-        let (f, v, sh, mine, theirs) = self.sweep(m, l);
-        let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
-        let residual = |q: usize| {
-            let i = sh.rows[q] as usize;
-            let (d, r1) = (csr.diag[i] as usize + 1, csr.rows[i + 1] as usize);
-            // SAFETY: row i's upper neighbours are swept (its waits) and row i is ours.
-            unsafe {
-                *v.r.add(i) = row_sub(V4::default(), a, &csr.index[d..r1], &csr.cols[d..r1], v.x)
-            };
-        };
-        let mut q = 0;
-        for (p, &i) in sh.rows.iter().enumerate() {
+        self.forward(m, l, false);
+        m.meet();
+        self.backward(m, l, true);
+        m.meet();
+        let (f, v) = (&self.levels[l], self.vecs[l]);
+        let (csr, a) = (&f.csr, &f.a);
+        let split = f.split.as_ref().expect("planned");
+        for &i in &split.share[m.me].rows {
             let i = i as usize;
-            m.wait(theirs + sh.fwd_wait[p] as u64);
             let (r0, d) = (csr.rows[i] as usize, csr.diag[i] as usize);
-            // SAFETY: the lower neighbours are swept (the wait), row i is ours.
+            // SAFETY: every change is written (the barrier), row i is ours.
             unsafe {
-                let s = row_sub(*v.b.add(i), a, &csr.index[r0..d], &csr.cols[r0..d], v.x);
-                *v.x.add(i) = dinv[i].mul(&s);
-            }
-            if sh.fwd_signal[p] {
-                m.publish(mine + p as u64 + 1);
-            }
-            // The residuals of the rows whose upper neighbours are all swept, looked for every
-            // 32 rows: a look at the other's count after each row cost a cache miss a row
-            // while the other thread was publishing.
-            while p % 32 == 31
-                && q <= p
-                && sh.res_own[q] as usize <= p + 1
-                && m.reached(theirs + sh.res_wait[q] as u64)
-            {
-                residual(q);
-                q += 1;
-            }
-        }
-        m.publish(mine + sh.rows.len() as u64);
-        while q < sh.rows.len() {
-            m.wait(theirs + sh.res_wait[q] as u64);
-            residual(q);
-            q += 1;
+                *v.r.add(i) = row_sub(V4::default(), a, &csr.index[r0..d], &csr.cols[r0..d], v.t)
+            };
         }
     }
 
-    fn backward(&self, m: &mut Me, l: usize) {
+    /// cycle.rs's `postsmooth`: a forward sweep over whole rows (keeping the sums t), then the
+    /// backward sweep over the upper blocks.
+    fn postsmooth(&self, m: &mut Me, l: usize) {
+        self.forward(m, l, true);
+        m.meet();
+        self.backward(m, l, false);
+    }
+
+    /// A forward sweep of this thread's rows: t_i = b_i - sum_{j<i} A_ij x_j, then x_i =
+    /// D_i^-1 t_i from zero (`whole` false: the upper neighbours are zero) or
+    /// D_i^-1 (t_i - sum_{j>i} A_ij x_j).
+    fn forward(&self, m: &mut Me, l: usize, whole: bool) {
         let (f, v, sh, mine, theirs) = self.sweep(m, l);
         let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
-        for (p, &i) in sh.rows.iter().rev().enumerate() {
+        for (p, &i) in sh.rows.iter().enumerate() {
             let i = i as usize;
-            m.wait(theirs + sh.bwd_wait[p] as u64);
+            m.wait(theirs + sh.fwd_wait[p] as u64);
             let (r0, d, r1) = (
                 csr.rows[i] as usize,
                 csr.diag[i] as usize,
                 csr.rows[i + 1] as usize,
             );
-            // SAFETY: the upper neighbours are swept (the wait), the lower ones wait for this
+            // SAFETY: the lower neighbours are swept (the wait), the upper ones wait for this
             // row, row i is ours.
             unsafe {
                 let s = row_sub(*v.b.add(i), a, &csr.index[r0..d], &csr.cols[r0..d], v.x);
-                let s = row_sub(s, a, &csr.index[d + 1..r1], &csr.cols[d + 1..r1], v.x);
+                *v.t.add(i) = s;
+                let s = if whole {
+                    row_sub(s, a, &csr.index[d + 1..r1], &csr.cols[d + 1..r1], v.x)
+                } else {
+                    s
+                };
                 *v.x.add(i) = dinv[i].mul(&s);
+            }
+            if sh.fwd_signal[p] {
+                m.publish(mine + p as u64 + 1);
+            }
+        }
+        m.publish(mine + sh.rows.len() as u64);
+    }
+
+    /// A backward sweep of this thread's rows after a forward one: x_i = D_i^-1 (t_i -
+    /// sum_{j>i} A_ij x_j), leaving in t_i the row's change when `changes`.
+    fn backward(&self, m: &mut Me, l: usize, changes: bool) {
+        let (f, v, sh, mine, theirs) = self.sweep(m, l);
+        let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
+        for (p, &i) in sh.rows.iter().rev().enumerate() {
+            let i = i as usize;
+            m.wait(theirs + sh.bwd_wait[p] as u64);
+            let (d, r1) = (csr.diag[i] as usize, csr.rows[i + 1] as usize);
+            // SAFETY: the upper neighbours are swept (the wait), the lower ones wait for this
+            // row, row i is ours.
+            unsafe {
+                let s = row_sub(
+                    *v.t.add(i),
+                    a,
+                    &csr.index[d + 1..r1],
+                    &csr.cols[d + 1..r1],
+                    v.x,
+                );
+                let xi = dinv[i].mul(&s);
+                if changes {
+                    *v.t.add(i) = V4(xi.0 - (*v.x.add(i)).0);
+                }
+                *v.x.add(i) = xi;
             }
             if sh.bwd_signal[p] {
                 m.publish(mine + p as u64 + 1);
