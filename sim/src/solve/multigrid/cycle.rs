@@ -6,8 +6,8 @@
 //!
 //! Why this order: CG needs the cycle to be a fixed symmetric operator, so the smoothing after
 //! the coarse correction is the adjoint of the one before it: before, F then B; after, the
-//! adjoint of B (an F) then that of F (a B). Why symmetric sweeps on both sides, not one sweep each: two sweeps a side cut the
-//! CG iterations of a cloth step by about a third (cloth-100, tol 1e-2: 3.1 -> 2.2 a step at
+//! adjoint of B (an F) then that of F (a B). Why two sweeps a side, not one: they cut the CG
+//! iterations of a cloth step by about a third (cloth-100, tol 1e-2: 3.1 -> 2.2 a step at
 //! 100 x 100, 2.0 -> 1.3 at 32 x 32; docs/performance.md), and with the two sums below a
 //! level's smoothing reads its matrix three times a cycle, where one sweep a side read it
 //! twice.
@@ -115,7 +115,8 @@ pub(super) fn presmooth_and_residual<T: Real>(f: &mut Level<T>) {
     let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
     let (b, x, t, r) = (&f.b, &mut f.x, &mut f.t, &mut f.r);
     assert_sweepable(csr, a, x);
-    let n = f.n;
+    // With t as long as x, the residual's unchecked reads of t are in bounds too.
+    let n = x.len();
     assert!(t.len() == n && r.len() == n && b.len() == n);
     for i in 0..n {
         let (r0, d) = (csr.rows[i] as usize, csr.diag[i] as usize);
@@ -147,7 +148,7 @@ pub(super) fn postsmooth<T: Real>(f: &mut Level<T>) {
     let (csr, a, dinv) = (&f.csr, &f.a, &f.dinv);
     let (b, x, t) = (&f.b, &mut f.x, &mut f.t);
     assert_sweepable(csr, a, x);
-    let n = f.n;
+    let n = x.len();
     assert!(t.len() == n && b.len() == n);
     for i in 0..n {
         let (r0, d) = (csr.rows[i] as usize, csr.diag[i] as usize);
