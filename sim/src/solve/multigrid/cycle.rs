@@ -118,10 +118,14 @@ pub(super) fn presmooth_and_residual<T: Real>(f: &mut Level<T>) {
     // With t as long as x, the residual's unchecked reads of t are in bounds too.
     let n = x.len();
     assert!(t.len() == n && r.len() == n && b.len() == n);
+    assert_rows(csr, dinv.len(), n);
     for i in 0..n {
         let (r0, d) = (csr.rows[i] as usize, csr.diag[i] as usize);
         // SAFETY (here and below): `assert_sweepable`.
-        let s = unsafe { row_sub(b[i], a, &csr.index[r0..d], &csr.cols[r0..d], x) };
+        let s = unsafe {
+            let (index, cols) = slots(csr, r0, d);
+            row_sub(b[i], a, index, cols, x)
+        };
         t[i] = s;
         x[i] = dinv[i].mul(&s);
     }
@@ -150,10 +154,14 @@ pub(super) fn postsmooth<T: Real>(f: &mut Level<T>) {
     assert_sweepable(csr, a, x);
     let n = x.len();
     assert!(t.len() == n && b.len() == n);
+    assert_rows(csr, dinv.len(), n);
     for i in 0..n {
         let (r0, d) = (csr.rows[i] as usize, csr.diag[i] as usize);
         // SAFETY (here and below): `assert_sweepable`.
-        let s = unsafe { row_sub(b[i], a, &csr.index[r0..d], &csr.cols[r0..d], x) };
+        let s = unsafe {
+            let (index, cols) = slots(csr, r0, d);
+            row_sub(b[i], a, index, cols, x)
+        };
         t[i] = s;
         let s = unsafe { upper_sub(csr, a, i, s, x) };
         x[i] = dinv[i].mul(&s);
@@ -172,6 +180,17 @@ fn assert_sweepable<T: Real>(csr: &Csr, a: &[Block<T>], x: &[V4<T>]) {
     assert!(
         a.len() == csr.stored && x.len() == csr.diag.len(),
         "a sweep over blocks or a vector its level's structure was not made for"
+    );
+}
+
+/// That the level's row starts, diagonal slots and inverse diagonal blocks are one a row
+/// (`rows` one more): stated once, so that the compiler drops the per-row bounds checks of
+/// the sweeps' loops over 0..n (the same arithmetic, so the same bits).
+#[inline(always)]
+fn assert_rows(csr: &Csr, dinv: usize, n: usize) {
+    assert!(
+        csr.rows.len() == n + 1 && csr.diag.len() == n && dinv == n,
+        "a level's rows, diagonal slots and inverse diagonal of other lengths than its nodes"
     );
 }
 
@@ -203,6 +222,22 @@ pub(super) unsafe fn row_sub<T: Real>(
     s
 }
 
+/// Slots lo..hi of the level's block indices and columns, unchecked.
+///
+/// # Safety
+/// lo <= hi <= the slot count: for lo and hi among row i's start, diagonal slot (and the one
+/// after it) and end, which `Csr::of` checked are ascending within the slots.
+#[inline(always)]
+unsafe fn slots(csr: &Csr, lo: usize, hi: usize) -> (&[u32], &[u32]) {
+    // SAFETY: the caller's; `Csr::of` checked that index is as long as cols.
+    unsafe {
+        (
+            csr.index.get_unchecked(lo..hi),
+            csr.cols.get_unchecked(lo..hi),
+        )
+    }
+}
+
 /// s - sum_{j > i} A_ij x_j: row i's upper part.
 ///
 /// # Safety
@@ -217,7 +252,10 @@ pub(super) unsafe fn upper_sub<T: Real>(
 ) -> V4<T> {
     let (d, r1) = (csr.diag[i] as usize + 1, csr.rows[i + 1] as usize);
     // SAFETY: the caller's.
-    unsafe { row_sub(s, a, &csr.index[d..r1], &csr.cols[d..r1], x) }
+    unsafe {
+        let (index, cols) = slots(csr, d, r1);
+        row_sub(s, a, index, cols, x)
+    }
 }
 
 /// -sum_{j < i} A_ij d_j: row i's residual after the presmoothing, from the backward sweep's
@@ -234,7 +272,10 @@ pub(super) unsafe fn lower_residual<T: Real>(
 ) -> V4<T> {
     let (r0, di) = (csr.rows[i] as usize, csr.diag[i] as usize);
     // SAFETY: the caller's.
-    unsafe { row_sub(V4::default(), a, &csr.index[r0..di], &csr.cols[r0..di], d) }
+    unsafe {
+        let (index, cols) = slots(csr, r0, di);
+        row_sub(V4::default(), a, index, cols, d)
+    }
 }
 
 /// The bottom's solve: forward and backward substitution with the dense factor `d` (n x n,

@@ -51,12 +51,22 @@ impl Csr {
             index.extend(0..m.cols().len() as u32);
             m.cols().len()
         };
-        // Every index and column in range, checked once here: a structure that is not fails
-        // when the hierarchy is built, not in a sweep.
+        // Every index and column in range, and every row's slots (rows ascending to the last
+        // slot, each diagonal slot inside its row), checked once here: a structure that is
+        // not fails when the hierarchy is built, not in a sweep, and the sweeps read their
+        // rows' slots unchecked (cycle.rs, `slots`).
         assert!(
             index.iter().all(|&k| (k as usize) < stored)
                 && cols.iter().all(|&j| (j as usize) < m.dim()),
             "a multigrid level's structure indexes outside its blocks or nodes"
+        );
+        assert!(
+            index.len() == cols.len()
+                && rows.len() == m.dim() + 1
+                && rows.last().is_some_and(|&e| e as usize == cols.len())
+                && rows.windows(2).all(|w| w[0] <= w[1])
+                && (0..m.dim()).all(|i| rows[i] <= diag[i] && diag[i] < rows[i + 1]),
+            "a multigrid level's rows are not ascending slot ranges around their diagonal"
         );
         Ok(Csr {
             rows,
