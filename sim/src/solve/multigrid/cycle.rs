@@ -120,12 +120,8 @@ pub(super) fn presmooth_and_residual<T: Real>(f: &mut Level<T>) {
     assert!(t.len() == n && r.len() == n && b.len() == n);
     assert_rows(csr, dinv.len(), n);
     for i in 0..n {
-        let (r0, d) = (csr.rows[i] as usize, csr.diag[i] as usize);
         // SAFETY (here and below): `assert_sweepable`.
-        let s = unsafe {
-            let (index, cols) = slots(csr, r0, d);
-            row_sub(b[i], a, index, cols, x)
-        };
+        let s = unsafe { lower_sub(csr, a, i, b[i], x) };
         t[i] = s;
         x[i] = dinv[i].mul(&s);
     }
@@ -136,11 +132,11 @@ pub(super) fn presmooth_and_residual<T: Real>(f: &mut Level<T>) {
         t[i] = V4(xi.0 - x[i].0);
         x[i] = xi;
         if i + lag < n {
-            r[i + lag] = unsafe { lower_residual(csr, a, i + lag, t) };
+            r[i + lag] = unsafe { lower_sub(csr, a, i + lag, V4::default(), t) };
         }
     }
     for (k, rk) in r.iter_mut().enumerate().take(lag.min(n)) {
-        *rk = unsafe { lower_residual(csr, a, k, t) };
+        *rk = unsafe { lower_sub(csr, a, k, V4::default(), t) };
     }
 }
 
@@ -156,12 +152,8 @@ pub(super) fn postsmooth<T: Real>(f: &mut Level<T>) {
     assert!(t.len() == n && b.len() == n);
     assert_rows(csr, dinv.len(), n);
     for i in 0..n {
-        let (r0, d) = (csr.rows[i] as usize, csr.diag[i] as usize);
         // SAFETY (here and below): `assert_sweepable`.
-        let s = unsafe {
-            let (index, cols) = slots(csr, r0, d);
-            row_sub(b[i], a, index, cols, x)
-        };
+        let s = unsafe { lower_sub(csr, a, i, b[i], x) };
         t[i] = s;
         let s = unsafe { upper_sub(csr, a, i, s, x) };
         x[i] = dinv[i].mul(&s);
@@ -258,23 +250,24 @@ pub(super) unsafe fn upper_sub<T: Real>(
     }
 }
 
-/// -sum_{j < i} A_ij d_j: row i's residual after the presmoothing, from the backward sweep's
-/// changes d.
+/// s - sum_{j < i} A_ij x_j: row i's lower part (from s = 0 over the backward sweep's changes
+/// d, the presmoothing's residual).
 ///
 /// # Safety
 /// As [`row_sub`]'s, for the level's `a` and a vector of its length.
 #[inline(always)]
-pub(super) unsafe fn lower_residual<T: Real>(
+pub(super) unsafe fn lower_sub<T: Real>(
     csr: &Csr,
     a: &[Block<T>],
     i: usize,
-    d: &[V4<T>],
+    s: V4<T>,
+    x: &[V4<T>],
 ) -> V4<T> {
-    let (r0, di) = (csr.rows[i] as usize, csr.diag[i] as usize);
+    let (r0, d) = (csr.rows[i] as usize, csr.diag[i] as usize);
     // SAFETY: the caller's.
     unsafe {
-        let (index, cols) = slots(csr, r0, di);
-        row_sub(V4::default(), a, index, cols, d)
+        let (index, cols) = slots(csr, r0, d);
+        row_sub(s, a, index, cols, x)
     }
 }
 
