@@ -166,7 +166,7 @@ impl Pcg {
             };
         }
         if let Some(mg) = self.multigrid.as_mut() {
-            mg.setup(a, c);
+            mg.setup(a, c, self.helper.as_mut());
         }
         if self.preconditioner == Preconditioner::BlockJacobi {
             // On a constrained particle invert S A_ii S + (I - S): the block as the filtered

@@ -242,6 +242,8 @@ struct Level<T: Real> {
     /// The level's rows shared between two threads for the V-cycle (`split.rs`), once
     /// planned.
     split: Option<split::LevelSplit<T>>,
+    /// The level's setup shared between two threads (setup.rs), once planned.
+    setup_split: Option<setup::SetupSplit>,
 }
 
 /// The levels in one precision, and the bottom's dense factor (3m x 3m, row-major).
@@ -304,9 +306,11 @@ impl Multigrid {
         }))
     }
 
-    /// Plans the V-cycles for two threads ([`Multigrid::apply`] with a helper): the rows of
-    /// each level at least [`split::MIN_WIDTH`] nodes wide shared between them (`split.rs`);
-    /// the cycle is the same bits. Allocates; an error names what could not be had (the
+    /// Plans the V-cycles and the setups for two threads ([`Multigrid::apply`] and
+    /// [`Multigrid::setup`] with a helper): the rows of each level at least
+    /// [`split::MIN_WIDTH`] nodes wide shared between them in a cycle (`split.rs`), and each
+    /// level of at least [`setup::SPLIT_ROWS`] rows shared in the setup (setup.rs); the
+    /// results are the same bits. Allocates; an error names what could not be had (the
     /// cycles then stay on one thread).
     pub fn split_cycles(&mut self) -> Result<(), String> {
         self.split_cycles_from(split::MIN_WIDTH)
@@ -319,6 +323,11 @@ impl Multigrid {
             Hierarchy::Single(h) => split::plan(&mut h.levels, min_width)?,
             Hierarchy::Double(h) => split::plan(&mut h.levels, min_width)?,
             Hierarchy::DoubleAny(h) => split::plan(&mut h.levels, min_width)?,
+        }
+        match &mut self.hierarchy {
+            Hierarchy::Single(h) => setup::plan_split(&mut h.levels, setup::SPLIT_ROWS)?,
+            Hierarchy::Double(h) => setup::plan_split(&mut h.levels, setup::SPLIT_ROWS)?,
+            Hierarchy::DoubleAny(h) => setup::plan_split(&mut h.levels, setup::SPLIT_ROWS)?,
         }
         self.split_width = Some(min_width);
         Ok(())
@@ -373,29 +382,30 @@ impl Multigrid {
     }
 
     /// Per step: the filtered copy of A, Galerkin products down the hierarchy, smoother
-    /// inverses, bottom factor.
-    pub fn setup(&mut self, a: &BlockMatrix, c: &Constraints) {
+    /// inverses, bottom factor; with a helper on two threads where the setups are planned
+    /// for them ([`Multigrid::split_cycles`]), to the same bits.
+    pub fn setup(&mut self, a: &BlockMatrix, c: &Constraints, mut helper: Option<&mut Helper>) {
         // A move to f64 (too stiff for f32) or to f64 columns (a block the symmetric form
         // does not hold: a line or plane filter) rebuilds the hierarchy once (this allocates;
         // it is not the steady state). If the memory cannot be had, the hierarchy stays as it
         // is (a weaker preconditioner, not an abort).
         let held = match &mut self.hierarchy {
             Hierarchy::Single(h) => {
-                let (stiffness, held) = h.setup(a, c, &self.mass);
+                let (stiffness, held) = h.setup_on(a, c, &self.mass, helper.as_deref_mut());
                 if (stiffness <= F32_STIFFNESS_LIMIT && held) || self.f64_refused {
                     return;
                 }
                 held
             }
             Hierarchy::Double(h) => {
-                let (_, held) = h.setup(a, c, &self.mass);
+                let (_, held) = h.setup_on(a, c, &self.mass, helper.as_deref_mut());
                 if held || self.f64_refused {
                     return;
                 }
                 false
             }
             Hierarchy::DoubleAny(h) => {
-                h.setup(a, c, &self.mass);
+                h.setup_on(a, c, &self.mass, helper.as_deref_mut());
                 return;
             }
         };
@@ -413,7 +423,7 @@ impl Multigrid {
                 if let Some(min) = self.split_width {
                     let _ = self.split_cycles_from(min);
                 }
-                self.setup(a, c);
+                self.setup(a, c, helper);
             }
             _ => self.f64_refused = true,
         }
@@ -683,6 +693,89 @@ mod tests {
                 check::<f32>(nx, ny, offset, min_width);
                 check::<f64>(nx, ny, offset, min_width);
                 check::<Any64>(nx, ny, offset, min_width);
+            }
+        }
+    }
+
+    /// A setup shared between two threads gives the one-thread levels to the bit: every
+    /// precision, grids of odd and even sides, pins (level 0's filtered rows), a grid after
+    /// other particles, every level split or only the larger ones; each level's blocks and
+    /// inverses, the bottom's factor, and the stiffness and held flags it reports. Twice, so
+    /// the second setup starts from the first's values.
+    #[test]
+    fn a_setup_on_two_threads_gives_the_one_thread_levels_bit_for_bit() {
+        fn bits<T: Real>(l: &Levels<T>) -> Vec<u64> {
+            let mut out = Vec::new();
+            for level in &l.levels {
+                for b in level.a.iter().chain(&level.dinv) {
+                    out.extend(b.get().iter().map(|x| x.to_bits()));
+                }
+            }
+            out.extend(l.dense.iter().map(|x| x.to_bits()));
+            out
+        }
+        fn check<T: Real>(nx: usize, ny: usize, offset: usize, min_rows: usize) {
+            let n = offset + nx * ny;
+            let mut pairs: Vec<(u32, u32)> = grid_pairs(nx, ny, true)
+                .into_iter()
+                .map(|(i, j)| (i + offset as u32, j + offset as u32))
+                .collect();
+            pairs.extend((0..offset as u32).map(|p| (p, offset as u32)));
+            let mut a = BlockMatrix::from_couplings(n, &pairs);
+            let mass: Vec<f64> = (0..n).map(|i| 0.5 + 0.01 * i as f64).collect();
+            let c = Constraints::new(n, &[(offset, Constraint::Pin), (n - 1, Constraint::Pin)]);
+            let grid = GridHint { nx, ny, offset };
+            let mut one = Levels::<T>::new(&a, grid).unwrap().expect("a hierarchy");
+            let mut two = Levels::<T>::new(&a, grid).unwrap().expect("a hierarchy");
+            setup::plan_split(&mut two.levels, min_rows).unwrap();
+            let split = two
+                .levels
+                .iter()
+                .filter(|l| l.setup_split.is_some())
+                .count();
+            let wanted = one
+                .levels
+                .iter()
+                .rev()
+                .skip(1)
+                .filter(|l| l.n >= min_rows)
+                .count();
+            assert!(
+                split > 0 && split == wanted,
+                "{nx} x {ny}: {split} levels split"
+            );
+            let mut helper = Helper::new().unwrap();
+            for round in 0..2 {
+                a.reset_to_mass(&mass);
+                for (k, &(i, j)) in pairs.iter().enumerate() {
+                    let t = (k + 5 * round) as f64 * 0.37;
+                    let u = Vec3::new(t.cos(), t.sin(), 0.3).normalize();
+                    let b = Mat3::identity() * 0.2 + u * u.transpose() * (1.0 + t.sin());
+                    a.add_pair(&a.pair_slots(i, j), &Sym3::of(&b));
+                }
+                let r1 = one.setup_on(&a, &c, &mass, None);
+                let r2 = two.setup_on(&a, &c, &mass, Some(&mut helper));
+                assert_eq!(
+                    (r1.0.to_bits(), r1.1),
+                    (r2.0.to_bits(), r2.1),
+                    "{nx} x {ny} at {offset}, round {round}"
+                );
+                assert!(r1.0 > 0.0);
+                let (b1, b2) = (bits(&one), bits(&two));
+                assert!(b1.iter().any(|&x| x != 0));
+                let first = (0..b1.len()).find(|&k| b1[k] != b2[k]);
+                assert_eq!(
+                    first, None,
+                    "{nx} x {ny} at {offset}, split from {min_rows} rows, round {round}: the \
+                     first value that differs"
+                );
+            }
+        }
+        for (nx, ny, offset) in [(13, 11, 0), (20, 17, 0), (16, 16, 3), (40, 9, 0)] {
+            for min_rows in [2, 100] {
+                check::<f32>(nx, ny, offset, min_rows);
+                check::<f64>(nx, ny, offset, min_rows);
+                check::<Any64>(nx, ny, offset, min_rows);
             }
         }
     }

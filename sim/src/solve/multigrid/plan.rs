@@ -149,6 +149,7 @@ impl<T: Real> Levels<T> {
             let mut level = Level {
                 grid: (nx, ny, offset),
                 split: None,
+                setup_split: None,
                 n: fine_n,
                 a: try_filled(blocks, Block::<T>::default(), &what("blocks"))?,
                 dinv: try_filled(fine_n, Block::<T>::default(), &what("inverse diagonal"))?,

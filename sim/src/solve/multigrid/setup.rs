@@ -2,6 +2,16 @@
 //! each level's smoother inverses, the Galerkin products A_c = P^T A P down the levels, and
 //! the bottom's dense Cholesky factor. One pass a level, a row at a time, while the row is
 //! in cache; no allocation.
+//!
+//! On two threads (`solver.threads = 2`, [`SetupSplit`]) a level wide enough takes two
+//! passes, each shared: level 0's rows and the inverses by halves of the rows, then the
+//! Galerkin product by halves of the coarse level. Why the bits are the one thread's: a
+//! row's fill and inverse read only that row, and each coarse block is summed by one thread,
+//! the owner of its upper slot's row, from the same fine rows in the same ascending order
+//! (a fine row's accumulator is summed in the plan's order whichever thread sums it). The
+//! fine rows whose parents straddle the two halves are gathered by both threads, each
+//! scattering only into its own blocks: a band of about two grid rows computed twice.
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::Relaxed};
 
 use super::*;
 
@@ -10,7 +20,20 @@ impl<T: Real> Levels<T> {
     /// the row's smoother inverse and its part of the Galerkin product (the row is still in
     /// cache for both); last the bottom factor. Returns max_i trace(A_ii) / m_i, and whether
     /// T's blocks held level 0 exactly.
+    #[cfg(test)]
     pub(super) fn setup(&mut self, a: &BlockMatrix, c: &Constraints, mass: &[f64]) -> (f64, bool) {
+        self.setup_on(a, c, mass, None)
+    }
+
+    /// [`Levels::setup`]; with a helper, the levels planned for two threads
+    /// ([`plan_split`]) are set up on both, to the same bits.
+    pub(super) fn setup_on(
+        &mut self,
+        a: &BlockMatrix,
+        c: &Constraints,
+        mass: &[f64],
+        mut helper: Option<&mut Helper>,
+    ) -> (f64, bool) {
         let mut stiffness = 0.0f64;
         let mut held = true;
         // The rows a filter reaches: a filtered node's own and its columns' (the structure is
@@ -27,6 +50,15 @@ impl<T: Real> Levels<T> {
             let (fine, rest) = self.levels.split_at_mut(l + 1);
             let level = &mut fine[l];
             let mut coarse = rest.first_mut().map(|c| &mut c.a);
+            if let (Some(h), Some(coarse)) = (helper.as_deref_mut(), coarse.as_deref_mut()) {
+                if level.setup_split.is_some() {
+                    let (k, level_held) =
+                        setup_two(h, level, coarse, a, c, mass, &self.filtered, l == 0);
+                    stiffness = stiffness.max(k);
+                    held &= level_held;
+                    continue;
+                }
+            }
             if let Some(coarse) = coarse.as_deref_mut() {
                 coarse.fill(Block::<T>::default());
             }
@@ -108,24 +140,36 @@ pub(super) fn fill_free_row<T: Real>(
     i: usize,
     m: f64,
 ) -> f64 {
+    // SAFETY: `out` is level.a, borrowed mutably for this call alone.
+    unsafe { fill_free_row_into(&level.csr, Out::<T>::of(&mut level.a), a, i, m) }
+}
+
+/// [`fill_free_row`] into `out`, the level's blocks.
+///
+/// # Safety
+/// While it runs nothing else reads or writes row i's blocks on and above the diagonal.
+unsafe fn fill_free_row_into<T: Real>(
+    csr: &Csr,
+    out: Out<T>,
+    a: &BlockMatrix,
+    i: usize,
+    m: f64,
+) -> f64 {
     debug_assert!(Block::<T>::SHARED);
-    let (diag, end) = (level.csr.diag[i] as usize, level.csr.rows[i + 1] as usize);
+    let (diag, end) = (csr.diag[i] as usize, csr.rows[i + 1] as usize);
     let blocks = a.stored_blocks();
-    level.a[i] = Block::<T>::of_sym(&blocks[i]);
+    out.set(i, Block::<T>::of_sym(&blocks[i]));
     // The matrix numbers the pairs in the order of their upper slots, row by row
     // (`BlockMatrix::try_from_couplings`), so row i's pairs right of the diagonal are the
     // consecutive stored blocks from the first one's: two zipped slices.
     if diag + 1 < end {
-        let first = level.csr.index[diag + 1] as usize;
+        let first = csr.index[diag + 1] as usize;
         let count = end - diag - 1;
         debug_assert!(
-            (0..count).all(|k| level.csr.index[diag + 1 + k] as usize == first + k),
+            (0..count).all(|k| csr.index[diag + 1 + k] as usize == first + k),
             "row {i}'s pairs are not consecutive stored blocks"
         );
-        let (to, from) = (
-            &mut level.a[first..first + count],
-            &blocks[first..first + count],
-        );
+        let (to, from) = (out.slice(first, count), &blocks[first..first + count]);
         for (t, b) in to.iter_mut().zip(from) {
             *t = Block::<T>::of_sym(b).negated();
         }
@@ -147,16 +191,33 @@ pub(super) fn fill_row<T: Real>(
     i: usize,
     m: f64,
 ) -> (f64, bool) {
+    // SAFETY: `out` is level.a, borrowed mutably for this call alone.
+    unsafe { fill_row_into(&level.csr, Out::<T>::of(&mut level.a), a, c, i, m) }
+}
+
+/// [`fill_row`] into `out`, the level's blocks.
+///
+/// # Safety
+/// While it runs nothing else reads or writes the blocks row i writes: its own slots' (with
+/// shared blocks, those on and above the diagonal).
+unsafe fn fill_row_into<T: Real>(
+    csr: &Csr,
+    out: Out<T>,
+    a: &BlockMatrix,
+    c: &Constraints,
+    i: usize,
+    m: f64,
+) -> (f64, bool) {
     let si = c.filter_of(i);
     let mut held = true;
-    for k in level.csr.row(i) {
-        let j = level.csr.cols[k] as usize;
+    for k in csr.row(i) {
+        let j = csr.cols[k] as usize;
         // A shared block of (i, j), j < i, is the one row j wrote for (j, i): S_j A_ji S_i
         // is the transpose of S_i A_ij S_j, and equal to it when held.
         if Block::<T>::SHARED && j < i {
             continue;
         }
-        level.a[level.csr.index[k] as usize] = match (si, c.filter_of(j)) {
+        let blk = match (si, c.filter_of(j)) {
             (None, None) => {
                 // The stored block, converted, then negated for a pair's slot (exact), not
                 // converted from the negated Mat3: fewer instructions.
@@ -179,6 +240,7 @@ pub(super) fn fill_row<T: Real>(
                 Block::<T>::of(&f)
             }
         };
+        out.set(csr.index[k] as usize, blk);
     }
     let stiffness = if m > 0.0 {
         a.diag_block(i).trace() / m
@@ -200,11 +262,29 @@ pub(super) fn galerkin_row<T: Real>(
     coarse: &mut [Block<T>],
     i: usize,
 ) {
+    // SAFETY: `coarse` is borrowed mutably for this call alone.
+    unsafe { galerkin_row_into(t, csr, a, Out::of(coarse), i, |_| true) }
+}
+
+/// [`galerkin_row`] into the coarse blocks `mine` keeps (by stored index) only; an
+/// accumulator none of whose blocks are kept is not summed.
+///
+/// # Safety
+/// While it runs nothing else reads or writes the coarse blocks `mine` keeps.
+#[inline(always)]
+unsafe fn galerkin_row_into<T: Real>(
+    t: &Transfer<T>,
+    csr: &Csr,
+    a: &[Block<T>],
+    coarse: Out<T>,
+    i: usize,
+    mine: impl Fn(u32) -> bool,
+) {
     let (mut g, mut s) = (t.gather_start[i] as usize, t.scatter_start[i] as usize);
     let runs = &t.runs[t.local_start[i] as usize..t.local_start[i + 1] as usize];
     let (row, weights) = (&csr.index[csr.row(i)], &t.weights);
     assert!(
-        a.len() == csr.stored && coarse.len() == t.coarse_stored,
+        a.len() == csr.stored && coarse.len == t.coarse_stored,
         "a Galerkin row over blocks its plan was not made for"
     );
     // SAFETY (every unchecked read): the plan checked every entry once, when it was made
@@ -213,13 +293,18 @@ pub(super) fn galerkin_row<T: Real>(
     // coarse block; and the level's CSR indexes only its `stored` blocks (Csr::of). The
     // assert above ties the blocks to those counts.
     for &(gn, sn) in runs {
-        let mut sum = Block::<T>::default();
         let (gathers, scatters) = unsafe {
             (
                 t.gather.get_unchecked(g..g + gn as usize),
                 t.scatter.get_unchecked(s..s + sn as usize),
             )
         };
+        g += gn as usize;
+        s += sn as usize;
+        if !scatters.iter().any(|&(slot, _, _)| mine(slot)) {
+            continue;
+        }
+        let mut sum = Block::<T>::default();
         for &e in gathers {
             let (k, _, w) = Gather::unpack(e);
             unsafe {
@@ -228,13 +313,267 @@ pub(super) fn galerkin_row<T: Real>(
             }
         }
         for &(slot, _, w) in scatters {
-            unsafe {
-                coarse
-                    .get_unchecked_mut(slot as usize)
-                    .add_scaled(*weights.get_unchecked(w as usize), &sum);
+            if mine(slot) {
+                unsafe {
+                    (*coarse.ptr.add(slot as usize))
+                        .add_scaled(*weights.get_unchecked(w as usize), &sum);
+                }
             }
         }
-        g += gn as usize;
-        s += sn as usize;
+    }
+}
+
+/// A level's blocks written through a raw pointer: in a two-thread setup each thread writes
+/// its own rows' (or its own coarse) blocks of one level at once, which `&mut` slices of the
+/// whole level cannot say. Each use states which blocks it alone touches.
+#[derive(Clone, Copy)]
+struct Out<T: Real> {
+    ptr: *mut Block<T>,
+    len: usize,
+}
+
+impl<T: Real> Out<T> {
+    fn of(blocks: &mut [Block<T>]) -> Self {
+        Out {
+            ptr: blocks.as_mut_ptr(),
+            len: blocks.len(),
+        }
+    }
+
+    /// # Safety
+    /// Nothing else reads or writes blocks first..first + count while the slice lives.
+    unsafe fn slice<'b>(self, first: usize, count: usize) -> &'b mut [Block<T>] {
+        assert!(first <= self.len && count <= self.len - first);
+        unsafe { std::slice::from_raw_parts_mut(self.ptr.add(first), count) }
+    }
+
+    /// # Safety
+    /// Nothing else reads or writes block k meanwhile.
+    unsafe fn set(self, k: usize, b: Block<T>) {
+        assert!(k < self.len);
+        unsafe { self.ptr.add(k).write(b) }
+    }
+
+    /// # Safety
+    /// Nothing writes block k meanwhile.
+    unsafe fn get(self, k: usize) -> Block<T> {
+        assert!(k < self.len);
+        unsafe { self.ptr.add(k).read() }
+    }
+
+    /// # Safety
+    /// Nothing writes any of the blocks while the slice lives.
+    unsafe fn all<'b>(self) -> &'b [Block<T>] {
+        unsafe { std::slice::from_raw_parts(self.ptr, self.len) }
+    }
+}
+
+/// Levels with fewer rows than this are set up on one thread even with two: a row's fill,
+/// inverse and Galerkin part cost about half a microsecond here, so 256 rows are about 60
+/// us a thread against the few microseconds of the two handoffs.
+pub const SPLIT_ROWS: usize = 256;
+
+/// A level's setup on two threads: its first pass (level 0's fill and the inverses) by
+/// halves of the rows, its Galerkin product by halves of the coarse level.
+pub(super) struct SetupSplit {
+    /// Rows below `mid` are thread 0's in the first pass, the rest thread 1's.
+    mid: usize,
+    /// The coarse blocks below `coarse_mid` are zeroed by thread 0, the rest by thread 1.
+    coarse_mid: usize,
+    /// Per coarse stored block, the thread that sums it: the owner of its upper slot's
+    /// coarse row (rows below half the coarse level's are thread 0's).
+    owner: Vec<u8>,
+    /// The fine rows each thread's Galerkin pass visits: every row with a scatter into one of
+    /// its blocks, ascending.
+    rows: [(usize, usize); 2],
+}
+
+/// Plans the two-thread setup of every level with at least `min_rows` rows and a coarser
+/// level below it (allocates; an error names what could not be had).
+pub(super) fn plan_split<T: Real>(levels: &mut [Level<T>], min_rows: usize) -> Result<(), String> {
+    for l in 0..levels.len() {
+        let (fine, rest) = levels.split_at_mut(l + 1);
+        let level = &mut fine[l];
+        level.setup_split = None;
+        let (Some(t), Some(coarse)) = (level.down.as_ref(), rest.first()) else {
+            continue;
+        };
+        if level.n < min_rows {
+            continue;
+        }
+        let what = format!(
+            "a two-thread setup of multigrid level {l} ({} nodes)",
+            level.n
+        );
+        let mut owner = try_filled(coarse.csr.stored, 0u8, &what)?;
+        let half = coarse.n / 2;
+        for row in 0..coarse.n {
+            for k in coarse.csr.row(row) {
+                if coarse.csr.cols[k] as usize >= row {
+                    owner[coarse.csr.index[k] as usize] = u8::from(row >= half);
+                }
+            }
+        }
+        let mut rows = [(usize::MAX, 0usize); 2];
+        for i in 0..level.n {
+            let scatters = t.scatter_start[i] as usize..t.scatter_start[i + 1] as usize;
+            for &(slot, _, _) in &t.scatter[scatters] {
+                let r = &mut rows[owner[slot as usize] as usize];
+                *r = (r.0.min(i), r.1.max(i + 1));
+            }
+        }
+        for r in &mut rows {
+            if r.0 > r.1 {
+                *r = (0, 0);
+            }
+        }
+        level.setup_split = Some(SetupSplit {
+            mid: level.n / 2,
+            coarse_mid: coarse.csr.stored / 2,
+            owner,
+            rows,
+        });
+    }
+    Ok(())
+}
+
+/// One level's setup on two threads ([`SetupSplit`]), then the mirrored coarse blocks on
+/// this one. Returns what [`Levels::setup`] gathers of the level's rows: max trace(A_ii) /
+/// m_i and whether T held them (level 0; else 0 and true).
+#[allow(clippy::too_many_arguments)]
+fn setup_two<T: Real>(
+    helper: &mut Helper,
+    level: &mut Level<T>,
+    coarse: &mut [Block<T>],
+    a: &BlockMatrix,
+    c: &Constraints,
+    mass: &[f64],
+    filtered: &[bool],
+    level0: bool,
+) -> (f64, bool) {
+    let Level {
+        n,
+        csr,
+        a: blocks,
+        dinv,
+        down: Some(t),
+        setup_split: Some(split),
+        ..
+    } = level
+    else {
+        unreachable!("a two-thread setup of a level without its plan");
+    };
+    assert!(dinv.len() == *n && filtered.len() >= if level0 { *n } else { 0 });
+    let job = LevelJob {
+        a,
+        c,
+        mass,
+        filtered,
+        level0,
+        n: *n,
+        csr,
+        blocks: Out::of(blocks),
+        dinv: Out::of(dinv),
+        down: t,
+        coarse: Out::of(coarse),
+        split,
+        stiffness: [AtomicU64::new(0), AtomicU64::new(0)],
+        held: [AtomicBool::new(true), AtomicBool::new(true)],
+    };
+    helper.join(|| job.first(0), &|| job.first(1));
+    helper.join(|| job.galerkin(0), &|| job.galerkin(1));
+    for &(below, above) in &t.mirror {
+        coarse[below as usize] = coarse[above as usize].transpose();
+    }
+    let k = |me: usize| f64::from_bits(job.stiffness[me].load(Relaxed));
+    (
+        k(0).max(k(1)),
+        job.held[0].load(Relaxed) && job.held[1].load(Relaxed),
+    )
+}
+
+/// What both threads of a level's setup read, and the blocks they write ([`Out`]).
+struct LevelJob<'a, T: Real> {
+    a: &'a BlockMatrix,
+    c: &'a Constraints,
+    mass: &'a [f64],
+    filtered: &'a [bool],
+    level0: bool,
+    n: usize,
+    csr: &'a Csr,
+    blocks: Out<T>,
+    dinv: Out<T>,
+    down: &'a Transfer<T>,
+    coarse: Out<T>,
+    split: &'a SetupSplit,
+    /// Each thread's max trace(A_ii) / m_i (bits) and whether its rows were held.
+    stiffness: [AtomicU64; 2],
+    held: [AtomicBool; 2],
+}
+
+// SAFETY: the two threads write disjoint blocks through the pointers (`first`: their own
+// rows' and their own half of the coarse blocks; `galerkin`: the coarse blocks they own), and
+// read the level's blocks only after the pass that writes them has been joined.
+unsafe impl<T: Real> Sync for LevelJob<'_, T> {}
+
+impl<T: Real> LevelJob<'_, T> {
+    /// Thread `me`'s rows of the first pass: on level 0 each row of S A S + (I - S), then
+    /// each row's smoother inverse; and its half of the coarse blocks set to zero.
+    fn first(&self, me: usize) {
+        let s = self.split;
+        let (rows, zero) = if me == 0 {
+            (0..s.mid, 0..s.coarse_mid)
+        } else {
+            (s.mid..self.n, s.coarse_mid..self.coarse.len)
+        };
+        // SAFETY: the halves of the coarse blocks are disjoint, and the coarse level is not
+        // read in this pass.
+        unsafe { self.coarse.slice(zero.start, zero.len()) }.fill(Block::<T>::default());
+        let (mut stiffness, mut held) = (0.0f64, true);
+        for i in rows {
+            // SAFETY: row i is this thread's: the blocks it writes (its own slots, or with
+            // shared blocks those on and above the diagonal) and its inverse are written by
+            // no other row, and its diagonal block is read only here.
+            unsafe {
+                if self.level0 {
+                    let m = self.mass.get(i).copied().unwrap_or(0.0);
+                    let (k, row_held) = if Block::<T>::SHARED && !self.filtered[i] {
+                        (
+                            fill_free_row_into(self.csr, self.blocks, self.a, i, m),
+                            true,
+                        )
+                    } else {
+                        fill_row_into(self.csr, self.blocks, self.a, self.c, i, m)
+                    };
+                    stiffness = stiffness.max(k);
+                    held &= row_held;
+                }
+                let d = self.blocks.get(self.csr.diag_block(i)).get();
+                self.dinv.set(
+                    i,
+                    Block::<T>::of(&d.try_inverse().unwrap_or_else(Mat3::identity)),
+                );
+            }
+        }
+        self.stiffness[me].store(stiffness.to_bits(), Relaxed);
+        self.held[me].store(held, Relaxed);
+    }
+
+    /// Thread `me`'s part of the Galerkin product: its fine rows, ascending, summed into the
+    /// coarse blocks it owns.
+    fn galerkin(&self, me: usize) {
+        let (lo, hi) = self.split.rows[me];
+        let owner = &self.split.owner;
+        assert!(owner.len() == self.coarse.len);
+        // SAFETY: the first pass, which wrote the level's blocks, is over (joined); each
+        // coarse block is owned by one thread, which alone writes it.
+        unsafe {
+            let blocks = self.blocks.all();
+            for i in lo..hi {
+                galerkin_row_into(self.down, self.csr, blocks, self.coarse, i, |slot| {
+                    *owner.get_unchecked(slot as usize) == me as u8
+                });
+            }
+        }
     }
 }
