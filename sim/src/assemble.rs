@@ -8,6 +8,7 @@
 
 use super::effects::{EffectSet, Linearization, Projection, Reuse};
 use super::matrix::BlockMatrix;
+use super::solve::helper::Helper;
 use super::{State, Vec3};
 
 /// Fills `matrix` with A, `f` with the force and, if `w` is given, `dfdx_w` with (df/dx) w.
@@ -28,6 +29,27 @@ pub fn assemble(
     f: &mut [Vec3],
     dfdx_w: &mut [Vec3],
 ) {
+    assemble_on(
+        effects, s, gamma, w, frame, projection, reuse, matrix, f, dfdx_w, None,
+    );
+}
+
+/// [`assemble`], with a helper on two threads where the effects can share their part
+/// ([`EffectSet::linearize_on`]: the springs), to the same bits.
+#[allow(clippy::too_many_arguments)]
+pub fn assemble_on(
+    effects: &EffectSet,
+    s: &State,
+    gamma: f64,
+    w: Option<&[Vec3]>,
+    frame: Option<&[Vec3]>,
+    projection: Projection,
+    reuse: Reuse,
+    matrix: &mut BlockMatrix,
+    f: &mut [Vec3],
+    dfdx_w: &mut [Vec3],
+    helper: Option<&mut Helper>,
+) {
     debug_assert!(
         reuse != Reuse::Replay,
         "an assembly computes its linearisation"
@@ -47,7 +69,7 @@ pub fn assemble(
         products_only: false,
         reuse,
     };
-    effects.linearize(s, &mut lin);
+    effects.linearize_on(s, &mut lin, helper);
 }
 
 /// (df/dx)(s) w into `dfdx_w`, the matrix left as it is (a Rosenbrock stage's right-hand

@@ -250,6 +250,12 @@ impl BlockMatrix {
         &self.blocks
     }
 
+    /// The stored blocks as a raw pointer and their count, for two threads that each write
+    /// their own blocks of one assembly (the springs' `linearize_two`).
+    pub(crate) fn stored_blocks_ptr(&mut self) -> (*mut Sym3, usize) {
+        (self.blocks.as_mut_ptr(), self.blocks.len())
+    }
+
     /// The blocks kept: n diagonal ones and one per coupled pair.
     pub fn stored_block_count(&self) -> usize {
         self.blocks.len()

@@ -352,6 +352,147 @@ fn a_replayed_spring_product_equals_the_recomputed_one_bit_for_bit() {
     }
 }
 
+/// The springs of an assembly shared between two threads give the one-thread assembly to
+/// the bit: the force, (df/dx) w, every stored block and the kept axes (a replay after each
+/// gives the same products), with every projection, with and without a damping frame; over
+/// springs that join the two halves of the particles, compressed ones, zero rest lengths,
+/// coincident ends, a pair written twice and from both ends.
+#[test]
+fn springs_assembled_on_two_threads_are_the_one_thread_bits() {
+    let n = 600;
+    let mut s = state(n);
+    s.x[5] = s.x[4];
+    s.x[n / 2] = s.x[n / 2 - 1];
+    let mut springs = vec![
+        Spring {
+            i: 4,
+            j: 5,
+            k: 10.0,
+            damping: 1.0,
+            rest: 1.0,
+        },
+        Spring {
+            i: n / 2 - 1,
+            j: n / 2,
+            k: 10.0,
+            damping: 1.0,
+            rest: 0.0,
+        },
+        Spring {
+            i: n / 2,
+            j: n / 2 - 1,
+            k: 3.0,
+            damping: 0.5,
+            rest: 0.3,
+        },
+    ];
+    for k in 0..2500usize {
+        let i = (k * 7) % n;
+        let j = if k % 5 == 0 {
+            (i + n / 2 + k % 3) % n
+        } else {
+            (i + 1 + (k * 13) % 37) % n
+        };
+        let l = (s.x[i] - s.x[j]).norm();
+        springs.push(Spring {
+            i,
+            j,
+            k: 5.0 + (k % 11) as f64,
+            damping: 0.1 * (k % 4) as f64,
+            rest: if k % 17 == 0 {
+                0.0
+            } else {
+                l * (0.5 + 0.25 * (k % 5) as f64)
+            },
+        });
+    }
+    assert!(springs.len() >= SPLIT_SPRINGS);
+    let mut e = Springs::new(springs);
+    let mut pairs = Vec::new();
+    e.couplings(&mut pairs);
+    let mut m = BlockMatrix::from_couplings(n, &pairs);
+    e.bind(&mut m);
+    let w: Vec<Vec3> = (0..n)
+        .map(|i| Vec3::new(0.3, (i as f64).sin(), -0.1))
+        .collect();
+    let w1: Vec<Vec3> = (0..n)
+        .map(|i| Vec3::new(1.0 / (1.0 + i as f64), 0.5, 0.25))
+        .collect();
+    let frame: Vec<Vec3> =
+        s.x.iter()
+            .map(|x| x * 1.01 + Vec3::new(0.0, 0.02, 0.0))
+            .collect();
+    let share: Vec<f64> = s.mass.iter().map(|m| m / 3.0).collect();
+    let mut helper = keel_sim::solve::helper::Helper::new().unwrap();
+    let g = 0.05;
+    let bits = |v: &[Vec3]| -> Vec<u64> { v.iter().flatten().map(|c| c.to_bits()).collect() };
+    for projection in [
+        Projection::Clamp,
+        Projection::Share(&share),
+        Projection::Exact,
+    ] {
+        for frame in [None, Some(&frame[..])] {
+            let pass = |m: &mut BlockMatrix,
+                            two: Option<&mut keel_sim::solve::helper::Helper>,
+                            w: &[Vec3],
+                            products_only: bool| {
+                let (mut f, mut dw) = (vec![Vec3::zeros(); n], vec![Vec3::zeros(); n]);
+                if !products_only {
+                    m.reset_to_mass(&s.mass);
+                }
+                let mut lin = Linearization {
+                    f: &mut f,
+                    matrix: m,
+                    cx: -g * g,
+                    cv: -g,
+                    w: Some(w),
+                    dfdx_w: &mut dw,
+                    frame: if products_only { None } else { frame },
+                    projection,
+                    products_only,
+                    reuse: if products_only {
+                        Reuse::Replay
+                    } else {
+                        Reuse::Keep
+                    },
+                };
+                match two {
+                    Some(h) => e.linearize_two(&s, &mut lin, h),
+                    None => e.linearize(&s, &mut lin),
+                }
+                let blocks: Vec<u64> = m
+                    .stored_blocks()
+                    .iter()
+                    .flat_map(|b| {
+                        b.get()
+                            .map(f64::to_bits)
+                            .iter()
+                            .copied()
+                            .collect::<Vec<_>>()
+                    })
+                    .collect();
+                (bits(&f), bits(&dw), blocks)
+            };
+            let one = pass(&mut m, None, &w, false);
+            let replay_one = pass(&mut m, None, &w1, true);
+            let two = pass(&mut m, Some(&mut helper), &w, false);
+            let replay_two = pass(&mut m, None, &w1, true);
+            let what = format!("{projection:?}, frame {}", frame.is_some());
+            assert!(
+                one.0.iter().any(|&b| b != 0) && one.1.iter().any(|&b| b != 0),
+                "{what}"
+            );
+            assert!(one.0 == two.0, "{what}: the force differs");
+            assert!(one.1 == two.1, "{what}: (df/dx) w differs");
+            assert!(one.2 == two.2, "{what}: the blocks differ");
+            assert!(
+                replay_one.1 == replay_two.1,
+                "{what}: a replay of the kept axes differs"
+            );
+        }
+    }
+}
+
 #[test]
 fn line_penalty() {
     check(

@@ -15,6 +15,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::matrix::{BlockMatrix, PairSlots, Sym3};
+use super::solve::helper::Helper;
 use super::state::State;
 use super::{Mat3, Vec3};
 
@@ -48,6 +49,12 @@ pub trait Effect: Send + std::any::Any {
 
     /// Adds the force, and `cx df/dx + cv df/dv` into the matrix, and optionally df/dx w.
     fn linearize(&self, s: &State, lin: &mut Linearization);
+
+    /// [`Effect::linearize`] with a second thread to share it, to the same bits (the
+    /// springs share an assembly's springs: spring.rs); by default on this thread alone.
+    fn linearize_two(&self, s: &State, lin: &mut Linearization, _helper: &mut Helper) {
+        self.linearize(s, lin);
+    }
 
     /// Potential energy at x (0 for dissipative or non-conservative effects).
     fn potential(&self, _s: &State) -> f64 {
@@ -199,25 +206,52 @@ impl Linearization<'_> {
         }
     }
 
-    /// A pair interaction in both x (block k, as in `pair_x`) and v (block d), written once.
+    /// +b at ii and jj, -b at ij and ji: the one pattern a pair writes, which lets the
+    /// matrix keep a pair's block once (matrix.rs).
+    #[inline]
+    fn pair(&mut self, slots: &PairSlots, b: &Sym3) {
+        self.matrix.add_pair(slots, b);
+    }
+}
+
+/// Where a pair effect's linearisation goes: a [`Linearization`], or one thread's share of
+/// one in a two-thread assembly (spring.rs), which writes only its own particles' entries.
+/// A pair's arithmetic (`pair_axis`, `pair_xv`) is written once, here, over the three
+/// writes each kind of sink makes its own way.
+pub trait PairSink {
+    fn cx(&self) -> f64;
+    fn cv(&self) -> f64;
+    fn w(&self) -> Option<&[Vec3]>;
+    /// [`Linearization::frame`].
+    fn frame(&self) -> Option<&[Vec3]>;
+    fn projection(&self) -> Projection<'_>;
+    /// [`Linearization::products_only`].
+    fn products_only(&self) -> bool;
+    /// f_i += fi, f_j -= fi.
+    fn add_force(&mut self, i: usize, j: usize, fi: Vec3);
+    /// +b at ii and jj, -b at ij and ji ([`BlockMatrix::add_pair`]).
+    fn add_pair(&mut self, slots: &PairSlots, b: &Sym3);
+    /// (df/dx w)_i += kw, (df/dx w)_j -= kw.
+    fn add_product(&mut self, i: usize, j: usize, kw: Vec3);
+
+    /// A pair interaction in both x (df_i/dx_i = k = df_j/dx_j, df_i/dx_j = -k = df_j/dx_i)
+    /// and v (block d), written once.
     #[inline(always)]
-    pub fn pair_xv(&mut self, i: usize, j: usize, slots: &PairSlots, k: &Mat3, d: &Mat3) {
-        if !self.products_only {
-            self.pair(slots, &Sym3::of(&(k * self.cx + d * self.cv)));
+    fn pair_xv(&mut self, i: usize, j: usize, slots: &PairSlots, k: &Mat3, d: &Mat3) {
+        if !self.products_only() {
+            self.add_pair(slots, &Sym3::of(&(k * self.cx() + d * self.cv())));
         }
-        if let Some(w) = self.w {
-            let kw = k * (w[i] - w[j]);
-            self.dfdx_w[i] += kw;
-            self.dfdx_w[j] -= kw;
+        if let Some(kw) = self.w().map(|w| k * (w[i] - w[j])) {
+            self.add_product(i, j, kw);
         }
     }
 
-    /// A pair interaction along a unit axis u: df/dx = kt I + ku u u^T (as k in `pair_x`),
+    /// A pair interaction along a unit axis u: df/dx = kt I + ku u u^T (as k in `pair_xv`),
     /// df/dv = dv u u^T. The block is built from the six products u_r u_c, so it is exactly
     /// symmetric, and (df/dx) w takes one dot product.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
-    pub fn pair_axis(
+    fn pair_axis(
         &mut self,
         i: usize,
         j: usize,
@@ -227,25 +261,61 @@ impl Linearization<'_> {
         ku: f64,
         dv: f64,
     ) {
-        if !self.products_only {
-            let (a, b) = (kt * self.cx, ku * self.cx + dv * self.cv);
+        if !self.products_only() {
+            let (cx, cv) = (self.cx(), self.cv());
+            let (a, b) = (kt * cx, ku * cx + dv * cv);
             let (xx, yy, zz) = (u.x * u.x * b + a, u.y * u.y * b + a, u.z * u.z * b + a);
             let (xy, xz, yz) = (u.x * u.y * b, u.x * u.z * b, u.y * u.z * b);
-            self.pair(slots, &Sym3::new(xx, yy, zz, xy, yz, xz));
+            self.add_pair(slots, &Sym3::new(xx, yy, zz, xy, yz, xz));
         }
-        if let Some(w) = self.w {
+        let kw = self.w().map(|w| {
             let dw = w[i] - w[j];
-            let kw = dw * kt + u * (ku * u.dot(&dw));
-            self.dfdx_w[i] += kw;
-            self.dfdx_w[j] -= kw;
+            dw * kt + u * (ku * u.dot(&dw))
+        });
+        if let Some(kw) = kw {
+            self.add_product(i, j, kw);
         }
     }
+}
 
-    /// +b at ii and jj, -b at ij and ji: the one pattern a pair writes, which lets the
-    /// matrix keep a pair's block once (matrix.rs).
-    #[inline]
-    fn pair(&mut self, slots: &PairSlots, b: &Sym3) {
-        self.matrix.add_pair(slots, b);
+impl PairSink for Linearization<'_> {
+    #[inline(always)]
+    fn cx(&self) -> f64 {
+        self.cx
+    }
+    #[inline(always)]
+    fn cv(&self) -> f64 {
+        self.cv
+    }
+    #[inline(always)]
+    fn w(&self) -> Option<&[Vec3]> {
+        self.w
+    }
+    #[inline(always)]
+    fn frame(&self) -> Option<&[Vec3]> {
+        self.frame
+    }
+    #[inline(always)]
+    fn projection(&self) -> Projection<'_> {
+        self.projection
+    }
+    #[inline(always)]
+    fn products_only(&self) -> bool {
+        self.products_only
+    }
+    #[inline(always)]
+    fn add_force(&mut self, i: usize, j: usize, fi: Vec3) {
+        self.f[i] += fi;
+        self.f[j] -= fi;
+    }
+    #[inline(always)]
+    fn add_pair(&mut self, slots: &PairSlots, b: &Sym3) {
+        self.pair(slots, b);
+    }
+    #[inline(always)]
+    fn add_product(&mut self, i: usize, j: usize, kw: Vec3) {
+        self.dfdx_w[i] += kw;
+        self.dfdx_w[j] -= kw;
     }
 }
 
@@ -285,6 +355,19 @@ impl EffectSet {
     pub fn linearize(&self, s: &State, lin: &mut Linearization) {
         for e in self.each() {
             e.linearize(s, lin);
+        }
+    }
+
+    /// [`EffectSet::linearize`], with a helper on two threads where an effect can share its
+    /// part ([`Effect::linearize_two`]), to the same bits.
+    pub fn linearize_on(&self, s: &State, lin: &mut Linearization, helper: Option<&mut Helper>) {
+        match helper {
+            None => self.linearize(s, lin),
+            Some(h) => {
+                for e in self.each() {
+                    e.linearize_two(s, lin, h);
+                }
+            }
         }
     }
 

@@ -11,10 +11,11 @@ use serde::{Deserialize, Serialize};
 use std::cell::RefCell;
 
 use super::{
-    non_negative, outer, Build, Check, Effect, Linearization, Projection, Rates, Refusal, Reuse,
-    Schema,
+    non_negative, outer, Build, Check, Effect, Linearization, PairSink, Projection, Rates,
+    Refusal, Reuse, Schema,
 };
-use crate::matrix::{BlockMatrix, PairSlots};
+use crate::matrix::{BlockMatrix, PairSlots, Sym3};
+use crate::solve::helper::Helper;
 use crate::{Mat3, State, Vec3};
 
 /// `[[effects.springs]]`: a spring between two particles. The cloth's springs join these, after
@@ -211,20 +212,19 @@ impl Springs {
     /// One spring's force (unless products only), blocks and product; the axis it took on
     /// the common path, None on the general one.
     #[inline(always)]
-    fn linearize_one(
-        &self,
+    fn linearize_one<L: PairSink>(
         s: &Spring,
         slots: &PairSlots,
         st: &State,
-        lin: &mut Linearization,
+        lin: &mut L,
     ) -> Option<Axis> {
         let (d, l, u) = direction(s, &st.x);
-        if let (Some(u), None) = (u, lin.frame) {
+        if let (Some(u), None) = (u, lin.frame()) {
             // The common case, damping along the spring's own direction: both blocks are
             // a I + b u u^T, so the pair's block is too, written from six products.
-            let transverse = self.transverse(s, l, lin);
+            let transverse = Self::transverse(s, l, lin);
             // A products-only pass (a Rosenbrock stage's K w) needs no force.
-            if !lin.products_only {
+            if !lin.products_only() {
                 let dv = st.v[s.i] - st.v[s.j];
                 let fe = if s.rest == 0.0 {
                     -d * s.k
@@ -232,8 +232,7 @@ impl Springs {
                     -u * (s.k * (l - s.rest))
                 };
                 let fi = fe - u * (s.damping * dv.dot(&u));
-                lin.f[s.i] += fi;
-                lin.f[s.j] -= fi;
+                lin.add_force(s.i, s.j, fi);
             }
             // kx = -k ((1 - t) u u^T + t I), dvv = -c u u^T.
             let axis = Axis {
@@ -245,7 +244,7 @@ impl Springs {
             return Some(axis);
         }
         // The damping's direction: at the frame when one is given (Linearization::frame).
-        let ud = match lin.frame {
+        let ud = match lin.frame() {
             Some(frame) => direction(s, frame).2,
             None => u,
         };
@@ -255,7 +254,7 @@ impl Springs {
                 // Under compression the exact Hessian's transverse eigenvalue k (1 - L/l)
                 // is negative. Projected to 0 it keeps the system matrix SPD; with an
                 // inertia share it is kept as far as the ends' inertia allows.
-                let transverse = self.transverse(s, l, lin);
+                let transverse = Self::transverse(s, l, lin);
                 let kx = -(uu + (Mat3::identity() - uu) * transverse) * s.k;
                 let f = if s.rest == 0.0 {
                     -d * s.k
@@ -275,9 +274,7 @@ impl Springs {
             }
             _ => (Vec3::zeros(), Mat3::zeros()),
         };
-        let fi = fe + fd;
-        lin.f[s.i] += fi;
-        lin.f[s.j] -= fi;
+        lin.add_force(s.i, s.j, fe + fd);
         lin.pair_xv(s.i, s.j, slots, &kx, &dvv);
         None
     }
@@ -285,8 +282,8 @@ impl Springs {
     /// `linearize_one` out of line, for the springs a replay recomputes (rare: no
     /// direction).
     #[inline(never)]
-    fn linearize_general(&self, s: &Spring, slots: &PairSlots, st: &State, lin: &mut Linearization) {
-        self.linearize_one(s, slots, st, lin);
+    fn linearize_general(s: &Spring, slots: &PairSlots, st: &State, lin: &mut Linearization) {
+        Self::linearize_one(s, slots, st, lin);
     }
 
     /// A products-only pass replaying the kept axes: the product of `pair_axis` with the
@@ -306,13 +303,13 @@ impl Springs {
         }
         for ((s, slots), a) in self.springs.iter().zip(&self.slots).zip(&kept.axes) {
             if a.u == GENERAL.u {
-                self.linearize_general(s, slots, st, lin);
+                Self::linearize_general(s, slots, st, lin);
                 continue;
             }
             #[cfg(debug_assertions)]
             {
                 let (_, l, u) = direction(s, &st.x);
-                let transverse = self.transverse(s, l, lin);
+                let transverse = Self::transverse(s, l, lin);
                 let fresh = Axis {
                     u: u.unwrap_or(GENERAL.u),
                     kt: -s.k * transverse,
@@ -334,14 +331,16 @@ impl Springs {
     /// The transverse stiffness of a spring of length l as a fraction of k (its exact value
     /// 1 - L/l, negative under compression, as the projection keeps it).
     #[inline]
-    fn transverse(&self, s: &Spring, l: f64, lin: &Linearization) -> f64 {
+    fn transverse<L: PairSink>(s: &Spring, l: f64, lin: &L) -> f64 {
         // Under compression the exact Hessian's transverse eigenvalue k (1 - L/l) is
         // negative. Projected to 0 it keeps the system matrix SPD; with an inertia share it
         // is kept as far as the ends' inertia allows.
         let exact = 1.0 - s.rest / l;
-        match lin.projection {
+        match lin.projection() {
             Projection::Clamp => exact.max(0.0),
-            Projection::Share(share) => exact.max(-keepable(share[s.i], share[s.j], -lin.cx, s.k)),
+            Projection::Share(share) => {
+                exact.max(-keepable(share[s.i], share[s.j], -lin.cx(), s.k))
+            }
             Projection::Exact => exact,
         }
     }
@@ -372,6 +371,165 @@ impl Springs {
     }
 }
 
+/// Scenes with fewer springs than this assemble them on one thread even with two: a spring
+/// costs about 300 instructions, so 2048 springs are about 150 us, against the few
+/// microseconds of a handoff.
+pub const SPLIT_SPRINGS: usize = 2048;
+
+/// An assembly's buffers shared by the two threads of [`Springs::linearize_two`].
+///
+/// Why the bits are the one thread's: each thread walks every spring in order and
+/// linearises the springs with an end among its particles (the first half of the
+/// particles are thread 0's), writing only its own entries ([`Half`]): a particle's force,
+/// (df/dx) w and diagonal block by the particle's owner, a pair's block (and its kept axis)
+/// by the owner of its lower-numbered particle. So every entry gets the adds of the one-
+/// thread walk, in its order, from one thread; the springs that join the two halves (a
+/// band about two grid rows wide on a cloth) are linearised by both.
+struct TwoThreads<'a> {
+    f: *mut Vec3,
+    dfdx_w: *mut Vec3,
+    n: usize,
+    blocks: *mut Sym3,
+    blocks_len: usize,
+    axes: *mut Axis,
+    cx: f64,
+    cv: f64,
+    w: Option<&'a [Vec3]>,
+    frame: Option<&'a [Vec3]>,
+    projection: Projection<'a>,
+    /// Particles below `mid` are thread 0's.
+    mid: usize,
+}
+
+// SAFETY: the threads write disjoint entries through the pointers (the ownership above) and
+// read only the shared, unchanging `w`, `frame` and `projection`.
+unsafe impl Sync for TwoThreads<'_> {}
+
+impl<'a> TwoThreads<'a> {
+    /// `lin`'s buffers (not to be used otherwise while this lives), and the kept axes
+    /// (null: not kept), for a state of `n` particles.
+    fn of(lin: &mut Linearization<'a>, axes: *mut Axis, n: usize) -> Self {
+        assert!(lin.f.len() == n && (lin.w.is_none() || lin.dfdx_w.len() == n));
+        let (blocks, blocks_len) = lin.matrix.stored_blocks_ptr();
+        TwoThreads {
+            f: lin.f.as_mut_ptr(),
+            dfdx_w: lin.dfdx_w.as_mut_ptr(),
+            n,
+            blocks,
+            blocks_len,
+            axes,
+            cx: lin.cx,
+            cv: lin.cv,
+            w: lin.w,
+            frame: lin.frame,
+            projection: lin.projection,
+            mid: n / 2,
+        }
+    }
+}
+
+/// One thread's view of a spring in a two-thread assembly: which of its entries are this
+/// thread's ([`TwoThreads`]): end i's, end j's, the pair's.
+struct Half<'t, 'a> {
+    two: &'t TwoThreads<'a>,
+    i: bool,
+    j: bool,
+    pair: bool,
+}
+
+impl<'t, 'a> Half<'t, 'a> {
+    #[inline(always)]
+    fn of(two: &'t TwoThreads<'a>, s: &Spring, me: usize) -> Self {
+        let owner = |p: usize| usize::from(p >= two.mid);
+        Half {
+            two,
+            i: owner(s.i) == me,
+            j: owner(s.j) == me,
+            pair: owner(s.i.min(s.j)) == me,
+        }
+    }
+}
+
+impl PairSink for Half<'_, '_> {
+    #[inline(always)]
+    fn cx(&self) -> f64 {
+        self.two.cx
+    }
+    #[inline(always)]
+    fn cv(&self) -> f64 {
+        self.two.cv
+    }
+    #[inline(always)]
+    fn w(&self) -> Option<&[Vec3]> {
+        self.two.w
+    }
+    #[inline(always)]
+    fn frame(&self) -> Option<&[Vec3]> {
+        self.two.frame
+    }
+    #[inline(always)]
+    fn projection(&self) -> Projection<'_> {
+        self.two.projection
+    }
+    #[inline(always)]
+    fn products_only(&self) -> bool {
+        false
+    }
+    #[inline(always)]
+    fn add_force(&mut self, i: usize, j: usize, fi: Vec3) {
+        let t = self.two;
+        assert!(i < t.n && j < t.n);
+        // SAFETY: in bounds; an end's force is written by its owner alone.
+        unsafe {
+            if self.i {
+                *t.f.add(i) += fi;
+            }
+            if self.j {
+                *t.f.add(j) -= fi;
+            }
+        }
+    }
+    #[inline(always)]
+    fn add_pair(&mut self, slots: &PairSlots, b: &Sym3) {
+        let t = self.two;
+        let (ii, jj, pair) = (slots.ii as usize, slots.jj as usize, slots.pair as usize);
+        assert!(ii < t.blocks_len && jj < t.blocks_len && pair < t.blocks_len);
+        // SAFETY: in bounds; a diagonal block is written by its particle's owner alone, a
+        // pair's by the owner of its lower-numbered particle (as `BlockMatrix::add_pair`).
+        unsafe {
+            if self.i {
+                *t.blocks.add(ii) += b;
+            }
+            if self.j {
+                *t.blocks.add(jj) += b;
+            }
+            if self.pair {
+                let p = t.blocks.add(pair);
+                if slots.first {
+                    *p = *b;
+                } else {
+                    *p += b;
+                }
+            }
+        }
+    }
+    #[inline(always)]
+    fn add_product(&mut self, i: usize, j: usize, kw: Vec3) {
+        let t = self.two;
+        assert!(i < t.n && j < t.n);
+        // SAFETY: in bounds (`TwoThreads::of` checked the length); an end's product is
+        // written by its owner alone.
+        unsafe {
+            if self.i {
+                *t.dfdx_w.add(i) += kw;
+            }
+            if self.j {
+                *t.dfdx_w.add(j) -= kw;
+            }
+        }
+    }
+}
+
 impl Effect for Springs {
     fn name(&self) -> &'static str {
         "springs"
@@ -399,6 +557,43 @@ impl Effect for Springs {
         energy
     }
 
+    /// An assembly's springs on two threads, to the bits of one ([`TwoThreads`]); a
+    /// products pass, or a scene of fewer than [`SPLIT_SPRINGS`] springs, on this one.
+    fn linearize_two(&self, st: &State, lin: &mut Linearization, helper: &mut Helper) {
+        if lin.products_only || self.springs.len() < SPLIT_SPRINGS {
+            return self.linearize(st, lin);
+        }
+        assert!(
+            self.slots.len() == self.springs.len(),
+            "a spring assembly before its bind"
+        );
+        let mut kept = self.kept.borrow_mut();
+        let keep = lin.reuse == Reuse::Keep && kept.axes.len() == self.springs.len();
+        kept.stamp = keep.then(|| Stamp::of(st, lin));
+        let axes = if keep {
+            kept.axes.as_mut_ptr()
+        } else {
+            std::ptr::null_mut()
+        };
+        let two = TwoThreads::of(lin, axes, st.len());
+        let (springs, all_slots) = (&self.springs[..], &self.slots[..]);
+        let half = |me: usize| {
+            for (k, (s, slots)) in springs.iter().zip(all_slots).enumerate() {
+                let mut out = Half::of(&two, s, me);
+                if !(out.i || out.j) {
+                    continue;
+                }
+                let axis = Self::linearize_one(s, slots, st, &mut out);
+                if out.pair && keep {
+                    // SAFETY: spring k's axis is written by its pair's owner alone, and
+                    // `kept.axes` (borrowed above, for the whole join) has one a spring.
+                    unsafe { two.axes.add(k).write(axis.unwrap_or(GENERAL)) };
+                }
+            }
+        };
+        helper.join(|| half(0), &|| half(1));
+    }
+
     fn linearize(&self, st: &State, lin: &mut Linearization) {
         if lin.products_only && lin.reuse == Reuse::Replay && self.replay(st, lin) {
             return;
@@ -419,7 +614,7 @@ impl Effect for Springs {
             None => &mut [],
         };
         for (k, (s, slots)) in self.springs.iter().zip(&self.slots).enumerate() {
-            let axis = self.linearize_one(s, slots, st, lin);
+            let axis = Self::linearize_one(s, slots, st, lin);
             if let Some(a) = axes.get_mut(k) {
                 *a = axis.unwrap_or(GENERAL);
             }

@@ -95,7 +95,7 @@ impl Integrator {
         self.bdf2_ratio = None;
         let gamma = h;
         let t = Instant::now();
-        assemble(
+        assemble_on(
             m.effects,
             s,
             gamma,
@@ -106,6 +106,7 @@ impl Integrator {
             matrix,
             &mut self.f,
             &mut self.dfdx_w,
+            solver.helper(),
         );
         for i in 0..s.len() {
             self.b[i] = (self.f[i] + self.dfdx_w[i] * gamma) * gamma;

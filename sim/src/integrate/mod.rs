@@ -40,7 +40,7 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use super::assemble::{assemble, dfdx_product};
+use super::assemble::{assemble_on, dfdx_product};
 use super::constraints::Constraints;
 use super::effects::{EffectSet, Projection, Reuse};
 use super::matrix::{BlockMatrix, Sym3};

@@ -119,7 +119,7 @@ impl Integrator {
         let mut damping = 0.0;
         loop {
             let t = Instant::now();
-            assemble(
+            assemble_on(
                 m.effects,
                 s,
                 gamma,
@@ -134,6 +134,7 @@ impl Integrator {
                 matrix,
                 &mut self.f,
                 &mut self.dfdx_w,
+                solver.helper(),
             );
             // b = -g = gamma f - M (v - v_hat).
             for i in 0..s.len() {
@@ -411,7 +412,7 @@ impl Integrator {
             s.x[i] = self.x_hat[i] + s.v[i] * gamma;
         }
         let t = Instant::now();
-        assemble(
+        assemble_on(
             m.effects,
             s,
             gamma,
@@ -422,6 +423,7 @@ impl Integrator {
             matrix,
             &mut self.f,
             &mut self.dfdx_w,
+            solver.helper(),
         );
         for i in 0..s.len() {
             self.b[i] = self.f[i] * gamma - (s.v[i] - self.v_hat[i]) * s.mass[i];

@@ -282,7 +282,7 @@ impl Integrator {
         // stage's assembly (a tiny system's step is a few hundred ns, and a clock read is
         // tens of ns).
         let mut clock = Instant::now();
-        assemble(
+        assemble_on(
             m.effects,
             s,
             g,
@@ -293,6 +293,7 @@ impl Integrator {
             matrix,
             &mut self.f,
             &mut self.dfdx_w,
+            solver.helper(),
         );
         let n = s.len();
         for i in 0..t.stages {

@@ -81,6 +81,15 @@ impl LinearSolver {
         }
     }
 
+    /// The second thread of a PCG on two (`solver.threads = 2`), for an assembly to share
+    /// (`assemble_on`); None on one thread and for Cholesky.
+    pub fn helper(&mut self) -> Option<&mut helper::Helper> {
+        match self {
+            LinearSolver::Pcg(p) => p.helper(),
+            LinearSolver::Cholesky(_) => None,
+        }
+    }
+
     /// Preconditioner setups (PCG) or numeric factorisations (Cholesky) so far.
     pub fn setups(&self) -> u64 {
         match self {

@@ -110,6 +110,11 @@ impl Pcg {
         Ok(())
     }
 
+    /// The second thread, once [`Pcg::use_second_thread`] has started it.
+    pub fn helper(&mut self) -> Option<&mut Helper> {
+        self.helper.as_mut()
+    }
+
     /// The multigrid hierarchy, if this PCG uses one.
     pub fn multigrid(&self) -> Option<&Multigrid> {
         self.multigrid.as_deref()

@@ -263,16 +263,17 @@ pub(super) fn galerkin_row<T: Real>(
     i: usize,
 ) {
     // SAFETY: `coarse` is borrowed mutably for this call alone.
-    unsafe { galerkin_row_into(t, csr, a, Out::of(coarse), i, |_| true) }
+    unsafe { galerkin_row_into::<T, false>(t, csr, a, Out::of(coarse), i, |_| true) }
 }
 
-/// [`galerkin_row`] into the coarse blocks `mine` keeps (by stored index) only; an
-/// accumulator none of whose blocks are kept is not summed.
+/// [`galerkin_row`] into the coarse blocks `mine` keeps (by stored index) only; with
+/// `SKIP`, an accumulator none of whose blocks are kept is not summed (the one-thread row,
+/// which keeps every block, does not look).
 ///
 /// # Safety
 /// While it runs nothing else reads or writes the coarse blocks `mine` keeps.
 #[inline(always)]
-unsafe fn galerkin_row_into<T: Real>(
+unsafe fn galerkin_row_into<T: Real, const SKIP: bool>(
     t: &Transfer<T>,
     csr: &Csr,
     a: &[Block<T>],
@@ -301,7 +302,7 @@ unsafe fn galerkin_row_into<T: Real>(
         };
         g += gn as usize;
         s += sn as usize;
-        if !scatters.iter().any(|&(slot, _, _)| mine(slot)) {
+        if SKIP && !scatters.iter().any(|&(slot, _, _)| mine(slot)) {
             continue;
         }
         let mut sum = Block::<T>::default();
@@ -570,7 +571,7 @@ impl<T: Real> LevelJob<'_, T> {
         unsafe {
             let blocks = self.blocks.all();
             for i in lo..hi {
-                galerkin_row_into(self.down, self.csr, blocks, self.coarse, i, |slot| {
+                galerkin_row_into::<T, true>(self.down, self.csr, blocks, self.coarse, i, |slot| {
                     *owner.get_unchecked(slot as usize) == me as u8
                 });
             }
