@@ -433,9 +433,9 @@ fn springs_assembled_on_two_threads_are_the_one_thread_bits() {
     ] {
         for frame in [None, Some(&frame[..])] {
             let pass = |m: &mut BlockMatrix,
-                            two: Option<&mut keel_sim::solve::helper::Helper>,
-                            w: &[Vec3],
-                            products_only: bool| {
+                        two: Option<&mut keel_sim::solve::helper::Helper>,
+                        w: &[Vec3],
+                        products_only: bool| {
                 let (mut f, mut dw) = (vec![Vec3::zeros(); n], vec![Vec3::zeros(); n]);
                 if !products_only {
                     m.reset_to_mass(&s.mass);
@@ -491,6 +491,15 @@ fn springs_assembled_on_two_threads_are_the_one_thread_bits() {
             );
         }
     }
+    // The force-and-potential pass at a step's end, likewise, and its potential is the
+    // potential's own sum.
+    let (mut f1, mut f2) = (vec![Vec3::zeros(); n], vec![Vec3::zeros(); n]);
+    let u1 = e.add_force_and_potential(&s, &mut f1);
+    let u2 = e.add_force_and_potential_two(&s, &mut f2, &mut helper);
+    assert!(u1 > 0.0 && f1.iter().any(|v| v.norm() > 0.0));
+    assert_eq!(u1.to_bits(), u2.to_bits());
+    assert_eq!(u1.to_bits(), e.potential(&s).to_bits());
+    assert!(bits(&f1) == bits(&f2), "the end pass's force differs");
 }
 
 #[test]

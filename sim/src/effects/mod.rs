@@ -69,6 +69,12 @@ pub trait Effect: Send + std::any::Any {
         self.potential(s)
     }
 
+    /// [`Effect::add_force_and_potential`] with a second thread to share it, to the same
+    /// bits (the springs share theirs: spring.rs); by default on this thread alone.
+    fn add_force_and_potential_two(&self, s: &State, f: &mut [Vec3], _helper: &mut Helper) -> f64 {
+        self.add_force_and_potential(s, f)
+    }
+
     /// A magnitude of the potential's terms, sum |U_term|, for rounding floors: what the
     /// computed potential is accurate to a few eps of. The default, |U|, is right for sums of
     /// non-negative terms; a linear potential (gravity, constant forces) overrides it.
@@ -379,6 +385,23 @@ impl EffectSet {
     /// same sum, bit for bit), in one pass where an effect can.
     pub fn add_force_and_potential(&self, s: &State, f: &mut [Vec3]) -> f64 {
         self.each().map(|e| e.add_force_and_potential(s, f)).sum()
+    }
+
+    /// [`EffectSet::add_force_and_potential`], with a helper on two threads where an effect
+    /// can share its part ([`Effect::add_force_and_potential_two`]), to the same bits.
+    pub fn add_force_and_potential_on(
+        &self,
+        s: &State,
+        f: &mut [Vec3],
+        helper: Option<&mut Helper>,
+    ) -> f64 {
+        match helper {
+            None => self.add_force_and_potential(s, f),
+            Some(h) => self
+                .each()
+                .map(|e| e.add_force_and_potential_two(s, f, h))
+                .sum(),
+        }
     }
 
     pub fn potential_magnitude(&self, s: &State) -> f64 {

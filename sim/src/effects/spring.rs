@@ -113,6 +113,52 @@ pub struct Springs {
     /// that replay it ([`Reuse::Replay`]). Written by assemblies only (`linearize` takes
     /// `&self`; an effect is `Send`, not `Sync`, so a `RefCell` is enough).
     kept: RefCell<Kept>,
+    /// Each spring's potential energy as the last two-thread force pass computed it, summed
+    /// afterwards in the springs' order (`add_force_and_potential_two`); allocated at bind
+    /// for scenes of [`SPLIT_SPRINGS`] springs or more.
+    energies: RefCell<Vec<f64>>,
+    /// Which springs each thread of a two-thread pass walks, planned at bind.
+    halves: Halves,
+}
+
+/// The springs each thread of a two-thread pass walks ([`TwoThreads`]): per thread, the
+/// runs of consecutive springs with an end among its particles (a cloth's springs are laid
+/// out kind by kind in grid order, so a few runs), and the particle count they were planned
+/// for (0: not planned; the passes then run on one thread).
+#[derive(Default)]
+struct Halves {
+    n: usize,
+    runs: [Vec<(u32, u32)>; 2],
+}
+
+impl Halves {
+    fn of(springs: &[Spring], n: usize) -> Halves {
+        let owner = |p: usize| usize::from(p >= n / 2);
+        let mut runs = [Vec::new(), Vec::new()];
+        for (me, runs) in runs.iter_mut().enumerate() {
+            let mut open: Option<usize> = None;
+            for (k, s) in springs.iter().enumerate() {
+                let mine = owner(s.i) == me || owner(s.j) == me;
+                match (mine, open) {
+                    (true, None) => open = Some(k),
+                    (false, Some(a)) => {
+                        runs.push((a as u32, k as u32));
+                        open = None;
+                    }
+                    _ => {}
+                }
+            }
+            if let Some(a) = open {
+                runs.push((a as u32, springs.len() as u32));
+            }
+        }
+        Halves { n, runs }
+    }
+
+    /// Whether the plan is for a state of `n` particles.
+    fn planned_for(&self, n: usize) -> bool {
+        self.n == n && n > 0
+    }
 }
 
 /// A spring's df/dx = kt I + ku u u^T as an assembly on the axis path computed it
@@ -206,6 +252,8 @@ impl Springs {
             springs,
             slots: Vec::new(),
             kept: RefCell::default(),
+            energies: RefCell::default(),
+            halves: Halves::default(),
         }
     }
 
@@ -428,6 +476,19 @@ impl<'a> TwoThreads<'a> {
     }
 }
 
+/// The buffers of a two-thread force pass (`add_force_and_potential_two`).
+struct ForcePass {
+    f: *mut Vec3,
+    n: usize,
+    energies: *mut f64,
+    /// Particles below `mid` are thread 0's.
+    mid: usize,
+}
+
+// SAFETY: the threads write disjoint entries (an end's force by its owner, a spring's energy
+// by its pair's owner).
+unsafe impl Sync for ForcePass {}
+
 /// One thread's view of a spring in a two-thread assembly: which of its entries are this
 /// thread's ([`TwoThreads`]): end i's, end j's, the pair's.
 struct Half<'t, 'a> {
@@ -557,10 +618,64 @@ impl Effect for Springs {
         energy
     }
 
+    /// The springs' forces on two threads, each spring's energy by the owner of its pair
+    /// (as in [`TwoThreads`]), then summed on this thread in the springs' order: the sum
+    /// of [`Springs::potential`], bit for bit. Fewer than [`SPLIT_SPRINGS`] springs (or
+    /// no bind yet): on this thread.
+    fn add_force_and_potential_two(&self, st: &State, f: &mut [Vec3], helper: &mut Helper) -> f64 {
+        let mut energies = self.energies.borrow_mut();
+        if energies.len() != self.springs.len() || !self.halves.planned_for(st.len()) {
+            drop(energies);
+            return self.add_force_and_potential(st, f);
+        }
+        assert!(f.len() == st.len());
+        let out = ForcePass {
+            f: f.as_mut_ptr(),
+            n: f.len(),
+            energies: energies.as_mut_ptr(),
+            mid: st.len() / 2,
+        };
+        // The closure takes the whole struct (Sync), not its pointer fields one by one.
+        let (out, springs, halves) = (&out, &self.springs[..], &self.halves);
+        let half = |me: usize| {
+            let owner = |p: usize| usize::from(p >= out.mid);
+            let walk = halves.runs[me].iter().flat_map(|&(a, b)| a as usize..b as usize);
+            for (k, s) in walk.map(|k| (k, &springs[k])) {
+                let (i, j) = (owner(s.i) == me, owner(s.j) == me);
+                if !(i || j) {
+                    continue;
+                }
+                let (fi, l) = Self::force_and_length(s, st);
+                assert!(s.i < out.n && s.j < out.n);
+                // SAFETY: in bounds; an end's force is written by its owner alone, a
+                // spring's energy by the owner of its lower end (`energies` has one a
+                // spring, borrowed above for the whole join).
+                unsafe {
+                    if i {
+                        *out.f.add(s.i) += fi;
+                    }
+                    if j {
+                        *out.f.add(s.j) -= fi;
+                    }
+                    if owner(s.i.min(s.j)) == me {
+                        out.energies.add(k).write(0.5 * s.k * (l - s.rest).powi(2));
+                    }
+                }
+            }
+        };
+        helper.join(|| half(0), &|| half(1));
+        // -0.0: where `Iterator::sum` of f64 starts, as in `add_force_and_potential`.
+        let mut energy = -0.0;
+        for e in energies.iter() {
+            energy += e;
+        }
+        energy
+    }
+
     /// An assembly's springs on two threads, to the bits of one ([`TwoThreads`]); a
     /// products pass, or a scene of fewer than [`SPLIT_SPRINGS`] springs, on this one.
     fn linearize_two(&self, st: &State, lin: &mut Linearization, helper: &mut Helper) {
-        if lin.products_only || self.springs.len() < SPLIT_SPRINGS {
+        if lin.products_only || !self.halves.planned_for(st.len()) {
             return self.linearize(st, lin);
         }
         assert!(
@@ -576,9 +691,10 @@ impl Effect for Springs {
             std::ptr::null_mut()
         };
         let two = TwoThreads::of(lin, axes, st.len());
-        let (springs, all_slots) = (&self.springs[..], &self.slots[..]);
+        let (springs, all_slots, halves) = (&self.springs[..], &self.slots[..], &self.halves);
         let half = |me: usize| {
-            for (k, (s, slots)) in springs.iter().zip(all_slots).enumerate() {
+            let walk = halves.runs[me].iter().flat_map(|&(a, b)| a as usize..b as usize);
+            for (k, (s, slots)) in walk.map(|k| (k, (&springs[k], &all_slots[k]))) {
                 let mut out = Half::of(&two, s, me);
                 if !(out.i || out.j) {
                     continue;
@@ -658,6 +774,18 @@ impl Effect for Springs {
         *self.kept.get_mut() = Kept {
             axes: vec![GENERAL; self.springs.len()],
             stamp: None,
+        };
+        // And for the two-thread passes (used or not: a scene does not know its threads).
+        let split = self.springs.len() >= SPLIT_SPRINGS && self.springs.len() <= u32::MAX as usize;
+        *self.energies.get_mut() = if split {
+            vec![0.0; self.springs.len()]
+        } else {
+            Vec::new()
+        };
+        self.halves = if split {
+            Halves::of(&self.springs, m.dim())
+        } else {
+            Halves::default()
         };
     }
 

@@ -29,7 +29,7 @@ impl Integrator {
         }
         // The estimate: the difference from Heun's (trapezoidal) step through this end
         // point, one more force evaluation.
-        self.trapezoid_difference(m, s, h);
+        self.trapezoid_difference(m, s, h, None);
         explicit_report(t)
     }
 

@@ -127,7 +127,7 @@ impl Integrator {
             s.v[i] = self.v0[i] + self.dv[i];
             s.x[i] = self.x0[i] + s.v[i] * gamma;
         }
-        self.trapezoid_difference(m, s, h);
+        self.trapezoid_difference(m, s, h, solver.helper());
         self.end(h);
         report
     }

@@ -44,6 +44,7 @@ use super::assemble::{assemble_on, dfdx_product};
 use super::constraints::Constraints;
 use super::effects::{EffectSet, Projection, Reuse};
 use super::matrix::{BlockMatrix, Sym3};
+use super::solve::helper::Helper;
 use super::solve::{LinearSolver, SolveStats};
 use super::state::{dot, try_filled, try_zeros};
 use super::{State, StepReport, Vec3};
@@ -507,9 +508,9 @@ impl Integrator {
     /// first-order method this is its local error to leading order (the estimate of
     /// explicit Euler is Heun's, Hairer, Norsett & Wanner I, II.4). Needs a0 (the
     /// acceleration at y0) and x0, v0; evaluates a1 at y1.
-    fn trapezoid_difference(&mut self, m: &Model, s: &State, h: f64) {
+    fn trapezoid_difference(&mut self, m: &Model, s: &State, h: f64, helper: Option<&mut Helper>) {
         self.f.fill(Vec3::zeros());
-        let potential = m.effects.add_force_and_potential(s, &mut self.f);
+        let potential = m.effects.add_force_and_potential_on(s, &mut self.f, helper);
         for ((a, fi), mass) in self.a1.iter_mut().zip(&self.f).zip(&s.mass) {
             *a = fi / *mass;
         }

@@ -384,7 +384,7 @@ impl Integrator {
             m.constraints.filter(&mut self.ex);
             m.constraints.filter(&mut self.ev);
         } else {
-            self.trapezoid_difference(m, s, h);
+            self.trapezoid_difference(m, s, h, solver.helper());
         }
         self.end(h);
         report
