@@ -128,6 +128,7 @@ pub struct Springs {
 #[derive(Default)]
 struct Halves {
     n: usize,
+    springs: usize,
     runs: [Vec<(u32, u32)>; 2],
 }
 
@@ -152,12 +153,16 @@ impl Halves {
                 runs.push((a as u32, springs.len() as u32));
             }
         }
-        Halves { n, runs }
+        Halves {
+            n,
+            springs: springs.len(),
+            runs,
+        }
     }
 
-    /// Whether the plan is for a state of `n` particles.
-    fn planned_for(&self, n: usize) -> bool {
-        self.n == n && n > 0
+    /// Whether the plan is for these springs over a state of `n` particles.
+    fn planned_for(&self, n: usize, springs: usize) -> bool {
+        self.n == n && n > 0 && self.springs == springs
     }
 }
 
@@ -426,9 +431,9 @@ pub const SPLIT_SPRINGS: usize = 2048;
 
 /// An assembly's buffers shared by the two threads of [`Springs::linearize_two`].
 ///
-/// Why the bits are the one thread's: each thread walks every spring in order and
-/// linearises the springs with an end among its particles (the first half of the
-/// particles are thread 0's), writing only its own entries ([`Half`]): a particle's force,
+/// Why the bits are the one thread's: each thread walks, in order, the springs with an end
+/// among its particles (the first half of the particles are thread 0's; the runs of them
+/// planned at bind, [`Halves`]), writing only its own entries ([`Half`]): a particle's force,
 /// (df/dx) w and diagonal block by the particle's owner, a pair's block (and its kept axis)
 /// by the owner of its lower-numbered particle. So every entry gets the adds of the one-
 /// thread walk, in its order, from one thread; the springs that join the two halves (a
@@ -624,7 +629,7 @@ impl Effect for Springs {
     /// no bind yet): on this thread.
     fn add_force_and_potential_two(&self, st: &State, f: &mut [Vec3], helper: &mut Helper) -> f64 {
         let mut energies = self.energies.borrow_mut();
-        if energies.len() != self.springs.len() || !self.halves.planned_for(st.len()) {
+        if energies.len() != self.springs.len() || !self.halves.planned_for(st.len(), self.springs.len()) {
             drop(energies);
             return self.add_force_and_potential(st, f);
         }
@@ -675,7 +680,7 @@ impl Effect for Springs {
     /// An assembly's springs on two threads, to the bits of one ([`TwoThreads`]); a
     /// products pass, or a scene of fewer than [`SPLIT_SPRINGS`] springs, on this one.
     fn linearize_two(&self, st: &State, lin: &mut Linearization, helper: &mut Helper) {
-        if lin.products_only || !self.halves.planned_for(st.len()) {
+        if lin.products_only || !self.halves.planned_for(st.len(), self.springs.len()) {
             return self.linearize(st, lin);
         }
         assert!(

@@ -178,7 +178,8 @@ pub struct SolverSpec {
     pub preconditioner: PreconditionerSpec,
     /// Start PCG from the previous step's dv (default true).
     pub warm_start: bool,
-    /// 1, or 2 to compute PCG's products A p on a second thread (default 1).
+    /// 1, or 2 to share PCG's products A p, the multigrid setups and V-cycles and the
+    /// springs' passes with a second thread, to the same bits (default 1; docs/scenes.md).
     pub threads: u32,
 }
 

@@ -100,8 +100,9 @@ impl Pcg {
         Ok(p)
     }
 
-    /// Computes the products A p, and the V-cycles of a multigrid on a wide enough grid, on
-    /// two threads (this one and a helper) from now on; the results are the same bits.
+    /// Computes the products A p, a multigrid's setups and, on a wide enough grid, its
+    /// V-cycles on two threads (this one and a helper) from now on, and lends the helper to
+    /// the assemblies ([`Pcg::helper`]); the results are the same bits.
     pub fn use_second_thread(&mut self) -> std::io::Result<()> {
         if let Some(mg) = self.multigrid.as_mut() {
             mg.split_cycles().map_err(std::io::Error::other)?;
