@@ -43,8 +43,8 @@ fn the_rosenbrock_methods_blow_up_on_the_cloth_at_h_and_not_at_a_quarter_of_it()
     }
 }
 
-/// A Rosenbrock step depends on its start only: its stage solves start from zero, not from
-/// the previous step's stages (a warm start that saved no iteration on the cloth and made a
+/// A Rosenbrock step depends on its start only: its stage solves start from zero or from
+/// this step's earlier stages, not from the previous step's stages (a warm start that saved no iteration on the cloth and made a
 /// step's inexact solves, and so its result, depend on the step before). A simulation that
 /// continues and one given the same state afresh take the same next step, bit for bit.
 #[test]
@@ -188,5 +188,59 @@ fn an_adaptive_run_that_no_h_can_take_stalls_with_a_message() {
         let again = sim.step_adaptive(&mut c, f64::INFINITY);
         assert!(again.stalled, "{again:?}");
         assert_eq!(c.refusals(), u64::from(MAX_REFUSALS));
+    }
+}
+
+/// A later stage's PCG solve starts from the earlier stages' solutions, projected, and from
+/// that guess's residual as the earlier solves' residuals give it, without a product A x
+/// (`galerkin_weights` in sim/src/integrate/rosenbrock.rs). PCG trusts that residual: were it
+/// not the guess's, it would converge to another stage. So at a tight tolerance the steps
+/// equal those with Cholesky's exact stages (to 1e-9 of the cloth's extent and of its
+/// speeds, over 10 steps, for both methods and both of PCG's grid preconditioners).
+#[test]
+fn pcg_stages_started_from_the_earlier_stages_give_the_exact_stages_steps() {
+    for method in ["ros34pw2", "rodas4"] {
+        let m = format!("integrator.method={method}");
+        for pc in ["block-jacobi", "multigrid"] {
+            let p = format!("solver.preconditioner={pc}");
+            let base = ["cloth.nx=12", "cloth.ny=12", &m, "integrator.dt=0.005"];
+            let mut pcg = common::sim(
+                "cloth-100",
+                &[&base[..], &[&p, "solver.tolerance=1e-12"]].concat(),
+            );
+            let mut exact = common::sim(
+                "cloth-100",
+                &[&base[..], &["solver.kind=cholesky"]].concat(),
+            );
+            let extent = pcg
+                .state()
+                .x
+                .iter()
+                .map(|x| (x - pcg.state().x[0]).norm())
+                .fold(0.0, f64::max);
+            for k in 0..10 {
+                let (a, b) = (pcg.step(), exact.step());
+                assert!(
+                    a.converged && a.retries == 0 && b.retries == 0,
+                    "{method}, {pc}, step {k}: {a:?} {b:?}"
+                );
+                let (sa, sb) = (pcg.state(), exact.state());
+                let dx =
+                    sa.x.iter()
+                        .zip(&sb.x)
+                        .map(|(p, q)| (p - q).norm())
+                        .fold(0.0, f64::max);
+                let vmax = sb.v.iter().map(|v| v.norm()).fold(0.0, f64::max);
+                let dv =
+                    sa.v.iter()
+                        .zip(&sb.v)
+                        .map(|(p, q)| (p - q).norm())
+                        .fold(0.0, f64::max);
+                assert!(
+                    dx <= 1e-9 * extent && dv <= 1e-9 * vmax.max(1.0),
+                    "{method}, {pc}, step {k}: |dx| {dx:e} of {extent}, |dv| {dv:e} of {vmax}"
+                );
+            }
+        }
     }
 }

@@ -291,6 +291,11 @@ pub struct Integrator {
     /// RK4's stages, or a Rosenbrock method's transformed stages (ux, uv).
     kx: [Vec<Vec3>; MAX_STAGES],
     kv: [Vec<Vec3>; MAX_STAGES],
+    /// A Rosenbrock step's S A uv_i, stage by stage (but the last), from each PCG solve's
+    /// residual: the later stages' starting guesses (see [`Integrator::rosenbrock`]).
+    aq: [Vec<Vec3>; MAX_STAGES - 1],
+    /// A stage's starting guess's residual S (b - A uv).
+    r0: Vec<Vec3>,
 }
 
 impl Integrator {
@@ -336,6 +341,8 @@ impl Integrator {
             v_whole: z()?,
             kx: [z()?, z()?, z()?, z()?, z()?, z()?],
             kv: [z()?, z()?, z()?, z()?, z()?, z()?],
+            aq: [z()?, z()?, z()?, z()?, z()?],
+            r0: z()?,
         })
     }
 

@@ -296,6 +296,10 @@ impl Integrator {
             solver.helper(),
         );
         let n = s.len();
+        // PCG, whose residual gives S A uv without a product: see `galerkin_weights`.
+        let project = solver.residual().is_some();
+        // uv_j . A uv_l of the stages so far.
+        let mut gram = [[0.0; MAX_STAGES]; MAX_STAGES];
         for i in 0..t.stages {
             if i > 0 {
                 // The stage state Y_i, its force, rx and K rx.
@@ -325,24 +329,68 @@ impl Integrator {
                     &mut self.dfdx_w,
                 );
             }
+            // With PCG, a later stage's solve starts from the earlier stages' solutions
+            // projected (`galerkin_weights`), for which this pass also takes u_j . b.
+            let mut ub = [0.0; MAX_STAGES];
             for p in 0..n {
                 let mut momentum = Vec3::zeros();
                 for j in 0..i {
                     momentum += self.kv[j][p] * (t.c[i][j] / h);
                 }
-                self.b[p] = (self.f[p] + momentum * s.mass[p] + self.dfdx_w[p] * g) * g;
+                let b = (self.f[p] + momentum * s.mass[p] + self.dfdx_w[p] * g) * g;
+                self.b[p] = b;
+                if project {
+                    for (u, kv) in ub.iter_mut().zip(&self.kv[..i]) {
+                        *u += kv[p].dot(&b);
+                    }
+                }
             }
             let clock_solve = Instant::now();
             report.assemble_seconds += (clock_solve - clock).as_secs_f64();
-            // From zero: the same stage of the previous step, as a warm start, saved no
-            // iteration on cloth-100 (2.06 against 2.04 a stage at 32x32), and a zero guess
-            // saves PCG its first product A x.
-            self.kv[i].fill(Vec3::zeros());
+            // The first stage, and every stage with Cholesky, from zero (a warm start from
+            // the same stage of the previous step saved no iteration on cloth-100: 2.06
+            // against 2.04 a stage at 32x32, and cost PCG a product A x).
             let stats = if i == 0 {
-                solver.solve(matrix, &self.b, m.constraints, &mut self.kv[i])
+                self.kv[0].fill(Vec3::zeros());
+                solver.solve(matrix, &self.b, m.constraints, &mut self.kv[0])
+            } else if project {
+                // uv = sum y_j uv_j, and its residual S (b - A uv) from the S A uv_j, so
+                // without a product A uv (u_j and S A u_j are filtered, so u_j . b is
+                // u_j . S b and S b - sum y_j S A u_j is S of b - sum y_j S A u_j).
+                let y = galerkin_weights(&gram, &ub, i);
+                let (done, rest) = self.kv.split_at_mut(i);
+                for p in 0..n {
+                    let (mut x, mut r) = (Vec3::zeros(), self.b[p]);
+                    for j in (0..i).filter(|&j| y[j] != 0.0) {
+                        x += done[j][p] * y[j];
+                        r -= self.aq[j][p] * y[j];
+                    }
+                    rest[0][p] = x;
+                    self.r0[p] = r;
+                }
+                m.constraints.filter(&mut self.r0);
+                solver.solve_again_from(matrix, &self.b, m.constraints, &mut rest[0], &self.r0)
             } else {
+                self.kv[i].fill(Vec3::zeros());
                 solver.solve_again(matrix, &self.b, m.constraints, &mut self.kv[i])
             };
+            // For the stages after: S A uv_i = S b - S (b - A uv_i), the solve's residual,
+            // and the Gram matrix's row uv_l . A uv_i (l <= i).
+            if let (true, Some(r)) = (project && i + 1 < t.stages, solver.residual()) {
+                let mut row = [0.0; MAX_STAGES];
+                for (p, (b, r)) in self.b.iter().zip(r).enumerate() {
+                    let q = b - r;
+                    self.aq[i][p] = q;
+                    for (l, g) in row.iter_mut().enumerate().take(i + 1) {
+                        *g += self.kv[l][p].dot(&q);
+                    }
+                }
+                m.constraints.filter(&mut self.aq[i]);
+                for (l, g) in row.iter().enumerate().take(i + 1) {
+                    gram[i][l] = *g;
+                    gram[l][i] = *g;
+                }
+            }
             clock = Instant::now();
             report.solve_seconds += (clock - clock_solve).as_secs_f64();
             absorb_solve(&mut report, &stats);
@@ -372,6 +420,72 @@ impl Integrator {
         self.prev_h = None;
         report.converged &= s.is_finite();
         report
+    }
+}
+
+/// The weights y of a stage's starting guess sum_j y_j u_j, u_j the `k` earlier stages'
+/// solutions (filtered): the Galerkin projection of A u = b onto their span, which makes the
+/// guess's error A-orthogonal to it, the least A-norm error the span holds (P. F. Fischer,
+/// "Projection techniques for iterative solution of Ax = b with successive right-hand
+/// sides", 1998): G y = c with G_jl = u_j . A u_l (`gram`, each row taken once, when its
+/// stage is solved, A u_l from the solve's residual) and c_j = u_j . b (`ub`). The stages of
+/// one step share A, and a later stage's right-hand side is largely made of the earlier
+/// ones'. A u_j (nearly) in the span of the ones before it is left out (its pivot below
+/// 1e-10 of its diagonal), so the small system is never singular; with every u_j left out,
+/// or a weight not finite, the guess is zero, as without a projection.
+#[allow(clippy::needless_range_loop)] // a small dense system, index by index
+fn galerkin_weights(
+    gram: &[[f64; MAX_STAGES]; MAX_STAGES],
+    ub: &[f64; MAX_STAGES],
+    k: usize,
+) -> [f64; MAX_STAGES] {
+    let (g, c) = (gram, ub);
+    // Cholesky G = L L^T over the kept columns.
+    let mut l = [[0.0; MAX_STAGES]; MAX_STAGES];
+    let mut keep = [false; MAX_STAGES];
+    for j in 0..k {
+        let mut d = g[j][j];
+        for m in 0..j {
+            d -= l[j][m] * l[j][m];
+        }
+        if !(g[j][j] > 0.0 && d > 1e-10 * g[j][j] && d.is_finite()) {
+            continue;
+        }
+        keep[j] = true;
+        let d = d.sqrt();
+        l[j][j] = d;
+        for r in j + 1..k {
+            let mut s = g[r][j];
+            for m in 0..j {
+                s -= l[r][m] * l[j][m];
+            }
+            l[r][j] = s / d;
+        }
+    }
+    // L z = c, then L^T y = z; a left-out column's weight stays 0.
+    let mut y = [0.0; MAX_STAGES];
+    for j in 0..k {
+        if keep[j] {
+            let mut s = c[j];
+            for m in 0..j {
+                s -= l[j][m] * y[m];
+            }
+            y[j] = s / l[j][j];
+        }
+    }
+    for j in (0..k).rev() {
+        if keep[j] {
+            let mut s = y[j];
+            for m in j + 1..k {
+                s -= l[m][j] * y[m];
+            }
+            y[j] = s / l[j][j];
+        }
+    }
+    if y.iter().all(|v| v.is_finite()) {
+        y
+    } else {
+        [0.0; MAX_STAGES]
     }
 }
 
@@ -468,6 +582,80 @@ mod tests {
         for i in 0..4 {
             let last = t.alpha[3][i] + if i == 3 { t.gamma } else { t.gammas[3][i] };
             assert!((t.b[i] - last).abs() < 1e-14, "b_{i}");
+        }
+    }
+
+    /// A later stage's starting guess: the Galerkin projection onto the earlier stages'
+    /// solutions. A right-hand side in their image is solved exactly by it; a solution
+    /// that depends on the others is left out (weight 0), not a singular system; for any
+    /// other right-hand side the guess's residual is orthogonal to every u_j.
+    #[test]
+    fn a_stage_guess_is_the_galerkin_projection_onto_the_earlier_stages() {
+        use crate::matrix::Sym3;
+        let n = 7;
+        let pairs: Vec<(u32, u32)> = (0..n as u32 - 1).map(|i| (i, i + 1)).collect();
+        let mut a = BlockMatrix::from_couplings(n, &pairs);
+        for i in 0..n {
+            *a.diag_mut(i) = Sym3::diagonal(4.0 + i as f64);
+        }
+        for &(i, j) in &pairs {
+            a.set_pair(i, j, &Sym3::diagonal(1.0));
+        }
+        let vec = |f: &dyn Fn(f64) -> Vec3| -> Vec<Vec3> { (0..n).map(|i| f(i as f64)).collect() };
+        let u0 = vec(&|i| Vec3::new(1.0, i, -0.5 * i));
+        let u1 = vec(&|i| Vec3::new(i * i, 0.3, 1.0 - i));
+        let u2 = vec(&|i| Vec3::new((i * 1.7).sin(), (i * 0.3).cos(), 2.0));
+        let u3: Vec<Vec3> = u0.iter().zip(&u1).map(|(p, q)| p * 2.0 - q).collect();
+        let times_a = |u: &[Vec3]| {
+            let mut q = vec![Vec3::zeros(); n];
+            a.mul(u, &mut q);
+            q
+        };
+        let combine = |u: &[Vec<Vec3>], y: &[f64]| -> Vec<Vec3> {
+            (0..n)
+                .map(|p| u.iter().zip(y).map(|(u, y)| u[p] * *y).sum())
+                .collect()
+        };
+        let u = vec![u0, u1, u2, u3];
+        let q: Vec<Vec<Vec3>> = u.iter().map(|u| times_a(u)).collect();
+        // As the step takes them: row l of G once, u_j . b for each right-hand side.
+        let mut gram = [[0.0; MAX_STAGES]; MAX_STAGES];
+        for l in 0..4 {
+            for j in 0..=l {
+                gram[l][j] = dot(&u[j], &q[l]);
+                gram[j][l] = gram[l][j];
+            }
+        }
+        let galerkin_weights = |k: usize, b: &[Vec3]| {
+            let mut ub = [0.0; MAX_STAGES];
+            for j in 0..k {
+                ub[j] = dot(&u[j], b);
+            }
+            galerkin_weights(&gram, &ub, k)
+        };
+        let want = [0.5, -3.0, 0.25];
+        let b = times_a(&combine(&u[..3], &want));
+        let y = galerkin_weights(3, &b);
+        for j in 0..3 {
+            assert!((y[j] - want[j]).abs() < 1e-10, "y_{j} = {}", y[j]);
+        }
+        let y = galerkin_weights(4, &b);
+        assert_eq!(y[3], 0.0, "the dependent u_3 is left out: {y:?}");
+        let x = combine(&u, &y[..4]);
+        let exact = combine(&u[..3], &want);
+        for (p, e) in x.iter().zip(&exact) {
+            assert!((p - e).norm() < 1e-9, "{p} against {e}");
+        }
+        let other = vec(&|i| Vec3::new(1.0 / (1.0 + i), i.sqrt(), -1.0));
+        let y = galerkin_weights(3, &other);
+        let ax = times_a(&combine(&u[..3], &y[..3]));
+        let r: Vec<Vec3> = other.iter().zip(&ax).map(|(b, q)| b - q).collect();
+        for (j, uj) in u[..3].iter().enumerate() {
+            let d = dot(uj, &r);
+            assert!(
+                d.abs() < 1e-10 * dot(uj, uj).sqrt() * dot(&r, &r).sqrt(),
+                "u_{j} . r = {d}"
+            );
         }
     }
 

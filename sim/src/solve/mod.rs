@@ -72,6 +72,32 @@ impl LinearSolver {
         }
     }
 
+    /// [`LinearSolver::solve_again`] from the guess in `x`, whose filtered residual
+    /// S (b - A x) is `residual` (PCG starts from it without a product A x; Cholesky solves
+    /// exactly and needs neither).
+    pub fn solve_again_from(
+        &mut self,
+        a: &BlockMatrix,
+        b: &[Vec3],
+        c: &Constraints,
+        x: &mut [Vec3],
+        residual: &[Vec3],
+    ) -> SolveStats {
+        match self {
+            LinearSolver::Pcg(p) => p.solve_from(a, b, c, x, false, Some(residual)),
+            LinearSolver::Cholesky(ch) => ch.solve_with(a, b, c, x, false),
+        }
+    }
+
+    /// The filtered residual S (b - A x) the last PCG solve ended with (None for Cholesky,
+    /// whose solves are exact).
+    pub fn residual(&self) -> Option<&[Vec3]> {
+        match self {
+            LinearSolver::Pcg(p) => Some(p.residual()),
+            LinearSolver::Cholesky(_) => None,
+        }
+    }
+
     /// After a solve that reported `negative_curvature`: the direction along which A is not
     /// positive (filtered). None for Cholesky, which only fails.
     pub fn curvature_direction(&self) -> Option<&[Vec3]> {

@@ -217,6 +217,28 @@ impl Pcg {
         x: &mut [Vec3],
         setup: bool,
     ) -> SolveStats {
+        self.solve_from(a, b, c, x, setup, None)
+    }
+
+    /// The residual S (b - A x) the last solve ended with (its recurrence's, as CG's stopping
+    /// test reads it): with the solve's S b, S A x without a product (a Rosenbrock stage's
+    /// starting guess, [`super::LinearSolver::solve_again_from`]).
+    pub fn residual(&self) -> &[Vec3] {
+        &self.r
+    }
+
+    /// [`Pcg::solve_with`] from the guess in `x` whose residual S (b - A x) the caller knows
+    /// (`residual`, filtered), so without the product A x a nonzero guess costs; None: from
+    /// the guess as [`Pcg::solve_with`] starts (a product A x unless it is zero).
+    pub fn solve_from(
+        &mut self,
+        a: &BlockMatrix,
+        b: &[Vec3],
+        c: &Constraints,
+        x: &mut [Vec3],
+        setup: bool,
+        residual: Option<&[Vec3]>,
+    ) -> SolveStats {
         // The clock only around a setup (a solve that reuses one reads none).
         let setup_seconds = if setup {
             let t = std::time::Instant::now();
@@ -285,6 +307,9 @@ impl Pcg {
                     negative_curvature: false,
                 };
             }
+        } else if let Some(r0) = residual {
+            self.r.copy_from_slice(r0);
+            r_norm = dot(&self.r, &self.r).sqrt();
         } else if x.iter().any(|xi| *xi != Vec3::zeros()) {
             product(self.helper.as_mut(), a, x, &mut self.q);
             for ((r, bi), q) in self.r.iter_mut().zip(b).zip(&self.q) {
@@ -455,6 +480,46 @@ mod tests {
         let st = pcg.solve(&a, &b, &c, &mut x);
         assert!(!st.converged && st.negative_curvature, "{st:?}");
         assert_eq!(x, [Vec3::zeros(); 2]);
+    }
+
+    /// A solve given its guess's residual (a Rosenbrock stage's, [`Pcg::solve_from`]) is the
+    /// solve from that guess that computes the residual itself, bit for bit, without the
+    /// product; and its final residual is S (b - A x) of the x it returns.
+    #[test]
+    fn a_solve_from_a_guess_and_its_residual_is_the_solve_from_that_guess() {
+        let n = 40;
+        let pairs: Vec<(u32, u32)> = (0..n as u32 - 1).map(|i| (i, i + 1)).collect();
+        let mut a = BlockMatrix::from_couplings(n, &pairs);
+        for i in 0..n {
+            *a.diag_mut(i) = Sym3::diagonal(4.0 + (i % 3) as f64);
+        }
+        for &(i, j) in &pairs {
+            a.set_pair(i, j, &Sym3::diagonal(1.0));
+        }
+        let c = Constraints::new(n, &[]);
+        let b: Vec<Vec3> = (0..n)
+            .map(|i| Vec3::new(1.0 + i as f64, -(i as f64).sqrt(), 0.5))
+            .collect();
+        let guess: Vec<Vec3> = (0..n)
+            .map(|i| Vec3::new(0.2 * i as f64, 0.1, -0.05 * i as f64))
+            .collect();
+        let mut ax = vec![Vec3::zeros(); n];
+        a.mul(&guess, &mut ax);
+        let r0: Vec<Vec3> = b.iter().zip(&ax).map(|(b, q)| b - q).collect();
+        let mut pcg = Pcg::new(n, 1e-6, 100, Preconditioner::Jacobi);
+        let (mut x1, mut x2) = (guess.clone(), guess.clone());
+        let s1 = pcg.solve_with(&a, &b, &c, &mut x1, true);
+        let s2 = pcg.solve_from(&a, &b, &c, &mut x2, false, Some(&r0));
+        assert!(s1.converged && s1.iterations > 1, "{s1:?}");
+        let s1 = SolveStats {
+            setup_seconds: 0.0,
+            ..s1
+        };
+        assert_eq!((s1, &x1), (s2, &x2));
+        a.mul(&x2, &mut ax);
+        for ((r, b), q) in pcg.residual().iter().zip(&b).zip(&ax) {
+            assert!((r - (b - q)).norm() < 1e-12, "{r} against {}", b - q);
+        }
     }
 
     /// From a zero guess a tolerance below the rounding floor stops at the floor, not at the
