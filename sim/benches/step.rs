@@ -408,7 +408,8 @@ fn newton_table(want: &dyn Fn(&str) -> bool) {
 /// as a share of the one-stage step ((ms - ms_euler) / (stages - 1) / ms_euler).
 /// A row runs when the filter matches "rosenbrock cloth-100 at NxN | METHOD" (so `rosenbrock`
 /// runs them all, `rosenbrock cloth-100 at 32x32 | rodas4` one); KEEL_BENCH_STEPS=N measures N
-/// steps per row after the 30 warm-up steps (for instruction counts under valgrind).
+/// steps per row after the 30 warm-up steps (for instruction counts under valgrind);
+/// KEEL_BENCH_SETS adds overrides here too (e.g. "solver.tolerance=1e-4").
 fn rosenbrock_table(want: &dyn Fn(&str) -> bool) {
     let row = |n: usize, method: &str| format!("rosenbrock cloth-100 at {n}x{n} | {method}");
     let methods = ["implicit-euler", "ros34pw2", "rodas4"];
@@ -433,11 +434,14 @@ fn rosenbrock_table(want: &dyn Fn(&str) -> bool) {
             if !want(&row(n, method)) {
                 continue;
             }
-            let sets = vec![
+            let mut sets = vec![
                 format!("cloth.nx={n}"),
                 format!("cloth.ny={n}"),
                 format!("integrator.method={method}"),
             ];
+            if let Ok(more) = std::env::var("KEEL_BENCH_SETS") {
+                sets.extend(more.split_whitespace().map(str::to_string));
+            }
             let mut sim = scene("cloth-100", &sets).build().unwrap();
             for _ in 0..30 {
                 sim.step();
