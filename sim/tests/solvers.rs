@@ -388,3 +388,34 @@ fn observed_orders_of_convergence() {
         );
     }
 }
+
+/// implicit-euler's warm start (the last dv, extrapolated after two steps of the same h:
+/// `keel_sim::integrate::WARM_EXTRAPOLATION`) belongs to the run: a load (`set_motion`)
+/// forgets it with the rest of the history, so the steps after a load are those of a fresh
+/// simulation given the same state, bit for bit, also after a run long enough to
+/// extrapolate; and every step of a run that extrapolates converges to the tolerance.
+#[test]
+fn implicit_eulers_warm_start_is_forgotten_on_a_load() {
+    let sets = [
+        "cloth.nx=16",
+        "cloth.ny=16",
+        "integrator.method=implicit-euler",
+    ];
+    let mut a = sim("cloth-100", &sets);
+    for k in 0..8 {
+        let r = a.step();
+        assert!(r.converged && r.retries == 0, "step {k}: {r:?}");
+    }
+    let loaded = a.state().clone();
+    a.set_motion(&loaded).unwrap();
+    let mut b = sim("cloth-100", &sets);
+    b.set_motion(&loaded).unwrap();
+    for k in 0..4 {
+        let (ra, rb) = (a.step(), b.step());
+        assert!(ra.converged && rb.converged, "step {k}: {ra:?} {rb:?}");
+        assert!(
+            a.state() == b.state(),
+            "step {k} after the load: the states differ"
+        );
+    }
+}

@@ -11,7 +11,8 @@
 //!
 //! This file: the family's unknowns at a step's start and its history at the end
 //! (`Integrator::begin`, `Integrator::end`), BDF2's step-ratio limit and error constants,
-//! and the linearised step. The exact solve of the same equation is `newton.rs`.
+//! and the linearised step with its warm start. The exact solve of the same equation is
+//! `newton.rs`.
 
 use super::*;
 
@@ -19,6 +20,18 @@ use super::*;
 /// zero-stable for ratios below 1 + sqrt(2) (Hairer, Norsett & Wanner I, III.5); above 2 the
 /// step restarts with backward Euler.
 pub const BDF2_MAX_RATIO: f64 = 2.0;
+
+/// The seed's step's warm start after two steps of the same h in a row: the last dv plus
+/// this share of its change from the one before, dv + c (dv - dv_prev). dv is h times the
+/// step's mean acceleration, which a smooth motion changes steadily from step to step, so the
+/// trend is a better guess than the last value; but each dv also carries its solve's error
+/// (up to the tolerance, 1e-2 of it on the shipped cloth), which a full linear extrapolation
+/// (c = 1) doubles. Measured (CG iterations a step of cloth-100 at the scene's tolerance,
+/// `KEEL_BENCH_STEPS=100`, after the 30 warm-up steps, docs/performance.md, 2026-12-24):
+/// at 32 x 32 c = 0: 1.42, 0.25: 1.28, 0.5: 1.15, 0.75: 1.16; at 100 x 100 2.01, 1.85, 1.82,
+/// 1.83; c = 1 was worse than 0.5 at both. The step's result is the solve's, whatever its
+/// start: the guess changes only how many iterations reach the tolerance.
+pub const WARM_EXTRAPOLATION: f64 = 0.5;
 
 /// (P, C) of the variable-step BDF2 at ratio w: y(h) - y_p = P h^3 y''' for its predictor,
 /// y(h) - y1 = C h^3 y''' for BDF2 itself.
@@ -75,7 +88,8 @@ impl Integrator {
         self.prev_h = Some(h);
     }
 
-    /// The seed's linearised step (`implicit-euler`): one solve about (x0, v0).
+    /// The seed's linearised step (`implicit-euler`): one solve about (x0, v0), warm-started
+    /// from the last steps' dv (see [`WARM_EXTRAPOLATION`]).
     pub(super) fn linearised(
         &mut self,
         m: &Model,
@@ -113,7 +127,23 @@ impl Integrator {
         }
         let t_solve = Instant::now();
         report.assemble_seconds += (t_solve - t).as_secs_f64();
+        // The warm start: after two steps of this h in a row, the last dv extrapolated
+        // (see [`WARM_EXTRAPOLATION`]); else the last dv as it is.
+        let extrapolate = self.linear_run >= 2 && self.linear_h == h;
+        for (d, p) in self.dv.iter_mut().zip(self.dv_prev.iter_mut()) {
+            let last = *d;
+            if extrapolate {
+                *d = last + (last - *p) * WARM_EXTRAPOLATION;
+            }
+            *p = last;
+        }
         let stats = solver.solve(matrix, &self.b, m.constraints, &mut self.dv);
+        if self.linear_run > 0 && self.linear_h == h {
+            self.linear_run = self.linear_run.saturating_add(1);
+        } else {
+            self.linear_run = 1;
+            self.linear_h = h;
+        }
         report.solve_seconds += t_solve.elapsed().as_secs_f64();
         absorb_solve(&mut report, &stats);
         report.newton_iterations = 1;

@@ -54,7 +54,7 @@ mod implicit;
 mod newton;
 mod rosenbrock;
 
-pub use implicit::{bdf2_error_constants, BDF2_MAX_RATIO};
+pub use implicit::{bdf2_error_constants, BDF2_MAX_RATIO, WARM_EXTRAPOLATION};
 pub use rosenbrock::{Tableau, Transformed, MAX_STAGES, RODAS4, ROS34PW2};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Hash)]
@@ -296,6 +296,12 @@ pub struct Integrator {
     aq: [Vec<Vec3>; MAX_STAGES - 1],
     /// A stage's starting guess's residual S (b - A uv).
     r0: Vec<Vec3>,
+    /// The seed's step's warm start: the dv of the step before the last one, and how many
+    /// linearised steps of `linear_h` in a row left `dv` and `dv_prev` (see
+    /// [`WARM_EXTRAPOLATION`]).
+    dv_prev: Vec<Vec3>,
+    linear_run: u32,
+    linear_h: f64,
 }
 
 impl Integrator {
@@ -343,6 +349,9 @@ impl Integrator {
             kv: [z()?, z()?, z()?, z()?, z()?, z()?],
             aq: [z()?, z()?, z()?, z()?, z()?],
             r0: z()?,
+            dv_prev: z()?,
+            linear_run: 0,
+            linear_h: 0.0,
         })
     }
 
@@ -351,6 +360,7 @@ impl Integrator {
         self.prev_h = None;
         self.end_potential = None;
         self.dv.fill(Vec3::zeros());
+        self.linear_run = 0;
         for k in self.kv.iter_mut() {
             k.fill(Vec3::zeros());
         }
@@ -419,6 +429,10 @@ impl Integrator {
         s: &mut State,
         h: f64,
     ) -> StepReport {
+        if kind != IntegratorKind::ImplicitEuler {
+            // dv is no longer a run of the seed's steps.
+            self.linear_run = 0;
+        }
         match kind {
             IntegratorKind::ExplicitEuler => self.explicit_euler(m, s, h, false),
             IntegratorKind::SymplecticEuler => self.explicit_euler(m, s, h, true),
