@@ -260,7 +260,10 @@ impl Integrator {
     /// because every stage's K is the one at y0 with the same gamma and projection, and
     /// gives the same bits. y1 = y0 + sum m_i u_i; the error estimate is y1 - y1_hat =
     /// sum e_i u_i. The filter S holds on every stage (the solves are filtered, and every
-    /// u is made of filtered vectors).
+    /// u is made of filtered vectors). With PCG a stage after the first starts its solve
+    /// from the earlier stages' uv projected onto its system ([`galerkin_weights`]), and
+    /// from that guess's residual, taken from the earlier solves' residuals without a
+    /// product with the matrix.
     pub(super) fn rosenbrock(
         &mut self,
         t: &Transformed,

@@ -1,6 +1,7 @@
 //! Filtered preconditioned conjugate gradient (Baraff & Witkin 1998, section 5.3).
 //!
-//! dv starts from the caller's guess (the previous step's dv: a warm start) filtered into the
+//! dv starts from the caller's guess (the previous steps' dv: a warm start; or a Rosenbrock
+//! stage's projected guess with its residual, [`Pcg::solve_from`]) filtered into the
 //! constraint subspace; every search direction and residual is filtered, so constrained
 //! components never move. Stops when ||S r|| <= tol ||S b|| or at the iteration cap, or
 //! when the residual is down to the rounding floor of A x (see [`rounding_floor`]): a
