@@ -450,6 +450,23 @@ impl BlockMatrix {
 }
 
 #[cfg(test)]
+impl BlockMatrix {
+    /// A chain of `n` particles for the solvers' unit tests: particle i's diagonal block
+    /// `diag(i)` I, each neighbour pair's block -I.
+    pub(crate) fn test_chain(n: usize, diag: impl Fn(usize) -> f64) -> BlockMatrix {
+        let pairs: Vec<(u32, u32)> = (0..n as u32 - 1).map(|i| (i, i + 1)).collect();
+        let mut a = BlockMatrix::from_couplings(n, &pairs);
+        for i in 0..n {
+            *a.diag_mut(i) = Sym3::diagonal(diag(i));
+        }
+        for &(i, j) in &pairs {
+            a.set_pair(i, j, &Sym3::diagonal(1.0));
+        }
+        a
+    }
+}
+
+#[cfg(test)]
 mod tests {
     use super::*;
 

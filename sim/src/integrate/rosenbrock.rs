@@ -594,16 +594,8 @@ mod tests {
     /// other right-hand side the guess's residual is orthogonal to every u_j.
     #[test]
     fn a_stage_guess_is_the_galerkin_projection_onto_the_earlier_stages() {
-        use crate::matrix::Sym3;
         let n = 7;
-        let pairs: Vec<(u32, u32)> = (0..n as u32 - 1).map(|i| (i, i + 1)).collect();
-        let mut a = BlockMatrix::from_couplings(n, &pairs);
-        for i in 0..n {
-            *a.diag_mut(i) = Sym3::diagonal(4.0 + i as f64);
-        }
-        for &(i, j) in &pairs {
-            a.set_pair(i, j, &Sym3::diagonal(1.0));
-        }
+        let a = BlockMatrix::test_chain(n, |i| 4.0 + i as f64);
         let vec = |f: &dyn Fn(f64) -> Vec3| -> Vec<Vec3> { (0..n).map(|i| f(i as f64)).collect() };
         let u0 = vec(&|i| Vec3::new(1.0, i, -0.5 * i));
         let u1 = vec(&|i| Vec3::new(i * i, 0.3, 1.0 - i));

@@ -489,14 +489,7 @@ mod tests {
     #[test]
     fn a_solve_from_a_guess_and_its_residual_is_the_solve_from_that_guess() {
         let n = 40;
-        let pairs: Vec<(u32, u32)> = (0..n as u32 - 1).map(|i| (i, i + 1)).collect();
-        let mut a = BlockMatrix::from_couplings(n, &pairs);
-        for i in 0..n {
-            *a.diag_mut(i) = Sym3::diagonal(4.0 + (i % 3) as f64);
-        }
-        for &(i, j) in &pairs {
-            a.set_pair(i, j, &Sym3::diagonal(1.0));
-        }
+        let a = BlockMatrix::test_chain(n, |i| 4.0 + (i % 3) as f64);
         let c = Constraints::new(n, &[]);
         let b: Vec<Vec3> = (0..n)
             .map(|i| Vec3::new(1.0 + i as f64, -(i as f64).sqrt(), 0.5))
@@ -528,15 +521,7 @@ mod tests {
     #[test]
     fn a_tolerance_below_the_rounding_floor_stops_at_the_floor_from_zero() {
         let n = 64;
-        let pairs: Vec<(u32, u32)> = (0..n as u32 - 1).map(|i| (i, i + 1)).collect();
-        let mut a = BlockMatrix::from_couplings(n, &pairs);
-        for i in 0..n {
-            *a.diag_mut(i) = Sym3::diagonal(4.0);
-        }
-        for &(i, j) in &pairs {
-            // A_ij = A_ji = -I.
-            a.set_pair(i, j, &Sym3::diagonal(1.0));
-        }
+        let a = BlockMatrix::test_chain(n, |_| 4.0);
         let c = Constraints::new(n, &[]);
         let mut pcg = Pcg::new(n, 1e-300, 10_000, Preconditioner::Jacobi);
         let b: Vec<Vec3> = (0..n)
