@@ -1138,12 +1138,12 @@ const KNOWN_BUGS: &[(&str, &str, &str)] = &[
     (
         "stiff spring among soft",
         "rodas4",
-        "rodas4 needs the exact Jacobian (it is not a W-method): with the compressed springs' transverse stiffness clamped it gains 1.37 J at step 54 (-9.75 J -> -8.38 J), within the guard's budget; ros34pw2, a W-method, passes",
+        "rodas4 needs the exact Jacobian (it is not a W-method): with the compressed springs' transverse stiffness clamped it gains 1.41 J at step 54 (-9.75 J -> -8.33 J), within the guard's budget; ros34pw2, a W-method, passes",
     ),
     (
         "h x100 and release",
         "rodas4",
-        "rodas4 with the clamped Jacobian on the 8x8 cloth after the 1e3 N drag's release at h/100: the energy rises by 935 J at step 50 (3644 J -> 4579 J), within the guard's budget; ros34pw2 passes",
+        "rodas4 with the clamped Jacobian on the 8x8 cloth after the 1e3 N drag's release at h/100: the energy rises by 863 J at step 50 (3642 J -> 4505 J), within the guard's budget; ros34pw2 passes",
     ),
     (
         "cloth compressed",
