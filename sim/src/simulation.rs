@@ -918,3 +918,45 @@ fn inertia_shares(s: &State, couplings: &[(u32, u32)]) -> Vec<f64> {
         .map(|(m, d)| m / f64::from((*d).max(1)))
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The Rosenbrock stages' projected starts are used, and they save iterations: the same
+    /// ros34pw2 and rodas4 steps with every stage's PCG solve from zero take more CG
+    /// iterations (the cloth at 16 x 16, multigrid at 1e-6, 10 steps), and both runs' steps
+    /// converge without retries.
+    #[test]
+    fn rosenbrock_stages_started_from_the_earlier_stages_take_fewer_iterations() {
+        for method in ["ros34pw2", "rodas4"] {
+            let run = |project: bool| {
+                let sets: Vec<String> = [
+                    "cloth.nx=16",
+                    "cloth.ny=16",
+                    "solver.preconditioner=multigrid",
+                    "solver.tolerance=1e-6",
+                    &format!("integrator.method={method}"),
+                ]
+                .iter()
+                .map(|s| s.to_string())
+                .collect();
+                let scene = Scene::default_scene().with_overrides(&sets).unwrap();
+                let mut sim = Simulation::new(scene).unwrap();
+                sim.integrator.project_stages = project;
+                let mut iterations = 0;
+                for k in 0..10 {
+                    let r = sim.step();
+                    assert!(r.converged && r.retries == 0, "{method}, step {k}: {r:?}");
+                    iterations += r.iterations;
+                }
+                iterations
+            };
+            let (projected, from_zero) = (run(true), run(false));
+            assert!(
+                projected < from_zero,
+                "{method}: {projected} CG iterations with projected starts, {from_zero} from zero"
+            );
+        }
+    }
+}

@@ -7,7 +7,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use keel_sim::effects::*;
-use keel_sim::matrix::BlockMatrix;
+use keel_sim::matrix::{BlockMatrix, Sym3};
 use keel_sim::{Mat3, Scene, State, Vec3};
 
 fn state(n: usize) -> State {
@@ -423,6 +423,10 @@ fn springs_assembled_on_two_threads_are_the_one_thread_bits() {
             .map(|x| x * 1.01 + Vec3::new(0.0, 0.02, 0.0))
             .collect();
     let share: Vec<f64> = s.mass.iter().map(|m| m / 3.0).collect();
+    let mut moved = s.clone();
+    for (k, x) in moved.x.iter_mut().enumerate() {
+        *x += Vec3::new(0.01 * (k as f64).cos(), 0.02, -0.01);
+    }
     let mut helper = keel_sim::solve::helper::Helper::new().unwrap();
     let g = 0.05;
     let bits = |v: &[Vec3]| -> Vec<u64> { v.iter().flatten().map(|c| c.to_bits()).collect() };
@@ -432,7 +436,8 @@ fn springs_assembled_on_two_threads_are_the_one_thread_bits() {
         Projection::Exact,
     ] {
         for frame in [None, Some(&frame[..])] {
-            let pass = |m: &mut BlockMatrix,
+            let pass = |s: &State,
+                        m: &mut BlockMatrix,
                         two: Option<&mut keel_sim::solve::helper::Helper>,
                         w: &[Vec3],
                         products_only: bool| {
@@ -457,8 +462,8 @@ fn springs_assembled_on_two_threads_are_the_one_thread_bits() {
                     },
                 };
                 match two {
-                    Some(h) => e.linearize_two(&s, &mut lin, h),
-                    None => e.linearize(&s, &mut lin),
+                    Some(h) => e.linearize_two(s, &mut lin, h),
+                    None => e.linearize(s, &mut lin),
                 }
                 let blocks: Vec<u64> = m
                     .stored_blocks()
@@ -473,10 +478,18 @@ fn springs_assembled_on_two_threads_are_the_one_thread_bits() {
                     .collect();
                 (bits(&f), bits(&dw), blocks)
             };
-            let one = pass(&mut m, None, &w, false);
-            let replay_one = pass(&mut m, None, &w1, true);
-            let two = pass(&mut m, Some(&mut helper), &w, false);
-            let replay_two = pass(&mut m, None, &w1, true);
+            let one = pass(&s, &mut m, None, &w, false);
+            let replay_one = pass(&s, &mut m, None, &w1, true);
+            // Before the two-thread pass, nothing of the one-thread pass's may be left for
+            // it to pass on: the kept axes are those of another state, and every pair block
+            // is NaN (the fill before an assembly resets the diagonal blocks only), so an
+            // axis or a block the two threads missed differs.
+            pass(&moved, &mut m, None, &w, false);
+            for &(i, j) in &pairs {
+                m.set_pair(i, j, &Sym3::diagonal(f64::NAN));
+            }
+            let two = pass(&s, &mut m, Some(&mut helper), &w, false);
+            let replay_two = pass(&s, &mut m, None, &w1, true);
             let what = format!("{projection:?}, frame {}", frame.is_some());
             assert!(
                 one.0.iter().any(|&b| b != 0) && one.1.iter().any(|&b| b != 0),

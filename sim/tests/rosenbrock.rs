@@ -44,8 +44,9 @@ fn the_rosenbrock_methods_blow_up_on_the_cloth_at_h_and_not_at_a_quarter_of_it()
 }
 
 /// A Rosenbrock step depends on its start only: its stage solves start from zero or from
-/// this step's earlier stages, not from the previous step's stages (a warm start that saved no iteration on the cloth and made a
-/// step's inexact solves, and so its result, depend on the step before). A simulation that
+/// this step's earlier stages, not from the previous step's stages (a warm start that saved
+/// no iteration on the cloth and made a step's inexact solves, and so its result, depend on
+/// the step before). A simulation that
 /// continues and one given the same state afresh take the same next step, bit for bit.
 #[test]
 fn a_rosenbrock_step_does_not_depend_on_the_previous_steps_stages() {
@@ -196,7 +197,7 @@ fn an_adaptive_run_that_no_h_can_take_stalls_with_a_message() {
 /// (`galerkin_weights` in sim/src/integrate/rosenbrock.rs). PCG trusts that residual: were it
 /// not the guess's, it would converge to another stage. So at a tight tolerance the steps
 /// equal those with Cholesky's exact stages (to 1e-9 of the cloth's extent and of its
-/// speeds, over 10 steps, for both methods and both of PCG's grid preconditioners).
+/// speeds, over 10 steps, for both methods, with block-Jacobi and with multigrid).
 #[test]
 fn pcg_stages_started_from_the_earlier_stages_give_the_exact_stages_steps() {
     for method in ["ros34pw2", "rodas4"] {

@@ -459,9 +459,12 @@ struct TwoThreads<'a> {
 unsafe impl Sync for TwoThreads<'_> {}
 
 impl<'a> TwoThreads<'a> {
-    /// `lin`'s buffers (not to be used otherwise while this lives), and the kept axes
-    /// (null: not kept), for a state of `n` particles.
-    fn of(lin: &mut Linearization<'a>, axes: *mut Axis, n: usize) -> Self {
+    /// `lin`'s buffers and the kept axes (null: not kept), for a state of `n` particles.
+    ///
+    /// # Safety
+    /// While the result lives, `lin`'s force, product and matrix buffers and `axes` (one
+    /// per spring, or null) must be used through it only, and must outlive it.
+    unsafe fn of(lin: &mut Linearization<'a>, axes: *mut Axis, n: usize) -> Self {
         assert!(lin.f.len() == n && (lin.w.is_none() || lin.dfdx_w.len() == n));
         let (blocks, blocks_len) = lin.matrix.stored_blocks_ptr();
         TwoThreads {
@@ -501,6 +504,8 @@ struct Half<'t, 'a> {
     i: bool,
     j: bool,
     pair: bool,
+    /// This thread (0 or 1).
+    me: usize,
 }
 
 impl<'t, 'a> Half<'t, 'a> {
@@ -512,7 +517,17 @@ impl<'t, 'a> Half<'t, 'a> {
             i: owner(s.i) == me,
             j: owner(s.j) == me,
             pair: owner(s.i.min(s.j)) == me,
+            me,
         }
+    }
+}
+
+impl Half<'_, '_> {
+    /// Whether particle `p`'s entries (its force, product and diagonal block) are this
+    /// thread's; a pair's are its lower particle's owner's.
+    #[inline(always)]
+    fn owns(&self, p: usize) -> bool {
+        usize::from(p >= self.two.mid) == self.me
     }
 }
 
@@ -545,12 +560,13 @@ impl PairSink for Half<'_, '_> {
     fn add_force(&mut self, i: usize, j: usize, fi: Vec3) {
         let t = self.two;
         assert!(i < t.n && j < t.n);
-        // SAFETY: in bounds; an end's force is written by its owner alone.
+        // SAFETY: in bounds; an end's force is written by its owner alone (ownership taken
+        // from the index written, as in `add_pair`).
         unsafe {
-            if self.i {
+            if self.owns(i) {
                 *t.f.add(i) += fi;
             }
-            if self.j {
+            if self.owns(j) {
                 *t.f.add(j) -= fi;
             }
         }
@@ -560,16 +576,20 @@ impl PairSink for Half<'_, '_> {
         let t = self.two;
         let (ii, jj, pair) = (slots.ii as usize, slots.jj as usize, slots.pair as usize);
         assert!(ii < t.blocks_len && jj < t.blocks_len && pair < t.blocks_len);
+        // Ownership from the slots themselves (diagonal block ii is particle ii's; the pair
+        // block is the pair's alone), not from the spring's ends: those are the same for a
+        // bound spring, and a spring edited after its bind cannot make two threads write
+        // one block.
         // SAFETY: in bounds; a diagonal block is written by its particle's owner alone, a
         // pair's by the owner of its lower-numbered particle (as `BlockMatrix::add_pair`).
         unsafe {
-            if self.i {
+            if self.owns(ii) {
                 *t.blocks.add(ii) += b;
             }
-            if self.j {
+            if self.owns(jj) {
                 *t.blocks.add(jj) += b;
             }
-            if self.pair {
+            if self.owns(ii.min(jj)) {
                 let p = t.blocks.add(pair);
                 if slots.first {
                     *p = *b;
@@ -584,12 +604,12 @@ impl PairSink for Half<'_, '_> {
         let t = self.two;
         assert!(i < t.n && j < t.n);
         // SAFETY: in bounds (`TwoThreads::of` checked the length); an end's product is
-        // written by its owner alone.
+        // written by its owner alone (ownership from the index written).
         unsafe {
-            if self.i {
+            if self.owns(i) {
                 *t.dfdx_w.add(i) += kw;
             }
-            if self.j {
+            if self.owns(j) {
                 *t.dfdx_w.add(j) -= kw;
             }
         }
@@ -695,7 +715,9 @@ impl Effect for Springs {
         } else {
             std::ptr::null_mut()
         };
-        let two = TwoThreads::of(lin, axes, st.len());
+        // SAFETY: `lin` and `kept` are borrowed for this whole function and used only
+        // through `two` until the join below returns; `two` is dropped at its end.
+        let two = unsafe { TwoThreads::of(lin, axes, st.len()) };
         let (springs, all_slots, halves) = (&self.springs[..], &self.slots[..], &self.halves);
         let half = |me: usize| {
             let walk = halves.runs[me].iter().flat_map(|&(a, b)| a as usize..b as usize);

@@ -26,11 +26,12 @@ pub const BDF2_MAX_RATIO: f64 = 2.0;
 /// step's mean acceleration, which a smooth motion changes steadily from step to step, so the
 /// trend is a better guess than the last value; but each dv also carries its solve's error
 /// (up to the tolerance, 1e-2 of it on the shipped cloth), which a full linear extrapolation
-/// (c = 1) doubles. Measured (CG iterations a step of cloth-100 at the scene's tolerance,
-/// `KEEL_BENCH_STEPS=100`, after the 30 warm-up steps, docs/performance.md, 2026-12-24):
+/// (c = 1) doubles. The step still ends at its solve's tolerance; the start decides how many
+/// iterations that takes, and where within the tolerance the solve lands. Measured (CG
+/// iterations a step of cloth-100 at the scene's tolerance, `KEEL_BENCH_STEPS=100`, after
+/// the 30 warm-up steps, docs/performance.md, 2026-12-24):
 /// at 32 x 32 c = 0: 1.42, 0.25: 1.28, 0.5: 1.15, 0.75: 1.16; at 100 x 100 2.01, 1.85, 1.82,
-/// 1.83; c = 1 was worse than 0.5 at both. The step's result is the solve's, whatever its
-/// start: the guess changes only how many iterations reach the tolerance.
+/// 1.83; c = 1 was worse than 0.5 at both.
 pub const WARM_EXTRAPOLATION: f64 = 0.5;
 
 /// (P, C) of the variable-step BDF2 at ratio w: y(h) - y_p = P h^3 y''' for its predictor,

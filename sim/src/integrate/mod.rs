@@ -302,6 +302,9 @@ pub struct Integrator {
     dv_prev: Vec<Vec3>,
     linear_run: u32,
     linear_h: f64,
+    /// Whether a Rosenbrock stage's PCG solve starts from the earlier stages projected (true)
+    /// or from zero: off only in the core's tests, which compare the two.
+    pub(crate) project_stages: bool,
 }
 
 impl Integrator {
@@ -352,6 +355,7 @@ impl Integrator {
             dv_prev: z()?,
             linear_run: 0,
             linear_h: 0.0,
+            project_stages: true,
         })
     }
 

@@ -300,7 +300,7 @@ impl Integrator {
         );
         let n = s.len();
         // PCG, whose residual gives S A uv without a product: see `galerkin_weights`.
-        let project = solver.residual().is_some();
+        let project = self.project_stages && solver.residual().is_some();
         // uv_j . A uv_l of the stages so far.
         let mut gram = [[0.0; MAX_STAGES]; MAX_STAGES];
         for i in 0..t.stages {
@@ -433,9 +433,12 @@ impl Integrator {
 /// sides", 1998): G y = c with G_jl = u_j . A u_l (`gram`, each row taken once, when its
 /// stage is solved, A u_l from the solve's residual) and c_j = u_j . b (`ub`). The stages of
 /// one step share A, and a later stage's right-hand side is largely made of the earlier
-/// ones'. A u_j (nearly) in the span of the ones before it is left out (its pivot below
-/// 1e-10 of its diagonal), so the small system is never singular; with every u_j left out,
-/// or a weight not finite, the guess is zero, as without a projection.
+/// ones'. A solution u_j (nearly) in the span of the earlier ones is left out (its pivot
+/// below 1e-6 of its diagonal: the part of u_j A-orthogonal to them under 1e-3 of it), so
+/// the small system is never singular and its weights stay small enough that the earlier
+/// solves' residual drift, which the guess's residual adds up with them, stays negligible;
+/// with every u_j left out, or a weight not finite, the guess is zero, as without a
+/// projection.
 #[allow(clippy::needless_range_loop)] // a small dense system, index by index
 fn galerkin_weights(
     gram: &[[f64; MAX_STAGES]; MAX_STAGES],
@@ -451,7 +454,7 @@ fn galerkin_weights(
         for m in 0..j {
             d -= l[j][m] * l[j][m];
         }
-        if !(g[j][j] > 0.0 && d > 1e-10 * g[j][j] && d.is_finite()) {
+        if !(g[j][j] > 0.0 && d > 1e-6 * g[j][j] && d.is_finite()) {
             continue;
         }
         keep[j] = true;

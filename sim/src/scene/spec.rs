@@ -176,10 +176,12 @@ pub struct SolverSpec {
     pub max_iterations: u32,
     /// PCG's preconditioner (default block-jacobi).
     pub preconditioner: PreconditionerSpec,
-    /// Start PCG from the previous step's dv (default true).
+    /// Start PCG from the previous step's dv, with implicit-euler extrapolated from the two
+    /// before after two steps of the same h (default true; false: from zero every step).
     pub warm_start: bool,
     /// 1, or 2 to share PCG's products A p, the multigrid setups and V-cycles and the
-    /// springs' passes with a second thread, to the same bits (default 1; docs/scenes.md).
+    /// springs' passes with a second thread, to the same bits (default 1; with Cholesky
+    /// nothing is shared; docs/scenes.md).
     pub threads: u32,
 }
 

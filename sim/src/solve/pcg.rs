@@ -286,9 +286,12 @@ impl Pcg {
             r_norm = dot(&self.r, &self.r).sqrt();
             if !(curvature > 0.0 && curvature.is_finite()) {
                 // As CG's first iteration would end: x stays at zero, p = z keeps the
-                // direction of negative curvature for a caller that can use it (Newton).
+                // direction of negative curvature for a caller that can use it (Newton),
+                // and r is x's residual, S b.
                 x.fill(Vec3::zeros());
                 self.p.copy_from_slice(&self.z);
+                self.r.copy_from_slice(b);
+                c.filter(&mut self.r);
                 return SolveStats {
                     iterations: 0,
                     residual: 1.0,

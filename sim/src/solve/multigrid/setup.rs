@@ -513,8 +513,9 @@ struct LevelJob<'a, T: Real> {
 }
 
 // SAFETY: the two threads write disjoint blocks through the pointers (`first`: their own
-// rows' and their own half of the coarse blocks; `galerkin`: the coarse blocks they own), and
-// read the level's blocks only after the pass that writes them has been joined.
+// rows' and their own half of the coarse blocks; `galerkin`: the coarse blocks they own);
+// a thread reads the other's blocks only after the pass that writes them has been joined
+// (within `first`, a row's inverse reads the diagonal block its own thread just wrote).
 unsafe impl<T: Real> Sync for LevelJob<'_, T> {}
 
 impl<T: Real> LevelJob<'_, T> {
