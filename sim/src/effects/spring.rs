@@ -497,29 +497,12 @@ struct ForcePass {
 // by its pair's owner).
 unsafe impl Sync for ForcePass {}
 
-/// One thread's view of a spring in a two-thread assembly: which of its entries are this
-/// thread's ([`TwoThreads`]): end i's, end j's, the pair's.
+/// One thread's view of a two-thread assembly ([`TwoThreads`]): it writes an entry only if
+/// it owns the index written ([`Half::owns`]).
 struct Half<'t, 'a> {
     two: &'t TwoThreads<'a>,
-    i: bool,
-    j: bool,
-    pair: bool,
     /// This thread (0 or 1).
     me: usize,
-}
-
-impl<'t, 'a> Half<'t, 'a> {
-    #[inline(always)]
-    fn of(two: &'t TwoThreads<'a>, s: &Spring, me: usize) -> Self {
-        let owner = |p: usize| usize::from(p >= two.mid);
-        Half {
-            two,
-            i: owner(s.i) == me,
-            j: owner(s.j) == me,
-            pair: owner(s.i.min(s.j)) == me,
-            me,
-        }
-    }
 }
 
 impl Half<'_, '_> {
@@ -722,12 +705,12 @@ impl Effect for Springs {
         let half = |me: usize| {
             let walk = halves.runs[me].iter().flat_map(|&(a, b)| a as usize..b as usize);
             for (k, (s, slots)) in walk.map(|k| (k, (&springs[k], &all_slots[k]))) {
-                let mut out = Half::of(&two, s, me);
-                if !(out.i || out.j) {
+                let mut out = Half { two: &two, me };
+                if !(out.owns(s.i) || out.owns(s.j)) {
                     continue;
                 }
                 let axis = Self::linearize_one(s, slots, st, &mut out);
-                if out.pair && keep {
+                if out.owns(s.i.min(s.j)) && keep {
                     // SAFETY: spring k's axis is written by its pair's owner alone, and
                     // `kept.axes` (borrowed above, for the whole join) has one a spring.
                     unsafe { two.axes.add(k).write(axis.unwrap_or(GENERAL)) };
