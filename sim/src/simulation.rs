@@ -126,6 +126,9 @@ impl Simulation {
                 Cholesky::new(&matrix, tol).map_err(|m| scene_error("solver.kind", m))?,
             )),
         };
+        if let LinearSolver::Pcg(p) = &mut solver {
+            p.reuse_coarse_levels(solver_spec.coarse_reuse);
+        }
         if let (LinearSolver::Pcg(p), 2) = (&mut solver, solver_spec.threads) {
             p.use_second_thread().map_err(|e| {
                 scene_error(
@@ -253,6 +256,7 @@ impl Simulation {
         if refuse && refusable(verdict) {
             self.state.copy_motion_from(&self.last_good);
             self.integrator.forget();
+            self.solver.forget();
             self.known_energy = Some(self.step_start.energy);
             report.converged = false;
             report.energy = self.step_start.energy;
@@ -270,6 +274,7 @@ impl Simulation {
                 }
                 self.state.copy_motion_from(&self.last_good);
                 self.integrator.forget();
+                self.solver.forget();
                 let retry = self.attempt(retry_kind, self.dt / substeps as f64, substeps, direct);
                 report.retries += 1;
                 report.add_work(&retry);
@@ -281,6 +286,7 @@ impl Simulation {
                 verdict = self.judge(retry_kind, energy, &retry);
             }
             self.integrator.forget();
+            self.solver.forget();
         }
         if verdict == Verdict::TooFast {
             let limit = self.guard.max_speed;
@@ -507,6 +513,7 @@ impl Simulation {
         self.steps -= 1;
         self.known_energy = Some(self.step_start.energy);
         self.integrator.forget();
+        self.solver.forget();
         controller.reject(report.error_estimate, h);
         (report, false)
     }
@@ -755,6 +762,7 @@ impl Simulation {
     pub fn reset(&mut self) {
         self.state.copy_motion_from(&self.initial);
         self.integrator.forget();
+        self.solver.forget();
         self.time = 0.0;
         self.steps = 0;
         self.restart_watch();
@@ -794,6 +802,7 @@ impl Simulation {
         self.state.copy_motion_from(from);
         self.constraints.filter(&mut self.state.v);
         self.integrator.forget();
+        self.solver.forget();
         self.restart_watch();
         Ok(())
     }

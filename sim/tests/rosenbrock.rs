@@ -48,11 +48,14 @@ fn the_rosenbrock_methods_blow_up_on_the_cloth_at_h_and_not_at_a_quarter_of_it()
 /// no iteration on the cloth and made a step's inexact solves, and so its result, depend on
 /// the step before). A simulation that
 /// continues and one given the same state afresh take the same next step, bit for bit.
+/// With every setup fresh (`solver.coarse_reuse = 0`): kept coarse levels make the
+/// preconditioner, and so the inexact solves, depend on the steps before by design (a load
+/// forgets them, as it forgets implicit Euler's warm start).
 #[test]
 fn a_rosenbrock_step_does_not_depend_on_the_previous_steps_stages() {
     for method in ["ros34pw2", "rodas4"] {
         let m = format!("integrator.method={method}");
-        let sets = ["cloth.nx=16", "cloth.ny=16", &m];
+        let sets = ["cloth.nx=16", "cloth.ny=16", &m, "solver.coarse_reuse=0"];
         let mut a = common::sim("cloth-100", &sets);
         for _ in 0..5 {
             a.step();

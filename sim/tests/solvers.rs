@@ -179,10 +179,20 @@ fn two_threads_give_the_same_steps_as_one() {
         let (nx, ny) = (format!("cloth.nx={nx}"), format!("cloth.ny={ny}"));
         let mut one = cloth(&[&nx, &ny, pc]);
         let mut two = cloth(&[&nx, &ny, pc, "solver.threads=2"]);
-        for step in 0..10 {
+        // 30 steps: the multigrid's kept coarse levels (`solver.coarse_reuse`, default 3)
+        // are kept, refreshed and tried again on both alike.
+        let mut kept = 0;
+        for step in 0..30 {
             let (r1, r2) = (one.step(), two.step());
             assert!(r1.converged, "{nx} {ny} {pc}, step {step}: {r1:?}");
             assert_eq!(r1.iterations, r2.iterations, "{nx} {ny} {pc}, step {step}");
+            let k = one.solver().reused_coarse_levels();
+            assert_eq!(
+                k,
+                two.solver().reused_coarse_levels(),
+                "{nx} {ny} {pc}, step {step}"
+            );
+            kept += k as u32;
             let (a, b) = (one.state(), two.state());
             let differs = (0..a.len()).find(|&i| a.x[i] != b.x[i] || a.v[i] != b.v[i]);
             assert_eq!(
@@ -190,6 +200,11 @@ fn two_threads_give_the_same_steps_as_one() {
                 "{nx} {ny} {pc}, step {step}: the first particle that differs"
             );
         }
+        assert_eq!(
+            kept > 0,
+            pc.ends_with("multigrid"),
+            "{nx} {ny} {pc}: kept {kept}"
+        );
     }
 }
 
@@ -416,6 +431,54 @@ fn implicit_eulers_warm_start_is_forgotten_on_a_load() {
         assert!(
             a.state() == b.state(),
             "step {k} after the load: the states differ"
+        );
+    }
+}
+
+/// `solver.coarse_reuse` (the multigrid keeping its coarse levels for a few setups,
+/// refreshed when they cost iterations): every step still converges to the tolerance, the
+/// levels are kept in most steps of a swinging cloth, and after 2 s the cloth is as far
+/// from a tight solve's (tol 1e-8) as the fresh levels' at the same tolerance is, within
+/// 1.5x: the tolerance, not the reuse, decides the error. Two threads decide alike:
+/// `two_threads_give_the_same_steps_as_one` runs with the default reuse.
+#[test]
+fn kept_coarse_levels_keep_the_tolerances_accuracy() {
+    let base = [
+        "cloth.nx=32",
+        "cloth.ny=32",
+        "solver.preconditioner=multigrid",
+    ];
+    let run = |extra: &[&str]| {
+        let mut sets = base.to_vec();
+        sets.extend_from_slice(extra);
+        let mut s = sim("cloth-100", &sets);
+        let mut kept = 0;
+        for step in 0..120 {
+            let r = s.step();
+            assert!(
+                r.converged && !r.rejected && r.retries == 0,
+                "{extra:?}, step {step}: {r:?}"
+            );
+            kept += s.solver().reused_coarse_levels() as u32;
+        }
+        (s, kept)
+    };
+    let (tight, _) = run(&["solver.coarse_reuse=0", "solver.tolerance=1e-8"]);
+    let dist = |a: &keel_sim::Simulation| {
+        (0..a.state().len())
+            .map(|i| (a.state().x[i] - tight.state().x[i]).norm())
+            .fold(0.0f64, f64::max)
+    };
+    for tol in ["solver.tolerance=1e-2", "solver.tolerance=1e-3"] {
+        let (fresh, none) = run(&["solver.coarse_reuse=0", tol]);
+        let (reused, kept) = run(&["solver.coarse_reuse=3", tol]);
+        assert_eq!(none, 0);
+        let (e_fresh, e_reused) = (dist(&fresh), dist(&reused));
+        eprintln!("{tol}: kept {kept} of 120; error {e_reused:e}, fresh {e_fresh:e}");
+        assert!(kept >= 40, "{tol}: kept in {kept} of 120 setups");
+        assert!(
+            e_reused > 0.0 && e_reused < 1.5 * e_fresh,
+            "{tol}: {e_reused:e} against {e_fresh:e}"
         );
     }
 }

@@ -183,6 +183,11 @@ pub struct SolverSpec {
     /// springs' passes with a second thread, to the same bits (default 1; with Cholesky
     /// nothing is shared; docs/scenes.md).
     pub threads: u32,
+    /// With the multigrid preconditioner: how many setups in a row may keep the coarse
+    /// levels (their Galerkin products and bottom factor) of the setup before, refreshing
+    /// level 0 alone; a kept level that costs CG iterations is refreshed at once (default
+    /// 3; 0: every setup rebuilds every level; docs/scenes.md).
+    pub coarse_reuse: u32,
 }
 
 impl Default for SolverSpec {
@@ -194,6 +199,7 @@ impl Default for SolverSpec {
             preconditioner: PreconditionerSpec::BlockJacobi,
             warm_start: true,
             threads: 1,
+            coarse_reuse: 3,
         }
     }
 }

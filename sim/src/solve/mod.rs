@@ -116,6 +116,23 @@ impl LinearSolver {
         }
     }
 
+    /// Forgets what the solver learnt from earlier solves that a new start must not use
+    /// (the multigrid's kept coarse levels: its next setup is fresh). Cholesky keeps nothing.
+    pub fn forget(&mut self) {
+        if let LinearSolver::Pcg(p) = self {
+            p.forget();
+        }
+    }
+
+    /// Whether the latest setup kept the multigrid's coarse levels of an earlier one
+    /// (`solver.coarse_reuse`); false without a multigrid.
+    pub fn reused_coarse_levels(&self) -> bool {
+        match self {
+            LinearSolver::Pcg(p) => p.multigrid().is_some_and(|m| m.reused_coarse_levels()),
+            LinearSolver::Cholesky(_) => false,
+        }
+    }
+
     /// Preconditioner setups (PCG) or numeric factorisations (Cholesky) so far.
     pub fn setups(&self) -> u64 {
         match self {

@@ -248,6 +248,71 @@ impl Pcg {
         } else {
             0.0
         };
+        let kept = self
+            .multigrid
+            .as_ref()
+            .filter(|_| setup)
+            .and_then(|m| m.kept_limit());
+        let cap = self.max_iterations;
+        if let Some(limit) = kept {
+            self.max_iterations = limit.min(cap);
+        }
+        let mut first = self.solve_from_inner(a, b, c, x, residual);
+        first.setup_seconds += setup_seconds;
+        self.max_iterations = cap;
+        // The first solve after a setup tells the multigrid whether kept coarse levels
+        // still serve (its `Reuse`).
+        if let (true, Some(mg)) = (setup, self.multigrid.as_mut()) {
+            mg.observe(first.iterations, first.converged);
+        }
+        if kept.is_none() {
+            return first;
+        }
+        if first.converged || first.negative_curvature || first.iterations >= cap {
+            return first;
+        }
+        // Kept coarse levels that did not serve (past their iteration limit): a fresh setup,
+        // and on from this x with the iterations left, so a kept level never costs a solve
+        // that fresh ones would have converged.
+        self.max_iterations = cap - first.iterations;
+        let t = std::time::Instant::now();
+        self.build_preconditioner(a, c);
+        let refresh_seconds = t.elapsed().as_secs_f64();
+        let mut second = self.solve_from_inner(a, b, c, x, None);
+        self.max_iterations = cap;
+        if let Some(mg) = self.multigrid.as_mut() {
+            mg.observe(second.iterations, second.converged);
+        }
+        second.iterations += first.iterations;
+        second.setup_seconds += first.setup_seconds + refresh_seconds;
+        second
+    }
+
+    /// Forgets what the multigrid's coarse-level reuse learnt: the next setup is fresh.
+    pub fn forget(&mut self) {
+        if let Some(mg) = self.multigrid.as_mut() {
+            mg.forget_reuse();
+        }
+    }
+
+    /// Lets the multigrid keep its coarse levels for at most `max` setups in a row
+    /// (`solver.coarse_reuse`); nothing without a multigrid.
+    pub fn reuse_coarse_levels(&mut self, max: u32) {
+        if let Some(mg) = self.multigrid.as_mut() {
+            mg.reuse_coarse_levels(max);
+        }
+    }
+
+    /// The solve after its setup (setup_seconds 0: the caller adds them).
+    fn solve_from_inner(
+        &mut self,
+        a: &BlockMatrix,
+        b: &[Vec3],
+        c: &Constraints,
+        x: &mut [Vec3],
+        residual: Option<&[Vec3]>,
+    ) -> SolveStats {
+        let setup_seconds = 0.0;
         c.filter(x);
         // Filtered right-hand side norm, using r as scratch.
         self.r.copy_from_slice(b);

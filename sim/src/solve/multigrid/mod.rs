@@ -284,6 +284,115 @@ pub struct Multigrid {
     mass: Vec<f64>,
     /// Levels narrower than this are swept by one thread; None: every cycle on one thread.
     split_width: Option<usize>,
+    /// When a setup may keep the coarse levels of an earlier one (`solver.coarse_reuse`).
+    reuse: Reuse,
+}
+
+/// The coarse levels' reuse (`solver.coarse_reuse`): a setup may refresh level 0 alone (its
+/// filtered copy of A and its smoother inverses) and keep the coarse levels, their Galerkin
+/// products and the bottom factor, of an earlier setup, at most `max` setups in a row.
+///
+/// Why it is sound: the V-cycle stays a symmetric positive definite preconditioner with any
+/// SPD coarse operators (the same P restricts and prolongs, the smoothing is symmetric), so
+/// CG converges to the same tolerance with the same stopping test; only how fast changes.
+/// Why it pays: on a cloth the Galerkin products are about half of a setup and a setup a
+/// sixth to a quarter of a step, while the coarse correction of one step ago is most often
+/// as good as a fresh one (the stiff springs turn little in a step). Where it is not (a
+/// 316 x 316 cloth, whose coarse levels carry most of its slow modes), the tries fail and
+/// back off.
+///
+/// When it refreshes (every rule reads only iteration counts and the filters, so one and
+/// two threads decide alike, to the same bits): the first solve after a reusing setup that
+/// takes more iterations than the first solve after the last fresh setup, or does not
+/// converge, makes the next setup fresh, and the one after waits `wait` more fresh setups
+/// before it tries again (1, doubled at each failed try up to [`MAX_BACKOFF`], back to 1
+/// after a try that held), so where kept levels cost iterations the tries become rare. A
+/// kept solve is capped at [`Multigrid::kept_limit`] iterations; past it PCG sets up fresh
+/// levels and goes on from its x (`Pcg::solve_from`). A change of the
+/// filters (a pin added or moved), a rebuilt hierarchy (f32 to f64), a load, a reset or a
+/// refused step ([`Multigrid::forget_reuse`]) refresh at once.
+#[derive(Clone, Copy, Debug, Default)]
+struct Reuse {
+    /// The most setups in a row that keep the coarse levels (0: every setup is fresh).
+    max: u32,
+    /// Setups since the last fresh one.
+    run: u32,
+    /// The coarse levels are those of a fresh setup of this hierarchy.
+    valid: bool,
+    /// The latest setup kept the coarse levels.
+    reused: bool,
+    /// The first solve after the latest setup has been seen.
+    observed: bool,
+    /// Its iterations, after the last fresh setup.
+    fresh_iterations: u32,
+    /// The next setup must be fresh.
+    refresh: bool,
+    /// Fresh setups to take before the next try, and the wait after a failed try.
+    wait: u32,
+    backoff: u32,
+    /// The filters of the last fresh setup, hashed.
+    filters: u64,
+}
+
+/// The longest wait between tries of a reuse that failed each time (setups).
+pub const MAX_BACKOFF: u32 = 32;
+
+/// A hash of the filters (particle and the filter's bits, in order), FNV-1a.
+fn filters_hash(c: &Constraints) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    let mut add = |x: u64| {
+        h ^= x;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    };
+    for (i, s) in c.constrained() {
+        add(i as u64);
+        for v in s.iter() {
+            add(v.to_bits());
+        }
+    }
+    h
+}
+
+impl Reuse {
+    /// Whether this setup keeps the coarse levels; updates the run.
+    fn decide(&mut self, filters: u64) -> bool {
+        let keep = self.max > 0
+            && self.valid
+            && !self.refresh
+            && self.wait == 0
+            && self.run < self.max
+            && filters == self.filters;
+        if keep {
+            self.run += 1;
+        } else {
+            self.run = 0;
+            self.wait = self.wait.saturating_sub(1);
+            self.filters = filters;
+            self.valid = true;
+        }
+        self.refresh = false;
+        self.reused = keep;
+        self.observed = false;
+        keep
+    }
+
+    /// The first solve after a setup: its iterations, and whether it converged.
+    fn observe(&mut self, iterations: u32, converged: bool) {
+        if self.observed {
+            return;
+        }
+        self.observed = true;
+        if !self.reused {
+            self.fresh_iterations = iterations;
+        } else if !converged || iterations > self.fresh_iterations {
+            self.refresh = true;
+            self.backoff = self.backoff.clamp(1, MAX_BACKOFF);
+            self.wait = self.backoff;
+            self.backoff = (2 * self.backoff).min(MAX_BACKOFF);
+        } else {
+            self.backoff = 1;
+        }
+    }
 }
 
 impl Multigrid {
@@ -303,6 +412,7 @@ impl Multigrid {
             grid,
             mass: m,
             split_width: None,
+            reuse: Reuse::default(),
         }))
     }
 
@@ -381,31 +491,74 @@ impl Multigrid {
         }
     }
 
+    /// Lets a setup keep the coarse levels of an earlier one, at most `max` setups in a row
+    /// (`solver.coarse_reuse`, [`Reuse`]); 0: every setup is fresh (the default here).
+    pub fn reuse_coarse_levels(&mut self, max: u32) {
+        self.reuse = Reuse {
+            max,
+            ..Reuse::default()
+        };
+    }
+
+    /// The next setup is fresh, and the reuse starts over (a load, a reset, a refused step:
+    /// the solves after it are those of a new hierarchy).
+    pub fn forget_reuse(&mut self) {
+        self.reuse = Reuse {
+            max: self.reuse.max,
+            ..Reuse::default()
+        };
+    }
+
+    /// The first solve after a setup, as CG ended it: a reusing setup whose solve took more
+    /// iterations than the last fresh one's (or did not converge) makes the next one fresh.
+    pub fn observe(&mut self, iterations: u32, converged: bool) {
+        self.reuse.observe(iterations, converged);
+    }
+
+    /// Whether the latest setup kept the coarse levels of an earlier one.
+    pub fn reused_coarse_levels(&self) -> bool {
+        self.reuse.reused
+    }
+
+    /// After a setup that kept the coarse levels, the iterations its first solve may take
+    /// before PCG gives them up for a fresh setup ([`Reuse`]): twice the last fresh solve's,
+    /// plus 2. None after a fresh setup.
+    pub fn kept_limit(&self) -> Option<u32> {
+        (self.reuse.reused && !self.reuse.observed).then(|| {
+            self.reuse
+                .fresh_iterations
+                .saturating_mul(2)
+                .saturating_add(2)
+        })
+    }
+
     /// Per step: the filtered copy of A, Galerkin products down the hierarchy, smoother
-    /// inverses, bottom factor; with a helper on two threads where the setups are planned
-    /// for them ([`Multigrid::split_cycles`]), to the same bits.
+    /// inverses, bottom factor (or level 0 alone, when [`Reuse`] keeps the coarse levels);
+    /// with a helper on two threads where the setups are planned for them
+    /// ([`Multigrid::split_cycles`]), to the same bits.
     pub fn setup(&mut self, a: &BlockMatrix, c: &Constraints, mut helper: Option<&mut Helper>) {
+        let keep = self.reuse.max > 0 && self.reuse.decide(filters_hash(c));
         // A move to f64 (too stiff for f32) or to f64 columns (a block the symmetric form
         // does not hold: a line or plane filter) rebuilds the hierarchy once (this allocates;
         // it is not the steady state). If the memory cannot be had, the hierarchy stays as it
         // is (a weaker preconditioner, not an abort).
         let held = match &mut self.hierarchy {
             Hierarchy::Single(h) => {
-                let (stiffness, held) = h.setup_on(a, c, &self.mass, helper.as_deref_mut());
+                let (stiffness, held) = h.setup_on(a, c, &self.mass, helper.as_deref_mut(), keep);
                 if (stiffness <= F32_STIFFNESS_LIMIT && held) || self.f64_refused {
                     return;
                 }
                 held
             }
             Hierarchy::Double(h) => {
-                let (_, held) = h.setup_on(a, c, &self.mass, helper.as_deref_mut());
+                let (_, held) = h.setup_on(a, c, &self.mass, helper.as_deref_mut(), keep);
                 if held || self.f64_refused {
                     return;
                 }
                 false
             }
             Hierarchy::DoubleAny(h) => {
-                h.setup_on(a, c, &self.mass, helper.as_deref_mut());
+                h.setup_on(a, c, &self.mass, helper.as_deref_mut(), keep);
                 return;
             }
         };
@@ -419,6 +572,8 @@ impl Multigrid {
             // to f64 columns there: at most two rebuilds).
             Ok(Some(h)) => {
                 self.hierarchy = h;
+                // The new levels have no coarse levels to keep.
+                self.forget_reuse();
                 // A plan that cannot be had leaves the new levels' cycles on one thread.
                 if let Some(min) = self.split_width {
                     let _ = self.split_cycles_from(min);
@@ -702,15 +857,156 @@ mod tests {
     /// other particles, every level split or only the larger ones; each level's blocks and
     /// inverses, the bottom's factor, and the stiffness and held flags it reports. Twice, so
     /// the second setup starts from the first's values.
+    /// The reuse's decisions: at most `max` kept setups in a row; a kept setup whose solve
+    /// takes more iterations than the fresh one's (or fails) makes the next fresh, then
+    /// waits 1, 2, 4 ... fresh setups before the next try, back to 1 after a try that held;
+    /// new filters, and a forgotten reuse, make a setup fresh at once.
+    #[test]
+    fn kept_coarse_levels_are_refreshed_when_they_cost_iterations() {
+        let mut r = Reuse {
+            max: 3,
+            ..Reuse::default()
+        };
+        // A setup, then its first solve: `fresh` iterations after a fresh setup, `kept` after
+        // one that kept the coarse levels (converged unless `ok` is false). Returns whether
+        // the setup kept them.
+        let run = |r: &mut Reuse, filters: u64, fresh: u32, kept: u32, ok: bool| {
+            let keep = r.decide(filters);
+            r.observe(if keep { kept } else { fresh }, ok);
+            r.observe(99, false); // later solves of the same setup are not read
+            keep
+        };
+        let seq: Vec<bool> = (0..6).map(|_| run(&mut r, 7, 2, 2, true)).collect();
+        assert_eq!(
+            seq,
+            [false, true, true, true, false, true],
+            "at most 3 in a row"
+        );
+        // Kept setups that cost an iteration: each failed try waits 1, 2, 4 fresh setups.
+        let seq: Vec<bool> = (0..12).map(|_| run(&mut r, 7, 2, 3, true)).collect();
+        assert_eq!(
+            seq,
+            [true, false, true, false, false, true, false, false, false, false, true, false],
+            "backoff 1, 2, 4"
+        );
+        // A try that holds resets the wait to 1.
+        assert!(!run(&mut r, 7, 2, 2, true));
+        assert!(!run(&mut r, 7, 2, 2, true));
+        assert!(!run(&mut r, 7, 2, 2, true));
+        assert!(!run(&mut r, 7, 2, 2, true));
+        assert!(!run(&mut r, 7, 2, 2, true));
+        assert!(!run(&mut r, 7, 2, 2, true));
+        assert!(!run(&mut r, 7, 2, 2, true));
+        assert!(run(&mut r, 7, 2, 2, true), "the try after a wait of 8");
+        assert!(run(&mut r, 7, 2, 3, true)); // fails
+        assert!(!run(&mut r, 7, 2, 2, true));
+        assert!(
+            run(&mut r, 7, 2, 2, true),
+            "one fresh setup after the reset"
+        );
+        // An unconverged solve fails a try even with fewer iterations.
+        assert!(run(&mut r, 7, 2, 1, false));
+        assert!(!run(&mut r, 7, 2, 2, true));
+        assert!(
+            run(&mut r, 7, 2, 2, true),
+            "a wait of 1 after the try that held"
+        );
+        // Other filters: fresh at once; so after forgetting.
+        assert!(!run(&mut r, 8, 2, 2, true));
+        assert!(run(&mut r, 8, 2, 2, true));
+        r = Reuse {
+            max: r.max,
+            ..Reuse::default()
+        };
+        assert!(!run(&mut r, 8, 2, 2, true));
+        // max 0 never keeps.
+        let mut r = Reuse::default();
+        assert!((0..5).all(|_| !run(&mut r, 7, 1, 1, true)));
+    }
+
+    /// A solve on kept coarse levels that a changed system has made poor stops at its limit
+    /// (`Multigrid::kept_limit`), sets up fresh levels and goes on from its x to the
+    /// tolerance, in the iterations left; that setup is the fresh one the failed try asks
+    /// for, and the next tries again.
+    #[test]
+    fn a_kept_solve_past_its_limit_goes_on_from_fresh_levels() {
+        let (nx, ny) = (24, 20);
+        let n = nx * ny;
+        let pairs = grid_pairs(nx, ny, true);
+        let mass = vec![0.5; n];
+        let fill = |a: &mut BlockMatrix, k: f64, turn: f64| {
+            a.reset_to_mass(&mass);
+            for (idx, &(i, j)) in pairs.iter().enumerate() {
+                let t = idx as f64 * 0.37 + turn;
+                let u = Vec3::new(t.cos(), t.sin(), 0.3).normalize();
+                let b = (Mat3::identity() * 0.2 + u * u.transpose()) * k;
+                a.add_pair(&a.pair_slots(i, j), &Sym3::of(&b));
+            }
+        };
+        let mut a = BlockMatrix::from_couplings(n, &pairs);
+        fill(&mut a, 1e6, 0.0);
+        let c = Constraints::new(n, &[(0, Constraint::Pin)]);
+        let mut mg = Multigrid::new(&a, GridHint { nx, ny, offset: 0 }, &mass)
+            .unwrap()
+            .unwrap();
+        mg.reuse_coarse_levels(3);
+        let mut pcg = super::super::pcg::Pcg::with_multigrid(n, 1e-8, 1000, mg);
+        let b: Vec<Vec3> = (0..n)
+            .map(|i| Vec3::new((i as f64).sin(), 1.0, (0.3 * i as f64).cos()))
+            .collect();
+        let residual = |a: &BlockMatrix, x: &[Vec3]| {
+            let mut ax = vec![Vec3::zeros(); n];
+            a.mul(x, &mut ax);
+            let mut r: Vec<Vec3> = b.iter().zip(&ax).map(|(b, ax)| b - ax).collect();
+            c.filter(&mut r);
+            let mut sb = b.clone();
+            c.filter(&mut sb);
+            crate::state::norm(&r) / crate::state::norm(&sb)
+        };
+        let mut x = vec![Vec3::zeros(); n];
+        let fresh = pcg.solve(&a, &b, &c, &mut x);
+        assert!(fresh.converged && !pcg.multigrid().unwrap().reused_coarse_levels());
+        let limit = 2 * fresh.iterations + 2;
+        // Far softer, along other directions: the kept coarse levels are 1e4 times too stiff,
+        // their corrections too small to carry the smooth error.
+        fill(&mut a, 1e2, 2.0);
+        x.fill(Vec3::zeros());
+        let setups = pcg.setups;
+        let s = pcg.solve(&a, &b, &c, &mut x);
+        assert_eq!(
+            pcg.setups - setups,
+            2,
+            "a kept setup, then a fresh one: {s:?}"
+        );
+        assert!(s.converged && s.iterations > limit, "{s:?}, limit {limit}");
+        assert!(residual(&a, &x) <= 1e-8, "{}", residual(&a, &x));
+        // The fresh setup the failed try asked for was the restart's: the next keeps its
+        // levels (this system's now), and they serve.
+        x.fill(Vec3::zeros());
+        let again = pcg.solve(&a, &b, &c, &mut x);
+        assert!(again.converged && pcg.multigrid().unwrap().reused_coarse_levels());
+        assert!(again.iterations <= limit, "{again:?}");
+    }
+
     #[test]
     fn a_setup_on_two_threads_gives_the_one_thread_levels_bit_for_bit() {
-        fn bits<T: Real>(l: &Levels<T>) -> Vec<u64> {
+        fn level_bits<T: Real>(levels: &[Level<T>]) -> Vec<u64> {
             let mut out = Vec::new();
-            for level in &l.levels {
+            for level in levels {
                 for b in level.a.iter().chain(&level.dinv) {
                     out.extend(b.get().iter().map(|x| x.to_bits()));
                 }
             }
+            out
+        }
+        fn bits<T: Real>(l: &Levels<T>) -> Vec<u64> {
+            let mut out = level_bits(&l.levels);
+            out.extend(l.dense.iter().map(|x| x.to_bits()));
+            out
+        }
+        /// The coarse levels and the bottom factor: what a setup that keeps them leaves.
+        fn coarse_bits<T: Real>(l: &Levels<T>) -> Vec<u64> {
+            let mut out = level_bits(&l.levels[1..]);
             out.extend(l.dense.iter().map(|x| x.to_bits()));
             out
         }
@@ -745,7 +1041,10 @@ mod tests {
                 "{nx} x {ny}: {split} levels split"
             );
             let mut helper = Helper::new().unwrap();
-            for round in 0..2 {
+            // Rounds 0 and 1 fresh; round 2 keeps the coarse levels of round 1 (`Reuse`).
+            for round in 0..3 {
+                let keep = round == 2;
+                let kept = coarse_bits(&one);
                 a.reset_to_mass(&mass);
                 for (k, &(i, j)) in pairs.iter().enumerate() {
                     let t = (k + 5 * round) as f64 * 0.37;
@@ -753,8 +1052,8 @@ mod tests {
                     let b = Mat3::identity() * 0.2 + u * u.transpose() * (1.0 + t.sin());
                     a.add_pair(&a.pair_slots(i, j), &Sym3::of(&b));
                 }
-                let r1 = one.setup_on(&a, &c, &mass, None);
-                let r2 = two.setup_on(&a, &c, &mass, Some(&mut helper));
+                let r1 = one.setup_on(&a, &c, &mass, None, keep);
+                let r2 = two.setup_on(&a, &c, &mass, Some(&mut helper), keep);
                 assert_eq!(
                     (r1.0.to_bits(), r1.1),
                     (r2.0.to_bits(), r2.1),
@@ -769,6 +1068,24 @@ mod tests {
                     "{nx} x {ny} at {offset}, split from {min_rows} rows, round {round}: the \
                      first value that differs"
                 );
+                if keep {
+                    // Level 0 is this matrix's, the coarse levels and the factor round 1's.
+                    assert!(
+                        coarse_bits(&one) == kept,
+                        "{nx} x {ny}: a kept level changed"
+                    );
+                    let mut fresh = Levels::<T>::new(&a, grid).unwrap().unwrap();
+                    let r = fresh.setup_on(&a, &c, &mass, None, false);
+                    assert_eq!((r.0.to_bits(), r.1), (r1.0.to_bits(), r1.1));
+                    assert!(
+                        level_bits(&fresh.levels[..1]) == level_bits(&one.levels[..1]),
+                        "{nx} x {ny}: level 0 of a setup that keeps the coarse levels"
+                    );
+                    assert!(
+                        coarse_bits(&fresh) != kept,
+                        "{nx} x {ny}: the matrix changed"
+                    );
+                }
             }
         }
         for (nx, ny, offset) in [(13, 11, 0), (20, 17, 0), (16, 16, 3), (40, 9, 0)] {

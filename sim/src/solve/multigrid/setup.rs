@@ -22,17 +22,20 @@ impl<T: Real> Levels<T> {
     /// T's blocks held level 0 exactly.
     #[cfg(test)]
     pub(super) fn setup(&mut self, a: &BlockMatrix, c: &Constraints, mass: &[f64]) -> (f64, bool) {
-        self.setup_on(a, c, mass, None)
+        self.setup_on(a, c, mass, None, false)
     }
 
     /// [`Levels::setup`]; with a helper, the levels planned for two threads
-    /// ([`plan_split`]) are set up on both, to the same bits.
+    /// ([`plan_split`]) are set up on both, to the same bits. With `keep`, level 0 alone
+    /// (its rows and smoother inverses): the coarse levels and the bottom factor stay those
+    /// of the setup before (`Reuse`, mod.rs).
     pub(super) fn setup_on(
         &mut self,
         a: &BlockMatrix,
         c: &Constraints,
         mass: &[f64],
         mut helper: Option<&mut Helper>,
+        keep: bool,
     ) -> (f64, bool) {
         let mut stiffness = 0.0f64;
         let mut held = true;
@@ -46,14 +49,23 @@ impl<T: Real> Levels<T> {
                 self.filtered[level0.csr.cols[k] as usize] = true;
             }
         }
-        for l in 0..self.levels.len() {
+        let levels = if keep { 1 } else { self.levels.len() };
+        for l in 0..levels {
             let (fine, rest) = self.levels.split_at_mut(l + 1);
             let level = &mut fine[l];
-            let mut coarse = rest.first_mut().map(|c| &mut c.a);
-            if let (Some(h), Some(coarse)) = (helper.as_deref_mut(), coarse.as_deref_mut()) {
-                if level.setup_split.is_some() {
-                    let (k, level_held) =
-                        setup_two(h, level, coarse, a, c, mass, &self.filtered, l == 0);
+            let mut coarse = rest.first_mut().filter(|_| !keep).map(|c| &mut c.a);
+            if let Some(h) = helper.as_deref_mut() {
+                if level.setup_split.is_some() && (keep || coarse.is_some()) {
+                    let (k, level_held) = setup_two(
+                        h,
+                        level,
+                        coarse.as_deref_mut().map(|v| v.as_mut_slice()),
+                        a,
+                        c,
+                        mass,
+                        &self.filtered,
+                        l == 0,
+                    );
                     stiffness = stiffness.max(k);
                     held &= level_held;
                     continue;
@@ -85,7 +97,9 @@ impl<T: Real> Levels<T> {
                 }
             }
         }
-        self.factor_bottom();
+        if !keep {
+            self.factor_bottom();
+        }
         (stiffness, held)
     }
 
@@ -445,7 +459,7 @@ pub(super) fn plan_split<T: Real>(levels: &mut [Level<T>], min_rows: usize) -> R
 fn setup_two<T: Real>(
     helper: &mut Helper,
     level: &mut Level<T>,
-    coarse: &mut [Block<T>],
+    coarse: Option<&mut [Block<T>]>,
     a: &BlockMatrix,
     c: &Constraints,
     mass: &[f64],
@@ -465,6 +479,10 @@ fn setup_two<T: Real>(
         unreachable!("a two-thread setup of a level without its plan");
     };
     assert!(dinv.len() == *n && filtered.len() >= if level0 { *n } else { 0 });
+    // Without the coarse level (its Galerkin product kept from an earlier setup) the first
+    // pass alone, into no coarse blocks.
+    let galerkin = coarse.is_some();
+    let coarse = coarse.unwrap_or_default();
     let job = LevelJob {
         a,
         c,
@@ -477,14 +495,17 @@ fn setup_two<T: Real>(
         dinv: Out::of(dinv),
         down: t,
         coarse: Out::of(coarse),
+        galerkin,
         split,
         stiffness: [AtomicU64::new(0), AtomicU64::new(0)],
         held: [AtomicBool::new(true), AtomicBool::new(true)],
     };
     helper.join(|| job.first(0), &|| job.first(1));
-    helper.join(|| job.galerkin(0), &|| job.galerkin(1));
-    for &(below, above) in &t.mirror {
-        coarse[below as usize] = coarse[above as usize].transpose();
+    if galerkin {
+        helper.join(|| job.galerkin(0), &|| job.galerkin(1));
+        for &(below, above) in &t.mirror {
+            coarse[below as usize] = coarse[above as usize].transpose();
+        }
     }
     let k = |me: usize| f64::from_bits(job.stiffness[me].load(Relaxed));
     (
@@ -506,6 +527,8 @@ struct LevelJob<'a, T: Real> {
     dinv: Out<T>,
     down: &'a Transfer<T>,
     coarse: Out<T>,
+    /// Whether this setup sums the Galerkin product (else `coarse` is empty and untouched).
+    galerkin: bool,
     split: &'a SetupSplit,
     /// Each thread's max trace(A_ii) / m_i (bits) and whether its rows were held.
     stiffness: [AtomicU64; 2],
@@ -530,7 +553,9 @@ impl<T: Real> LevelJob<'_, T> {
         };
         // SAFETY: the halves of the coarse blocks are disjoint, and the coarse level is not
         // read in this pass.
-        unsafe { self.coarse.slice(zero.start, zero.len()) }.fill(Block::<T>::default());
+        if self.galerkin {
+            unsafe { self.coarse.slice(zero.start, zero.len()) }.fill(Block::<T>::default());
+        }
         let (mut stiffness, mut held) = (0.0f64, true);
         for i in rows {
             // SAFETY: row i is this thread's: the blocks it writes (its own slots, or with
