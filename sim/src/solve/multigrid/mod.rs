@@ -26,7 +26,9 @@
 //! form, 64 bytes a block), a filter that projects (a line or plane constraint: S_i A_ij S_j
 //! is not symmetric) to f64 in three columns ([`Any64`], 96 bytes), for good (once, at the
 //! setup that sees it). Structures and the Galerkin plans are built once per scene; each
-//! step refills values in place: no allocation.
+//! step refills values in place: no allocation. A step's setup may keep the coarse levels
+//! of the one before and refill level 0 alone (`solver.coarse_reuse`, [`Reuse`]: while
+//! they cost no CG iteration).
 //!
 //! The files, by when they run: `plan.rs` once per scene (the coarse grids, the structures,
 //! the Galerkin plans, the buffers), `setup.rs` every step (level 0, the smoother inverses,
