@@ -406,7 +406,8 @@ fn bad_tolerances_are_refused_naming_the_field() {
 
 /// A Rosenbrock step's stages share one matrix: one preconditioner setup (PCG: block-Jacobi,
 /// multigrid) or one Cholesky factor per step, and as many solves as stages (4 for
-/// ros34pw2, 6 for rodas4).
+/// ros34pw2, 6 for rodas4). With every multigrid setup fresh (`solver.coarse_reuse = 0`):
+/// a kept setup given up in mid-solve adds a second (docs/scenes.md).
 #[test]
 fn one_setup_serves_every_stage_of_a_rosenbrock_step() {
     for (method, stages) in [("ros34pw2", 4), ("rodas4", 6)] {
@@ -417,7 +418,7 @@ fn one_setup_serves_every_stage_of_a_rosenbrock_step() {
             "solver.preconditioner=multigrid",
         ] {
             let sets = [m.as_str(), solver];
-            let mut all = vec!["cloth.nx=8", "cloth.ny=8"];
+            let mut all = vec!["cloth.nx=8", "cloth.ny=8", "solver.coarse_reuse=0"];
             all.extend_from_slice(&sets);
             let mut sim = common::sim("cloth", &all);
             let before = sim.solver().setups();

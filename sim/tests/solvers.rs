@@ -476,6 +476,8 @@ fn kept_coarse_levels_keep_the_tolerances_accuracy() {
         let (e_fresh, e_reused) = (dist(&fresh), dist(&reused));
         eprintln!("{tol}: kept {kept} of 120; error {e_reused:e}, fresh {e_fresh:e}");
         assert!(kept >= 40, "{tol}: kept in {kept} of 120 setups");
+        // The kept levels were used: the run is another one.
+        assert!(reused.state() != fresh.state(), "{tol}: the same steps");
         assert!(
             e_reused > 0.0 && e_reused < 1.5 * e_fresh,
             "{tol}: {e_reused:e} against {e_fresh:e}"

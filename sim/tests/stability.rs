@@ -1143,7 +1143,7 @@ const KNOWN_BUGS: &[(&str, &str, &str)] = &[
     (
         "h x100 and release",
         "rodas4",
-        "rodas4 with the clamped Jacobian on the 8x8 cloth after the 1e3 N drag's release at h/100: the energy rises by 956 J at step 50 (3645 J -> 4601 J), within the guard's budget; ros34pw2 passes",
+        "rodas4 with the clamped Jacobian on the 8x8 cloth after the 1e3 N drag's release at h/100: the energy rises by 279 J at step 50 (3863 J -> 4142 J), within the guard's budget; ros34pw2 passes",
     ),
     (
         "cloth compressed",

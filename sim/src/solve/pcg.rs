@@ -230,7 +230,11 @@ impl Pcg {
 
     /// [`Pcg::solve_with`] from the guess in `x` whose residual S (b - A x) the caller knows
     /// (`residual`, filtered), so without the product A x a nonzero guess costs; None: from
-    /// the guess as [`Pcg::solve_with`] starts (a product A x unless it is zero).
+    /// the guess as [`Pcg::solve_with`] starts (a product A x unless it is zero). With
+    /// `setup` and a multigrid whose setup kept its coarse levels (`solver.coarse_reuse`), the
+    /// solve is capped at [`Multigrid::kept_limit`]; stopped there (or by a non-finite
+    /// V-cycle), it sets up fresh levels (a second setup, counted) and goes on from its x
+    /// with the iterations left.
     pub fn solve_from(
         &mut self,
         a: &BlockMatrix,
@@ -242,6 +246,9 @@ impl Pcg {
     ) -> SolveStats {
         // The clock only around a setup (a solve that reuses one reads none).
         let setup_seconds = if setup {
+            if let Some(mg) = self.multigrid.as_mut() {
+                mg.prepare(self.tolerance, self.max_iterations);
+            }
             let t = std::time::Instant::now();
             self.build_preconditioner(a, c);
             t.elapsed().as_secs_f64()
@@ -255,25 +262,34 @@ impl Pcg {
             .and_then(|m| m.kept_limit());
         let cap = self.max_iterations;
         if let Some(limit) = kept {
+            // The setup kept only if the cap has room for this and a fresh solve after it.
+            debug_assert!(limit < cap);
             self.max_iterations = limit.min(cap);
         }
         let mut first = self.solve_from_inner(a, b, c, x, residual);
-        first.setup_seconds += setup_seconds;
+        first.setup_seconds = setup_seconds;
         self.max_iterations = cap;
         // The first solve after a setup tells the multigrid whether kept coarse levels
         // still serve (its `Reuse`).
         if let (true, Some(mg)) = (setup, self.multigrid.as_mut()) {
             mg.observe(first.iterations, first.converged);
         }
-        if kept.is_none() {
-            return first;
+        // Kept coarse levels that did not serve: stopped at their limit, or by a non-finite
+        // direction (on an indefinite Newton matrix the V-cycle can overflow, and stale
+        // levels where fresh ones do not: in the stiff-cloth stability case, 41 kept and 59
+        // fresh setups' first V-cycles gave inf or NaN, and restarting the kept ones on fresh
+        // levels is what keeps its every step converged). Not at a direction of negative
+        // curvature (A's, whatever the levels: Newton uses it) nor at the rounding floor
+        // (x's and A's). Then a fresh setup, and on from this x with the iterations left (at
+        // least the last fresh solve's plus 2, `Reuse::decide`); from zero if x is not finite.
+        match kept {
+            Some(_)
+                if !first.converged && !first.negative_curvature && !first.at_rounding_floor => {}
+            _ => return first,
         }
-        if first.converged || first.negative_curvature || first.iterations >= cap {
-            return first;
+        if !first.residual.is_finite() {
+            x.fill(Vec3::zeros());
         }
-        // Kept coarse levels that did not serve (past their iteration limit): a fresh setup,
-        // and on from this x with the iterations left, so a kept level never costs a solve
-        // that fresh ones would have converged.
         self.max_iterations = cap - first.iterations;
         let t = std::time::Instant::now();
         self.build_preconditioner(a, c);
@@ -281,10 +297,10 @@ impl Pcg {
         let mut second = self.solve_from_inner(a, b, c, x, None);
         self.max_iterations = cap;
         if let Some(mg) = self.multigrid.as_mut() {
-            mg.observe(second.iterations, second.converged);
+            mg.observe_restart();
         }
         second.iterations += first.iterations;
-        second.setup_seconds += first.setup_seconds + refresh_seconds;
+        second.setup_seconds = setup_seconds + refresh_seconds;
         second
     }
 
@@ -303,7 +319,7 @@ impl Pcg {
         }
     }
 
-    /// The solve after its setup (setup_seconds 0: the caller adds them).
+    /// The solve after its setup (setup_seconds 0: the caller sets them).
     fn solve_from_inner(
         &mut self,
         a: &BlockMatrix,

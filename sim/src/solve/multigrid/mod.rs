@@ -303,16 +303,20 @@ pub struct Multigrid {
 /// 316 x 316 cloth, whose coarse levels carry most of its slow modes), the tries fail and
 /// back off.
 ///
-/// When it refreshes (every rule reads only iteration counts and the filters, so one and
-/// two threads decide alike, to the same bits): the first solve after a reusing setup that
-/// takes more iterations than the first solve after the last fresh setup, or does not
-/// converge, makes the next setup fresh, and the one after waits `wait` more fresh setups
-/// before it tries again (1, doubled at each failed try up to [`MAX_BACKOFF`], back to 1
-/// after a try that held), so where kept levels cost iterations the tries become rare. A
-/// kept solve is capped at [`Multigrid::kept_limit`] iterations; past it PCG sets up fresh
-/// levels and goes on from its x (`Pcg::solve_from`). A change of the
-/// filters (a pin added or moved), a rebuilt hierarchy (f32 to f64), a load, a reset or a
-/// refused step ([`Multigrid::forget_reuse`]) refresh at once.
+/// When it refreshes (every rule reads only iteration counts, the solve's tolerance and cap,
+/// and the filters, so one and two threads decide alike, to the same bits): the first solve
+/// after a reusing setup that takes more iterations than the first solve after the last
+/// fresh setup, or does not converge, makes the next `wait` setups fresh (1, doubled at each
+/// failed try up to [`MAX_BACKOFF`], back to 1 after a try that held), so where kept levels
+/// cost iterations the tries become rare. A kept solve is capped at
+/// [`Multigrid::kept_limit`] iterations; stopped there (or by a non-finite V-cycle), PCG
+/// sets up fresh levels and goes on from its x (`Pcg::solve_from`). A setup keeps only for a solve at the fresh solve's tolerance
+/// (Newton's forcing terms change it) whose iteration cap leaves room for the capped try
+/// and a fresh solve after it ([`Multigrid::prepare`]). Other filters (for a caller that
+/// changes them: a `Simulation`'s are fixed), a rebuilt hierarchy (f32 to f64), a load, a
+/// reset or a refused step ([`Multigrid::forget_reuse`]) make the next setup fresh; a
+/// forgotten reuse starts over entirely, backoff included, so a simulation rebased on a
+/// state decides as a new one does (a replay's determinism, docs/record.md).
 #[derive(Clone, Copy, Debug, Default)]
 struct Reuse {
     /// The most setups in a row that keep the coarse levels (0: every setup is fresh).
@@ -325,8 +329,12 @@ struct Reuse {
     reused: bool,
     /// The first solve after the latest setup has been seen.
     observed: bool,
-    /// Its iterations, after the last fresh setup.
+    /// Its iterations, after the last fresh setup, and the tolerance it ran at (bits).
     fresh_iterations: u32,
+    fresh_tolerance: u64,
+    /// The next solve's tolerance (bits) and iteration cap ([`Multigrid::prepare`]).
+    tolerance: u64,
+    cap: u32,
     /// The next setup must be fresh.
     refresh: bool,
     /// Fresh setups to take before the next try, and the wait after a failed try.
@@ -358,12 +366,16 @@ fn filters_hash(c: &Constraints) -> u64 {
 impl Reuse {
     /// Whether this setup keeps the coarse levels; updates the run.
     fn decide(&mut self, filters: u64) -> bool {
+        // Room for a kept try at its limit and a fresh solve of fresh + 2 after it.
+        let room = 3u64 * self.fresh_iterations as u64 + 4 <= self.cap as u64;
         let keep = self.max > 0
             && self.valid
             && !self.refresh
             && self.wait == 0
             && self.run < self.max
-            && filters == self.filters;
+            && filters == self.filters
+            && self.tolerance == self.fresh_tolerance
+            && room;
         if keep {
             self.run += 1;
         } else {
@@ -378,6 +390,12 @@ impl Reuse {
         keep
     }
 
+    /// A fresh setup's solve that went on from a kept try's x: seen, but its iterations are
+    /// not a fresh solve's (they started nearer), so the last fresh count stays.
+    fn observe_restart(&mut self) {
+        self.observed = true;
+    }
+
     /// The first solve after a setup: its iterations, and whether it converged.
     fn observe(&mut self, iterations: u32, converged: bool) {
         if self.observed {
@@ -386,6 +404,7 @@ impl Reuse {
         self.observed = true;
         if !self.reused {
             self.fresh_iterations = iterations;
+            self.fresh_tolerance = self.tolerance;
         } else if !converged || iterations > self.fresh_iterations {
             self.refresh = true;
             self.backoff = self.backoff.clamp(1, MAX_BACKOFF);
@@ -505,8 +524,11 @@ impl Multigrid {
     /// The next setup is fresh, and the reuse starts over (a load, a reset, a refused step:
     /// the solves after it are those of a new hierarchy).
     pub fn forget_reuse(&mut self) {
+        let r = self.reuse;
         self.reuse = Reuse {
-            max: self.reuse.max,
+            max: r.max,
+            tolerance: r.tolerance,
+            cap: r.cap,
             ..Reuse::default()
         };
     }
@@ -515,6 +537,20 @@ impl Multigrid {
     /// iterations than the last fresh one's (or did not converge) makes the next one fresh.
     pub fn observe(&mut self, iterations: u32, converged: bool) {
         self.reuse.observe(iterations, converged);
+    }
+
+    /// After a fresh setup that took over a kept try's solve ([`Multigrid::kept_limit`]):
+    /// the solve is seen, the last fresh solve's iterations stay the measure.
+    pub fn observe_restart(&mut self) {
+        self.reuse.observe_restart();
+    }
+
+    /// Before a setup: the tolerance and the iteration cap of the solve that follows. A setup
+    /// keeps the coarse levels only at the last fresh solve's tolerance, and only when the
+    /// cap leaves room for a kept try at its limit and a fresh solve after it.
+    pub fn prepare(&mut self, tolerance: f64, cap: u32) {
+        self.reuse.tolerance = tolerance.to_bits();
+        self.reuse.cap = cap;
     }
 
     /// Whether the latest setup kept the coarse levels of an earlier one.
@@ -854,19 +890,16 @@ mod tests {
         }
     }
 
-    /// A setup shared between two threads gives the one-thread levels to the bit: every
-    /// precision, grids of odd and even sides, pins (level 0's filtered rows), a grid after
-    /// other particles, every level split or only the larger ones; each level's blocks and
-    /// inverses, the bottom's factor, and the stiffness and held flags it reports. Twice, so
-    /// the second setup starts from the first's values.
     /// The reuse's decisions: at most `max` kept setups in a row; a kept setup whose solve
-    /// takes more iterations than the fresh one's (or fails) makes the next fresh, then
-    /// waits 1, 2, 4 ... fresh setups before the next try, back to 1 after a try that held;
-    /// new filters, and a forgotten reuse, make a setup fresh at once.
+    /// takes more iterations than the fresh one's (or fails) makes the next 1, 2, 4 ...
+    /// setups fresh, back to 1 after a try that held; other filters, another tolerance, a
+    /// cap without room for a kept try and a fresh solve, and a forgotten reuse make a
+    /// setup fresh.
     #[test]
     fn kept_coarse_levels_are_refreshed_when_they_cost_iterations() {
         let mut r = Reuse {
             max: 3,
+            cap: 1000,
             ..Reuse::default()
         };
         // A setup, then its first solve: `fresh` iterations after a fresh setup, `kept` after
@@ -916,13 +949,27 @@ mod tests {
         // Other filters: fresh at once; so after forgetting.
         assert!(!run(&mut r, 8, 2, 2, true));
         assert!(run(&mut r, 8, 2, 2, true));
+        // Another tolerance than the fresh solve's: fresh (and that fresh solve's tolerance
+        // is the measure from then on).
+        r.tolerance = 1e-3f64.to_bits();
+        assert!(!run(&mut r, 8, 2, 2, true));
+        assert!(run(&mut r, 8, 2, 2, true));
+        // A cap without room for a kept try (2 x 2 + 2) and a fresh solve (2 + 2): fresh.
+        r.cap = 9;
+        assert!(!run(&mut r, 8, 2, 2, true));
+        r.cap = 10;
+        assert!(run(&mut r, 8, 2, 2, true));
         r = Reuse {
             max: r.max,
+            cap: r.cap,
             ..Reuse::default()
         };
         assert!(!run(&mut r, 8, 2, 2, true));
         // max 0 never keeps.
-        let mut r = Reuse::default();
+        let mut r = Reuse {
+            cap: 1000,
+            ..Reuse::default()
+        };
         assert!((0..5).all(|_| !run(&mut r, 7, 1, 1, true)));
     }
 
@@ -945,14 +992,7 @@ mod tests {
                 a.add_pair(&a.pair_slots(i, j), &Sym3::of(&b));
             }
         };
-        let mut a = BlockMatrix::from_couplings(n, &pairs);
-        fill(&mut a, 1e6, 0.0);
         let c = Constraints::new(n, &[(0, Constraint::Pin)]);
-        let mut mg = Multigrid::new(&a, GridHint { nx, ny, offset: 0 }, &mass)
-            .unwrap()
-            .unwrap();
-        mg.reuse_coarse_levels(3);
-        let mut pcg = super::super::pcg::Pcg::with_multigrid(n, 1e-8, 1000, mg);
         let b: Vec<Vec3> = (0..n)
             .map(|i| Vec3::new((i as f64).sin(), 1.0, (0.3 * i as f64).cos()))
             .collect();
@@ -965,31 +1005,75 @@ mod tests {
             c.filter(&mut sb);
             crate::state::norm(&r) / crate::state::norm(&sb)
         };
-        let mut x = vec![Vec3::zeros(); n];
-        let fresh = pcg.solve(&a, &b, &c, &mut x);
-        assert!(fresh.converged && !pcg.multigrid().unwrap().reused_coarse_levels());
-        let limit = 2 * fresh.iterations + 2;
-        // Far softer, along other directions: the kept coarse levels are 1e4 times too stiff,
-        // their corrections too small to carry the smooth error.
-        fill(&mut a, 1e2, 2.0);
-        x.fill(Vec3::zeros());
-        let setups = pcg.setups;
-        let s = pcg.solve(&a, &b, &c, &mut x);
-        assert_eq!(
-            pcg.setups - setups,
-            2,
-            "a kept setup, then a fresh one: {s:?}"
+        // A fresh solve on a stiff system, then solves on a far softer one along other
+        // directions, where the kept coarse levels are 1e4 times too stiff (their corrections
+        // too small to carry the smooth error). Returns the last solve's x.
+        let run = |threads: u32, cap: Option<u32>| {
+            let mut a = BlockMatrix::from_couplings(n, &pairs);
+            fill(&mut a, 1e6, 0.0);
+            let mut mg = Multigrid::new(&a, GridHint { nx, ny, offset: 0 }, &mass)
+                .unwrap()
+                .unwrap();
+            mg.reuse_coarse_levels(3);
+            let mut pcg = super::super::pcg::Pcg::with_multigrid(n, 1e-8, 1000, mg);
+            if threads == 2 {
+                pcg.use_second_thread().unwrap();
+            }
+            let mut x = vec![Vec3::zeros(); n];
+            let fresh = pcg.solve(&a, &b, &c, &mut x);
+            let kept = |p: &super::super::pcg::Pcg| p.multigrid().unwrap().reused_coarse_levels();
+            assert!(fresh.converged && !kept(&pcg));
+            let limit = 2 * fresh.iterations + 2;
+            fill(&mut a, 1e2, 2.0);
+            x.fill(Vec3::zeros());
+            let setups = pcg.setups;
+            if let Some(cap) = cap {
+                // No room for a kept try at its limit and a fresh solve after it: fresh.
+                assert!(3 * fresh.iterations + 4 > cap);
+                pcg.max_iterations = cap;
+                let s = pcg.solve(&a, &b, &c, &mut x);
+                assert!(
+                    s.converged && !kept(&pcg) && pcg.setups - setups == 1,
+                    "{s:?}"
+                );
+                assert_eq!(pcg.max_iterations, cap);
+                return x;
+            }
+            let s = pcg.solve(&a, &b, &c, &mut x);
+            assert_eq!(
+                pcg.setups - setups,
+                2,
+                "a kept setup, then a fresh one: {s:?}"
+            );
+            assert!(s.converged && s.iterations > limit, "{s:?}, limit {limit}");
+            assert!(residual(&a, &x) <= 1e-8, "{}", residual(&a, &x));
+            assert_eq!(pcg.max_iterations, 1000, "the cap restored");
+            // The fresh setup the failed try asked for was the restart's, and the restart's
+            // iterations (from a nearer x) are not taken as a fresh solve's: the next two
+            // setups keep this system's levels, and they serve.
+            for k in 0..2 {
+                x.fill(Vec3::zeros());
+                let again = pcg.solve(&a, &b, &c, &mut x);
+                assert!(again.converged && kept(&pcg), "solve {k} after: {again:?}");
+                assert!(again.iterations <= fresh.iterations, "{again:?}");
+            }
+            x
+        };
+        let one = run(1, None);
+        let two = run(2, None);
+        assert!(
+            one.iter().zip(&two).all(|(p, q)| p == q),
+            "two threads differ"
         );
-        assert!(s.converged && s.iterations > limit, "{s:?}, limit {limit}");
-        assert!(residual(&a, &x) <= 1e-8, "{}", residual(&a, &x));
-        // The fresh setup the failed try asked for was the restart's: the next keeps its
-        // levels (this system's now), and they serve.
-        x.fill(Vec3::zeros());
-        let again = pcg.solve(&a, &b, &c, &mut x);
-        assert!(again.converged && pcg.multigrid().unwrap().reused_coarse_levels());
-        assert!(again.iterations <= limit, "{again:?}");
+        run(1, Some(30));
     }
 
+    /// A setup shared between two threads gives the one-thread levels to the bit: every
+    /// precision, grids of odd and even sides, pins (level 0's filtered rows), a grid after
+    /// other particles, every level split or only the larger ones; each level's blocks and
+    /// inverses, the bottom's factor, and the stiffness and held flags it reports. Three
+    /// rounds: the second starts from the first's values, the third keeps the coarse levels
+    /// of the second (`Reuse`), which must stay its bits while level 0 is a fresh setup's.
     #[test]
     fn a_setup_on_two_threads_gives_the_one_thread_levels_bit_for_bit() {
         fn level_bits<T: Real>(levels: &[Level<T>]) -> Vec<u64> {
