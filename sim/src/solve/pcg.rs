@@ -275,10 +275,10 @@ impl Pcg {
             mg.observe(first.iterations, first.converged);
         }
         // Kept coarse levels that did not serve: stopped at their limit, or by a non-finite
-        // direction (on an indefinite Newton matrix the V-cycle can overflow, and stale
-        // levels where fresh ones do not: in the stiff-cloth stability case, 41 kept and 59
-        // fresh setups' first V-cycles gave inf or NaN, and restarting the kept ones on fresh
-        // levels is what keeps its every step converged). Not at a direction of negative
+        // direction (a V-cycle that overflowed: before the bottom's L |D| L^T factor, every
+        // V-cycle on an indefinite bottom did, 41 kept and 59 fresh first ones in the
+        // stiff-cloth stability case, and restarting the kept ones on fresh levels kept its
+        // every step converged; since, none in the suite does). Not at a direction of negative
         // curvature (A's, whatever the levels: Newton uses it) nor at the rounding floor
         // (x's and A's). Then a fresh setup, and on from this x with the iterations left (at
         // least the last fresh solve's plus 2, `Reuse::decide`); from zero if x is not finite.

@@ -8,11 +8,12 @@
 //! and other constraints are seen by every level and no sweep needs to filter. Smoothing is
 //! a symmetric block Gauss-Seidel sweep on each side of the coarse correction (a forward and
 //! a backward sweep before, fused with the residual; the same after), three passes over a
-//! level's blocks a cycle (cycle.rs); the bottom level is solved by a dense Cholesky. With a zero initial guess this
+//! level's blocks a cycle (cycle.rs); the bottom level is solved by a dense Cholesky (of
+//! L |D| L^T where the bottom is indefinite, setup.rs). With a zero initial guess this
 //! V-cycle is a fixed symmetric positive definite operator, which CG needs.
 //!
 //! The hierarchy is kept in f32 while the system is mild enough (the diagonal at most
-//! [`F32_STIFFNESS_LIMIT`] times the mass) and every block of level 0 is exactly symmetric:
+//! [`F32_STIFFNESS_LIMIT`] times the mass, in size) and every block of level 0 is exactly symmetric:
 //! a preconditioner needs no more digits, and an f32 block is then its diagonal and three
 //! off-diagonal values in two four-lane registers ([`Sym`]), 32 bytes (48 in the f64 system), a
 //! product three register multiplies and two shuffles. A symmetric block of (j, i) is the
@@ -66,7 +67,7 @@ pub struct GridHint {
 /// larger than this: a grid that cannot coarsen below it gets no hierarchy (block-Jacobi).
 pub const BOTTOM_NODES: usize = 40;
 
-/// Largest trace(A_ii) / m_i kept in f32. Rounding the operator to f32 perturbs it by about
+/// Largest |trace(A_ii)| / m_i kept in f32. Rounding the operator to f32 perturbs it by about
 /// 6e-8 of its size; at this ratio that stays a few percent of the mass term, so every level
 /// remains positive definite.
 pub const F32_STIFFNESS_LIMIT: f64 = 1e5;
@@ -971,6 +972,64 @@ mod tests {
             ..Reuse::default()
         };
         assert!((0..5).all(|_| !run(&mut r, 7, 1, 1, true)));
+    }
+
+    /// On an indefinite system (Newton's matrix where springs are compressed: the mass minus
+    /// a spring stiffness that outweighs it), the bottom's factor takes the diagonal for a
+    /// pivot at or below rounding, so the V-cycle stays finite, and CG meets A's negative
+    /// curvature itself instead of a NaN direction. In both precisions and on one and two
+    /// threads. (With the old clamp, a pivot of 1e-150, every V-cycle here gave NaN.)
+    #[test]
+    fn an_indefinite_bottom_leaves_the_cycle_finite_and_cg_finds_the_negative_curvature() {
+        let (nx, ny) = (24, 20);
+        let n = nx * ny;
+        let pairs = grid_pairs(nx, ny, true);
+        let mass = vec![0.5; n];
+        let c = Constraints::new(n, &[(0, Constraint::Pin)]);
+        let r: Vec<Vec3> = (0..n)
+            .map(|i| Vec3::new((i as f64).sin(), 1.0, (0.3 * i as f64).cos()))
+            .collect();
+        // Springs of -5 N/m (their blocks negated) on 0.5 kg: f32 levels; of -5e6 N/m
+        // (a diagonal over 1e5 times the mass): f64 levels.
+        for k in [5.0, 5e6] {
+            let mut a = BlockMatrix::from_couplings(n, &pairs);
+            a.reset_to_mass(&mass);
+            for (idx, &(i, j)) in pairs.iter().enumerate() {
+                let t = idx as f64 * 0.37;
+                let u = Vec3::new(t.cos(), t.sin(), 0.3).normalize();
+                let b = (Mat3::identity() * 0.2 + u * u.transpose()) * -k;
+                a.add_pair(&a.pair_slots(i, j), &Sym3::of(&b));
+            }
+            for threads in [1, 2] {
+                let mut mg = Multigrid::new(&a, GridHint { nx, ny, offset: 0 }, &mass)
+                    .unwrap()
+                    .unwrap();
+                let mut helper = (threads == 2).then(|| Helper::new().unwrap());
+                if helper.is_some() {
+                    mg.split_cycles_from(8).unwrap();
+                }
+                mg.setup(&a, &c, helper.as_mut());
+                let mut z = vec![Vec3::zeros(); n];
+                mg.apply(&c, &r, &mut z, helper.as_mut());
+                assert!(
+                    z.iter().all(|zi| zi.iter().all(|v| v.is_finite())),
+                    "k {k}, {threads} thread(s): a non-finite V-cycle"
+                );
+                assert!(z.iter().any(|zi| *zi != Vec3::zeros()));
+            }
+            let mg = Multigrid::new(&a, GridHint { nx, ny, offset: 0 }, &mass)
+                .unwrap()
+                .unwrap();
+            let mut pcg = super::super::pcg::Pcg::with_multigrid(n, 1e-8, 1000, mg);
+            let mut x = vec![Vec3::zeros(); n];
+            let s = pcg.solve(&a, &r, &c, &mut x);
+            let precision = pcg.multigrid().unwrap().precision();
+            assert_eq!(precision, if k > 1e5 { "f64" } else { "f32" });
+            assert!(
+                s.negative_curvature && s.residual.is_finite(),
+                "k {k}: {s:?}"
+            );
+        }
     }
 
     /// A solve on kept coarse levels that a changed system has made poor stops at its limit
