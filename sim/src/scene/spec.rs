@@ -185,8 +185,10 @@ pub struct SolverSpec {
     pub threads: u32,
     /// With the multigrid preconditioner: how many setups in a row may keep the coarse
     /// levels (their Galerkin products and bottom factor) of the setup before, refreshing
-    /// level 0 alone; kept levels that cost CG iterations are rebuilt at the next setup
-    /// (default 3; 0: every setup rebuilds every level; docs/scenes.md).
+    /// level 0 alone, at the last fresh solve's tolerance and with room in
+    /// `max_iterations`; kept levels that cost CG iterations are rebuilt at the next setup,
+    /// and a kept solve past its limit goes on from fresh levels (default 3; 0: every setup
+    /// rebuilds every level; docs/scenes.md).
     pub coarse_reuse: u32,
 }
 

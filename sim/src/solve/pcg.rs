@@ -122,6 +122,12 @@ impl Pcg {
         self.multigrid.as_deref()
     }
 
+    /// The multigrid hierarchy, to change its plan in a test.
+    #[cfg(test)]
+    pub(crate) fn multigrid_mut(&mut self) -> Option<&mut Multigrid> {
+        self.multigrid.as_deref_mut()
+    }
+
     pub fn multigrid_levels(&self) -> usize {
         self.multigrid.as_ref().map_or(0, |m| m.level_count())
     }
@@ -272,23 +278,24 @@ impl Pcg {
         // The first solve after a setup tells the multigrid whether kept coarse levels
         // still serve (its `Reuse`).
         if let (true, Some(mg)) = (setup, self.multigrid.as_mut()) {
-            mg.observe(first.iterations, first.converged);
+            mg.observe(&first);
         }
         // Kept coarse levels that did not serve: stopped at their limit, or by a non-finite
         // direction (a V-cycle that overflowed: before the bottom's L |D| L^T factor, every
         // V-cycle on an indefinite bottom did, 41 kept and 59 fresh first ones in the
         // stiff-cloth stability case, and restarting the kept ones on fresh levels kept its
-        // every step converged; since, none in the suite does). Not at a direction of negative
-        // curvature (A's, whatever the levels: Newton uses it) nor at the rounding floor
-        // (x's and A's). Then a fresh setup, and on from this x with the iterations left (at
-        // least the last fresh solve's plus 2, `Reuse::decide`); from zero if x is not finite.
+        // every step converged; since, none in the suite does). Not at a direction of
+        // negative curvature (A's, whatever the levels: Newton uses it), at the rounding
+        // floor (x's and A's), or on a non-finite b (its residual is NaN: nothing to solve).
+        // Then a fresh setup, and on from this x (a non-finite one from zero) with the
+        // iterations left, at least the last fresh solve's plus 2 (`Reuse::decide`).
         match kept {
             Some(_)
-                if !first.converged && !first.negative_curvature && !first.at_rounding_floor => {}
+                if !first.converged
+                    && !first.negative_curvature
+                    && !first.at_rounding_floor
+                    && first.residual.is_finite() => {}
             _ => return first,
-        }
-        if !first.residual.is_finite() {
-            x.fill(Vec3::zeros());
         }
         self.max_iterations = cap - first.iterations;
         let t = std::time::Instant::now();
@@ -407,8 +414,8 @@ impl Pcg {
         // |A|) only once the residual gets down to the cheap one.
         let mut floor = rounding_floor(self.diag_max, x);
         let mut floor_is_exact = false;
-        if r_norm > b_norm {
-            // A warm start worse than zero: start from zero instead.
+        if r_norm > b_norm || r_norm.is_nan() {
+            // A warm start worse than zero (or not finite): start from zero instead.
             x.fill(Vec3::zeros());
             self.r.copy_from_slice(b);
             c.filter(&mut self.r);

@@ -9,8 +9,8 @@
 //! a symmetric block Gauss-Seidel sweep on each side of the coarse correction (a forward and
 //! a backward sweep before, fused with the residual; the same after), three passes over a
 //! level's blocks a cycle (cycle.rs); the bottom level is solved by a dense Cholesky (of
-//! L |D| L^T where the bottom is indefinite, setup.rs). With a zero initial guess this
-//! V-cycle is a fixed symmetric positive definite operator, which CG needs.
+//! L |D| L^T where the bottom is indefinite, setup.rs). With a zero initial guess and an
+//! SPD A this V-cycle is a fixed symmetric positive definite operator, which CG needs.
 //!
 //! The hierarchy is kept in f32 while the system is mild enough (the diagonal at most
 //! [`F32_STIFFNESS_LIMIT`] times the mass, in size) and every block of level 0 is exactly symmetric:
@@ -67,9 +67,11 @@ pub struct GridHint {
 /// larger than this: a grid that cannot coarsen below it gets no hierarchy (block-Jacobi).
 pub const BOTTOM_NODES: usize = 40;
 
-/// Largest |trace(A_ii)| / m_i kept in f32. Rounding the operator to f32 perturbs it by about
-/// 6e-8 of its size; at this ratio that stays a few percent of the mass term, so every level
-/// remains positive definite.
+/// Largest |a_00| + |a_11| + |a_22| of a diagonal block over m_i kept in f32 (the trace for
+/// an SPD block). Rounding the operator to f32 perturbs it by about 6e-8 of its size; at
+/// this ratio that stays a few percent of the mass term, so the levels of an SPD A remain
+/// positive definite. A setup past it moves the hierarchy to f64 for good (one rebuild,
+/// which allocates).
 pub const F32_STIFFNESS_LIMIT: f64 = 1e5;
 
 /// The scalar a hierarchy is stored in, its four-lane vector and its block: f32 and f64
@@ -295,9 +297,10 @@ pub struct Multigrid {
 /// filtered copy of A and its smoother inverses) and keep the coarse levels, their Galerkin
 /// products and the bottom factor, of an earlier setup, at most `max` setups in a row.
 ///
-/// Why it is sound: the V-cycle stays a symmetric positive definite preconditioner with any
-/// SPD coarse operators (the same P restricts and prolongs, the smoothing is symmetric), so
-/// CG converges to the same tolerance with the same stopping test; only how fast changes.
+/// Why it is sound: for an SPD A the V-cycle stays a symmetric positive definite
+/// preconditioner with any SPD coarse operators (the same P restricts and prolongs, the
+/// smoothing is symmetric), so CG converges to the same tolerance with the same stopping
+/// test; only how fast changes.
 /// Why it pays: on a cloth the Galerkin products are about half of a setup and a setup a
 /// sixth to a quarter of a step, while the coarse correction of one step ago is most often
 /// as good as a fresh one (the stiff springs turn little in a step). Where it is not (a
@@ -307,13 +310,16 @@ pub struct Multigrid {
 /// When it refreshes (every rule reads only iteration counts, the solve's tolerance and cap,
 /// and the filters, so one and two threads decide alike, to the same bits): the first solve
 /// after a reusing setup that takes more iterations than the first solve after the last
-/// fresh setup, or does not converge, makes the next `wait` setups fresh (1, doubled at each
-/// failed try up to [`MAX_BACKOFF`], back to 1 after a try that held), so where kept levels
-/// cost iterations the tries become rare. A kept solve is capped at
+/// fresh setup, or stops unconverged other than at a direction of negative curvature or the
+/// rounding floor (A's, not the levels'), makes the next `wait` setups fresh (1, doubled at
+/// each failed try up to [`MAX_BACKOFF`], back to 1 after a try that held), so where kept
+/// levels cost iterations the tries become rare; a fresh setup whose solve does not
+/// converge gives no measure and makes the next fresh too. A kept solve is capped at
 /// [`Multigrid::kept_limit`] iterations; stopped there (or by a non-finite V-cycle), PCG
-/// sets up fresh levels and goes on from its x (`Pcg::solve_from`). A setup keeps only for a solve at the fresh solve's tolerance
-/// (Newton's forcing terms change it) whose iteration cap leaves room for the capped try
-/// and a fresh solve after it ([`Multigrid::prepare`]). Other filters (for a caller that
+/// sets up fresh levels and goes on from its x (`Pcg::solve_from`). A setup keeps only for
+/// a solve at the fresh solve's tolerance (Newton's forcing terms change it) whose
+/// iteration cap leaves room for the capped try and a fresh solve after it
+/// ([`Multigrid::prepare`]). Other filters (for a caller that
 /// changes them: a `Simulation`'s are fixed), a rebuilt hierarchy (f32 to f64), a load, a
 /// reset or a refused step ([`Multigrid::forget_reuse`]) make the next setup fresh; a
 /// forgotten reuse starts over entirely, backoff included, so a simulation rebased on a
@@ -391,22 +397,40 @@ impl Reuse {
         keep
     }
 
+    /// Starts over, as a new hierarchy does (backoff included), keeping the settings and
+    /// the next solve's tolerance and cap.
+    fn forget(&mut self) {
+        *self = Reuse {
+            max: self.max,
+            tolerance: self.tolerance,
+            cap: self.cap,
+            ..Reuse::default()
+        };
+    }
+
     /// A fresh setup's solve that went on from a kept try's x: seen, but its iterations are
     /// not a fresh solve's (they started nearer), so the last fresh count stays.
     fn observe_restart(&mut self) {
         self.observed = true;
     }
 
-    /// The first solve after a setup: its iterations, and whether it converged.
-    fn observe(&mut self, iterations: u32, converged: bool) {
+    /// The first solve after a setup: its iterations, whether it converged, and whether it
+    /// stopped for A's sake (a direction of negative curvature, the rounding floor), which
+    /// kept levels are not to blame for. A fresh solve that did not converge gives no
+    /// measure, and the next setup is fresh too.
+    fn observe(&mut self, iterations: u32, converged: bool, stopped_by_a: bool) {
         if self.observed {
             return;
         }
         self.observed = true;
         if !self.reused {
-            self.fresh_iterations = iterations;
-            self.fresh_tolerance = self.tolerance;
-        } else if !converged || iterations > self.fresh_iterations {
+            if converged {
+                self.fresh_iterations = iterations;
+                self.fresh_tolerance = self.tolerance;
+            } else {
+                self.refresh = true;
+            }
+        } else if !(converged || stopped_by_a) || iterations > self.fresh_iterations {
             self.refresh = true;
             self.backoff = self.backoff.clamp(1, MAX_BACKOFF);
             self.wait = self.backoff;
@@ -525,19 +549,19 @@ impl Multigrid {
     /// The next setup is fresh, and the reuse starts over (a load, a reset, a refused step:
     /// the solves after it are those of a new hierarchy).
     pub fn forget_reuse(&mut self) {
-        let r = self.reuse;
-        self.reuse = Reuse {
-            max: r.max,
-            tolerance: r.tolerance,
-            cap: r.cap,
-            ..Reuse::default()
-        };
+        self.reuse.forget();
     }
 
     /// The first solve after a setup, as CG ended it: a reusing setup whose solve took more
-    /// iterations than the last fresh one's (or did not converge) makes the next one fresh.
-    pub fn observe(&mut self, iterations: u32, converged: bool) {
-        self.reuse.observe(iterations, converged);
+    /// iterations than the last fresh one's, or stopped unconverged for the levels' sake
+    /// (not at negative curvature or the rounding floor), makes the next one fresh; so
+    /// does a fresh setup whose solve did not converge (no measure).
+    pub fn observe(&mut self, s: &crate::solve::SolveStats) {
+        self.reuse.observe(
+            s.iterations,
+            s.converged,
+            s.negative_curvature || s.at_rounding_floor,
+        );
     }
 
     /// After a fresh setup that took over a kept try's solve ([`Multigrid::kept_limit`]):
@@ -895,6 +919,8 @@ mod tests {
     /// takes more iterations than the fresh one's (or fails) makes the next 1, 2, 4 ...
     /// setups fresh, back to 1 after a try that held; other filters, another tolerance, a
     /// cap without room for a kept try and a fresh solve, and a forgotten reuse make a
+    /// setup fresh; a kept solve stopped by A (negative curvature, the rounding floor)
+    /// within the fresh count holds; a fresh solve that did not converge makes the next
     /// setup fresh.
     #[test]
     fn kept_coarse_levels_are_refreshed_when_they_cost_iterations() {
@@ -904,13 +930,16 @@ mod tests {
             ..Reuse::default()
         };
         // A setup, then its first solve: `fresh` iterations after a fresh setup, `kept` after
-        // one that kept the coarse levels (converged unless `ok` is false). Returns whether
-        // the setup kept them.
-        let run = |r: &mut Reuse, filters: u64, fresh: u32, kept: u32, ok: bool| {
+        // one that kept the coarse levels (converged unless `ok` is false; else stopped by A
+        // if `by_a`). Returns whether the setup kept them.
+        let step = |r: &mut Reuse, filters: u64, fresh: u32, kept: u32, ok: bool, by_a: bool| {
             let keep = r.decide(filters);
-            r.observe(if keep { kept } else { fresh }, ok);
-            r.observe(99, false); // later solves of the same setup are not read
+            r.observe(if keep { kept } else { fresh }, ok, by_a);
+            r.observe(99, false, false); // later solves of the same setup are not read
             keep
+        };
+        let run = |r: &mut Reuse, filters: u64, fresh: u32, kept: u32, ok: bool| {
+            step(r, filters, fresh, kept, ok, false)
         };
         let seq: Vec<bool> = (0..6).map(|_| run(&mut r, 7, 2, 2, true)).collect();
         assert_eq!(
@@ -947,6 +976,23 @@ mod tests {
             run(&mut r, 7, 2, 2, true),
             "a wait of 1 after the try that held"
         );
+        // From a forgotten reuse: a kept solve stopped by A (negative curvature, the
+        // rounding floor) within the fresh iterations holds; past them it fails. A fresh
+        // solve that does not converge gives no measure: the next setup is fresh too.
+        r.forget();
+        assert!(!run(&mut r, 7, 2, 2, true));
+        assert!(step(&mut r, 7, 2, 1, false, true), "kept");
+        assert!(run(&mut r, 7, 2, 2, true), "the try stopped by A held");
+        assert!(run(&mut r, 7, 2, 2, true));
+        assert!(!step(&mut r, 7, 0, 0, false, true), "fresh: 3 in a row");
+        assert!(
+            !run(&mut r, 7, 2, 2, true),
+            "fresh: the fresh solve before failed"
+        );
+        assert!(run(&mut r, 7, 2, 2, true));
+        assert!(step(&mut r, 7, 2, 3, false, true)); // fails: 3 > 2
+        assert!(!run(&mut r, 7, 2, 2, true));
+        assert!(run(&mut r, 7, 2, 2, true));
         // Other filters: fresh at once; so after forgetting.
         assert!(!run(&mut r, 8, 2, 2, true));
         assert!(run(&mut r, 8, 2, 2, true));
@@ -960,11 +1006,7 @@ mod tests {
         assert!(!run(&mut r, 8, 2, 2, true));
         r.cap = 10;
         assert!(run(&mut r, 8, 2, 2, true));
-        r = Reuse {
-            max: r.max,
-            cap: r.cap,
-            ..Reuse::default()
-        };
+        r.forget();
         assert!(!run(&mut r, 8, 2, 2, true));
         // max 0 never keeps.
         let mut r = Reuse {
@@ -974,11 +1016,117 @@ mod tests {
         assert!((0..5).all(|_| !run(&mut r, 7, 1, 1, true)));
     }
 
+    /// The bottom's factor on dense matrices: an SPD one gives the plain Cholesky factor to
+    /// the bit; an indefinite one (signs +, then -) its L D L^T, L sqrt|D| with
+    /// L sqrt|D| diag(sign) (L sqrt|D|)^T = A; a zero pivot (a zero row and column, and a
+    /// pivot that cancels to rounding) gives a factor of A's size, and the solve with it a
+    /// finite result (the old clamp to 1e-150 gave entries of 5e149 there).
+    #[test]
+    fn the_bottom_factor_is_cholesky_on_spd_and_ldlt_with_signs_otherwise() {
+        let n = 6;
+        let lower = |d: &[f64]| -> Vec<f64> {
+            (0..n * n)
+                .map(|k| if k % n <= k / n { d[k] } else { 0.0 })
+                .collect()
+        };
+        // A = B B^T + 0.5 I, SPD; the reference Cholesky as the factor's loops were.
+        let b: Vec<f64> = (0..n * n)
+            .map(|k| ((k * 7 % 11) as f64 - 5.0) * 0.3)
+            .collect();
+        let mut spd = vec![0.0; n * n];
+        for i in 0..n {
+            for j in 0..n {
+                spd[i * n + j] = (0..n).map(|k| b[i * n + k] * b[j * n + k]).sum::<f64>()
+                    + if i == j { 0.5 } else { 0.0 };
+            }
+        }
+        let mut reference = spd.clone();
+        for j in 0..n {
+            let mut s = reference[j * n + j];
+            for k in 0..j {
+                s -= reference[j * n + k] * reference[j * n + k];
+            }
+            let p = s.sqrt();
+            reference[j * n + j] = p;
+            for i in j + 1..n {
+                let mut s = reference[i * n + j];
+                for k in 0..j {
+                    s -= reference[i * n + k] * reference[j * n + k];
+                }
+                reference[i * n + j] = s / p;
+            }
+        }
+        let mut factor = spd.clone();
+        setup::factor_dense(&mut factor, n);
+        let bits = |d: &[f64]| lower(d).iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&factor), bits(&reference), "SPD: the Cholesky bits");
+        // Indefinite: the SPD matrix with its last three rows and columns' diagonal made
+        // very negative, so the first pivots are positive and the later ones negative.
+        let mut indefinite = spd.clone();
+        for j in 3..n {
+            indefinite[j * n + j] -= 100.0;
+        }
+        let mut l = indefinite.clone();
+        setup::factor_dense(&mut l, n);
+        let l = lower(&l);
+        // Each pivot's sign, from the factor: A's diagonal minus the signed squares before.
+        let mut sign = vec![0.0; n];
+        for j in 0..n {
+            let s = indefinite[j * n + j]
+                - (0..j)
+                    .map(|k| l[j * n + k] * l[j * n + k] * sign[k])
+                    .sum::<f64>();
+            sign[j] = s.signum();
+        }
+        assert_eq!(sign, [1.0, 1.0, 1.0, -1.0, -1.0, -1.0]);
+        for i in 0..n {
+            for j in 0..n {
+                let back: f64 = (0..n).map(|k| l[i * n + k] * sign[k] * l[j * n + k]).sum();
+                let want = indefinite[i * n + j];
+                assert!(
+                    (back - want).abs() <= 1e-12 * 100.0,
+                    "({i}, {j}): {back} against {want}"
+                );
+            }
+        }
+        // A zero row and column (row 2), and a pivot that cancels to rounding (row 4 a copy
+        // of row 3 where A is 2 x 2 [[1, 1], [1, 1]]).
+        let mut singular = vec![0.0; n * n];
+        let entries = [
+            (0, 0, 2.0),
+            (1, 1, 3.0),
+            (3, 3, 1.0),
+            (3, 4, 1.0),
+            (4, 3, 1.0),
+            (4, 4, 1.0),
+            (5, 5, -4.0),
+            (5, 0, 0.5),
+            (0, 5, 0.5),
+            (5, 4, 0.5),
+            (4, 5, 0.5),
+        ];
+        for (i, j, v) in entries {
+            singular[i * n + j] = v;
+        }
+        setup::factor_dense(&mut singular, n);
+        // No row divided by a rounding residue: the factor stays of A's size.
+        assert!(
+            lower(&singular).iter().all(|v| v.abs() < 1e3),
+            "{singular:?}"
+        );
+        let rhs: Vec<V4<f64>> = (0..n / 3)
+            .map(|i| V4::of(&Vec3::new(1.0, -2.0, 0.5 + i as f64)))
+            .collect();
+        let mut out = vec![V4::of(&Vec3::zeros()); n / 3];
+        cycle::solve_dense(&singular, n, &rhs, &mut out);
+        assert!(out.iter().all(|x| x.get().iter().all(|v| v.is_finite())));
+    }
+
     /// On an indefinite system (Newton's matrix where springs are compressed: the mass minus
-    /// a spring stiffness that outweighs it), the bottom's factor takes the diagonal for a
-    /// pivot at or below rounding, so the V-cycle stays finite, and CG meets A's negative
-    /// curvature itself instead of a NaN direction. In both precisions and on one and two
-    /// threads. (With the old clamp, a pivot of 1e-150, every V-cycle here gave NaN.)
+    /// a spring stiffness that outweighs it), the bottom's L |D| L^T factor leaves the
+    /// V-cycle finite, and CG meets A's negative curvature itself instead of a NaN
+    /// direction. In both precisions, on one and two threads (the cycles split), to the same
+    /// bits. (With the old clamp, a pivot of 1e-150, every V-cycle here gave NaN.)
     #[test]
     fn an_indefinite_bottom_leaves_the_cycle_finite_and_cg_finds_the_negative_curvature() {
         let (nx, ny) = (24, 20);
@@ -1000,6 +1148,7 @@ mod tests {
                 let b = (Mat3::identity() * 0.2 + u * u.transpose()) * -k;
                 a.add_pair(&a.pair_slots(i, j), &Sym3::of(&b));
             }
+            let mut cycles = Vec::new();
             for threads in [1, 2] {
                 let mut mg = Multigrid::new(&a, GridHint { nx, ny, offset: 0 }, &mass)
                     .unwrap()
@@ -1009,6 +1158,7 @@ mod tests {
                     mg.split_cycles_from(8).unwrap();
                 }
                 mg.setup(&a, &c, helper.as_mut());
+                assert_eq!(mg.precision(), if k > 1e5 { "f64" } else { "f32" });
                 let mut z = vec![Vec3::zeros(); n];
                 mg.apply(&c, &r, &mut z, helper.as_mut());
                 assert!(
@@ -1016,7 +1166,12 @@ mod tests {
                     "k {k}, {threads} thread(s): a non-finite V-cycle"
                 );
                 assert!(z.iter().any(|zi| *zi != Vec3::zeros()));
+                cycles.push(z);
             }
+            assert!(
+                cycles[0] == cycles[1],
+                "k {k}: two threads' V-cycle differs from one thread's"
+            );
             let mg = Multigrid::new(&a, GridHint { nx, ny, offset: 0 }, &mass)
                 .unwrap()
                 .unwrap();
@@ -1035,7 +1190,9 @@ mod tests {
     /// A solve on kept coarse levels that a changed system has made poor stops at its limit
     /// (`Multigrid::kept_limit`), sets up fresh levels and goes on from its x to the
     /// tolerance, in the iterations left; that setup is the fresh one the failed try asks
-    /// for, and the next tries again.
+    /// for, and the next tries again. On one and two threads (the cycles split), to the same
+    /// bits; a cap without room keeps nothing; a kept solve stopped at negative curvature is
+    /// not restarted.
     #[test]
     fn a_kept_solve_past_its_limit_goes_on_from_fresh_levels() {
         let (nx, ny) = (24, 20);
@@ -1077,6 +1234,8 @@ mod tests {
             let mut pcg = super::super::pcg::Pcg::with_multigrid(n, 1e-8, 1000, mg);
             if threads == 2 {
                 pcg.use_second_thread().unwrap();
+                // The V-cycles split too (the grid is narrower than split::MIN_WIDTH).
+                pcg.multigrid_mut().unwrap().split_cycles_from(8).unwrap();
             }
             let mut x = vec![Vec3::zeros(); n];
             let fresh = pcg.solve(&a, &b, &c, &mut x);
@@ -1125,6 +1284,26 @@ mod tests {
             "two threads differ"
         );
         run(1, Some(30));
+        // Kept levels on a system made indefinite: CG stops at a direction of negative
+        // curvature, A's whatever the levels, and the solve is not restarted.
+        let mut a = BlockMatrix::from_couplings(n, &pairs);
+        fill(&mut a, 1e6, 0.0);
+        let mut mg = Multigrid::new(&a, GridHint { nx, ny, offset: 0 }, &mass)
+            .unwrap()
+            .unwrap();
+        mg.reuse_coarse_levels(3);
+        let mut pcg = super::super::pcg::Pcg::with_multigrid(n, 1e-8, 1000, mg);
+        let mut x = vec![Vec3::zeros(); n];
+        assert!(pcg.solve(&a, &b, &c, &mut x).converged);
+        fill(&mut a, -10.0, 0.0);
+        x.fill(Vec3::zeros());
+        let setups = pcg.setups;
+        let s = pcg.solve(&a, &b, &c, &mut x);
+        assert!(
+            s.negative_curvature && pcg.multigrid().unwrap().reused_coarse_levels(),
+            "{s:?}"
+        );
+        assert_eq!(pcg.setups - setups, 1, "no restart at negative curvature");
     }
 
     /// A setup shared between two threads gives the one-thread levels to the bit: every

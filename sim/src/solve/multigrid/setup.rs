@@ -18,7 +18,7 @@ use super::*;
 impl<T: Real> Levels<T> {
     /// One pass per level, a row at a time: on level 0 the row of S A S + (I - S) in T, then
     /// the row's smoother inverse and its part of the Galerkin product (the row is still in
-    /// cache for both); last the bottom factor. Returns max_i |trace(A_ii)| / m_i, and whether
+    /// cache for both); last the bottom factor. Returns max_i diagonal_size(A_ii) / m_i, and whether
     /// T's blocks held level 0 exactly.
     #[cfg(test)]
     pub(super) fn setup(&mut self, a: &BlockMatrix, c: &Constraints, mass: &[f64]) -> (f64, bool) {
@@ -118,71 +118,91 @@ impl<T: Real> Levels<T> {
                 }
             }
         }
-        // In-place L |D| L^T (lower triangle): the factor L D L^T = A is taken with a sign per
-        // pivot, d_j = sign_j p_j^2, and stored as L sqrt|D|, so the bottom solve (L sqrt|D|)
-        // (L sqrt|D|)^T, solve_dense's two substitutions, applies (L |D| L^T)^-1: the exact
-        // inverse where A is definite (either sign), and an SPD matrix's where it is
-        // indefinite (Newton's matrices where springs are compressed). The V-cycle then stays
-        // a finite SPD preconditioner and CG meets A's negative curvature itself, as Newton
-        // wants. A pivot at or below rounding of its diagonal takes the diagonal's size
-        // instead. (Before, a non-positive pivot was clamped to 1e-150: the rows below were
-        // divided by it, the factor filled with infinities, and every V-cycle gave NaN.) An
-        // SPD A (the mass on its diagonal) keeps every pivot positive and far above rounding,
-        // every sign 1, and the plain Cholesky factor to the bit.
-        // The rows' leading parts as zipped slices: the same products in the same order as
-        // indexed loops, without a bounds check each.
-        let d = &mut self.dense;
-        // While every sign so far is 1 (an SPD A: always), the plain Cholesky loops.
-        let mut sign = [1.0f64; 3 * BOTTOM_NODES];
-        let mut definite = true;
-        for j in 0..n {
-            let (above, below) = d.split_at_mut((j + 1) * n);
-            let row_j = &mut above[j * n..];
-            let diagonal = row_j[j].abs();
-            let mut s = row_j[j];
+        factor_dense(&mut self.dense, n);
+    }
+}
+
+/// The bottom's factor, in place in `d` (n x n, row-major, the lower triangle written):
+/// L D L^T = A with a sign per pivot, d_j = sign_j p_j^2, stored as L sqrt|D|, so that
+/// [`cycle::solve_dense`]'s two substitutions apply (L |D| L^T)^-1: A^-1 where A is positive
+/// definite, (-A)^-1 where it is negative definite, and an SPD matrix's inverse where it is
+/// indefinite (Newton's matrices where springs are compressed). The bottom solve is then
+/// symmetric positive definite whatever A is, and CG meets A's negative curvature itself
+/// (the V-cycle as a whole is positive definite where the levels' diagonal blocks are, as
+/// they are for an SPD A). A pivot at or below rounding of the terms it is the difference
+/// of (|a_jj| + sum_k L_jk^2 |d_k|) takes their size instead, and one with nothing to its
+/// size is 1, so no row is divided by a rounding residue. Without pivoting, L D L^T has no
+/// bound on its growth: a nearly singular indefinite bottom can still give large values,
+/// but a zero or rounding-level pivot no longer does. (Before, a non-positive pivot was
+/// clamped to 1e-150: the rows below were divided by it, the factor filled with
+/// infinities, and every V-cycle on it gave NaN.) An SPD A (the mass on its diagonal)
+/// keeps every pivot positive and far above rounding, every sign 1, and the plain
+/// Cholesky factor to the bit: while every sign so far is 1, the plain loops run.
+/// The rows' leading parts as zipped slices: the same products in the same order as indexed
+/// loops, without a bounds check each.
+pub(super) fn factor_dense(d: &mut [f64], n: usize) {
+    debug_assert!(n <= 3 * BOTTOM_NODES && d.len() >= n * n);
+    let mut sign = [1.0f64; 3 * BOTTOM_NODES];
+    let mut definite = true;
+    for j in 0..n {
+        let (above, below) = d.split_at_mut((j + 1) * n);
+        let row_j = &mut above[j * n..];
+        let a_jj = row_j[j];
+        let mut s = a_jj;
+        let scale = if definite {
+            for &x in &row_j[..j] {
+                s -= x * x;
+            }
+            // Every earlier sign 1: the sum taken off is a_jj - s.
+            a_jj.abs() + (a_jj - s).abs()
+        } else {
+            let mut squares = 0.0;
+            for (&x, &g) in row_j[..j].iter().zip(&sign[..j]) {
+                s -= x * x * g;
+                squares += x * x;
+            }
+            a_jj.abs() + squares
+        };
+        let (pivot, g) = if s.abs() > f64::EPSILON * scale {
+            (s.abs().sqrt(), if s > 0.0 { 1.0 } else { -1.0 })
+        } else if scale > 0.0 {
+            (scale.sqrt(), 1.0)
+        } else {
+            (1.0, 1.0)
+        };
+        sign[j] = g;
+        definite &= g > 0.0;
+        row_j[j] = pivot;
+        let row_j = &row_j[..j];
+        let signed = pivot * g;
+        for row_i in below.chunks_exact_mut(n) {
+            let mut s = row_i[j];
             if definite {
-                for &x in &row_j[..j] {
-                    s -= x * x;
+                for (a, b) in row_i[..j].iter().zip(row_j) {
+                    s -= a * b;
                 }
             } else {
-                for (&x, &g) in row_j[..j].iter().zip(&sign[..j]) {
-                    s -= x * x * g;
+                for ((a, b), &g) in row_i[..j].iter().zip(row_j).zip(&sign[..j]) {
+                    s -= a * b * g;
                 }
             }
-            let (pivot, g) = if s.abs() > f64::EPSILON * diagonal {
-                (s.abs().sqrt(), if s > 0.0 { 1.0 } else { -1.0 })
-            } else if diagonal > 0.0 {
-                (diagonal.sqrt(), 1.0)
-            } else {
-                (1e-300f64.sqrt(), 1.0)
-            };
-            sign[j] = g;
-            definite &= g > 0.0;
-            row_j[j] = pivot;
-            let row_j = &row_j[..j];
-            let signed = pivot * g;
-            for row_i in below.chunks_exact_mut(n) {
-                let mut s = row_i[j];
-                if definite {
-                    for (a, b) in row_i[..j].iter().zip(row_j) {
-                        s -= a * b;
-                    }
-                } else {
-                    for ((a, b), &g) in row_i[..j].iter().zip(row_j).zip(&sign[..j]) {
-                        s -= a * b * g;
-                    }
-                }
-                row_i[j] = s / signed;
-            }
+            row_i[j] = s / signed;
         }
     }
+}
+
+/// The size of a diagonal block for the f32 limit, |a_00| + |a_11| + |a_22|: its trace
+/// for an SPD block (the same sum, so the same bits), and for an indefinite one a size
+/// that its entries' signs cannot cancel (a diagonal of +1e7 and -1e7 times the mass needs
+/// f64 as much as one of +1e7).
+fn diagonal_size(d: &Mat3) -> f64 {
+    d[(0, 0)].abs() + d[(1, 1)].abs() + d[(2, 2)].abs()
 }
 
 /// Row i of level 0 where neither i nor a column of the row has a filter, with shared
 /// blocks: the row's stored blocks on and above the diagonal, A's own numbering, converted
 /// (a pair's negated). The same blocks [`fill_row`] writes there, with no filter looked up.
-/// Returns |trace(A_ii)| / m_i (0 for no mass; either sign: an indefinite A's negative
-/// diagonal needs f64 as much, and the two threads' maximum is taken on the bits).
+/// Returns [`diagonal_size`] / m_i (0 for no mass).
 pub(super) fn fill_free_row<T: Real>(
     level: &mut Level<T>,
     a: &BlockMatrix,
@@ -224,15 +244,15 @@ unsafe fn fill_free_row_into<T: Real>(
         }
     }
     if m > 0.0 {
-        a.diag_block(i).trace().abs() / m
+        diagonal_size(&a.diag_block(i)) / m
     } else {
         0.0
     }
 }
 
 /// Row i of level 0 = S A S + (I - S), in T (with shared blocks, the part on and above the
-/// diagonal). Returns |trace(A_ii)| / m_i (0 for no mass), and whether T's blocks hold the row
-/// exactly ([`Blk::holds`]).
+/// diagonal). Returns [`diagonal_size`] / m_i (0 for no mass), and whether T's blocks hold
+/// the row exactly ([`Blk::holds`]).
 pub(super) fn fill_row<T: Real>(
     level: &mut Level<T>,
     a: &BlockMatrix,
@@ -292,7 +312,7 @@ unsafe fn fill_row_into<T: Real>(
         out.set(csr.index[k] as usize, blk);
     }
     let stiffness = if m > 0.0 {
-        a.diag_block(i).trace().abs() / m
+        diagonal_size(&a.diag_block(i)) / m
     } else {
         0.0
     };
@@ -488,7 +508,7 @@ pub(super) fn plan_split<T: Real>(levels: &mut [Level<T>], min_rows: usize) -> R
 }
 
 /// One level's setup on two threads ([`SetupSplit`]), then the mirrored coarse blocks on
-/// this one. Returns what [`Levels::setup`] gathers of the level's rows: max |trace(A_ii)| /
+/// this one. Returns what [`Levels::setup`] gathers of the level's rows: max diagonal_size(A_ii) /
 /// m_i and whether T held them (level 0; else 0 and true).
 #[allow(clippy::too_many_arguments)]
 fn setup_two<T: Real>(
@@ -565,7 +585,7 @@ struct LevelJob<'a, T: Real> {
     /// Whether this setup sums the Galerkin product (else `coarse` is empty and untouched).
     galerkin: bool,
     split: &'a SetupSplit,
-    /// Each thread's max |trace(A_ii)| / m_i (bits) and whether its rows were held.
+    /// Each thread's max diagonal_size(A_ii) / m_i (bits) and whether its rows were held.
     stiffness: [AtomicU64; 2],
     held: [AtomicBool; 2],
 }
