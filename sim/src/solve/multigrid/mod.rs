@@ -1224,14 +1224,18 @@ mod tests {
         // A fresh solve on a stiff system, then solves on a far softer one along other
         // directions, where the kept coarse levels are 1e4 times too stiff (their corrections
         // too small to carry the smooth error). Returns the last solve's x.
-        let run = |threads: u32, cap: Option<u32>| {
+        // The stiff system, and a PCG on a multigrid that keeps up to 3 setups' levels.
+        let stiff = || {
             let mut a = BlockMatrix::from_couplings(n, &pairs);
             fill(&mut a, 1e6, 0.0);
             let mut mg = Multigrid::new(&a, GridHint { nx, ny, offset: 0 }, &mass)
                 .unwrap()
                 .unwrap();
             mg.reuse_coarse_levels(3);
-            let mut pcg = super::super::pcg::Pcg::with_multigrid(n, 1e-8, 1000, mg);
+            (a, super::super::pcg::Pcg::with_multigrid(n, 1e-8, 1000, mg))
+        };
+        let run = |threads: u32, cap: Option<u32>| {
+            let (mut a, mut pcg) = stiff();
             if threads == 2 {
                 pcg.use_second_thread().unwrap();
                 // The V-cycles split too (the grid is narrower than split::MIN_WIDTH).
@@ -1286,13 +1290,7 @@ mod tests {
         run(1, Some(30));
         // Kept levels on a system made indefinite: CG stops at a direction of negative
         // curvature, A's whatever the levels, and the solve is not restarted.
-        let mut a = BlockMatrix::from_couplings(n, &pairs);
-        fill(&mut a, 1e6, 0.0);
-        let mut mg = Multigrid::new(&a, GridHint { nx, ny, offset: 0 }, &mass)
-            .unwrap()
-            .unwrap();
-        mg.reuse_coarse_levels(3);
-        let mut pcg = super::super::pcg::Pcg::with_multigrid(n, 1e-8, 1000, mg);
+        let (mut a, mut pcg) = stiff();
         let mut x = vec![Vec3::zeros(); n];
         assert!(pcg.solve(&a, &b, &c, &mut x).converged);
         fill(&mut a, -10.0, 0.0);
