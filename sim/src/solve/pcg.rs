@@ -281,14 +281,12 @@ impl Pcg {
             mg.observe(&first);
         }
         // Kept coarse levels that did not serve: stopped at their limit, or by a non-finite
-        // direction (a V-cycle that overflowed: before the bottom's L |D| L^T factor, every
-        // V-cycle on an indefinite bottom did, 41 kept and 59 fresh first ones in the
-        // stiff-cloth stability case, and restarting the kept ones on fresh levels kept its
-        // every step converged; since, none in the suite does). Not at a direction of
-        // negative curvature (A's, whatever the levels: Newton uses it), at the rounding
-        // floor (x's and A's), or on a non-finite b (its residual is NaN: nothing to solve).
-        // Then a fresh setup, and on from this x (a non-finite one from zero) with the
-        // iterations left, at least the last fresh solve's plus 2 (`Reuse::decide`).
+        // direction (a V-cycle that overflowed; docs/performance.md, "coarse levels kept",
+        // has the case that needed it). Not at a direction of negative curvature (A's,
+        // whatever the levels: Newton uses it), at the rounding floor (x's and A's), or on a
+        // non-finite b (its residual is NaN: nothing to solve). Then a fresh setup, and on
+        // from this x (a non-finite one from zero) with the iterations left, at least the
+        // last fresh solve's plus 2 (`Reuse::decide`).
         match kept {
             Some(_)
                 if !first.converged

@@ -13,8 +13,8 @@
 //! SPD A this V-cycle is a fixed symmetric positive definite operator, which CG needs.
 //!
 //! The hierarchy is kept in f32 while the system is mild enough (the diagonal at most
-//! [`F32_STIFFNESS_LIMIT`] times the mass, in size) and every block of level 0 is exactly symmetric:
-//! a preconditioner needs no more digits, and an f32 block is then its diagonal and three
+//! [`F32_STIFFNESS_LIMIT`] times the mass, in size) and every block of level 0 is exactly
+//! symmetric: a preconditioner needs no more digits, and an f32 block is then its diagonal and three
 //! off-diagonal values in two four-lane registers ([`Sym`]), 32 bytes (48 in the f64 system), a
 //! product three register multiplies and two shuffles. A symmetric block of (j, i) is the
 //! block of (i, j), so a level keeps one block per pair, as the system matrix does, and its
@@ -319,8 +319,8 @@ pub struct Multigrid {
 /// sets up fresh levels and goes on from its x (`Pcg::solve_from`). A setup keeps only for
 /// a solve at the fresh solve's tolerance (Newton's forcing terms change it) whose
 /// iteration cap leaves room for the capped try and a fresh solve after it
-/// ([`Multigrid::prepare`]). Other filters (for a caller that
-/// changes them: a `Simulation`'s are fixed), a rebuilt hierarchy (f32 to f64), a load, a
+/// ([`Multigrid::prepare`]). Other filters (for a caller that changes them: a
+/// `Simulation`'s are fixed), a rebuilt hierarchy (f32 to f64), a load, a
 /// reset or a refused step ([`Multigrid::forget_reuse`]) make the next setup fresh; a
 /// forgotten reuse starts over entirely, backoff included, so a simulation rebased on a
 /// state decides as a new one does (a replay's determinism, docs/record.md).

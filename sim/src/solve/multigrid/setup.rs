@@ -18,8 +18,8 @@ use super::*;
 impl<T: Real> Levels<T> {
     /// One pass per level, a row at a time: on level 0 the row of S A S + (I - S) in T, then
     /// the row's smoother inverse and its part of the Galerkin product (the row is still in
-    /// cache for both); last the bottom factor. Returns max_i diagonal_size(A_ii) / m_i, and whether
-    /// T's blocks held level 0 exactly.
+    /// cache for both); last the bottom factor. Returns max_i diagonal_size(A_ii) / m_i, and
+    /// whether T's blocks held level 0 exactly.
     #[cfg(test)]
     pub(super) fn setup(&mut self, a: &BlockMatrix, c: &Constraints, mass: &[f64]) -> (f64, bool) {
         self.setup_on(a, c, mass, None, false)
@@ -508,8 +508,8 @@ pub(super) fn plan_split<T: Real>(levels: &mut [Level<T>], min_rows: usize) -> R
 }
 
 /// One level's setup on two threads ([`SetupSplit`]), then the mirrored coarse blocks on
-/// this one. Returns what [`Levels::setup`] gathers of the level's rows: max diagonal_size(A_ii) /
-/// m_i and whether T held them (level 0; else 0 and true).
+/// this one. Returns what [`Levels::setup`] gathers of the level's rows: max
+/// diagonal_size(A_ii) / m_i and whether T held them (level 0; else 0 and true).
 #[allow(clippy::too_many_arguments)]
 fn setup_two<T: Real>(
     helper: &mut Helper,
