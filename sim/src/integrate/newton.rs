@@ -34,7 +34,12 @@
 //! rounding), when lambda^2 / 2 is at the rounding floor of E, when the Newton step is below
 //! the resolution of the unknown (it moves no particle
 //! by more than a few eps of |x_hat| + gamma |v|, the rounding of x = x_hat + gamma v itself),
-//! or when g = 0 exactly (no solve at all). (A test of ||S g|| against a rounding floor of g
+//! or when g = 0 exactly (no solve at all). After an inner solve that stopped short of its
+//! tolerance (a capped PCG), these tests take lambda^2 + |delta . r| + r^T M^-1 r, r the
+//! solve's residual, for lambda^2: the decrement's possible error is counted, since
+//! g^T A^-1 g = lambda^2 + delta . r + r^T A^-1 r and A >= M where nothing negative is kept.
+//! (With 1e-9 kg particles r^T M^-1 r can be far above lambda^2: docs/performance.md, "the
+//! breakdown rule".) (A test of ||S g|| against a rounding floor of g
 //! was dropped: that floor is set by the stiff directions, gamma k eps |x|, while a 1e-9 kg
 //! particle's soft direction can hold a residual below it that is still far from solved.)
 //! The reference is the smaller of the first decrement and twice the magnitude of E's terms
@@ -183,8 +188,31 @@ impl Integrator {
                 converged = true;
                 break;
             }
-            let failed = !(lambda2 > 0.0 && lambda2.is_finite())
-                || !(stats.converged || stats.at_rounding_floor);
+            // How far the decrement lambda^2 = b . delta (b = -g) may be from the iterate's
+            // own, b^T A^-1 b = lambda^2 + delta . r + r^T A^-1 r with r = b - A delta the
+            // solve's residual: 0 for a solve to its tolerance (the forcing term makes the
+            // rest of the order of lambda^2 times it), else |delta . r| + r^T M^-1 r, with M^-1
+            // for A^-1 (A = M + the projected stiffness, so A >= M where nothing is kept
+            // negative). An inexact Newton iteration whose solve stopped short (a capped PCG)
+            // may still converge, but only with its decrement's possible error counted: with
+            // 1e-9 kg particles r^T M^-1 r can be far above lambda^2.
+            let solved = stats.converged || stats.at_rounding_floor;
+            let unsure = if solved {
+                0.0
+            } else {
+                match solver.residual() {
+                    Some(r) => {
+                        let rm: f64 = r
+                            .iter()
+                            .zip(&s.mass)
+                            .map(|(r, m)| r.norm_squared() / m)
+                            .sum();
+                        dot(&self.delta, r).abs() + rm
+                    }
+                    None => f64::INFINITY,
+                }
+            };
+            let failed = !(lambda2 > 0.0 && lambda2.is_finite() && solved);
             if failed && exact {
                 // The exact Hessian is indefinite here (or the solve failed on it): project.
                 // PCG's direction of negative curvature is kept: near a saddle of E (a cloth
@@ -201,7 +229,11 @@ impl Integrator {
                 }
                 continue;
             }
-            if !have_curvature && lambda2 > 0.0 && self.below_resolution(gamma) {
+            if !have_curvature
+                && lambda2 > 0.0
+                && (solved || lambda2 + unsure <= self.newton.tolerance * lambda0)
+                && self.below_resolution(gamma)
+            {
                 if damping > 0.0 {
                     // Judged on Newton's own step only.
                     damping = 0.0;
@@ -261,7 +293,7 @@ impl Integrator {
                 if cut == 0
                     && damping == 0.0
                     && !combined
-                    && lambda2 <= self.newton.tolerance * lambda0
+                    && lambda2 + unsure <= self.newton.tolerance * lambda0
                 {
                     // The iterate is converged already (its own decrement is within the
                     // tolerance); E cannot tell the step's decrease from its rounding.
@@ -310,7 +342,7 @@ impl Integrator {
                 // No decrease along delta: E is at its rounding floor (the decrease Newton
                 // predicts is within a few times it: converged as far as E can tell), or
                 // delta is wrong (unconverged).
-                converged = 0.5 * lambda2 <= 4.0 * e_floor;
+                converged = 0.5 * (lambda2 + unsure) <= 4.0 * e_floor;
                 report.at_rounding_floor = converged;
                 break;
             };
@@ -349,8 +381,8 @@ impl Integrator {
                 && ((alpha == 1.0
                     && !combined
                     && !corrected
-                    && lambda2 <= self.newton.tolerance * lambda0)
-                    || 0.5 * lambda2 <= e_floor)
+                    && lambda2 + unsure <= self.newton.tolerance * lambda0)
+                    || 0.5 * (lambda2 + unsure) <= e_floor)
             {
                 // The step just taken was Newton's own and its decrement small: converged
                 // (quadratically, the next decrement is of the order of its square).

@@ -420,8 +420,19 @@ impl Pcg {
             r_norm = b_norm;
         }
         self.precondition(c);
-        self.p.copy_from_slice(&self.z);
         let mut rz = dot(&self.r, &self.z);
+        // A preconditioner indefinite along r (r . z <= 0: block-Jacobi's or a smoother's
+        // inverses of Newton's indefinite diagonal blocks) gives way to r itself for the
+        // iteration, and the direction restarts (beta = 0). Without it, r . z = 0 takes
+        // alpha = 0 and then a 0 / 0 beta; r . z < 0 steps with alpha < 0 along a direction
+        // the residual's norm says nothing of. A NaN r . z (a V-cycle that overflowed) is
+        // left to end the solve, for `solve_from`'s fresh levels. (docs/performance.md,
+        // "the breakdown rule", has what it changed.)
+        if rz <= 0.0 {
+            self.z.copy_from_slice(&self.r);
+            rz = dot(&self.r, &self.r);
+        }
+        self.p.copy_from_slice(&self.z);
         let mut iterations = 0;
         let mut negative_curvature = false;
         while r_norm > wanted && iterations < self.max_iterations {
@@ -467,12 +478,20 @@ impl Pcg {
                 break;
             }
             self.precondition(c);
-            let rz_new = dot(&self.r, &self.z);
+            let mut rz_new = dot(&self.r, &self.z);
+            // As before the loop: r where the preconditioner is indefinite along it.
+            let restart = rz_new <= 0.0;
+            if restart {
+                self.z.copy_from_slice(&self.r);
+                rz_new = dot(&self.r, &self.r);
+            }
             // The multigrid hierarchy may be in f32, so not exactly the same operator every
             // time: the flexible (Polak-Ribiere) beta, z_new . (r_new - r_old) / rz_old with
             // r_new - r_old = -alpha q, keeps CG converging (Notay 2000). Equal to
             // rz_new / rz for a fixed preconditioner.
-            let beta = if self.multigrid.is_some() {
+            let beta = if restart {
+                0.0
+            } else if self.multigrid.is_some() {
                 -alpha * dot(&self.z, &self.q) / rz
             } else {
                 rz_new / rz
@@ -570,6 +589,38 @@ mod tests {
         let st = pcg.solve(&a, &b, &c, &mut x);
         assert!(!st.converged && st.negative_curvature, "{st:?}");
         assert_eq!(x, [Vec3::zeros(); 2]);
+    }
+
+    /// An indefinite preconditioner along the residual (block-Jacobi on Newton's matrix, a
+    /// diagonal block with a negative eigenvalue): r . z = 0 here, exactly, with r != 0, and
+    /// z^T A z > 0. Without the breakdown rule PCG takes alpha = 0 (no step), then
+    /// beta = 0 / 0, and stops on a NaN direction, unconverged and with no direction of
+    /// curvature for Newton (tried); with it, z = r, along which A curves down: the solve
+    /// ends there with that direction, checked with the matrix here.
+    #[test]
+    fn a_preconditioner_indefinite_along_the_residual_gives_way_to_the_residual() {
+        let mut a = BlockMatrix::from_couplings(2, &[(0, 1)]);
+        *a.diag_mut(0) = Sym3::new(1.0, -1.0, 1.0, 0.0, 0.0, 0.0);
+        *a.diag_mut(1) = Sym3::diagonal(1.0);
+        // A_01 = A_10 = -0.5 I (set_pair sets -b).
+        a.set_pair(0, 1, &Sym3::diagonal(0.5));
+        let c = Constraints::new(2, &[]);
+        // z = D^-1 b = ((1, -2, 0), (1, 1, 1)): r . z = 1 - 4 + 3 = 0, z^T A z = -3 + 3 +
+        // 2 (-0.5) (-1) = 1; r^T A r = -3 + 3 + 2 (-0.5) 3 = -3.
+        let b = [Vec3::new(1.0, 2.0, 0.0), Vec3::new(1.0, 1.0, 1.0)];
+        let mut pcg = Pcg::new(2, 1e-8, 50, Preconditioner::BlockJacobi);
+        let mut x = [Vec3::zeros(); 2];
+        let st = pcg.solve(&a, &b, &c, &mut x);
+        assert!(!st.converged && st.negative_curvature, "{st:?}");
+        assert!(st.residual.is_finite(), "{st:?}");
+        let p = pcg.curvature_direction().to_vec();
+        let mut ap = vec![Vec3::zeros(); 2];
+        a.mul(&p, &mut ap);
+        let pap: f64 = p.iter().zip(&ap).map(|(p, q)| p.dot(q)).sum();
+        assert!(
+            pap < 0.0 && p.iter().all(|v| v.iter().all(|c| c.is_finite())),
+            "{p:?} {pap}"
+        );
     }
 
     /// A solve given its guess's residual (a Rosenbrock stage's, [`Pcg::solve_from`]) is the
