@@ -35,11 +35,11 @@
 //! the resolution of the unknown (it moves no particle
 //! by more than a few eps of |x_hat| + gamma |v|, the rounding of x = x_hat + gamma v itself),
 //! or when g = 0 exactly (no solve at all). After an inner solve that stopped short of its
-//! tolerance (a capped PCG), these tests take lambda^2 + |delta . r| + r^T M^-1 r, r the
+//! tolerance (a capped PCG), these tests take lambda^2 + |delta . r| + 2 r^T M^-1 r, r the
 //! solve's residual, for lambda^2: the decrement's possible error is counted, since
-//! g^T A^-1 g = lambda^2 + delta . r + r^T A^-1 r and A >= M where nothing negative is kept.
-//! (With 1e-9 kg particles r^T M^-1 r can be far above lambda^2: docs/performance.md, "the
-//! breakdown rule".) (A test of ||S g|| against a rounding floor of g
+//! g^T A^-1 g = lambda^2 + delta . r + r^T A^-1 r and the projected Hessian has A >= M / 2;
+//! a step below the resolution without it is unconverged. (With 1e-9 kg particles
+//! r^T M^-1 r can be far above lambda^2: docs/performance.md, "the breakdown rule".) (A test of ||S g|| against a rounding floor of g
 //! was dropped: that floor is set by the stiff directions, gamma k eps |x|, while a 1e-9 kg
 //! particle's soft direction can hold a residual below it that is still far from solved.)
 //! The reference is the smaller of the first decrement and twice the magnitude of E's terms
@@ -188,30 +188,7 @@ impl Integrator {
                 converged = true;
                 break;
             }
-            // How far the decrement lambda^2 = b . delta (b = -g) may be from the iterate's
-            // own, b^T A^-1 b = lambda^2 + delta . r + r^T A^-1 r with r = b - A delta the
-            // solve's residual: 0 for a solve to its tolerance (the forcing term makes the
-            // rest of the order of lambda^2 times it), else |delta . r| + r^T M^-1 r, with M^-1
-            // for A^-1 (A = M + the projected stiffness, so A >= M where nothing is kept
-            // negative). An inexact Newton iteration whose solve stopped short (a capped PCG)
-            // may still converge, but only with its decrement's possible error counted: with
-            // 1e-9 kg particles r^T M^-1 r can be far above lambda^2.
             let solved = stats.converged || stats.at_rounding_floor;
-            let unsure = if solved {
-                0.0
-            } else {
-                match solver.residual() {
-                    Some(r) => {
-                        let rm: f64 = r
-                            .iter()
-                            .zip(&s.mass)
-                            .map(|(r, m)| r.norm_squared() / m)
-                            .sum();
-                        dot(&self.delta, r).abs() + rm
-                    }
-                    None => f64::INFINITY,
-                }
-            };
             let failed = !(lambda2 > 0.0 && lambda2.is_finite() && solved);
             if failed && exact {
                 // The exact Hessian is indefinite here (or the solve failed on it): project.
@@ -229,11 +206,32 @@ impl Integrator {
                 }
                 continue;
             }
-            if !have_curvature
-                && lambda2 > 0.0
-                && (solved || lambda2 + unsure <= self.newton.tolerance * lambda0)
-                && self.below_resolution(gamma)
-            {
+            // How far the decrement lambda^2 = b . delta (b = -g) may be below the iterate's
+            // own, b^T A^-1 b = lambda^2 + delta . r + r^T A^-1 r with r = b - A delta the
+            // solve's residual: 0 for a solve to its tolerance (the forcing term makes the
+            // rest of the order of lambda^2 times it), else |delta . r| + 2 r^T M^-1 r. Here
+            // A is the projected Hessian (an unconverged exact solve projects, above), and the
+            // projection keeps a spring's negative stiffness to half of what its ends'
+            // inertia shares carry (`keepable`, spring.rs), so A >= M / 2 and
+            // r^T A^-1 r <= 2 r^T M^-1 r. An inexact Newton iteration whose solve stopped
+            // short (a capped PCG) may still converge, but only with this counted: with 1e-9
+            // kg particles r^T M^-1 r can be far above lambda^2.
+            let unsure = if solved {
+                0.0
+            } else {
+                match solver.residual() {
+                    Some(r) => {
+                        let rm: f64 = r
+                            .iter()
+                            .zip(&s.mass)
+                            .map(|(r, m)| r.norm_squared() / m)
+                            .sum();
+                        dot(&self.delta, r).abs() + 2.0 * rm
+                    }
+                    None => f64::INFINITY,
+                }
+            };
+            if !have_curvature && lambda2 > 0.0 && self.below_resolution(gamma) {
                 if damping > 0.0 {
                     // Judged on Newton's own step only.
                     damping = 0.0;
@@ -241,9 +239,12 @@ impl Integrator {
                 }
                 // The Newton step moves no particle by more than the rounding of its position
                 // x = x_hat + gamma v: v1 is determined by the step's equation only to that
-                // resolution, and a step below it cannot be taken in floating point.
-                converged = true;
-                report.at_rounding_floor = lambda2 > self.newton.tolerance * lambda0;
+                // resolution, and a step below it cannot be taken in floating point. After a
+                // solve that stopped short, with the decrement's possible error above the
+                // tolerance, the same state would give the same step again: unconverged.
+                converged = solved || lambda2 + unsure <= self.newton.tolerance * lambda0;
+                report.at_rounding_floor =
+                    converged && lambda2 + unsure > self.newton.tolerance * lambda0;
                 break;
             }
             let projected_step = !exact;
@@ -331,7 +332,7 @@ impl Integrator {
             }
             if small {
                 converged = true;
-                report.residual = lambda2 / lambda0;
+                report.residual = (lambda2 + unsure) / lambda0;
                 break;
             }
             let Some((e_new, mag_new)) = accepted else {
@@ -387,7 +388,7 @@ impl Integrator {
                 // The step just taken was Newton's own and its decrement small: converged
                 // (quadratically, the next decrement is of the order of its square).
                 converged = true;
-                report.residual = lambda2 / lambda0;
+                report.residual = (lambda2 + unsure) / lambda0;
                 break;
             }
         }

@@ -425,10 +425,11 @@ impl Pcg {
         // inverses of Newton's indefinite diagonal blocks) gives way to r itself for the
         // iteration, and the direction restarts (beta = 0). Without it, r . z = 0 takes
         // alpha = 0 and then a 0 / 0 beta; r . z < 0 steps with alpha < 0 along a direction
-        // the residual's norm says nothing of. A NaN r . z (a V-cycle that overflowed) is
-        // left to end the solve, for `solve_from`'s fresh levels. (docs/performance.md,
-        // "the breakdown rule", has what it changed.)
-        if rz <= 0.0 {
+        // the residual's norm says nothing of. A non-finite r . z (a V-cycle that
+        // overflowed: NaN, or -inf) is left to end the solve, for `solve_from`'s fresh
+        // levels. (docs/performance.md, "the breakdown rule", has what it changed.)
+        let mut restarted = rz <= 0.0 && rz.is_finite();
+        if restarted {
             self.z.copy_from_slice(&self.r);
             rz = dot(&self.r, &self.r);
         }
@@ -480,7 +481,7 @@ impl Pcg {
             self.precondition(c);
             let mut rz_new = dot(&self.r, &self.z);
             // As before the loop: r where the preconditioner is indefinite along it.
-            let restart = rz_new <= 0.0;
+            let restart = rz_new <= 0.0 && rz_new.is_finite();
             if restart {
                 self.z.copy_from_slice(&self.r);
                 rz_new = dot(&self.r, &self.r);
@@ -489,13 +490,16 @@ impl Pcg {
             // time: the flexible (Polak-Ribiere) beta, z_new . (r_new - r_old) / rz_old with
             // r_new - r_old = -alpha q, keeps CG converging (Notay 2000). Equal to
             // rz_new / rz for a fixed preconditioner.
+            // After a restart the last direction was r, not the preconditioned z, so the
+            // fixed beta's z_new . r_old = 0 does not hold: the flexible one then.
             let beta = if restart {
                 0.0
-            } else if self.multigrid.is_some() {
+            } else if self.multigrid.is_some() || restarted {
                 -alpha * dot(&self.z, &self.q) / rz
             } else {
                 rz_new / rz
             };
+            restarted = restart;
             rz = rz_new;
             for (pi, zi) in self.p.iter_mut().zip(&self.z) {
                 *pi = zi + *pi * beta;
@@ -620,6 +624,27 @@ mod tests {
         assert!(
             pap < 0.0 && p.iter().all(|v| v.iter().all(|c| c.is_finite())),
             "{p:?} {pap}"
+        );
+    }
+
+    /// A preconditioner whose output is not finite (here block-Jacobi's inverse of a block
+    /// with a -1e-310 pivot, so r . z = -inf; with multigrid, a V-cycle that overflowed) is
+    /// not taken for an indefinite one: the solve ends at once, unconverged and with no
+    /// direction of curvature, which is what makes `solve_from` restart on fresh levels.
+    #[test]
+    fn a_non_finite_preconditioner_ends_the_solve_and_is_not_given_way_to() {
+        let mut a = BlockMatrix::from_couplings(2, &[(0, 1)]);
+        *a.diag_mut(0) = Sym3::new(1.0, 1.0, -1e-310, 0.0, 0.0, 0.0);
+        *a.diag_mut(1) = Sym3::diagonal(1.0);
+        a.set_pair(0, 1, &Sym3::diagonal(0.5));
+        let c = Constraints::new(2, &[]);
+        let b = [Vec3::new(1.0, 1.0, 1.0), Vec3::new(1.0, 1.0, 1.0)];
+        let mut pcg = Pcg::new(2, 1e-8, 50, Preconditioner::BlockJacobi);
+        let mut x = [Vec3::zeros(); 2];
+        let st = pcg.solve(&a, &b, &c, &mut x);
+        assert!(
+            !st.converged && !st.negative_curvature && st.iterations == 0,
+            "{st:?}"
         );
     }
 
