@@ -232,7 +232,9 @@ const DEGENERATE: f64 = 1e-12;
 /// in the Hessian of a step with matrix scale c2 = gamma^2 and still leave the system matrix
 /// positive definite, given its ends' inertia shares a and b (kg): the pair's transverse
 /// block [[a - c, c], [c, b - c]] (c = c2 t k) is positive definite iff c < ab / (a + b).
-/// Half of that is used: a margin against rounding and the other springs' parts.
+/// Half of that is used: a margin against rounding and the other springs' parts, and what
+/// gives the projected Hessian A >= M / 2, on which Newton's bound on an inexact step's
+/// decrement rests (2 r^T M^-1 r, newton.rs).
 /// Why: the projection to 0 turns Newton into a slow fixed-point iteration wherever springs
 /// are compressed (a cloth that recoils or folds); the exact block, where the inertia can
 /// carry it, keeps Newton quadratic there.

@@ -38,10 +38,11 @@
 //! tolerance (a capped PCG), these tests take lambda^2 + |delta . r| + 2 r^T M^-1 r, r the
 //! solve's residual, for lambda^2: the decrement's possible error is counted, since
 //! g^T A^-1 g = lambda^2 + delta . r + r^T A^-1 r and the projected Hessian has A >= M / 2;
-//! a step below the resolution without it is unconverged. (With 1e-9 kg particles
-//! r^T M^-1 r can be far above lambda^2: docs/performance.md, "the breakdown rule".) (A test of ||S g|| against a rounding floor of g
-//! was dropped: that floor is set by the stiff directions, gamma k eps |x|, while a 1e-9 kg
-//! particle's soft direction can hold a residual below it that is still far from solved.)
+//! a step below the resolution whose sum is above the tolerance is unconverged. (With 1e-9
+//! kg particles r^T M^-1 r can be far above lambda^2: docs/performance.md, "the breakdown
+//! rule".) (A test of ||S g|| against a rounding floor of g was dropped: that floor is set
+//! by the stiff directions, gamma k eps |x|, while a 1e-9 kg particle's soft direction can
+//! hold a residual below it that is still far from solved.)
 //! The reference is the smaller of the first decrement and twice the magnitude of E's terms
 //! with the particles left at x0: the first iterate x_hat + gamma v0 of a stiff scene at a
 //! long step can stretch its springs to E = 1e10 J for a step whose energies are 1e1 J, and
@@ -368,10 +369,12 @@ impl Integrator {
                 damping = (damping * DAMPING_GROWTH).max(alpha.sqrt().recip());
             } else if alpha == 1.0 {
                 // A full step (the watchdog's included). Near the solution, where a damped
-                // decrement bounds the undamped one (M <= A, so g^T A^-1 g <=
-                // (1 + mu) g^T (A + mu M)^-1 g) within the tolerance, undamped at once.
+                // decrement bounds the undamped one (for the projected Hessian, A >= M / 2,
+                // so A + mu M <= (1 + 2 mu) A and g^T A^-1 g <= (1 + 2 mu) g^T (A + mu M)^-1 g)
+                // within the tolerance, undamped at once (the factor was 1 + mu, from A >= M,
+                // until 2026-12-24: the stability suite is the same with either).
                 damping = if damping * DAMPING_GROWTH <= 1.0
-                    || (1.0 + damping) * lambda2 <= self.newton.tolerance * lambda0
+                    || (1.0 + 2.0 * damping) * lambda2 <= self.newton.tolerance * lambda0
                 {
                     0.0
                 } else {
