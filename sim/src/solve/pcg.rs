@@ -595,6 +595,22 @@ mod tests {
         assert_eq!(x, [Vec3::zeros(); 2]);
     }
 
+    /// Two particles coupled by A_01 = A_10 = -0.5 I, particle 1's block I and particle 0's
+    /// diag(1, d, 1) at row y (d < 0: an indefinite block, as Newton's can be), solved from
+    /// zero by block-Jacobi PCG to 1e-8 in at most 50 iterations.
+    fn block_jacobi_on_a_coupled_pair(d: f64, b: &[Vec3; 2]) -> (BlockMatrix, Pcg, SolveStats) {
+        let mut a = BlockMatrix::from_couplings(2, &[(0, 1)]);
+        *a.diag_mut(0) = Sym3::new(1.0, d, 1.0, 0.0, 0.0, 0.0);
+        *a.diag_mut(1) = Sym3::diagonal(1.0);
+        // set_pair sets A_01 = A_10 = -b.
+        a.set_pair(0, 1, &Sym3::diagonal(0.5));
+        let c = Constraints::new(2, &[]);
+        let mut pcg = Pcg::new(2, 1e-8, 50, Preconditioner::BlockJacobi);
+        let mut x = [Vec3::zeros(); 2];
+        let st = pcg.solve(&a, b, &c, &mut x);
+        (a, pcg, st)
+    }
+
     /// An indefinite preconditioner along the residual (block-Jacobi on Newton's matrix, a
     /// diagonal block with a negative eigenvalue): r . z = 0 here, exactly, with r != 0, and
     /// z^T A z > 0. Without the breakdown rule PCG takes alpha = 0 (no step), then
@@ -603,18 +619,10 @@ mod tests {
     /// ends there with that direction, checked with the matrix here.
     #[test]
     fn a_preconditioner_indefinite_along_the_residual_gives_way_to_the_residual() {
-        let mut a = BlockMatrix::from_couplings(2, &[(0, 1)]);
-        *a.diag_mut(0) = Sym3::new(1.0, -1.0, 1.0, 0.0, 0.0, 0.0);
-        *a.diag_mut(1) = Sym3::diagonal(1.0);
-        // A_01 = A_10 = -0.5 I (set_pair sets -b).
-        a.set_pair(0, 1, &Sym3::diagonal(0.5));
-        let c = Constraints::new(2, &[]);
         // z = D^-1 b = ((1, -2, 0), (1, 1, 1)): r . z = 1 - 4 + 3 = 0, z^T A z = -3 + 3 +
         // 2 (-0.5) (-1) = 1; r^T A r = -3 + 3 + 2 (-0.5) 3 = -3.
         let b = [Vec3::new(1.0, 2.0, 0.0), Vec3::new(1.0, 1.0, 1.0)];
-        let mut pcg = Pcg::new(2, 1e-8, 50, Preconditioner::BlockJacobi);
-        let mut x = [Vec3::zeros(); 2];
-        let st = pcg.solve(&a, &b, &c, &mut x);
+        let (a, mut pcg, st) = block_jacobi_on_a_coupled_pair(-1.0, &b);
         assert!(!st.converged && st.negative_curvature, "{st:?}");
         assert!(st.residual.is_finite(), "{st:?}");
         let p = pcg.curvature_direction().to_vec();
@@ -628,20 +636,13 @@ mod tests {
     }
 
     /// A preconditioner whose output is not finite (here block-Jacobi's inverse of a block
-    /// with a -1e-310 pivot, so r . z = -inf; with multigrid, a V-cycle that overflowed) is
+    /// with a -1e-310 pivot at row y, so r . z = -inf; with multigrid, a V-cycle that overflowed) is
     /// not taken for an indefinite one: the solve ends at once, unconverged and with no
     /// direction of curvature, which is what makes `solve_from` restart on fresh levels.
     #[test]
     fn a_non_finite_preconditioner_ends_the_solve_and_is_not_given_way_to() {
-        let mut a = BlockMatrix::from_couplings(2, &[(0, 1)]);
-        *a.diag_mut(0) = Sym3::new(1.0, 1.0, -1e-310, 0.0, 0.0, 0.0);
-        *a.diag_mut(1) = Sym3::diagonal(1.0);
-        a.set_pair(0, 1, &Sym3::diagonal(0.5));
-        let c = Constraints::new(2, &[]);
         let b = [Vec3::new(1.0, 1.0, 1.0), Vec3::new(1.0, 1.0, 1.0)];
-        let mut pcg = Pcg::new(2, 1e-8, 50, Preconditioner::BlockJacobi);
-        let mut x = [Vec3::zeros(); 2];
-        let st = pcg.solve(&a, &b, &c, &mut x);
+        let (_, _, st) = block_jacobi_on_a_coupled_pair(-1e-310, &b);
         assert!(
             !st.converged && !st.negative_curvature && st.iterations == 0,
             "{st:?}"
