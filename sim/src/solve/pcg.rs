@@ -622,7 +622,7 @@ mod tests {
         // z = D^-1 b = ((1, -2, 0), (1, 1, 1)): r . z = 1 - 4 + 3 = 0, z^T A z = -3 + 3 +
         // 2 (-0.5) (-1) = 1; r^T A r = -3 + 3 + 2 (-0.5) 3 = -3.
         let b = [Vec3::new(1.0, 2.0, 0.0), Vec3::new(1.0, 1.0, 1.0)];
-        let (a, mut pcg, st) = block_jacobi_on_a_coupled_pair(-1.0, &b);
+        let (a, pcg, st) = block_jacobi_on_a_coupled_pair(-1.0, &b);
         assert!(!st.converged && st.negative_curvature, "{st:?}");
         assert!(st.residual.is_finite(), "{st:?}");
         let p = pcg.curvature_direction().to_vec();
