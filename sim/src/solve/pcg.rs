@@ -628,7 +628,7 @@ mod tests {
         let p = pcg.curvature_direction().to_vec();
         let mut ap = vec![Vec3::zeros(); 2];
         a.mul(&p, &mut ap);
-        let pap: f64 = p.iter().zip(&ap).map(|(p, q)| p.dot(q)).sum();
+        let pap = dot(&p, &ap);
         assert!(
             pap < 0.0 && p.iter().all(|v| v.iter().all(|c| c.is_finite())),
             "{p:?} {pap}"
