@@ -261,7 +261,8 @@ impl Integrator {
     /// gives the same bits. y1 = y0 + sum m_i u_i; the error estimate is y1 - y1_hat =
     /// sum e_i u_i. The filter S holds on every stage (the solves are filtered, and every
     /// u is made of filtered vectors). With PCG a stage after the first starts its solve
-    /// from the earlier stages' uv projected onto its system ([`galerkin_weights`]), and
+    /// from the earlier stages' uv projected onto its system ([`galerkin_weights`]; not
+    /// where a solve from zero is exact in one application, [`projects_stages`]), and
     /// from that guess's residual, taken from the earlier solves' residuals without a
     /// product with the matrix.
     pub(super) fn rosenbrock(
@@ -299,8 +300,7 @@ impl Integrator {
             solver.helper(),
         );
         let n = s.len();
-        // PCG, whose residual gives S A uv without a product: see `galerkin_weights`.
-        let project = self.project_stages && solver.residual().is_some();
+        let project = projects_stages(self.project_stages, solver, matrix);
         // uv_j . A uv_l of the stages so far.
         let mut gram = [[0.0; MAX_STAGES]; MAX_STAGES];
         for i in 0..t.stages {
@@ -424,6 +424,18 @@ impl Integrator {
         report.converged &= s.is_finite();
         report
     }
+}
+
+/// Whether a stage after the first starts its solve from the earlier stages' projection
+/// (`enabled`: the integrator's switch): only with PCG, whose residual gives S A uv without
+/// a product (see [`galerkin_weights`]), and not where a solve from zero is already exact in
+/// one application (block-Jacobi on a block-diagonal A: one particle, or particles held only
+/// by anchors, drags and fields), which a guess cannot shorten. There the projection's
+/// passes and its small Cholesky were a quarter of the instructions of a one-particle
+/// rodas4 step (15.0k against 11.8k without, docs/accuracy/update.md), for the same
+/// iterations and results.
+fn projects_stages(enabled: bool, solver: &LinearSolver, a: &BlockMatrix) -> bool {
+    enabled && solver.residual().is_some() && !solver.exact_from_zero(a)
 }
 
 /// The weights y of a stage's starting guess sum_j y_j u_j, u_j the `k` earlier stages'
@@ -595,6 +607,31 @@ mod tests {
     /// solutions. A right-hand side in their image is solved exactly by it; a solution
     /// that depends on the others is left out (weight 0), not a singular system; for any
     /// other right-hand side the guess's residual is orthogonal to every u_j.
+    #[test]
+    fn stages_are_projected_only_where_a_solve_from_zero_iterates() {
+        use crate::solve::{Cholesky, Pcg, Preconditioner};
+        let diagonal = BlockMatrix::from_couplings(2, &[]);
+        let mut coupled = BlockMatrix::from_couplings(2, &[(0, 1)]);
+        for i in 0..2 {
+            *coupled.diag_mut(i) = Sym3::diagonal(2.0);
+        }
+        coupled.set_pair(0, 1, &Sym3::diagonal(0.5));
+        let pcg = |p| LinearSolver::Pcg(Pcg::new(2, 1e-8, 50, p));
+        let block_jacobi = pcg(Preconditioner::BlockJacobi);
+        // Block-Jacobi inverts a block-diagonal A exactly: nothing for a guess to save.
+        assert!(!projects_stages(true, &block_jacobi, &diagonal));
+        assert!(projects_stages(true, &block_jacobi, &coupled));
+        assert!(!projects_stages(false, &block_jacobi, &coupled));
+        // Point Jacobi leaves a block-diagonal A's off-diagonal entries to CG's iterations.
+        assert!(projects_stages(
+            true,
+            &pcg(Preconditioner::Jacobi),
+            &diagonal
+        ));
+        let cholesky = LinearSolver::Cholesky(Box::new(Cholesky::new(&coupled, 1e-8).unwrap()));
+        assert!(!projects_stages(true, &cholesky, &coupled));
+    }
+
     #[test]
     fn a_stage_guess_is_the_galerkin_projection_onto_the_earlier_stages() {
         let n = 7;

@@ -89,6 +89,16 @@ impl LinearSolver {
         }
     }
 
+    /// True when a solve of `a` from zero is exact without iterating: always for Cholesky;
+    /// for PCG, block-Jacobi on a block-diagonal A ([`Pcg::exact_in_one`]). A starting guess
+    /// can save such a solve nothing.
+    pub fn exact_from_zero(&self, a: &BlockMatrix) -> bool {
+        match self {
+            LinearSolver::Pcg(p) => p.exact_in_one(a),
+            LinearSolver::Cholesky(_) => true,
+        }
+    }
+
     /// The filtered residual S (b - A x) the last PCG solve ended with (None for Cholesky,
     /// whose solves are exact).
     pub fn residual(&self) -> Option<&[Vec3]> {

@@ -234,6 +234,13 @@ impl Pcg {
         &self.r
     }
 
+    /// True when a solve of `a` from zero is exact in one application of the preconditioner:
+    /// block-Jacobi on a block-diagonal A (no pair couplings), its exact filtered inverse.
+    /// A starting guess can save such a solve nothing.
+    pub fn exact_in_one(&self, a: &BlockMatrix) -> bool {
+        self.preconditioner == Preconditioner::BlockJacobi && a.block_count() == a.dim()
+    }
+
     /// [`Pcg::solve_with`] from the guess in `x` whose residual S (b - A x) the caller knows
     /// (`residual`, filtered), so without the product A x a nonzero guess costs; None: from
     /// the guess as [`Pcg::solve_with`] starts (a product A x unless it is zero). With
@@ -353,7 +360,7 @@ impl Pcg {
         let wanted = self.tolerance * b_norm;
         // From a zero guess the residual is S b, already in r: no product A x.
         let mut r_norm = b_norm;
-        if self.preconditioner == Preconditioner::BlockJacobi && a.block_count() == a.dim() {
+        if self.exact_in_one(a) {
             // No pair couplings (one particle, or particles held only by anchors, drags and
             // fields): A is block-diagonal and the block-Jacobi preconditioner its exact
             // (filtered) inverse, so z = P S b is the solution, which CG from zero reaches in
