@@ -500,10 +500,19 @@ fn main() {
     println!("## What a scene does not list costs nothing (ns/step, best of 5)");
     println!("| scene | ns/step |");
     println!("| --- | --- |");
-    let smalls: [(&str, &str, Vec<String>); 4] = [
+    // The rodas4 rows: a Rosenbrock step where a solve from zero is exact (one particle) and
+    // where it iterates (the chain), whose fixed costs a cloth row does not show.
+    let rodas4 = || vec!["integrator.method=rodas4".to_string()];
+    let smalls: [(&str, &str, Vec<String>); 6] = [
         ("particle-on-line", "particle-on-line", vec![]),
+        ("particle-on-line, rodas4", "particle-on-line", rodas4()),
         ("particle-on-line-hard", "particle-on-line-hard", vec![]),
         ("spring-chain (6 particles)", "spring-chain", vec![]),
+        (
+            "spring-chain (6 particles), rodas4",
+            "spring-chain",
+            rodas4(),
+        ),
         (
             "cloth 2x2 (smallest cloth)",
             "cloth",
