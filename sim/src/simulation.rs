@@ -968,4 +968,55 @@ mod tests {
             );
         }
     }
+
+    /// On one particle (scenes/particle-on-line.toml, block-Jacobi PCG: a block-diagonal A)
+    /// the stages are not projected (`projects_stages`), which rests on PCG's shortcut
+    /// ignoring a guess: the steps with the projection switched on are those with it off,
+    /// bit for bit and iteration for iteration, every one converged and accepted. Fails if
+    /// the rule is dropped while the shortcut starts to use a guess, or the rule widened to
+    /// a solve whose guess matters.
+    #[test]
+    fn a_block_diagonal_system_takes_the_same_rosenbrock_steps_with_projection_on_or_off() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../scenes/particle-on-line.toml"
+        );
+        for method in ["ros34pw2", "rodas4"] {
+            let run = |project: bool| {
+                let scene = Scene::from_file(path.as_ref())
+                    .and_then(|s| {
+                        s.with_overrides(&[
+                            format!("integrator.method={method}"),
+                            "solver.preconditioner=block-jacobi".to_string(),
+                        ])
+                    })
+                    .unwrap();
+                let mut sim = Simulation::new(scene).unwrap();
+                sim.integrator.project_stages = project;
+                let mut steps = Vec::new();
+                for k in 0..30 {
+                    let r = sim.step();
+                    assert!(r.converged && r.retries == 0, "{method}, step {k}: {r:?}");
+                    let bits: Vec<u64> = sim
+                        .state()
+                        .x
+                        .iter()
+                        .chain(&sim.state().v)
+                        .flat_map(|p| p.iter().map(|c| c.to_bits()).collect::<Vec<_>>())
+                        .collect();
+                    steps.push((bits, r.iterations));
+                }
+                steps
+            };
+            let (on, off) = (run(true), run(false));
+            assert!(
+                on == off,
+                "{method}: the steps differ with the projection on"
+            );
+            assert!(
+                on.iter().all(|(_, it)| *it > 0),
+                "{method}: a step without a solve"
+            );
+        }
+    }
 }

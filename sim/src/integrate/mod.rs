@@ -302,8 +302,9 @@ pub struct Integrator {
     dv_prev: Vec<Vec3>,
     linear_run: u32,
     linear_h: f64,
-    /// Whether a Rosenbrock stage's PCG solve starts from the earlier stages projected (true)
-    /// or from zero: off only in the core's tests, which compare the two.
+    /// Whether a Rosenbrock stage's PCG solve may start from the earlier stages projected
+    /// (true: where `rosenbrock::projects_stages` also says so) or always from zero: off only
+    /// in the core's tests, which compare the two.
     pub(crate) project_stages: bool,
 }
 

@@ -332,8 +332,9 @@ impl Integrator {
                     &mut self.dfdx_w,
                 );
             }
-            // With PCG, a later stage's solve starts from the earlier stages' solutions
-            // projected (`galerkin_weights`), for which this pass also takes u_j . b.
+            // Where `project`, a later stage's solve starts from the earlier stages'
+            // solutions projected (`galerkin_weights`), for which this pass also takes
+            // u_j . b.
             let mut ub = [0.0; MAX_STAGES];
             for p in 0..n {
                 let mut momentum = Vec3::zeros();
@@ -350,7 +351,8 @@ impl Integrator {
             }
             let clock_solve = Instant::now();
             report.assemble_seconds += (clock_solve - clock).as_secs_f64();
-            // The first stage, and every stage with Cholesky, from zero (a warm start from
+            // The first stage, and every stage not projected (Cholesky, or a solve that
+            // ignores its guess: `projects_stages`), from zero (a warm start from
             // the same stage of the previous step saved no iteration on cloth-100: 2.06
             // against 2.04 a stage at 32x32, and cost PCG a product A x).
             let stats = if i == 0 {
@@ -428,14 +430,14 @@ impl Integrator {
 
 /// Whether a stage after the first starts its solve from the earlier stages' projection
 /// (`enabled`: the integrator's switch): only with PCG, whose residual gives S A uv without
-/// a product (see [`galerkin_weights`]), and not where a solve from zero is already exact in
-/// one application (block-Jacobi on a block-diagonal A: one particle, or particles held only
-/// by anchors, drags and fields), which a guess cannot shorten. There the projection's
-/// passes and its small Cholesky were a quarter of the instructions of a one-particle
-/// rodas4 step (15.0k against 11.8k without, docs/accuracy/update.md), for the same
-/// iterations and results.
+/// a product (see [`galerkin_weights`]), and not where the solve ignores its guess
+/// ([`LinearSolver::ignores_guess`]: block-Jacobi on a block-diagonal A, one particle or
+/// particles held only by anchors, drags and fields, which PCG solves by one application
+/// from zero). There the projection's passes and its small Cholesky were about a fifth of
+/// the instructions of a one-particle rodas4 step (15.0k against 11.8k without,
+/// docs/accuracy/update.md), for the same iterations and results.
 fn projects_stages(enabled: bool, solver: &LinearSolver, a: &BlockMatrix) -> bool {
-    enabled && solver.residual().is_some() && !solver.exact_from_zero(a)
+    enabled && solver.residual().is_some() && !solver.ignores_guess(a)
 }
 
 /// The weights y of a stage's starting guess sum_j y_j u_j, u_j the `k` earlier stages'
@@ -603,12 +605,10 @@ mod tests {
         }
     }
 
-    /// A later stage's starting guess: the Galerkin projection onto the earlier stages'
-    /// solutions. A right-hand side in their image is solved exactly by it; a solution
-    /// that depends on the others is left out (weight 0), not a singular system; for any
-    /// other right-hand side the guess's residual is orthogonal to every u_j.
+    /// Which solvers a stage's projection is for: not Cholesky, and not block-Jacobi PCG on
+    /// a block-diagonal A, whose solve ignores a guess (its one-application shortcut).
     #[test]
-    fn stages_are_projected_only_where_a_solve_from_zero_iterates() {
+    fn stages_are_projected_only_where_the_solve_uses_its_guess() {
         use crate::solve::{Cholesky, Pcg, Preconditioner};
         let diagonal = BlockMatrix::from_couplings(2, &[]);
         let mut coupled = BlockMatrix::from_couplings(2, &[(0, 1)]);
@@ -632,6 +632,10 @@ mod tests {
         assert!(!projects_stages(true, &cholesky, &coupled));
     }
 
+    /// A later stage's starting guess: the Galerkin projection onto the earlier stages'
+    /// solutions. A right-hand side in their image is solved exactly by it; a solution
+    /// that depends on the others is left out (weight 0), not a singular system; for any
+    /// other right-hand side the guess's residual is orthogonal to every u_j.
     #[test]
     fn a_stage_guess_is_the_galerkin_projection_onto_the_earlier_stages() {
         let n = 7;

@@ -89,10 +89,10 @@ impl LinearSolver {
         }
     }
 
-    /// True when a solve of `a` from zero is exact without iterating: always for Cholesky;
-    /// for PCG, block-Jacobi on a block-diagonal A ([`Pcg::exact_in_one`]). A starting guess
-    /// can save such a solve nothing.
-    pub fn exact_from_zero(&self, a: &BlockMatrix) -> bool {
+    /// True when a solve of `a` does not use the starting guess in `x`: Cholesky (a direct
+    /// solve), and PCG where it takes its block-diagonal shortcut ([`Pcg::exact_in_one`]).
+    /// A guess can save such a solve nothing.
+    pub fn ignores_guess(&self, a: &BlockMatrix) -> bool {
         match self {
             LinearSolver::Pcg(p) => p.exact_in_one(a),
             LinearSolver::Cholesky(_) => true,

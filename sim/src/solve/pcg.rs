@@ -234,9 +234,10 @@ impl Pcg {
         &self.r
     }
 
-    /// True when a solve of `a` from zero is exact in one application of the preconditioner:
-    /// block-Jacobi on a block-diagonal A (no pair couplings), its exact filtered inverse.
-    /// A starting guess can save such a solve nothing.
+    /// The block-diagonal shortcut's condition: block-Jacobi on an A with no pair couplings
+    /// (by its structure), whose preconditioner is then A's exact filtered inverse where
+    /// every block is positive definite. The shortcut solves by one application from zero
+    /// and ignores the guess in `x`, whatever its checks then find.
     pub fn exact_in_one(&self, a: &BlockMatrix) -> bool {
         self.preconditioner == Preconditioner::BlockJacobi && a.block_count() == a.dim()
     }
