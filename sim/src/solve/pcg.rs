@@ -361,6 +361,9 @@ impl Pcg {
         let wanted = self.tolerance * b_norm;
         // From a zero guess the residual is S b, already in r: no product A x.
         let mut r_norm = b_norm;
+        // The shortcut's application, when CG goes on from it: counted as the first
+        // iteration, and against the cap.
+        let mut shortcut = 0;
         if self.exact_in_one(a) {
             // No pair couplings (one particle, or particles held only by anchors, drags and
             // fields): A is block-diagonal and the block-Jacobi preconditioner its exact
@@ -405,6 +408,7 @@ impl Pcg {
                     negative_curvature: false,
                 };
             }
+            shortcut = 1;
         } else if let Some(r0) = residual {
             self.r.copy_from_slice(r0);
             r_norm = dot(&self.r, &self.r).sqrt();
@@ -442,7 +446,7 @@ impl Pcg {
             rz = dot(&self.r, &self.r);
         }
         self.p.copy_from_slice(&self.z);
-        let mut iterations = 0;
+        let mut iterations = shortcut;
         let mut negative_curvature = false;
         while r_norm > wanted && iterations < self.max_iterations {
             if !floor_is_exact && r_norm <= NEAR_FLOOR * b_norm {
@@ -587,6 +591,30 @@ mod tests {
         assert!(st.converged && st.iterations == 1, "{st:?}");
         assert!((x[0] - Vec3::new(1.0, 2.0, 3.0)).norm() < 1e-14, "{x:?}");
         assert!((x[1] - Vec3::new(1.0, 2.0, -1.0)).norm() < 1e-14, "{x:?}");
+    }
+
+    /// A block-diagonal A whose shortcut does not solve it (a singular block, which
+    /// block-Jacobi leaves uninverted): CG goes on from the shortcut's x, and the shortcut's
+    /// application counts as the first iteration. [[1, 1, 0], [1, 1, 0], [0, 0, 1]] x =
+    /// (1, 1, 0): the shortcut's x = b leaves r = (-1, -1, 0); one CG step from there reaches
+    /// (0.5, 0.5, 0).
+    #[test]
+    fn a_shortcut_that_does_not_solve_counts_as_the_first_iteration() {
+        let mut a = diagonal([1.0, 1.0]);
+        *a.diag_mut(0) = Sym3::new(1.0, 1.0, 1.0, 1.0, 0.0, 0.0);
+        let c = Constraints::new(2, &[]);
+        let b = [Vec3::new(1.0, 1.0, 0.0), Vec3::new(2.0, 0.0, 0.0)];
+        let mut pcg = Pcg::new(2, 1e-12, 100, Preconditioner::BlockJacobi);
+        let mut x = [Vec3::zeros(); 2];
+        let st = pcg.solve(&a, &b, &c, &mut x);
+        assert!(st.converged && st.iterations == 2, "{st:?}");
+        assert!((x[0] - Vec3::new(0.5, 0.5, 0.0)).norm() < 1e-14, "{x:?}");
+        assert!((x[1] - Vec3::new(2.0, 0.0, 0.0)).norm() < 1e-14, "{x:?}");
+        // With a cap of one iteration, the shortcut's application is that one.
+        let mut capped = Pcg::new(2, 1e-12, 1, Preconditioner::BlockJacobi);
+        let mut x = [Vec3::zeros(); 2];
+        let st = capped.solve(&a, &b, &c, &mut x);
+        assert!(!st.converged && st.iterations == 1, "{st:?}");
     }
 
     /// An indefinite block-diagonal A (a negative block): not converged, with the direction
