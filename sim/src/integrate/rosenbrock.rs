@@ -262,7 +262,7 @@ impl Integrator {
     /// sum e_i u_i. The filter S holds on every stage (the solves are filtered, and every
     /// u is made of filtered vectors). With PCG a stage after the first starts its solve
     /// from the earlier stages' uv projected onto its system ([`galerkin_weights`]; not
-    /// where a solve from zero is exact in one application, [`projects_stages`]), and
+    /// where the solve ignores its guess, [`projects_stages`]), and
     /// from that guess's residual, taken from the earlier solves' residuals without a
     /// product with the matrix.
     pub(super) fn rosenbrock(
