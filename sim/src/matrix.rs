@@ -348,7 +348,7 @@ impl BlockMatrix {
     }
 
     /// Adds b to a pair's three blocks: A_ii and A_jj gain b, A_ij and A_ji lose it.
-    #[inline]
+    #[inline(always)]
     pub fn add_pair(&mut self, slots: &PairSlots, b: &Sym3) {
         self.blocks[slots.ii as usize] += b;
         self.blocks[slots.jj as usize] += b;
