@@ -973,8 +973,8 @@ mod tests {
     /// the stages are not projected (`projects_stages`), which rests on PCG's shortcut
     /// ignoring a guess: the steps with the projection switched on are those with it off,
     /// bit for bit and iteration for iteration, every one converged and accepted. Fails if
-    /// the rule is dropped while the shortcut starts to use a guess, or the rule widened to
-    /// a solve whose guess matters.
+    /// the rule is dropped once the shortcut uses a guess: the projected guess would then
+    /// change the steps.
     #[test]
     fn a_block_diagonal_system_takes_the_same_rosenbrock_steps_with_projection_on_or_off() {
         let path = concat!(
