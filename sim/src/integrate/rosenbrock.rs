@@ -437,7 +437,8 @@ impl Integrator {
 /// the instructions of a one-particle rodas4 step (15.0k against 11.8k without,
 /// docs/accuracy/update.md), for the same iterations and results.
 fn projects_stages(enabled: bool, solver: &LinearSolver, a: &BlockMatrix) -> bool {
-    enabled && solver.residual().is_some() && !solver.ignores_guess(a)
+    // Cholesky (no residual either) ignores a guess too.
+    enabled && !solver.ignores_guess(a)
 }
 
 /// The weights y of a stage's starting guess sum_j y_j u_j, u_j the `k` earlier stages'

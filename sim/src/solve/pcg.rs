@@ -593,6 +593,35 @@ mod tests {
         assert!((x[1] - Vec3::new(1.0, 2.0, -1.0)).norm() < 1e-14, "{x:?}");
     }
 
+    /// What the Rosenbrock stages' rule rests on (`projects_stages`): on a block-diagonal A,
+    /// block-Jacobi PCG ignores its starting guess, given with its residual or not; the
+    /// same x, bit for bit, and the same iterations as from zero.
+    #[test]
+    fn a_block_diagonal_solve_ignores_its_guess() {
+        let a = diagonal([3.0, 7.0]);
+        let c = Constraints::new(2, &[]);
+        let mut pcg = Pcg::new(2, 1e-8, 100, Preconditioner::BlockJacobi);
+        assert!(pcg.exact_in_one(&a));
+        let b = [Vec3::new(2.0, 4.0, 6.0), Vec3::new(4.0, 8.0, -4.0)];
+        let mut zero = [Vec3::zeros(); 2];
+        let from_zero = pcg.solve(&a, &b, &c, &mut zero);
+        let guess = [Vec3::new(0.1, 1.0 / 3.0, 2.9), Vec3::new(0.7, 1.9, -0.3)];
+        let mut r = [Vec3::zeros(); 2];
+        a.mul(&guess, &mut r);
+        for (ri, bi) in r.iter_mut().zip(&b) {
+            *ri = bi - *ri;
+        }
+        for residual in [None, Some(&r[..])] {
+            let mut x = guess;
+            let st = pcg.solve_from(&a, &b, &c, &mut x, false, residual);
+            assert!(
+                st.converged && st.iterations == from_zero.iterations,
+                "{st:?}"
+            );
+            assert_eq!(x, zero, "with residual {residual:?}");
+        }
+    }
+
     /// A block-diagonal A whose shortcut does not solve it (a singular block, which
     /// block-Jacobi leaves uninverted): CG goes on from the shortcut's x, and the shortcut's
     /// application counts as the first iteration. [[1, 1, 0], [1, 1, 0], [0, 0, 1]] x =
