@@ -700,6 +700,62 @@ mod tests {
         );
     }
 
+    /// After a restart (the direction was r, the preconditioner being indefinite along it)
+    /// the next beta is the flexible one, -alpha z . q / (r . z)_old = -z . A p / p . A p,
+    /// which makes the next direction A-conjugate to the restart's. The fixed beta
+    /// (r . z)_new / (r . z)_old assumes z_new . r_old = 0, which holds only when the last
+    /// direction was built from z. On the coupled pair with d = -1 and this b (found by a
+    /// search of small integer b in a replica of the loop): no restart before the first
+    /// iteration, one after it, then a third iteration that ends at negative curvature; the
+    /// third direction is A-conjugate to the second to rounding. With the fixed beta there
+    /// it is not (p2 . A p1 = -107 against |p2| |A p1| = 228, in the replica), A curves up
+    /// along p2, and the solve goes on to a fourth direction: with the fixed beta after a
+    /// restart the test fails at its count of iterations (tried).
+    #[test]
+    fn after_a_restart_the_next_direction_is_conjugate_to_the_restarts() {
+        let b = [Vec3::new(-2.0, -3.0, -3.0), Vec3::new(2.0, 3.0, -3.0)];
+        // Block-Jacobi's z = D^-1 r, D = (diag(1, -1, 1), I).
+        let z_of = |r: &[Vec3]| [Vec3::new(r[0].x, -r[0].y, r[0].z), r[1]];
+        let solve_capped = |cap: u32| {
+            let mut a = BlockMatrix::from_couplings(2, &[(0, 1)]);
+            *a.diag_mut(0) = Sym3::new(1.0, -1.0, 1.0, 0.0, 0.0, 0.0);
+            *a.diag_mut(1) = Sym3::diagonal(1.0);
+            a.set_pair(0, 1, &Sym3::diagonal(0.5));
+            let c = Constraints::new(2, &[]);
+            let mut pcg = Pcg::new(2, 1e-12, cap, Preconditioner::BlockJacobi);
+            let mut x = [Vec3::zeros(); 2];
+            let st = pcg.solve(&a, &b, &c, &mut x);
+            let p = pcg.curvature_direction().to_vec();
+            let r = pcg.residual().to_vec();
+            (a, st, p, r)
+        };
+        // The premises: r0 . z0 > 0 (no restart at the start), r1 . z1 < 0 (a restart after
+        // the first iteration), and the second direction is r1 itself.
+        assert!(dot(&b, &z_of(&b)) > 0.0);
+        let (_, st1, _, r1) = solve_capped(1);
+        assert!(!st1.converged && st1.iterations == 1, "{st1:?}");
+        let rz1 = dot(&r1, &z_of(&r1));
+        assert!(rz1 < 0.0, "r1 . z1 = {rz1}");
+        let (a, st2, p1, _) = solve_capped(2);
+        assert!(!st2.converged && st2.iterations == 2, "{st2:?}");
+        assert_eq!(p1, r1, "the direction after the restart is the residual");
+        // The third iteration meets negative curvature along p2, the direction after the
+        // restart's, which the solve keeps.
+        let (_, st, p2, _) = solve_capped(50);
+        assert!(
+            !st.converged && st.negative_curvature && st.iterations == 2,
+            "{st:?}"
+        );
+        let mut ap1 = vec![Vec3::zeros(); 2];
+        a.mul(&p1, &mut ap1);
+        let conj = dot(&p2, &ap1);
+        let scale = dot(&p2, &p2).sqrt() * dot(&ap1, &ap1).sqrt();
+        assert!(
+            conj.abs() <= 1e-12 * scale,
+            "p2 . A p1 = {conj} against |p2| |A p1| = {scale}"
+        );
+    }
+
     /// A preconditioner whose output is not finite (here block-Jacobi's inverse of a block
     /// with a -1e-310 pivot at row y, so r . z = -inf; with multigrid, a V-cycle that overflowed) is
     /// not taken for an indefinite one: the solve ends at once, unconverged and with no
