@@ -34,6 +34,9 @@ use keel_sim::matrix::{BlockMatrix, Sym3};
 use keel_sim::{Scene, Simulation};
 use nalgebra::Vector3;
 
+mod common;
+use common::stream_read;
+
 type Vec3 = Vector3<f64>;
 
 /// One way of computing y = A x, into its argument.
@@ -146,24 +149,6 @@ fn spring_mul_f32(s: &Springs<f32>, x: &[Vec3], y: &mut [Vec3]) {
 #[inline(never)]
 fn csr_mul(m: &BlockMatrix, x: &[Vec3], y: &mut [Vec3]) {
     m.mul(x, y);
-}
-
-/// GB/s of a plain streaming read of `bytes` bytes, best of a few passes.
-fn stream_read(bytes: usize) -> f64 {
-    let v = vec![1.0f64; bytes.div_ceil(8)];
-    let mut best = f64::INFINITY;
-    for _ in 0..5 {
-        let t = Instant::now();
-        let mut acc = [0.0f64; 8];
-        for c in v.chunks_exact(8) {
-            for (a, x) in acc.iter_mut().zip(c) {
-                *a += x;
-            }
-        }
-        black_box(acc);
-        best = best.min(t.elapsed().as_secs_f64());
-    }
-    bytes as f64 / best / 1e9
 }
 
 fn max_rel_diff(a: &[Vec3], b: &[Vec3]) -> f64 {

@@ -22,6 +22,9 @@ use keel_sim::solve::multigrid::LevelBytes;
 use keel_sim::solve::{LinearSolver, Pcg};
 use keel_sim::Scene;
 
+mod common;
+use common::stream_read;
+
 fn scene(name: &str, sets: &[String]) -> Scene {
     let path = format!("{}/../scenes/{name}.toml", env!("CARGO_MANIFEST_DIR"));
     Scene::from_file(path.as_ref())
@@ -32,25 +35,6 @@ fn scene(name: &str, sets: &[String]) -> Scene {
 fn median(xs: &mut [f64]) -> f64 {
     xs.sort_by(|a, b| a.total_cmp(b));
     xs[xs.len() / 2]
-}
-
-/// GB/s of a plain streaming read of `bytes` bytes (a sum with eight independent
-/// accumulators, so it is not bound by the latency of one add chain), best of a few passes.
-fn stream_read(bytes: usize) -> f64 {
-    let v = vec![1.0f64; bytes / 8];
-    let mut best = f64::INFINITY;
-    for _ in 0..5 {
-        let t = Instant::now();
-        let mut acc = [0.0f64; 8];
-        for c in v.chunks_exact(8) {
-            for (a, x) in acc.iter_mut().zip(c) {
-                *a += x;
-            }
-        }
-        black_box(acc);
-        best = best.min(t.elapsed().as_secs_f64());
-    }
-    bytes as f64 / best / 1e9
 }
 
 struct Row {
