@@ -14,11 +14,12 @@
 //!
 //! The rows (per size): today's `BlockMatrix::mul`; the spring-wise product with u, a, b in
 //! f64 (40 bytes a spring and two u32 ends); the same with u, a, b stored in f32 (20 bytes)
-//! and the arithmetic in f64. Each row: ns per product (median and range of 7 passes, the
-//! three rows taking turns in each), the bytes it reads (matrix data, indices and the
-//! vectors, each once), its GB/s, and beside it the streaming read of the same bytes (a sum
-//! with eight accumulators). Each spring-wise product is checked against today's before it
-//! is timed.
+//! and the arithmetic in f64; where the CPU has AVX2 and FMA, the f64 one vectorised (one
+//! register a 3-vector) on vectors of four lanes a particle. Each row: ns per product
+//! (median and range of 7 passes, the rows taking turns in each), the bytes it reads
+//! (matrix data, indices and the vectors, each once), its GB/s, and beside it the streaming
+//! read of the same bytes (a sum with eight accumulators). Each spring-wise product is
+//! checked against today's before it is timed.
 //!
 //! This is a measurement, not the solver's product: the assembly, the two-thread split,
 //! the constraints' filter and the multigrid's level 0 would all have to change with it
@@ -146,6 +147,60 @@ fn spring_mul_f32(s: &Springs<f32>, x: &[Vec3], y: &mut [Vec3]) {
     spring_mul(s, f64::from, x, y);
 }
 
+/// The f64 spring-wise product with AVX2 and FMA, on vectors of four lanes a particle
+/// (x, y, z, 0): one aligned register a particle's x or y. With 3-value vectors and 4-lane
+/// accesses the same loop was no faster than the scalar one (27.6 against 29.3 us at
+/// 32 x 32, 271 against 231 us at 100 x 100, tried): a 4-lane store to y_j covers y_j+1's
+/// first value, and a later load of y_j+1 cannot take its value from that store.
+/// `wide` holds per spring (u_x, u_y, u_z, a), `s.axis[k][4]` its b.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline(never)]
+unsafe fn spring_mul_avx2(s: &Springs<f64>, wide: &[[f64; 4]], x: &[[f64; 4]], y: &mut [[f64; 4]]) {
+    use std::arch::x86_64::*;
+    let n = s.diag.len();
+    assert!(x.len() == n && y.len() == n && wide.len() == s.ends.len());
+    for ((yi, d), xi) in y.iter_mut().zip(&s.diag).zip(x) {
+        let v = d.mul(&Vec3::new(xi[0], xi[1], xi[2]));
+        *yi = [v.x, v.y, v.z, 0.0];
+    }
+    let (xp, yp) = (x.as_ptr().cast::<f64>(), y.as_mut_ptr().cast::<f64>());
+    let keep3 = _mm256_castsi256_pd(_mm256_setr_epi64x(-1, -1, -1, 0));
+    let mut k0 = 0;
+    for i in 0..n {
+        let k1 = s.row_end[i] as usize;
+        // SAFETY: every end is < n, so each access at 4 j is inside x and y.
+        unsafe {
+            let xi = _mm256_loadu_pd(xp.add(4 * i));
+            let mut acc = _mm256_setzero_pd();
+            for k in k0..k1 {
+                let j = s.ends.get_unchecked(k)[1] as usize;
+                let ax = _mm256_loadu_pd(wide.get_unchecked(k).as_ptr());
+                // The fourth lanes of x are zero, so is d's.
+                let d = _mm256_sub_pd(xi, _mm256_loadu_pd(xp.add(4 * j)));
+                // u . d: the fourth lane of ax is a, of d zero.
+                let m = _mm256_mul_pd(ax, d);
+                let h = _mm_add_pd(_mm256_castpd256_pd128(m), _mm256_extractf128_pd::<1>(m));
+                let dot = _mm_add_sd(h, _mm_unpackhi_pd(h, h));
+                let b = _mm_load_sd(&s.axis.get_unchecked(k)[4]);
+                let sb = _mm256_broadcastsd_pd(_mm_mul_sd(dot, b));
+                let a = _mm256_permute4x64_pd::<0b1111_1111>(ax);
+                // k = a d + (b u . d) u, its fourth lane (sb a) masked off.
+                let kv = _mm256_and_pd(_mm256_fmadd_pd(sb, ax, _mm256_mul_pd(a, d)), keep3);
+                acc = _mm256_add_pd(acc, kv);
+                let yj = yp.add(4 * j);
+                _mm256_storeu_pd(yj, _mm256_sub_pd(_mm256_loadu_pd(yj), kv));
+            }
+            let yi = yp.add(4 * i);
+            _mm256_storeu_pd(yi, _mm256_add_pd(_mm256_loadu_pd(yi), acc));
+        }
+        k0 = k1;
+    }
+}
+
 #[inline(never)]
 fn csr_mul(m: &BlockMatrix, x: &[Vec3], y: &mut [Vec3]) {
     m.mul(x, y);
@@ -220,7 +275,7 @@ fn main() {
         // Per spring its ends and axis values, and x_i, x_j, y_i, y_j (from cache at best,
         // counted once per particle below); per particle D' (48 bytes), x and y.
         let spring_bytes = |value: usize| springs * (8 + 5 * value) + n * (48 + 2 * v);
-        let mut rows: [(&str, usize, Product); 3] = [
+        let mut rows: Vec<(&str, usize, Product)> = vec![
             (
                 "block rows (today)",
                 m.mul_bytes(),
@@ -237,10 +292,36 @@ fn main() {
                 Box::new(|y| spring_mul_f32(&s32, &x, y)),
             ),
         ];
+        // The AVX2 row: x and y in four lanes a particle (see `spring_mul_avx2`), (u, a) in
+        // one 4-lane record a spring.
+        #[cfg(target_arch = "x86_64")]
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            let wide: Vec<[f64; 4]> = s64.axis.iter().map(|a| [a[0], a[1], a[2], a[3]]).collect();
+            let x4: Vec<[f64; 4]> = x.iter().map(|v| [v.x, v.y, v.z, 0.0]).collect();
+            let mut y4 = vec![[0.0; 4]; n];
+            // SAFETY: AVX2 and FMA are present.
+            unsafe { spring_mul_avx2(&s64, &wide, &x4, &mut y4) };
+            let y3: Vec<Vec3> = y4.iter().map(|v| Vec3::new(v[0], v[1], v[2])).collect();
+            let e = max_rel_diff(&want, &y3);
+            assert!(
+                e <= 1e-12,
+                "{label}: the AVX2 spring-wise product is off by {e:e}"
+            );
+            println!("<!-- {label}: largest relative difference of AVX2's from the block rows: {e:.1e} -->");
+            let s = &s64;
+            // Per spring its ends, (u, a) and b; per particle D' and four-lane x and y.
+            let bytes = springs * (8 + 40) + n * (48 + 64);
+            rows.push((
+                "springs, f64, AVX2, 4-lane vectors",
+                bytes,
+                // SAFETY: as above.
+                Box::new(move |_| unsafe { spring_mul_avx2(s, &wide, &x4, &mut y4) }),
+            ));
+        }
         let reps = (2_000_000 / n).max(1);
         // The rows take turns within each pass, so a change of the machine's speed during
-        // the run falls on all three alike.
-        let mut times: [Vec<f64>; 3] = Default::default();
+        // the run falls on all of them alike.
+        let mut times: Vec<Vec<f64>> = vec![Vec::new(); rows.len()];
         for _ in 0..passes {
             for ((_, _, f), t) in rows.iter_mut().zip(times.iter_mut()) {
                 let start = Instant::now();
