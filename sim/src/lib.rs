@@ -9,6 +9,7 @@
 
 pub mod adapt;
 pub mod assemble;
+pub mod clock;
 pub mod constraints;
 pub mod effects;
 pub mod guard;

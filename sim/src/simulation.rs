@@ -12,6 +12,7 @@
 //! does (`adaptive_attempt`; tests in sim/tests/rosenbrock.rs).
 
 use super::adapt::{Controller, MAX_REFUSALS};
+use super::clock::Clock;
 use super::constraints::Constraints;
 use super::effects::{ConstantForce, Effect, EffectSet, MouseSpring, Rates};
 use super::guard::{judge, EnergyWatch, GuardSpec, Stall, StepStart, Verdict};
@@ -406,7 +407,11 @@ impl Simulation {
             // Built once, on the first step that needs it (the symbolic analysis allocates).
             self.fallback = Cholesky::new(&self.matrix, self.fallback_tolerance)
                 .ok()
-                .map(|c| LinearSolver::Cholesky(Box::new(c)));
+                .map(|c| {
+                    let mut solver = LinearSolver::Cholesky(Box::new(c));
+                    solver.set_clock(self.integrator.clock);
+                    solver
+                });
         }
         let model = Model {
             effects: &self.effects,
@@ -718,6 +723,22 @@ impl Simulation {
         self.stall = None;
     }
 
+    /// Whether a step times its parts: the report's `assemble_seconds`, `solve_seconds` and
+    /// `setup_seconds` (on by default). Off, they are 0 and a step reads no clock, which
+    /// saves a third of a one-particle rodas4 step (clock.rs); the results are the same.
+    pub fn set_timing(&mut self, on: bool) {
+        let clock = Clock::new(on);
+        self.integrator.clock = clock;
+        self.solver.set_clock(clock);
+        if let Some(f) = self.fallback.as_mut() {
+            f.set_clock(clock);
+        }
+    }
+
+    pub fn timing(&self) -> bool {
+        self.integrator.clock.is_on()
+    }
+
     /// Changes h in mid-run (BDF2 goes on in its variable-step form when h grows by at most
     /// 2x, else restarts with a backward Euler step).
     pub fn set_dt(&mut self, dt: f64) -> Result<(), String> {
@@ -966,6 +987,62 @@ mod tests {
                 projected < from_zero,
                 "{method}: {projected} CG iterations with projected starts, {from_zero} from zero"
             );
+        }
+    }
+
+    /// A step without its stopwatch (`set_timing(false)`) takes the same steps, bit for bit,
+    /// and reports 0 seconds; with it, the seconds of its parts (the cloth at 8 x 8, five
+    /// steps of each kind of step, on PCG with multigrid and on Cholesky).
+    #[test]
+    fn a_step_without_its_stopwatch_is_the_same_step_with_no_times() {
+        for solver in ["pcg", "cholesky"] {
+            for method in ["implicit-euler", "implicit-newton", "rodas4", "rk4"] {
+                let run = |timing: bool| {
+                    let sets: Vec<String> = [
+                        "cloth.nx=8",
+                        "cloth.ny=8",
+                        "solver.preconditioner=multigrid",
+                        &format!("solver.kind={solver}"),
+                        &format!("integrator.method={method}"),
+                        "integrator.dt=0.002",
+                    ]
+                    .iter()
+                    .map(|s| s.to_string())
+                    .collect();
+                    let scene = Scene::default_scene().with_overrides(&sets).unwrap();
+                    let mut sim = Simulation::new(scene).unwrap();
+                    sim.set_timing(timing);
+                    assert_eq!(sim.timing(), timing);
+                    let (mut seconds, mut setup, mut iterations) = (0.0, 0.0, 0);
+                    for k in 0..5 {
+                        let r = sim.step();
+                        assert!(r.converged, "{solver}, {method}, step {k}: {r:?}");
+                        seconds += r.assemble_seconds + r.solve_seconds;
+                        setup += r.setup_seconds;
+                        iterations += r.iterations;
+                    }
+                    let bits: Vec<u64> = sim
+                        .state()
+                        .x
+                        .iter()
+                        .chain(&sim.state().v)
+                        .flat_map(|v| v.iter().map(|c| c.to_bits()).collect::<Vec<_>>())
+                        .collect();
+                    (bits, iterations, seconds, setup)
+                };
+                let (on, off) = (run(true), run(false));
+                let what = format!("{solver}, {method}");
+                assert!(on.0 == off.0 && on.1 == off.1, "{what}: the steps differ");
+                assert_eq!(
+                    (off.2, off.3),
+                    (0.0, 0.0),
+                    "{what}: times without the clock"
+                );
+                assert!(on.2 > 0.0, "{what}: no time with the clock");
+                if method != "rk4" {
+                    assert!(on.3 > 0.0, "{what}: no setup time with the clock");
+                }
+            }
         }
     }
 }

@@ -4,7 +4,9 @@
 //!   perf record -g target/release/examples/oscillator_steps fixed 32 200000
 //! `adaptive TOL REPS`: rodas4 adaptive at rtol = atol = TOL from h0 = T/64 (the study's
 //! adaptive row); `fixed N REPS`: rodas4 at h = T/N (the study's h sweep). Prints the time per
-//! simulated second of the fastest repetition and the steps taken.
+//! simulated second of the fastest repetition and the steps taken. The steps time their
+//! parts as the server's do; KEEL_UNTIMED=1 turns that off, as the study does
+//! (`Simulation::set_timing`).
 
 use std::time::Instant;
 
@@ -26,6 +28,7 @@ fn main() {
         .iter()
         .find(|p| p.name == "oscillator")
         .expect("oscillator");
+    let timing = std::env::var_os("KEEL_UNTIMED").is_none();
     let mut fastest = f64::INFINITY;
     let mut steps = 0u64;
     let mut its = 0u64;
@@ -42,6 +45,7 @@ fn main() {
                     ])
                     .unwrap();
                 let mut sim = keel_sim::Simulation::new(scene).unwrap();
+                sim.set_timing(timing);
                 let mut c = sim.controller(h0);
                 let t = Instant::now();
                 steps = 0;
@@ -56,6 +60,7 @@ fn main() {
                 let n = value as u64;
                 let scene = configured(&p.scene, method, p.end_time / n as f64, TIGHT).unwrap();
                 let mut sim = keel_sim::Simulation::new(scene).unwrap();
+                sim.set_timing(timing);
                 let t = Instant::now();
                 for _ in 0..n {
                     let r = sim.step();

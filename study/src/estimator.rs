@@ -100,6 +100,7 @@ pub fn check(problems: &[Problem]) -> Result<Vec<Check>, String> {
                     ])
                     .map_err(|e| e.to_string())?;
                 let mut sim = Simulation::new(scene).map_err(|e| e.to_string())?;
+                sim.set_timing(false);
                 let template = sim.state().clone();
                 for j in 0..STARTS {
                     let t0 = h + (p.end_time - 2.0 * h) * j as f64 / STARTS as f64;

@@ -152,6 +152,7 @@ fn fine_run_with(
         ])
         .map_err(|e| e.to_string())?;
     let mut sim = Simulation::new(scene).map_err(|e| e.to_string())?;
+    sim.set_timing(false);
     let mut bound = Bound::new(sim.state().len());
     bound.include(sim.state());
     for k in 1..=steps {

@@ -131,6 +131,8 @@ pub fn run(
     let mut reps = 0u32;
     loop {
         let mut sim = Simulation::new(scene.clone()).map_err(|e| e.to_string())?;
+        // The study times whole runs, not a step's parts: no clock inside the step.
+        sim.set_timing(false);
         let (mut newton, mut linear, mut unconverged) = (0u64, 0u64, 0u64);
         let mut refused = false;
         let mut over = false;
@@ -308,6 +310,7 @@ pub fn adaptive_row(
     let mut reps = 0u32;
     loop {
         let mut sim = Simulation::new(scene.clone()).map_err(|e| e.to_string())?;
+        sim.set_timing(false);
         let mut c = sim.controller(h0);
         let (mut newton, mut linear, mut unconverged) = (0u64, 0u64, 0u64);
         let mut refused = false;

@@ -14,7 +14,7 @@ impl Integrator {
         h: f64,
         symplectic: bool,
     ) -> StepReport {
-        let t = Instant::now();
+        let t = self.clock.mark();
         self.x0.copy_from_slice(&s.x);
         self.v0.copy_from_slice(&s.v);
         Self::acceleration(m, s, &mut self.f, &mut self.a0);
@@ -34,7 +34,7 @@ impl Integrator {
     }
 
     pub(super) fn rk4(&mut self, m: &Model, s: &mut State, h: f64) -> StepReport {
-        let t = Instant::now();
+        let t = self.clock.mark();
         self.stage.mass.copy_from_slice(&s.mass);
         self.kx[0].copy_from_slice(&s.v);
         Self::acceleration(m, s, &mut self.f, &mut self.kv[0]);
@@ -68,10 +68,10 @@ impl Integrator {
     }
 }
 
-fn explicit_report(t: Instant) -> StepReport {
+fn explicit_report(t: Mark) -> StepReport {
     StepReport {
         converged: true,
-        solve_seconds: t.elapsed().as_secs_f64(),
+        solve_seconds: t.elapsed(),
         ..Default::default()
     }
 }

@@ -109,7 +109,7 @@ impl Integrator {
         self.v0.copy_from_slice(&s.v);
         self.bdf2_ratio = None;
         let gamma = h;
-        let t = Instant::now();
+        let t = self.clock.mark();
         assemble_on(
             m.effects,
             s,
@@ -126,8 +126,8 @@ impl Integrator {
         for i in 0..s.len() {
             self.b[i] = (self.f[i] + self.dfdx_w[i] * gamma) * gamma;
         }
-        let t_solve = Instant::now();
-        report.assemble_seconds += (t_solve - t).as_secs_f64();
+        let t_solve = self.clock.mark();
+        report.assemble_seconds += t.until(t_solve);
         // The warm start: after two steps of this h in a row, the last dv extrapolated
         // (see [`WARM_EXTRAPOLATION`]); else the last dv as it is.
         let extrapolate = self.linear_run >= 2 && self.linear_h == h;
@@ -145,7 +145,7 @@ impl Integrator {
             self.linear_run = 1;
             self.linear_h = h;
         }
-        report.solve_seconds += t_solve.elapsed().as_secs_f64();
+        report.solve_seconds += t_solve.elapsed();
         absorb_solve(&mut report, &stats);
         report.newton_iterations = 1;
         // f is f(x0, v0): the acceleration at the start, for the estimate.

@@ -36,11 +36,10 @@
 //! before it shows (rk4 on the study's spring chain at 1e-2, docs/accuracy/update.md); the
 //! embedded companion, which diverges from rk4 near the limit, does not let it.
 
-use std::time::Instant;
-
 use serde::{Deserialize, Serialize};
 
 use super::assemble::{assemble_on, dfdx_product};
+use super::clock::{Clock, Mark};
 use super::constraints::Constraints;
 use super::effects::{EffectSet, Projection, Reuse};
 use super::matrix::{BlockMatrix, Sym3};
@@ -306,6 +305,8 @@ pub struct Integrator {
     /// (true: where `rosenbrock::projects_stages` also says so) or always from zero: off only
     /// in the core's tests, which compare the two.
     pub(crate) project_stages: bool,
+    /// The stopwatch of the report's assembly and solve seconds (clock.rs).
+    pub clock: Clock,
 }
 
 impl Integrator {
@@ -357,6 +358,7 @@ impl Integrator {
             linear_run: 0,
             linear_h: 0.0,
             project_stages: true,
+            clock: Clock::ON,
         })
     }
 

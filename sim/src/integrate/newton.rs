@@ -124,7 +124,7 @@ impl Integrator {
         // -g (see DAMPING_GROWTH). 0 until a line search has to cut.
         let mut damping = 0.0;
         loop {
-            let t = Instant::now();
+            let t = self.clock.mark();
             assemble_on(
                 m.effects,
                 s,
@@ -146,7 +146,7 @@ impl Integrator {
             for i in 0..s.len() {
                 self.b[i] = self.f[i] * gamma - (s.v[i] - self.v_hat[i]) * s.mass[i];
             }
-            report.assemble_seconds += t.elapsed().as_secs_f64();
+            report.assemble_seconds += t.elapsed();
             let g = m.constraints.filtered_norm(&self.b);
             if !g.is_finite() || !e.is_finite() {
                 break;
@@ -175,11 +175,11 @@ impl Integrator {
                 }
             }
             solver.set_tolerance(forcing);
-            let t_solve = Instant::now();
+            let t_solve = self.clock.mark();
             self.delta.fill(Vec3::zeros());
             let stats = solver.solve(matrix, &self.b, m.constraints, &mut self.delta);
             solver.set_tolerance(base_tolerance);
-            report.solve_seconds += t_solve.elapsed().as_secs_f64();
+            report.solve_seconds += t_solve.elapsed();
             report.iterations += stats.iterations;
             report.setup_seconds += stats.setup_seconds;
             report.newton_iterations += 1;
@@ -447,7 +447,7 @@ impl Integrator {
             s.v[i] = self.v0[i] + self.dv[i] + self.delta[i];
             s.x[i] = self.x_hat[i] + s.v[i] * gamma;
         }
-        let t = Instant::now();
+        let t = self.clock.mark();
         assemble_on(
             m.effects,
             s,
@@ -464,14 +464,14 @@ impl Integrator {
         for i in 0..s.len() {
             self.b[i] = self.f[i] * gamma - (s.v[i] - self.v_hat[i]) * s.mass[i];
         }
-        report.assemble_seconds += t.elapsed().as_secs_f64();
+        report.assemble_seconds += t.elapsed();
         let base_tolerance = solver.tolerance();
         solver.set_tolerance(forcing);
-        let t_solve = Instant::now();
+        let t_solve = self.clock.mark();
         self.correction.fill(Vec3::zeros());
         let stats = solver.solve(matrix, &self.b, m.constraints, &mut self.correction);
         solver.set_tolerance(base_tolerance);
-        report.solve_seconds += t_solve.elapsed().as_secs_f64();
+        report.solve_seconds += t_solve.elapsed();
         report.iterations += stats.iterations;
         report.setup_seconds += stats.setup_seconds;
         report.newton_iterations += 1;

@@ -285,7 +285,7 @@ impl Integrator {
         // Two clock reads a stage: the end of a stage's solve is the start of the next
         // stage's assembly (a tiny system's step is a few hundred ns, and a clock read is
         // tens of ns).
-        let mut clock = Instant::now();
+        let mut clock = self.clock.mark();
         assemble_on(
             m.effects,
             s,
@@ -349,8 +349,8 @@ impl Integrator {
                     }
                 }
             }
-            let clock_solve = Instant::now();
-            report.assemble_seconds += (clock_solve - clock).as_secs_f64();
+            let clock_solve = self.clock.mark();
+            report.assemble_seconds += clock.until(clock_solve);
             // The first stage, and every stage not projected (Cholesky, or a solve that
             // ignores its guess: `projects_stages`), from zero (a warm start from
             // the same stage of the previous step saved no iteration on cloth-100: 2.06
@@ -396,8 +396,8 @@ impl Integrator {
                     gram[l][i] = *g;
                 }
             }
-            clock = Instant::now();
-            report.solve_seconds += (clock - clock_solve).as_secs_f64();
+            clock = self.clock.mark();
+            report.solve_seconds += clock_solve.until(clock);
             absorb_solve(&mut report, &stats);
             report.newton_iterations += 1;
             // ux_i = g (rx + uv_i); rx is v0 on the first stage.

@@ -6,6 +6,7 @@
 //! each step refills the values in place through a precomputed block -> value map and refactors.
 
 use super::SolveStats;
+use crate::clock::Clock;
 use crate::constraints::Constraints;
 use crate::matrix::BlockMatrix;
 use crate::sizes::check_allocation;
@@ -36,6 +37,8 @@ pub struct Cholesky {
     factored: bool,
     /// Numeric factorisations so far.
     pub setups: u64,
+    /// The stopwatch of a factorisation's seconds (clock.rs).
+    pub clock: Clock,
 }
 
 const NONE: u32 = u32::MAX;
@@ -126,6 +129,7 @@ impl Cholesky {
             residual_scratch: try_zeros(a.dim(), &what("residual"))?,
             factored: false,
             setups: 0,
+            clock: Clock::ON,
         })
     }
 
@@ -182,8 +186,10 @@ impl Cholesky {
         x: &mut [Vec3],
         setup: bool,
     ) -> SolveStats {
-        let t = std::time::Instant::now();
-        let factor = if setup || !self.factored {
+        // The clock only around a factorisation (a solve that reuses one reads none).
+        let refactor = setup || !self.factored;
+        let t = if refactor { self.clock } else { Clock::OFF }.mark();
+        let factor = if refactor {
             self.factored = false;
             self.setups += 1;
             self.fill_values(a, c);
@@ -214,12 +220,12 @@ impl Cholesky {
                     residual: f64::INFINITY,
                     converged: false,
                     at_rounding_floor: false,
-                    setup_seconds: t.elapsed().as_secs_f64(),
+                    setup_seconds: t.elapsed(),
                     negative_curvature: false,
                 }
             }
         };
-        let setup_seconds = t.elapsed().as_secs_f64();
+        let setup_seconds = t.elapsed();
         for (i, bi) in b.iter().enumerate() {
             let v = c.filter_of(i).map_or(*bi, |s| s * bi);
             self.rhs[3 * i..3 * i + 3].copy_from_slice(v.as_slice());

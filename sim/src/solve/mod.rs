@@ -9,6 +9,7 @@ pub mod helper;
 pub mod multigrid;
 pub mod pcg;
 
+use super::clock::Clock;
 use super::constraints::Constraints;
 use super::matrix::BlockMatrix;
 use super::Vec3;
@@ -114,6 +115,14 @@ impl LinearSolver {
         match self {
             LinearSolver::Pcg(p) => Some(p.curvature_direction()),
             LinearSolver::Cholesky(_) => None,
+        }
+    }
+
+    /// Sets the stopwatch of the setups' seconds (clock.rs).
+    pub fn set_clock(&mut self, clock: Clock) {
+        match self {
+            LinearSolver::Pcg(p) => p.clock = clock,
+            LinearSolver::Cholesky(ch) => ch.clock = clock,
         }
     }
 

@@ -13,6 +13,7 @@ use std::sync::Mutex;
 use super::helper::Helper;
 use super::multigrid::Multigrid;
 use super::SolveStats;
+use crate::clock::Clock;
 use crate::constraints::Constraints;
 use crate::matrix::BlockMatrix;
 use crate::state::{dot, try_filled, try_zeros};
@@ -36,6 +37,8 @@ pub struct Pcg {
     multigrid: Option<Box<Multigrid>>,
     /// Preconditioner setups so far (a solve with `setup` set is one).
     pub setups: u64,
+    /// The stopwatch of a setup's seconds (clock.rs).
+    pub clock: Clock,
     /// With `solver.threads = 2`: the thread that computes the second half of each A p.
     helper: Option<Helper>,
     inv_diag: Vec<Mat3>,
@@ -69,6 +72,7 @@ impl Pcg {
             preconditioner: pc,
             multigrid: None,
             setups: 0,
+            clock: Clock::ON,
             helper: None,
             inv_diag: try_filled(
                 n,
@@ -263,9 +267,9 @@ impl Pcg {
             if let Some(mg) = self.multigrid.as_mut() {
                 mg.prepare(self.tolerance, self.max_iterations);
             }
-            let t = std::time::Instant::now();
+            let t = self.clock.mark();
             self.build_preconditioner(a, c);
-            t.elapsed().as_secs_f64()
+            t.elapsed()
         } else {
             0.0
         };
@@ -304,9 +308,9 @@ impl Pcg {
             _ => return first,
         }
         self.max_iterations = cap - first.iterations;
-        let t = std::time::Instant::now();
+        let t = self.clock.mark();
         self.build_preconditioner(a, c);
-        let refresh_seconds = t.elapsed().as_secs_f64();
+        let refresh_seconds = t.elapsed();
         let mut second = self.solve_from_inner(a, b, c, x, None);
         self.max_iterations = cap;
         if let Some(mg) = self.multigrid.as_mut() {
