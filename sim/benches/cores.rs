@@ -8,7 +8,9 @@
 //!   cloth-100 CG iteration at 10k particles (27 MB) and at 100k (268 MB): how much more
 //!   bandwidth two cores get than one;
 //! - a dependent-multiply loop on one thread and on two at once: whether the two cores
-//!   compute independently.
+//!   compute independently;
+//! - a clock read (`Instant::now` and a difference): what the step's stopwatch costs
+//!   (sim/src/clock.rs).
 //!
 //! Both threads are started once and meet at a barrier per round, so no thread start is
 //! timed. cargo bench -p keel-sim --bench cores
@@ -159,6 +161,28 @@ fn main() {
             each[1]
         );
     }
+    // What a step's stopwatch costs a read (sim/src/clock.rs): Instant::now and the
+    // difference from the last read, median of five rounds.
+    let mut clock: Vec<f64> = (0..5)
+        .map(|_| {
+            let n = 2_000_000u32;
+            let t = Instant::now();
+            let mut last = Instant::now();
+            let mut total = std::time::Duration::ZERO;
+            for _ in 0..n {
+                let now = Instant::now();
+                total += now - last;
+                last = now;
+            }
+            black_box(total);
+            t.elapsed().as_secs_f64() * 1e9 / f64::from(n)
+        })
+        .collect();
+    clock.sort_by(f64::total_cmp);
+    println!(
+        "a clock read (Instant::now and a difference): median {:.1} ns (min {:.1}, max {:.1})",
+        clock[2], clock[0], clock[4]
+    );
     let (one, two) = compute(300_000_000);
     println!(
         "dependent multiply-adds: {one:.3} s on one thread, {two:.3} s each on two at once (ratio {:.2})",

@@ -287,8 +287,9 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
          - Energy error: `|E(T) - E_ref(T)|` over max(|E(0)|, |E_ref|, kinetic energy of the reference), \
          E being Keel's kinetic plus potential energy.\n\
          - Cost: time of the stepping loop on one thread (monotonic clock; {}), per simulated \
-         second. Keel's excludes building the Simulation; diffsol's includes building its \
-         problem and solver.\n\
+         second. Keel's excludes building the Simulation, and its steps run without their \
+         stopwatch (`Simulation::set_timing(false)`: no clock read inside a step); diffsol's \
+         includes building its problem and solver.\n\
          - h sweep: h = T/n for n = powers of 2; solver and Newton tolerance {:.0e}. \
          Tolerance sweep: the implicit methods at one frame-sized h, with `solver.tolerance` and \
          `integrator.newton_tolerance` both set to the tolerance. Adaptive sweep: every method \
