@@ -1,6 +1,6 @@
 //! The step's own stopwatch: the assembly, solve and setup seconds of a
-//! [`StepReport`](crate::StepReport), which the server sends in its `stats` and the benches break a step
-//! down by.
+//! [`StepReport`](crate::StepReport), which the server sends in its `stats` and the benches
+//! break a step down by.
 //!
 //! Why it can be switched off: a clock read costs tens of nanoseconds (38 ns for
 //! `Instant::now` and a difference on this machine, docs/performance.md "the step's

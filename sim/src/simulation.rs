@@ -725,7 +725,8 @@ impl Simulation {
 
     /// Whether a step times its parts: the report's `assemble_seconds`, `solve_seconds` and
     /// `setup_seconds` (on by default). Off, they are 0 and a step reads no clock, which
-    /// saves a third of a one-particle rodas4 step (clock.rs); the results are the same.
+    /// saves about a third of a one-particle rodas4 step (clock.rs); the results are the
+    /// same, bit for bit.
     pub fn set_timing(&mut self, on: bool) {
         let clock = Clock::new(on);
         self.integrator.clock = clock;

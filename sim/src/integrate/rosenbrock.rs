@@ -282,9 +282,9 @@ impl Integrator {
         self.x0.copy_from_slice(&s.x);
         self.v0.copy_from_slice(&s.v);
         self.stage.mass.copy_from_slice(&s.mass);
-        // Two clock reads a stage: the end of a stage's solve is the start of the next
-        // stage's assembly (a tiny system's step is a few hundred ns, and a clock read is
-        // tens of ns).
+        // Two clock reads a stage, while the step's stopwatch runs (clock.rs): the end of a
+        // stage's solve is the start of the next stage's assembly (a tiny system's step is
+        // about a microsecond, and a clock read is tens of ns).
         let mut clock = self.clock.mark();
         assemble_on(
             m.effects,
