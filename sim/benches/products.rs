@@ -147,15 +147,30 @@ fn spring_mul_f32(s: &Springs<f32>, x: &[Vec3], y: &mut [Vec3]) {
     spring_mul(s, f64::from, x, y);
 }
 
+/// That `s` holds what [`spring_mul_avx2`]'s unchecked accesses rely on.
+#[cfg(target_arch = "x86_64")]
+fn check_springs<T>(s: &Springs<T>) {
+    let n = s.diag.len();
+    assert!(s.axis.len() == s.ends.len() && s.row_end.len() == n);
+    assert!(s
+        .ends
+        .iter()
+        .all(|&[i, j]| (i as usize) < n && (j as usize) < n));
+    assert!(s.row_end.windows(2).all(|w| w[0] <= w[1]));
+    assert!(s.row_end.last().is_none_or(|&e| e as usize == s.ends.len()));
+}
+
 /// The f64 spring-wise product with AVX2 and FMA, on vectors of four lanes a particle
-/// (x, y, z, 0): one aligned register a particle's x or y. With 3-value vectors and 4-lane
+/// (x, y, z, 0): one 4-lane register (unaligned loads and stores) a particle's x or y. With 3-value vectors and 4-lane
 /// accesses the same loop was no faster than the scalar one (27.6 against 29.3 us at
 /// 32 x 32, 271 against 231 us at 100 x 100, tried): a 4-lane store to y_j covers y_j+1's
 /// first value, and a later load of y_j+1 cannot take its value from that store.
 /// `wide` holds per spring (u_x, u_y, u_z, a), `s.axis[k][4]` its b.
 ///
 /// # Safety
-/// The CPU has AVX2 and FMA.
+/// The CPU has AVX2 and FMA, and `s` is as [`springs_of`] builds it: every spring's ends
+/// below the particle count, `row_end` ascending up to the spring count, one axis a
+/// spring (the accesses are unchecked; [`check_springs`] checks this once).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline(never)]
@@ -275,6 +290,7 @@ fn main() {
         // Per spring its ends and axis values, and x_i, x_j, y_i, y_j (from cache at best,
         // counted once per particle below); per particle D' (48 bytes), x and y.
         let spring_bytes = |value: usize| springs * (8 + 5 * value) + n * (48 + 2 * v);
+        #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))]
         let mut rows: Vec<(&str, usize, Product)> = vec![
             (
                 "block rows (today)",
@@ -299,7 +315,8 @@ fn main() {
             let wide: Vec<[f64; 4]> = s64.axis.iter().map(|a| [a[0], a[1], a[2], a[3]]).collect();
             let x4: Vec<[f64; 4]> = x.iter().map(|v| [v.x, v.y, v.z, 0.0]).collect();
             let mut y4 = vec![[0.0; 4]; n];
-            // SAFETY: AVX2 and FMA are present.
+            check_springs(&s64);
+            // SAFETY: AVX2 and FMA are present, and `check_springs` passed.
             unsafe { spring_mul_avx2(&s64, &wide, &x4, &mut y4) };
             let y3: Vec<Vec3> = y4.iter().map(|v| Vec3::new(v[0], v[1], v[2])).collect();
             let e = max_rel_diff(&want, &y3);

@@ -5,11 +5,13 @@
 //! Why it can be switched off: a clock read costs tens of nanoseconds (38 ns for
 //! `Instant::now` and a difference on this machine, docs/performance.md "the step's
 //! stopwatch"), and a step reads it at every boundary between assembly and solve, and
-//! around each preconditioner setup: 14 times in a one-particle rodas4 step, a third of
+//! around each preconditioner setup: 15 times in a one-particle rodas4 step, a third of
 //! that step's time. A caller that does not read the breakdown (the accuracy study) turns it
 //! off with [`crate::Simulation::set_timing`]; the times are then 0. It is on by default,
-//! so a step reports its breakdown unless asked not to. Off, a step reads no clock at all;
-//! its results are the same either way (the clock is only read, never branched on).
+//! so a step reports its breakdown unless asked not to. Off, a step reads no clock on the
+//! caller's thread (the helper thread of `solver.threads = 2` still bounds its spin-wait by
+//! the clock, solve/helper.rs); its results are the same either way (the clock is only
+//! read, never branched on).
 
 use std::time::Instant;
 

@@ -1045,5 +1045,46 @@ mod tests {
                 }
             }
         }
+        // The direct solver a failing PCG step is retried with, built on that first need
+        // (`attempt`), gets the setting too: PCG capped at one iteration cannot meet 1e-12
+        // once the cloth moves, nor can Newton on it in three iterations, so steps go down
+        // the guard's ladder to the rung with the direct solver.
+        let run = |timing: bool| {
+            let sets: Vec<String> = [
+                "cloth.nx=8",
+                "cloth.ny=8",
+                "solver.preconditioner=block-jacobi",
+                "solver.max_iterations=1",
+                "solver.tolerance=1e-12",
+                "integrator.newton_max_iterations=3",
+                "integrator.dt=0.002",
+            ]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+            let mut sim =
+                Simulation::new(Scene::default_scene().with_overrides(&sets).unwrap()).unwrap();
+            sim.set_timing(timing);
+            let (mut seconds, mut setup, mut retries) = (0.0, 0.0, 0);
+            for k in 0..10 {
+                let r = sim.step();
+                assert!(r.converged, "step {k}: {r:?}");
+                seconds += r.assemble_seconds + r.solve_seconds;
+                setup += r.setup_seconds;
+                retries += r.retries;
+            }
+            assert!(retries > 0 && sim.fallback.is_some(), "no direct retry");
+            (seconds, setup)
+        };
+        let (on, off) = (run(true), run(false));
+        assert_eq!(
+            off,
+            (0.0, 0.0),
+            "the direct retry's times without the clock"
+        );
+        assert!(
+            on.0 > 0.0 && on.1 > 0.0,
+            "the direct retry's times with it: {on:?}"
+        );
     }
 }
