@@ -51,6 +51,11 @@ pub struct SimulateArgs {
     /// steps, --duration ends exactly at T.
     #[arg(long)]
     pub adaptive: bool,
+    /// The steps do not time their parts (`Simulation::set_timing(false)`): the records'
+    /// assemble_ms, solve_ms and setup_ms are 0, and no clock is read inside a step, which
+    /// makes a one-particle step about a third faster. The states are the same.
+    #[arg(long)]
+    pub no_timing: bool,
     /// Override a scene value by its dotted path, e.g. effects.penalty.k=1e9 (repeatable).
     #[arg(long = "set", value_name = "PATH=VALUE")]
     pub sets: Vec<String>,
@@ -88,6 +93,7 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), String> {
     )?;
     let adaptive = scene.spec.integrator.adaptive;
     let mut sim = Simulation::new(scene).map_err(|e| e.to_string())?;
+    sim.set_timing(!args.no_timing);
     let duration = match args.duration {
         Some(t) if !(t >= 0.0 && t.is_finite()) => {
             return Err(format!("--duration must be a finite number >= 0, got {t}"))

@@ -1,4 +1,5 @@
-//! `keel-server simulate`, the real binary: a run that stalls ends with an error.
+//! `keel-server simulate`, the real binary: a run that stalls ends with an error; a run
+//! without the steps' stopwatch writes the same states with no times.
 
 use std::process::{Command, Output};
 
@@ -55,4 +56,45 @@ fn a_stalled_headless_run_exits_non_zero_naming_the_step_the_time_and_the_check(
     let ok = simulate_decay_explicit("0.05");
     assert!(ok.status.success(), "{}", stderr(&ok));
     assert_eq!(String::from_utf8(ok.stdout).unwrap().lines().count(), 51);
+}
+
+/// `--no-timing`: the same states as a timed run, bit for bit (the JSON numbers print every
+/// f64 exactly), and every step's assemble_ms, solve_ms and setup_ms 0; timed, some are not.
+#[test]
+fn a_run_without_the_steps_stopwatch_writes_the_same_states_and_no_times() {
+    let run = |timing: bool| {
+        let mut c = Command::new(server_bin());
+        c.args(["simulate", "--scene"])
+            .arg(scene("particle-on-line.toml"))
+            .args(["--integrator", "rodas4", "--steps", "20"]);
+        if !timing {
+            c.arg("--no-timing");
+        }
+        let out = c.output().expect("running keel-server simulate");
+        assert!(out.status.success(), "{}", stderr(&out));
+        String::from_utf8(out.stdout)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).expect("a JSON line"))
+            .collect::<Vec<_>>()
+    };
+    let (timed, untimed) = (run(true), run(false));
+    assert_eq!(timed.len(), 21);
+    assert_eq!(untimed.len(), 21);
+    let times = |r: &serde_json::Value| -> Vec<f64> {
+        ["assemble_ms", "solve_ms", "setup_ms"]
+            .iter()
+            .map(|k| r["solver"][k].as_f64().expect("a time"))
+            .collect()
+    };
+    for (k, (a, b)) in timed.iter().zip(&untimed).enumerate() {
+        for key in ["positions", "velocities", "energy", "error_estimate"] {
+            assert_eq!(a[key], b[key], "record {k}, {key}");
+        }
+        assert!(times(b).iter().all(|&t| t == 0.0), "record {k}: {b}");
+    }
+    assert!(
+        timed[1..].iter().any(|r| times(r).iter().any(|&t| t > 0.0)),
+        "no time in the timed run"
+    );
 }
