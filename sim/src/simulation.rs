@@ -991,6 +991,20 @@ mod tests {
         }
     }
 
+    /// The default scene's cloth at 8 x 8 and h = 0.002 s with these overrides, its
+    /// stopwatch on or off.
+    fn cloth_8x8(sets: &[&str], timing: bool) -> Simulation {
+        let sets: Vec<String> = ["cloth.nx=8", "cloth.ny=8", "integrator.dt=0.002"]
+            .iter()
+            .chain(sets)
+            .map(|s| s.to_string())
+            .collect();
+        let mut sim =
+            Simulation::new(Scene::default_scene().with_overrides(&sets).unwrap()).unwrap();
+        sim.set_timing(timing);
+        sim
+    }
+
     /// A step without its stopwatch (`set_timing(false)`) takes the same steps, bit for bit,
     /// and reports 0 seconds; with it, the seconds of its parts (the cloth at 8 x 8, five
     /// steps of each kind of step, on PCG with multigrid and on Cholesky).
@@ -999,20 +1013,14 @@ mod tests {
         for solver in ["pcg", "cholesky"] {
             for method in ["implicit-euler", "implicit-newton", "rodas4", "rk4"] {
                 let run = |timing: bool| {
-                    let sets: Vec<String> = [
-                        "cloth.nx=8",
-                        "cloth.ny=8",
-                        "solver.preconditioner=multigrid",
-                        &format!("solver.kind={solver}"),
-                        &format!("integrator.method={method}"),
-                        "integrator.dt=0.002",
-                    ]
-                    .iter()
-                    .map(|s| s.to_string())
-                    .collect();
-                    let scene = Scene::default_scene().with_overrides(&sets).unwrap();
-                    let mut sim = Simulation::new(scene).unwrap();
-                    sim.set_timing(timing);
+                    let mut sim = cloth_8x8(
+                        &[
+                            "solver.preconditioner=multigrid",
+                            &format!("solver.kind={solver}"),
+                            &format!("integrator.method={method}"),
+                        ],
+                        timing,
+                    );
                     assert_eq!(sim.timing(), timing);
                     let (mut seconds, mut setup, mut iterations) = (0.0, 0.0, 0);
                     for k in 0..5 {
@@ -1050,21 +1058,15 @@ mod tests {
         // once the cloth moves, nor can Newton on it in three iterations, so steps go down
         // the guard's ladder to the rung with the direct solver.
         let run = |timing: bool| {
-            let sets: Vec<String> = [
-                "cloth.nx=8",
-                "cloth.ny=8",
-                "solver.preconditioner=block-jacobi",
-                "solver.max_iterations=1",
-                "solver.tolerance=1e-12",
-                "integrator.newton_max_iterations=3",
-                "integrator.dt=0.002",
-            ]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-            let mut sim =
-                Simulation::new(Scene::default_scene().with_overrides(&sets).unwrap()).unwrap();
-            sim.set_timing(timing);
+            let mut sim = cloth_8x8(
+                &[
+                    "solver.preconditioner=block-jacobi",
+                    "solver.max_iterations=1",
+                    "solver.tolerance=1e-12",
+                    "integrator.newton_max_iterations=3",
+                ],
+                timing,
+            );
             let (mut seconds, mut setup, mut retries) = (0.0, 0.0, 0);
             for k in 0..10 {
                 let r = sim.step();
