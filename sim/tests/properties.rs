@@ -250,7 +250,9 @@ proptest! {
             Ok(mut sim) => {
                 let limit = sim.explicit_step_limit().unwrap();
                 prop_assert!(c.h <= limit, "h = {} above the limit {} yet built", c.h, limit);
-                run(&c, &mut sim)?;
+                // Within its stable step, an explicit method's steps are all taken.
+                let accepted = run(&c, &mut sim)?;
+                prop_assert_eq!(accepted, STEPS, "h = {} within the limit {}", c.h, limit);
             }
         }
     }

@@ -77,6 +77,13 @@ struct Harness {
     unforced: bool,
     /// Largest kinetic energy seen plus |initial energy|: the scale of energy errors.
     energy_scale: f64,
+    /// The case expects refused steps (an explicit integrator past its stable step): else
+    /// `done` fails on any.
+    refusals_allowed: bool,
+    /// The case expects accepted steps reported unconverged (a starved solver): else every
+    /// such step must be a speed clamp (the guard's clamp of a step still too fast after its
+    /// retries, which leaves the state off the step's system), and `done` counts them.
+    unconverged_allowed: bool,
     row: Row,
 }
 
@@ -110,6 +117,8 @@ impl Harness {
             direct: None,
             unforced: false,
             energy_scale,
+            refusals_allowed: false,
+            unconverged_allowed: false,
             row: Row {
                 case: name.to_string(),
                 residual_ratio: 0.0,
@@ -164,7 +173,15 @@ impl Harness {
             "{at}: a hard constraint is off by {off:e}"
         );
         self.energy_scale = self.energy_scale.max(s.kinetic_energy() + e_before.abs());
-        if self.unforced && r.converged && !r.rejected {
+        if !r.converged && !r.rejected && !self.unconverged_allowed {
+            assert!(
+                r.speed_clamps > 0,
+                "{at}: accepted unconverged, and not by a speed clamp {r:?}"
+            );
+        }
+        // Every accepted step, converged or not (a speed clamp only takes energy out; a
+        // starved solve is held to the same bound).
+        if self.unforced && !r.rejected {
             let rise = r.energy - e_before;
             let allowed = self.energy_allowance();
             assert!(
@@ -204,6 +221,28 @@ impl Harness {
         r
     }
 
+    /// The method of the last attempt of a step retried `retries` times, if it was a full
+    /// step: the rungs of `Simulation::retry_ladder`, in its order: Newton first for the
+    /// linearised methods, then the same method on the direct solver (with PCG), then
+    /// substeps (None: their intermediate states are not seen here).
+    fn full_step_retry(&self, retries: u32) -> Option<IntegratorKind> {
+        let kind = self.sim.integrator();
+        let linearised = matches!(
+            kind,
+            IntegratorKind::ImplicitEuler | IntegratorKind::Ros34pw2 | IntegratorKind::Rodas4
+        );
+        if kind.is_explicit() {
+            return None;
+        }
+        let pcg = self.sim.scene().spec.solver.kind == keel_sim::scene::SolverKind::Pcg;
+        let full_rungs = linearised as u32 + pcg as u32;
+        (retries <= full_rungs).then_some(if linearised {
+            IntegratorKind::ImplicitNewton
+        } else {
+            kind
+        })
+    }
+
     /// The energy rise a step may show: what a solve to the tolerance can put in (the
     /// velocity error is at most tol relative, so the kinetic energy error at most about
     /// 2 tol of the energy scale), with a factor 10 of headroom, plus rounding.
@@ -236,13 +275,12 @@ impl Harness {
     /// relative to its tolerance; None where it cannot be rebuilt from outside (the last
     /// attempt was a substep retry, or an explicit integrator: no solve).
     fn independent_residual(&mut self, before: &State, h: f64, r: &StepReport) -> Option<f64> {
-        // A retried step was taken by another method (Newton for implicit-euler), the direct
-        // solver or substeps: only a first attempt is rebuilt here.
-        let last_was_full_step = r.retries == 0;
-        if !last_was_full_step {
-            return None;
-        }
-        let kind = self.sim.integrator();
+        // A retried step was last taken by the guard's retry ladder: a full step of Newton
+        // (its first rungs) is rebuilt here, substeps are not.
+        let kind = match r.retries {
+            0 => self.sim.integrator(),
+            k => self.full_step_retry(k)?,
+        };
         let spec = self.sim.scene().spec.clone();
         let after = self.sim.state().clone();
         let n = before.len();
@@ -318,7 +356,7 @@ impl Harness {
                 self.row.floor += 1;
                 self.row.best_ratio = self.row.best_ratio.max(rel / tol);
                 self.row.direct_best = best;
-                Some(if rel <= 10.0 * best { 1.0 } else { rel / tol })
+                Some(if rel <= 2.0 * best { 1.0 } else { rel / tol })
             }
             IntegratorKind::ImplicitNewton | IntegratorKind::Bdf2 => {
                 // Newton minimises E(v); its decrement lambda^2 = g^T A^-1 g (A the projected
@@ -401,11 +439,48 @@ impl Harness {
     }
 
     fn done(mut self, asserts: &str) -> Row {
-        self.row.asserts = asserts.to_string();
+        assert!(
+            self.refusals_allowed || self.row.rejected == 0,
+            "{}: {} of {} steps refused",
+            self.name,
+            self.row.rejected,
+            self.row.steps
+        );
+        let mut asserts = asserts.to_string();
+        if asserts.contains("converged honestly") {
+            if rebuilds_first_attempts(self.sim.integrator()) {
+                assert!(
+                    self.row.checked > 0,
+                    "{}: claims converged honestly, but no step's solve was rebuilt",
+                    self.name
+                );
+            } else {
+                // A Rosenbrock step's stage vectors are not observable from outside, so only
+                // its retries (Newton, full steps) are rebuilt: the claim says so.
+                asserts = asserts.replace(
+                    "converged honestly",
+                    "converged (a Rosenbrock step's stages as reported; its Newton retries rebuilt)",
+                );
+            }
+        }
+        if !self.unconverged_allowed && self.row.unconverged > 0 {
+            asserts += "; each unconverged step a speed clamp";
+        }
+        self.row.asserts = asserts;
         self.row.result = "pass".into();
         DONE.with(|d| d.borrow_mut().push(self.row.clone()));
         self.row
     }
+}
+
+/// Whether [`Harness::independent_residual`] rebuilds a first attempt of this method: the
+/// linearised implicit Euler (its one solve) and the Newton methods (their decrement); not a
+/// Rosenbrock method's stages, nor an explicit method (no solve).
+fn rebuilds_first_attempts(kind: IntegratorKind) -> bool {
+    matches!(
+        kind,
+        IntegratorKind::ImplicitEuler | IntegratorKind::ImplicitNewton | IntegratorKind::Bdf2
+    )
 }
 
 /// The implicit integrators: most cases run under all five.
@@ -474,6 +549,8 @@ fn explicit_speed_limit(m: &str) -> Row {
         "spring-chain",
         &refs,
     );
+    // Past its stable step every step is flagged, and the guards refuse most of them.
+    h.refusals_allowed = true;
     let limit = h.sim.explicit_step_limit().unwrap();
     // 2 / sqrt(k (1/m_i + 1/m_j)) = 4.5e-5 s for symplectic Euler; explicit Euler is stable
     // at no h on an undamped spring (its limit is 0).
@@ -487,6 +564,13 @@ fn explicit_speed_limit(m: &str) -> Row {
             h.sim.set_dt(1e-12).is_ok(),
             "{m}: warned, not refused, without the flag"
         );
+        let mut tiny = refuse.clone();
+        tiny.push("integrator.dt=1e-12");
+        let err = common::scene("spring-chain", &tiny)
+            .build()
+            .err()
+            .unwrap_or_else(|| panic!("{m}: h = 1e-12 with limit 0 must be refused"));
+        assert_eq!(err.field, "integrator.dt", "{err}");
         return h.done("limit 0 (undamped): refused at any h with refuse_unstable_explicit; else every step flagged, finite, pin to 1e-9");
     }
     h.set_dt(limit * 0.5);
@@ -772,6 +856,7 @@ fn starved(variant: &str) -> Row {
         &["cloth.nx=8", "cloth.ny=8", "solver.tolerance=1e-8", &c, &r],
     );
     h.unforced = true;
+    h.unconverged_allowed = !retry;
     let mut unconverged = 0;
     for _ in 0..30 {
         unconverged += !h.step().converged as usize;
@@ -804,6 +889,7 @@ fn newton_starved(m: &str) -> Row {
         ],
     );
     h.unforced = true;
+    h.unconverged_allowed = true;
     let unconverged = (0..30).filter(|_| !h.step().converged).count();
     assert!(unconverged > 20, "{}: says it did not converge", h.name);
     // Newton cannot converge at one iteration: going on means accepted steps.
@@ -857,6 +943,8 @@ fn sweep(m: &str, exponents: &[i32], label: &str) -> Row {
                 let refs: Vec<&str> = sets.iter().map(|s| s.as_str()).collect();
                 let name = format!("{scene} k = {k}, h = {h} ({m})");
                 let mut c = Harness::of(&name, scene, &refs);
+                // The sweep gathers its unconverged steps and fails on them at the end.
+                c.unconverged_allowed = true;
                 let steps = 8;
                 for n in 0..steps {
                     let r = c.step();
