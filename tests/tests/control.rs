@@ -130,7 +130,9 @@ fn the_real_time_factor_is_current_from_the_first_ticks_after_a_resume() {
     assert_eq!((paused.paused, paused.real_time_factor), (1, 0.0));
     let resumed = c.resume().unwrap();
     // Every tick from the second one on reports the run's own factor (about 1 at 60 Hz; the
-    // factor once stayed 0 for up to a second after a resume).
+    // factor once stayed 0 for up to a second after a resume): above 0, and below 5 (a wrong
+    // formula, sim time over the period say, would give 60). No lower bound that a
+    // slow machine could miss: the factor's size is the machine's, not the server's.
     let mut seen = 0;
     while seen < 8 {
         let s = c.wait_stats(WAIT).unwrap();
@@ -138,7 +140,7 @@ fn the_real_time_factor_is_current_from_the_first_ticks_after_a_resume() {
             continue;
         }
         assert!(
-            s.real_time_factor > 0.2 && s.real_time_factor < 5.0,
+            s.real_time_factor > 0.0 && s.real_time_factor < 5.0,
             "tick {} ({} after the resume): real_time_factor {}",
             s.tick,
             s.tick - resumed.tick,

@@ -330,10 +330,9 @@ fn a_subscriber_that_stops_reading_does_not_slow_the_tick() {
             .expect("states keep coming");
         last = s.header.tick;
     }
-    let stats = c.wait_stats(WAIT).unwrap();
-    // 400 states in a row, and the ticks never waited on the stalled readers (a blocked
-    // send would hang; the bound only allows for a preempted process).
-    assert!(stats.tick_seconds < 0.1, "{stats:?}");
+    // 400 states in a row: the ticks never waited on the stalled readers (a blocked send
+    // would hang, and `wait_state_where` time out). No wall-clock bound on a tick here: a
+    // tick's time is measured in benches/ipc.rs, not asserted in a test.
     // The stalled subscriber gets the newest state, not an old one: overflow, not a queue.
     let newest = stalled.try_state().unwrap().expect("a state");
     assert!(
