@@ -116,10 +116,16 @@ impl Constraints {
         if self.filters.is_empty() {
             return super::state::norm(b);
         }
+        let filtered = || {
+            b.iter()
+                .enumerate()
+                .map(|(i, bi)| self.filter_of(i).map_or(*bi, |s| s * bi))
+        };
         let mut sum = 0.0;
-        for (i, bi) in b.iter().enumerate() {
-            sum += self.filter_of(i).map_or(*bi, |s| s * bi).norm_squared();
+        for v in filtered() {
+            sum += v.norm_squared();
         }
-        sum.sqrt()
+        // Scale-safe where the squares leave f64's range (`norm_of`).
+        super::state::norm_of(sum, filtered)
     }
 }

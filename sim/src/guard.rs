@@ -182,10 +182,13 @@ pub struct Stall {
     pub step: u64,
     /// Simulated time at the start of that step (s).
     pub time: f64,
-    /// The failing check: "non-finite state", "energy rise", "speed" or "unconverged".
+    /// The failing check: "non-finite state", "non-finite energy" (a finite state whose
+    /// energy overflows), "non-finite system" (a step whose linear system f64 cannot hold,
+    /// its norms overflowing), "energy rise", "speed" or "unconverged".
     pub check: &'static str,
-    /// The largest offending value: the number of non-finite components, the energy rise
-    /// above the budget (J), the largest speed (m/s), or the Newton/linear residual.
+    /// The largest offending value: the number of non-finite components, the largest force
+    /// (N) for a non-finite energy or system, the energy rise above the budget (J), the
+    /// largest speed (m/s), or the Newton/linear residual.
     pub value: f64,
     /// The particle with the largest offending value, where the check has one.
     pub particle: Option<usize>,
@@ -201,6 +204,19 @@ impl std::fmt::Display for Stall {
         )?;
         if let Some(i) = self.particle {
             write!(f, " (particle {i})")?;
+        }
+        match self.check {
+            "non-finite system" | "non-finite energy" => write!(
+                f,
+                ": the step's numbers leave f64's range (a force, mass, stiffness or step \
+                 far too large or small; the value is the largest force component, N)"
+            )?,
+            "unconverged" => write!(
+                f,
+                ": no solve or retry got nearer the step's solution than where it started \
+                 (the value is the last relative residual)"
+            )?,
+            _ => {}
         }
         Ok(())
     }

@@ -23,6 +23,13 @@ pub struct StepReport {
     /// A solve stopped short of its tolerance at the rounding floor of A x (then the guards
     /// do not retry: nothing would do better).
     pub at_rounding_floor: bool,
+    /// A solve of the step met a system f64 cannot hold: its right-hand side's norm (or its
+    /// residual's) is not finite, e.g. a force of 1e300 N (whose square overflows). The
+    /// guards judge such a step as non-finite, whatever its state: a solve that gives up
+    /// leaves the velocity unchanged, which accepted as merely unconverged would freeze
+    /// the run (docs/stability.md, bug 8). Not on the wire.
+    #[serde(skip)]
+    pub non_finite_solve: bool,
     pub assemble_seconds: f64,
     pub solve_seconds: f64,
     /// Of solve_seconds, the time spent building preconditioners or numeric factors.
@@ -87,6 +94,7 @@ impl StepReport {
         self.residual = o.residual;
         self.converged &= o.converged;
         self.at_rounding_floor |= o.at_rounding_floor;
+        self.non_finite_solve |= o.non_finite_solve;
         self.energy = o.energy;
         self.error_estimate += o.error_estimate;
         self.error_rejections += o.error_rejections;

@@ -289,6 +289,13 @@ impl Simulation {
             self.integrator.forget();
             self.solver.forget();
         }
+        // Every rung left the step unconverged, and the velocities exactly where the step
+        // started: no solve or retry moved them (a solve that gave up, a Newton whose line
+        // search cut the step to nothing; seen on a particle of 1e-300 kg). Accepted, such a
+        // step would be taken again the same way, and every step after it: the run would
+        // freeze with every step "accepted". So it stalls, with the last relative residual
+        // as the offending value.
+        let frozen = verdict == Verdict::Unconverged && self.state.v == self.last_good.v;
         if verdict == Verdict::TooFast {
             let limit = self.guard.max_speed;
             for v in &mut self.state.v {
@@ -302,8 +309,12 @@ impl Simulation {
             report.converged = false;
             energy = self.energy();
         }
-        if matches!(verdict, Verdict::NonFinite | Verdict::BlowUp) {
-            self.stall = Some(self.describe_stall(verdict, energy));
+        if frozen || matches!(verdict, Verdict::NonFinite | Verdict::BlowUp) {
+            let mut stall = self.describe_stall(verdict, energy);
+            if frozen {
+                (stall.check, stall.value, stall.particle) = ("unconverged", report.residual, None);
+            }
+            self.stall = Some(stall);
             self.state.copy_motion_from(&self.last_good);
             report.rejected = true;
             report.stalled = true;
@@ -361,11 +372,23 @@ impl Simulation {
     /// What refused the step, from the failed state (before the last good one is restored).
     fn describe_stall(&self, verdict: Verdict, energy: f64) -> Stall {
         let s = &self.state;
-        let (check, value, particle) = if verdict == Verdict::NonFinite || !energy.is_finite() {
-            let bad = |p: &Vec3| p.iter().filter(|c| !c.is_finite()).count();
-            let count: usize = s.x.iter().chain(&s.v).map(bad).sum();
+        let bad = |p: &Vec3| p.iter().filter(|c| !c.is_finite()).count();
+        let count: usize = s.x.iter().chain(&s.v).map(bad).sum();
+        let (check, value, particle) = if count > 0 {
             let first = (0..s.len()).find(|&i| bad(&s.x[i]) + bad(&s.v[i]) > 0);
             ("non-finite state", count as f64, first)
+        } else if verdict == Verdict::NonFinite || !energy.is_finite() {
+            // The state is finite: its energy overflowed, or a solve met a system f64 cannot
+            // hold. Either way the largest force says what is out of range.
+            let mut f = vec![Vec3::zeros(); s.len()];
+            self.effects.add_force(s, &mut f);
+            let largest = (0..s.len()).max_by(|&a, &b| f[a].amax().total_cmp(&f[b].amax()));
+            let check = if energy.is_finite() {
+                "non-finite system"
+            } else {
+                "non-finite energy"
+            };
+            (check, largest.map_or(0.0, |i| f[i].amax()), largest)
         } else {
             let fastest = (0..s.len()).max_by(|&a, &b| {
                 let ke = |i: usize| s.mass[i] * s.v[i].norm_squared();
@@ -383,6 +406,11 @@ impl Simulation {
     }
 
     fn judge(&self, kind: IntegratorKind, energy: f64, r: &StepReport) -> Verdict {
+        if r.non_finite_solve {
+            // A system f64 cannot hold: the solve gave up, so the state is finite but did not
+            // move as it should (see `StepReport::non_finite_solve`).
+            return Verdict::NonFinite;
+        }
         let minimising = matches!(kind, IntegratorKind::ImplicitNewton | IntegratorKind::Bdf2);
         let start = StepStart {
             judged: !minimising,

@@ -58,7 +58,28 @@ pub fn dot(a: &[Vec3], b: &[Vec3]) -> f64 {
 }
 
 pub fn norm(a: &[Vec3]) -> f64 {
-    dot(a, a).sqrt()
+    norm_of(dot(a, a), || a.iter().copied())
+}
+
+/// Below this a sum of squares may have lost digits to underflow (subnormal squares).
+const SQUARES_UNDERFLOW: f64 = 1e-290;
+
+/// sqrt(`sum`), `sum` the sum of the squares of `vectors`' components, unless the squares
+/// left f64's range on the way (an underflow to 0 or below the normal range, or an overflow
+/// of finite components): then the norm is taken again scaled by the largest component,
+/// max * ||v / max||, as BLAS's dnrm2 does. The rescan runs only in those cases, so the
+/// norms of ordinary systems are the plain sum's, bit for bit. A non-finite component
+/// gives its inf or NaN as before.
+pub fn norm_of<I: Iterator<Item = Vec3>>(sum: f64, vectors: impl Fn() -> I) -> f64 {
+    if sum.is_finite() && sum >= SQUARES_UNDERFLOW {
+        return sum.sqrt();
+    }
+    let big = vectors().fold(0.0f64, |m, v| m.max(v.amax()));
+    if big == 0.0 || !big.is_finite() {
+        return sum.sqrt();
+    }
+    let scaled: f64 = vectors().map(|v| (v / big).norm_squared()).sum();
+    big * scaled.sqrt()
 }
 
 /// `n` zero vectors, allocated fallibly: an allocation the machine cannot give is an error

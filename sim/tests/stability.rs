@@ -1401,6 +1401,99 @@ fn a_speed_refusal_does_not_freeze_the_simulation() {
     run_case("h x100 and release, scene speed bound", false);
 }
 
+/// Was a core bug (bug 8 of docs/stability.md): a force whose square overflows f64 (1e300
+/// N on the particle-on-line) made every solve give up with dv = 0, and the step was
+/// accepted as merely unconverged: the run froze with every step "accepted" (exit 0 from
+/// `keel-server simulate`). Now such a step is judged non-finite and, after every fallback,
+/// the run stalls, its state as it was, naming the check and the largest force.
+#[test]
+fn a_system_beyond_f64s_range_stalls_instead_of_freezing() {
+    for m in IMPLICIT {
+        let mut sim = common::scene(
+            "particle-on-line",
+            &[
+                &method(m),
+                "effects.constant_forces.0.force=[1e300, 1e300, 0.0]",
+            ],
+        )
+        .build()
+        .unwrap();
+        let start = sim.state().clone();
+        let r = sim.step();
+        assert!(r.rejected && r.stalled, "{m}: {r:?}");
+        assert_eq!(sim.state(), &start, "{m}: the state as it was");
+        assert_eq!(sim.time(), 0.0, "{m}");
+        let stall = sim.stall().unwrap_or_else(|| panic!("{m}: no stall"));
+        assert_eq!(stall.check, "non-finite system", "{m}: {stall}");
+        assert_eq!(
+            (stall.value, stall.particle),
+            (1e300, Some(0)),
+            "{m}: {stall}"
+        );
+    }
+}
+
+/// Was a core bug (bug 8): the particle-on-line at 1e-300 kg (its force gives v ~ 1e302
+/// m/s, whose energy overflows): the first attempt is non-finite, and every retry's Newton
+/// cut its step to nothing, so the last rung left the velocity exactly as it was, and was
+/// accepted as unconverged: a frozen run. A step no rung moved now stalls ("unconverged").
+#[test]
+fn a_step_that_no_retry_moves_stalls_instead_of_freezing() {
+    for m in IMPLICIT {
+        let mut sim = common::scene("particle-on-line", &[&method(m), "particles.0.mass=1e-300"])
+            .build()
+            .unwrap();
+        let r = sim.step();
+        assert!(r.rejected && r.stalled, "{m}: {r:?}");
+        let stall = sim.stall().unwrap_or_else(|| panic!("{m}: no stall"));
+        assert_eq!(stall.check, "unconverged", "{m}: {stall}");
+        assert_eq!(
+            stall.value, 1.0,
+            "{m}: no nearer than where it started: {stall}"
+        );
+        assert_eq!(sim.time(), 0.0, "{m}");
+    }
+}
+
+/// Was a core bug (bug 8): a system whose squares underflow (two particles of 1e-300 kg
+/// joined by a spring of 1e-298 N/m under gravity: b = h m g ~ 1e-301) had a right-hand side
+/// norm of 0, so PCG returned dv = 0 as converged and Newton saw an exact equilibrium: the
+/// particles hung in the air. Now they fall as the same scene at 1 kg and 100 N/m does (the
+/// same k / m), every step accepted and converged, to 1e-9 of its velocities.
+#[test]
+fn particles_of_1e_300_kg_fall_as_particles_of_1_kg() {
+    let text = |mass: f64, k: f64| {
+        format!(
+            "name = \"tiny\"\n[integrator]\ndt = 0.016666666666666666\n\
+             [[particles]]\nposition = [0.0, 0.0, 0.0]\nmass = {mass:e}\n\
+             [[particles]]\nposition = [1.0, 0.0, 0.0]\nmass = {mass:e}\n\
+             [[effects.springs]]\nbetween = [0, 1]\nk = {k:e}\n[effects.gravity]\n"
+        )
+    };
+    for m in IMPLICIT {
+        let run = |mass: f64, k: f64| {
+            let mut sim = load(&text(mass, k), "tiny", &[&method(m)]).build().unwrap();
+            for n in 0..60 {
+                let r = sim.step();
+                assert!(
+                    !r.rejected && r.converged,
+                    "{m}, {mass:e} kg: step {n}: {r:?} {:?}",
+                    sim.stall()
+                );
+            }
+            sim.state().v.clone()
+        };
+        let (tiny, unit) = (run(1e-300, 1e-298), run(1.0, 100.0));
+        for (a, b) in tiny.iter().zip(&unit) {
+            assert!(
+                (a - b).norm() <= 1e-9 * b.norm(),
+                "{m}: {a:?} against {b:?}"
+            );
+        }
+        assert!(unit[0].y < -9.0, "{m}: it falls: {:?}", unit[0]);
+    }
+}
+
 /// Reruns every case (failures caught and reported) and writes the table into the file named
 /// by KEEL_STABILITY_REPORT: between its BEGIN/END markers if it has them, else the whole
 /// file. A generator, not a test: ignored, and a no-op without the variable.

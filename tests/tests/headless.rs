@@ -17,6 +17,38 @@ fn simulate_decay_explicit(dt: &str) -> Output {
         .expect("running keel-server simulate")
 }
 
+/// A force whose square overflows f64: the run once froze, every record a state that did not
+/// move and "accepted", exit 0 (docs/stability.md, bug 8). Now it stalls at step 1 naming
+/// the check and the force, exit 1, and writes no frozen states.
+#[test]
+fn a_run_whose_numbers_leave_f64s_range_stalls_with_a_message_not_a_frozen_success() {
+    let out = Command::new(server_bin())
+        .args(["simulate", "--scene"])
+        .arg(scene("particle-on-line.toml"))
+        .args([
+            "--set",
+            "effects.constant_forces.0.force=[1e300, 1e300, 0.0]",
+        ])
+        .args(["--steps", "20"])
+        .env("RUST_BACKTRACE", "1")
+        .output()
+        .expect("running keel-server simulate");
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    let last = err.lines().last().unwrap_or_default();
+    assert!(
+        last.starts_with("keel-server: step 1 (t = 0 s) cannot be taken after every fallback")
+            && last.contains(
+                "non-finite system check failed, largest offending value 1e300 (particle 0)"
+            ),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    // The initial state and the refused step's record (the last good state), nothing more.
+    let stdout = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(stdout.lines().count(), 2, "{stdout}");
+}
+
 #[test]
 fn a_stalled_headless_run_exits_non_zero_naming_the_step_the_time_and_the_check() {
     // decay-1d (v' = -10 v) under explicit Euler at h = 100 s: unstable at every substep of

@@ -567,5 +567,6 @@ fn absorb_solve(r: &mut StepReport, s: &SolveStats) {
     r.residual = s.residual;
     r.converged &= s.converged;
     r.at_rounding_floor |= s.at_rounding_floor;
+    r.non_finite_solve |= s.non_finite();
     r.setup_seconds += s.setup_seconds;
 }

@@ -149,6 +149,10 @@ impl Integrator {
             report.assemble_seconds += t.elapsed();
             let g = m.constraints.filtered_norm(&self.b);
             if !g.is_finite() || !e.is_finite() {
+                // The gradient's norm or the energy overflows f64 (a force of 1e300 N): no
+                // step can be computed, and the state stays where it was; the guards judge
+                // that as non-finite (`StepReport::non_finite_solve`), not as unconverged.
+                report.non_finite_solve = true;
                 break;
             }
             if report.newton_iterations == 0 {
@@ -182,6 +186,7 @@ impl Integrator {
             report.solve_seconds += t_solve.elapsed();
             report.iterations += stats.iterations;
             report.setup_seconds += stats.setup_seconds;
+            report.non_finite_solve |= stats.non_finite();
             report.newton_iterations += 1;
             // The Newton decrement: lambda^2 = -g . delta = delta^T A delta.
             let lambda2 = dot(&self.b, &self.delta);
@@ -474,6 +479,7 @@ impl Integrator {
         report.solve_seconds += t_solve.elapsed();
         report.iterations += stats.iterations;
         report.setup_seconds += stats.setup_seconds;
+        report.non_finite_solve |= stats.non_finite();
         report.newton_iterations += 1;
         let lambda2 = dot(&self.b, &self.correction);
         let mut found = None;

@@ -37,6 +37,17 @@ pub struct SolveStats {
     pub negative_curvature: bool,
 }
 
+impl SolveStats {
+    /// The system could not be solved in f64: its right-hand side's norm overflowed (or was
+    /// NaN), or the arithmetic did on the way; a solve reports that as a NaN residual.
+    pub fn non_finite(&self) -> bool {
+        self.residual.is_nan()
+    }
+}
+
+// One per simulation (and one fallback), never in a collection: the size of its PCG
+// variant costs nothing, and a box would put a pointer chase in front of every solve.
+#[allow(clippy::large_enum_variant)]
 pub enum LinearSolver {
     Pcg(Pcg),
     Cholesky(Box<Cholesky>),

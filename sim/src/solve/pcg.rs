@@ -48,7 +48,14 @@ pub struct Pcg {
     z: Vec<Vec3>,
     p: Vec<Vec3>,
     q: Vec<Vec3>,
+    /// A right-hand side scaled by a power of two, for a system whose norm underflows
+    /// ([`Pcg::solve_from_inner`]); allocated on the first such solve only.
+    scaled: Vec<Vec3>,
 }
+
+/// A right-hand side whose largest component is below this has a squared norm that may
+/// underflow: its solve runs on the system scaled by a power of two.
+const UNDERFLOW: f64 = 1e-150;
 
 impl Pcg {
     /// Panics if the memory cannot be had; [`Pcg::try_new`] reports it instead.
@@ -83,6 +90,7 @@ impl Pcg {
             r: zeros()?,
             z: zeros()?,
             p: zeros()?,
+            scaled: Vec::new(),
             q: zeros()?,
         })
     }
@@ -351,6 +359,38 @@ impl Pcg {
         self.r.copy_from_slice(b);
         c.filter(&mut self.r);
         let b_norm = dot(&self.r, &self.r).sqrt();
+        if b_norm < UNDERFLOW {
+            // A tiny right-hand side (a particle of 1e-300 kg under gravity: b = h m g) whose
+            // squares underflow, so its norm reads 0 and CG would stop at x = 0 while the
+            // solution is not small (dv = b / m). Solved as A (s x) = s b with s a power of
+            // two, exact in every operation of CG (and of an f32 V-cycle, now in range), then
+            // x = (s x) / s. The warm start (and a residual given with it) is dropped: scaled,
+            // it could overflow.
+            let big = self
+                .r
+                .iter()
+                .flat_map(|v| v.iter())
+                .fold(0.0f64, |m, c| m.max(c.abs()));
+            if big > 0.0 && big < UNDERFLOW {
+                let k = (-big.log2().floor()).min(1000.0) as i32;
+                let (up, down) = (2f64.powi(k), 2f64.powi(-k));
+                let mut scaled = std::mem::take(&mut self.scaled);
+                scaled.resize(b.len(), Vec3::zeros());
+                for (o, bi) in scaled.iter_mut().zip(b) {
+                    *o = bi * up;
+                }
+                x.fill(Vec3::zeros());
+                let stats = self.solve_from_inner(a, &scaled, c, x, None);
+                self.scaled = scaled;
+                for xi in x.iter_mut() {
+                    *xi *= down;
+                }
+                for ri in self.r.iter_mut() {
+                    *ri *= down;
+                }
+                return stats;
+            }
+        }
         if b_norm == 0.0 || !b_norm.is_finite() {
             x.fill(Vec3::zeros());
             return SolveStats {
