@@ -441,6 +441,12 @@ impl Client {
                 return Err(Error::Timeout("no answer to the control request".into()));
             }
             let _ = self.control_reply.timed_wait(|_| {}, left.min(WAIT_SLICE));
+            // Ctrl-C or SIGTERM ends the wait (a `keel step` of many ticks at a slow rate
+            // waits long); dropping the pending request tells the server, which then cuts a
+            // step short instead of stepping on for nobody.
+            if self.termination_requested() {
+                return Err(Error::Interrupted);
+            }
             self.check_alive()?;
         }
     }

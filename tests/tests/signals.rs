@@ -275,3 +275,47 @@ fn a_server_stopped_and_continued_goes_on_ticking() {
     let status = server.wait_exit();
     assert_eq!(status.code(), Some(0), "{status:?}");
 }
+
+/// SIGTERM (as Ctrl-C) ends a `keel step` of many ticks, which once went on waiting for all
+/// of them (and ignored both signals); the server, its client gone, cuts the step short
+/// instead of stepping on for nobody, and takes the next step as usual.
+#[test]
+fn sigterm_ends_a_long_keel_step_and_the_server_stops_stepping() {
+    let server = Server::with_scene(
+        "stepterm",
+        &scene("spring-chain.toml"),
+        &["--paused", "--rate", "20"],
+    );
+    let mut c = server.client();
+    let mut step = spawn_keel(&server, &["step", "1000000"], Stdio::null(), Stdio::piped());
+    let s0 = c.wait_stats(WAIT).unwrap();
+    c.wait_stats_where(WAIT, |s| s.steps >= s0.steps + 3)
+        .expect("the step runs");
+    signal(step.id(), "TERM");
+    let st = wait_exit(&mut step);
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut step.stderr.take().unwrap(), &mut err).unwrap();
+    assert_eq!(st.code(), Some(1), "{st:?} {err}");
+    assert_eq!(err.trim(), "keel: interrupted", "{err}");
+    // The steps stop: two stats 20 ticks apart with the same step count (the server sees
+    // the client's pending answer dropped at its next tick).
+    let mut a = c.wait_stats(WAIT).unwrap();
+    let stopped = loop {
+        let b = c
+            .wait_stats_where(WAIT, |s| s.tick >= a.tick + 20)
+            .expect("the server ticks on");
+        if b.steps == a.steps {
+            break true;
+        }
+        if b.tick > s0.tick + 2000 {
+            break false;
+        }
+        a = b;
+    };
+    assert!(
+        stopped,
+        "the server still steps for a client that left: {a:?}"
+    );
+    let r = c.step(3).expect("a new step");
+    assert!(r.message.contains("stepped 3"), "{r:?}");
+}

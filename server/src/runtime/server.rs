@@ -579,6 +579,12 @@ impl Runtime {
                 answered = true;
             }
         }
+        // A `step` whose client went away (ended by a signal, or died: its pending answer
+        // dropped) is cut short: nobody waits for the ticks it asked for.
+        if pending.as_ref().is_some_and(|r| !r.is_connected()) {
+            self.interrupt_step("its client leaving");
+            pending.take();
+        }
         if self.steps_left == 0 {
             if let Some(req) = pending.take() {
                 let done = self.step_total;
