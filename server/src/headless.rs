@@ -24,22 +24,22 @@ pub struct SimulateArgs {
     #[arg(long)]
     pub integrator: Option<String>,
     /// The step h in seconds (overrides integrator.dt).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub dt: Option<f64>,
     /// Number of steps.
     #[arg(long, conflicts_with = "duration")]
     pub steps: Option<u64>,
     /// Simulated seconds (rounded up to whole steps).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub duration: Option<f64>,
     /// Write every K-th state (the initial state is always written).
     #[arg(long, default_value_t = 1)]
     pub every: u64,
     /// The error estimate's relative tolerance (overrides integrator.rtol).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub rtol: Option<f64>,
     /// The error estimate's absolute tolerance, m and m/s (overrides integrator.atol).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub atol: Option<f64>,
     /// How each step's error is estimated (overrides integrator.estimate): embedded, or
     /// doubling (rk4, ros34pw2, rodas4: two kept half steps and Richardson's estimate of
@@ -72,6 +72,20 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), String> {
     }
     // --rtol, --atol, --estimate and --adaptive are overrides like --set, after the scene's
     // own (a bad --estimate is refused by the scene, naming integrator.estimate).
+    // A number clap took that the scene's text cannot carry (NaN, inf) is refused here, by
+    // its flag's name; a finite one, negative or 0 included, is the scene's to judge.
+    for (flag, v) in [
+        ("--dt", args.dt),
+        ("--duration", args.duration),
+        ("--rtol", args.rtol),
+        ("--atol", args.atol),
+    ] {
+        if let Some(v) = v.filter(|v| !v.is_finite()) {
+            return Err(format!(
+                "{flag} must be a finite number (NaN and inf are refused), got {v}"
+            ));
+        }
+    }
     let mut sets = args.sets.clone();
     if let Some(r) = args.rtol {
         sets.push(format!("integrator.rtol={r:?}"));

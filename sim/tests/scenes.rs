@@ -218,6 +218,19 @@ fn set_errors_name_the_path_and_leave_the_scene_alone() {
         .with_overrides(&["effects.springs.0.stiffnes=3".into()])
         .unwrap_err();
     assert!(e.to_string().contains("unknown field `stiffnes`"), "{e}");
+    // A number out of f64's range, or NaN as Rust spells it, is judged as a number, by the
+    // field's own check: not "invalid type: string".
+    for v in ["1e400", "-1e400", "NaN"] {
+        let e = base
+            .with_overrides(&[format!("integrator.dt={v}")])
+            .unwrap_err();
+        assert_eq!(e.field, "integrator.dt", "{v}: {e}");
+        assert!(e.message.contains("finite"), "{v}: {e}");
+    }
+    let e = base
+        .with_overrides(&["guard.max_substeps=0".into()])
+        .unwrap_err();
+    assert_eq!(e.field, "guard.max_substeps", "{e}");
     assert_eq!(base.spec.effects.springs[0].k, 10.0);
 }
 

@@ -130,3 +130,32 @@ fn a_run_without_the_steps_stopwatch_writes_the_same_states_and_no_times() {
         "no time in the timed run"
     );
 }
+
+/// Numbers given to `simulate`'s options are judged by name: a negative one by the scene's
+/// own check (it once got clap's "unexpected argument '-1' found"), NaN and inf by the flag
+/// (they once read "invalid type: string \"NaN\""). Exit status 1, no panic.
+#[test]
+fn simulates_bad_numbers_are_errors_naming_the_option_or_field() {
+    for (args, want) in [
+        (&["--dt", "-1"][..], "integrator.dt: the step h must be > 0"),
+        (&["--rtol", "-1"][..], "integrator.rtol:"),
+        (&["--dt", "nan"][..], "--dt must be a finite number"),
+        (&["--atol", "inf"][..], "--atol must be a finite number"),
+        (
+            &["--set", "integrator.dt=1e400"][..],
+            "integrator.dt: must be a finite number",
+        ),
+    ] {
+        let out = Command::new(server_bin())
+            .args(["simulate", "--scene"])
+            .arg(scene("oscillator.toml"))
+            .args(args)
+            .args(["--steps", "2"])
+            .output()
+            .expect("running keel-server simulate");
+        let err = stderr(&out);
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {err}");
+        assert!(err.contains(want), "{args:?}: {err}");
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+    }
+}

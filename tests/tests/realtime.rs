@@ -61,6 +61,17 @@ fn a_cpu_the_process_cannot_use_is_an_error_naming_the_ones_it_can() {
         keel_tests::stderr(&out).contains("--realtime-priority must be between 1 and 99"),
         "{out:?}"
     );
+    // A lease of 0 ms (every drag would end before its first refresh) is refused too.
+    let out = Command::new(server_bin())
+        .args(["run", "--namespace", &ns, "--lease-ms", "0"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1), "{out:?}");
+    assert!(
+        keel_tests::stderr(&out).contains("--lease-ms must be >= 1"),
+        "{out:?}"
+    );
+    assert!(keel_tests::leftovers(&ns).is_empty(), "nothing was created");
 }
 
 #[test]

@@ -13,7 +13,7 @@ pub struct Cli {
     #[arg(long, global = true, default_value = DEFAULT_NAMESPACE)]
     pub namespace: String,
     /// How long to wait for the server when connecting (e.g. 500ms, 2s).
-    #[arg(long, global = true, default_value = "2s")]
+    #[arg(long, global = true, default_value = "2s", allow_hyphen_values = true)]
     pub timeout: String,
     #[command(subcommand)]
     pub command: Command,
@@ -32,18 +32,16 @@ pub enum Command {
     },
     /// Drag a particle: a constant force or a spring to a point, for a while or until Ctrl-C.
     Drag(DragArgs),
+    /// Stop stepping (the state stays published).
     Pause,
+    /// Step again at the tick rate (cuts a running `step` short).
     Resume,
     /// Advance exactly N ticks while paused.
-    Step {
-        n: u64,
-    },
+    Step { n: u64 },
     /// Back to the scene's initial state.
     Reset,
     /// Load a scene file.
-    Load {
-        file: String,
-    },
+    Load { file: String },
     /// Set a scene value by dotted path, e.g. integrator.dt=0.01.
     Set {
         #[arg(value_name = "PATH=VALUE")]
@@ -51,6 +49,7 @@ pub enum Command {
     },
     /// Change the tick rate (Hz).
     Rate {
+        #[arg(allow_negative_numbers = true)]
         hz: f64,
     },
     /// Print the server's status.
@@ -64,15 +63,13 @@ pub enum Command {
         #[arg(long, required = true)]
         out: Option<String>,
         /// Stop after this long (e.g. 2s); default: until Ctrl-C.
-        #[arg(long)]
+        #[arg(long, allow_hyphen_values = true)]
         duration: Option<String>,
         #[command(subcommand)]
         server: Option<ServerRecord>,
     },
     /// Run a timed list of commands (see docs/script.md).
-    Script {
-        file: String,
-    },
+    Script { file: String },
 }
 
 /// The server's own recording (docs/record.md).
@@ -95,10 +92,10 @@ pub struct DragArgs {
     #[arg(long, allow_hyphen_values = true)]
     pub to: Option<String>,
     /// Spring stiffness per unit mass (1/s^2), with --to.
-    #[arg(long, requires = "to")]
+    #[arg(long, requires = "to", allow_negative_numbers = true)]
     pub stiffness: Option<f64>,
     /// How long to hold the drag (e.g. 500ms, 2s); default: until Ctrl-C.
-    #[arg(long = "for")]
+    #[arg(long = "for", allow_hyphen_values = true)]
     pub r#for: Option<String>,
 }
 
@@ -107,6 +104,13 @@ type Effect = (Option<[f64; 3]>, Option<[f64; 3]>);
 impl DragArgs {
     /// (force, target): exactly one is set.
     pub fn effect(&self) -> Result<Effect, String> {
+        // What can be judged without the server, judged before connecting to it.
+        if let Some(k) = self.stiffness.filter(|k| !(*k > 0.0 && k.is_finite())) {
+            return Err(format!("--stiffness {k}: must be a finite number > 0"));
+        }
+        if let Some(d) = &self.r#for {
+            parse_duration(d).map_err(|e| format!("--for: {e}"))?;
+        }
         match (&self.force, &self.to) {
             (Some(f), None) => Ok((Some(parse_vec("--force", f)?), None)),
             (None, Some(t)) => Ok((None, Some(parse_vec("--to", t)?))),
@@ -169,5 +173,42 @@ mod tests {
         assert_eq!(parse_vec("v", "1,-2, 3e1").unwrap(), [1.0, -2.0, 30.0]);
         assert!(parse_vec("v", "1,2").is_err());
         assert!(parse_vec("v", "1,nan,2").is_err());
+    }
+
+    /// A negative number given to an option reaches its own check, which names it, rather
+    /// than clap's "unexpected argument '-1' found".
+    #[test]
+    fn negative_numbers_reach_the_options_own_checks() {
+        use clap::Parser;
+        let drag = |args: &[&str]| match Cli::try_parse_from(args).expect("parsed").command {
+            Command::Drag(d) => d.effect().unwrap_err(),
+            c => panic!("{c:?}"),
+        };
+        let e = drag(&[
+            "keel",
+            "drag",
+            "--particle",
+            "0",
+            "--to",
+            "1,2,3",
+            "--stiffness",
+            "-1",
+        ]);
+        assert!(e.contains("--stiffness -1"), "{e}");
+        let e = drag(&[
+            "keel",
+            "drag",
+            "--particle",
+            "0",
+            "--force",
+            "1,0,0",
+            "--for",
+            "-1s",
+        ]);
+        assert!(e.starts_with("--for:"), "{e}");
+        let cli = Cli::try_parse_from(["keel", "--timeout", "-1s", "status"]).expect("parsed");
+        assert!(parse_duration(&cli.timeout).is_err());
+        let cli = Cli::try_parse_from(["keel", "rate", "-5"]).expect("parsed");
+        assert!(matches!(cli.command, Command::Rate { hz } if hz == -5.0));
     }
 }

@@ -19,6 +19,12 @@ pub fn run(cli: Cli) -> Result<(), Error> {
     if let Command::Drag(d) = &cli.command {
         d.effect().map_err(Error::Invalid)?;
     }
+    if let Command::Record {
+        duration: Some(d), ..
+    } = &cli.command
+    {
+        args::parse_duration(d).map_err(|e| Error::Invalid(format!("--duration: {e}")))?;
+    }
     // Ctrl-C must end a drag with a release, not kill the process mid-drag.
     let mut c = Client::connect_with(&cli.namespace, timeout, true)?;
     execute(&mut c, &cli.command)

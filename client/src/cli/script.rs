@@ -40,8 +40,25 @@ pub fn parse(text: &str) -> Result<Vec<Line>, String> {
             ));
         }
         last = at;
+        let words: Vec<&str> = words.collect();
+        if words.is_empty() {
+            return Err(format!(
+                "line {number}: a time ({time}) with no command after it, e.g. `{time} pause`"
+            ));
+        }
         let argv = std::iter::once("keel").chain(words);
         let cli = Cli::try_parse_from(argv).map_err(|e| {
+            use clap::error::ErrorKind;
+            if matches!(
+                e.kind(),
+                ErrorKind::DisplayHelp
+                    | ErrorKind::DisplayVersion
+                    | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
+                    | ErrorKind::MissingSubcommand
+            ) {
+                // clap's text here is the help or the version, not an error message.
+                return format!("line {number}: no command (help and version are not commands)");
+            }
             let msg = e.to_string();
             let first = msg
                 .lines()
@@ -194,6 +211,22 @@ mod tests {
         assert!(parse("1s frobnicate").unwrap_err().starts_with("line 1"));
         assert!(parse("2s pause\n1s resume").unwrap_err().contains("line 2"));
         assert!(parse("soon pause").is_err());
+        // A time alone, or with only options, names what is missing (not clap's help text).
+        let alone = parse("0s").unwrap_err();
+        assert!(
+            alone.contains("line 1") && alone.contains("no command"),
+            "{alone}"
+        );
+        let help = parse("+1s --help").unwrap_err();
+        assert!(
+            help.contains("line 1") && help.contains("no command"),
+            "{help}"
+        );
+        let ns = parse("1s --namespace x").unwrap_err();
+        assert!(
+            ns.contains("line 1") && !ns.contains("drag particles"),
+            "{ns}"
+        );
         assert!(parse("0s watch").is_err());
         assert!(parse("0s drag --particle 0")
             .unwrap_err()

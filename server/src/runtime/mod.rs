@@ -113,8 +113,12 @@ pub fn run(args: &RunArgs) -> Result<(), String> {
             Err(format!("{name} must be a finite number > 0, got {v}"))
         }
     };
+    if args.lease_ms == 0 {
+        // A lease of 0 would end every drag before its first refresh.
+        return Err("--lease-ms must be >= 1 (a drag with no update for this long ends)".into());
+    }
     let limits = DragLimits {
-        lease: std::time::Duration::from_millis(args.lease_ms.max(1)),
+        lease: std::time::Duration::from_millis(args.lease_ms),
         max_force: positive("--max-drag-force", args.max_drag_force)?,
         max_stiffness: positive("--max-drag-stiffness", args.max_drag_stiffness)?,
         max_distance: positive("--max-drag-distance", args.max_drag_distance)?,

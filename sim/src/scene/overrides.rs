@@ -58,7 +58,13 @@ pub fn parse_value(text: &str) -> toml::Value {
     }
     toml::from_str::<Wrap>(&format!("v = {text}"))
         .map(|w| w.v)
-        .unwrap_or_else(|_| toml::Value::String(text.to_string()))
+        .unwrap_or_else(|_| match text.trim().parse::<f64>() {
+            // A number TOML will not take: out of f64's range (1e400, which Rust reads as
+            // inf) or spelt as Rust prints it (NaN): a float, so that the scene's check
+            // names the field and says why ("must be a finite number"), not "a string".
+            Ok(v) => toml::Value::Float(v),
+            Err(_) => toml::Value::String(text.to_string()),
+        })
 }
 
 /// Sets a dotted path (array elements by index) in a table, creating missing tables.

@@ -125,6 +125,12 @@ pub fn validate(s: &SceneSpec) -> Result<(), Refusal> {
     if s.guard.retry_substeps == 0 {
         return bad("guard.retry_substeps", "must be >= 1");
     }
+    if s.guard.max_substeps == 0 {
+        return bad(
+            "guard.max_substeps",
+            "must be >= 1 (the floor of a retried h is dt / max_substeps; 1: no substep retries)",
+        );
+    }
     if s.solver.tolerance <= 0.0 {
         return bad("solver.tolerance", "must be > 0");
     }
