@@ -168,9 +168,30 @@ fn run(c: &Case, sim: &mut Simulation) -> Result<usize, TestCaseError> {
         .map(|i| (i, sim.state().x[i]))
         .collect();
     let mut accepted = 0;
+    // Once no drag is held, a chain or a cloth is unforced (gravity and springs are
+    // potentials; the line's scene force does work, so not the line): from there an implicit
+    // method's energy may not rise above what it was at the release by more than the solves'
+    // tolerance can put in. A bound of this test's own, not the guard's budget (which the
+    // guard enforces, so checking it alone could not fail). Explicit methods are not held to
+    // it: symplectic Euler's energy oscillates, and they have no solve tolerance.
+    // Nor is bdf2: it is G-stable (its contraction is in a norm of two steps, y_n and
+    // y_n-1), so the energy of one state may rise from step to step while that norm falls,
+    // and its history carries the forced steps' acceleration past the release (bug 7). Nor
+    // is the seed's linearised implicit-euler: on a stiff spring that swings it stretches the
+    // spring and gains energy (found here: 0 -> 131 J in 5 steps for 413 kg on 3.7e11 N/m
+    // at h = 0.21 s), which only the guard's budget bounds (docs/stability.md, "Limitations
+    // seen"). implicit-newton solves the step exactly, a minimisation: held to it.
+    let unforced_after_release = sim.integrator() == keel_sim::IntegratorKind::ImplicitNewton
+        && !matches!(c.shape, Shape::Line { .. });
+    let released_at = c.drags.iter().map(|d| d.held).max().unwrap_or(0);
+    let mut released: Option<f64> = None;
+    let mut scale: f64 = 0.0;
     for n in 0..STEPS {
         apply_drags(sim, c, n);
         let start = sim.energy();
+        if n == released_at && unforced_after_release {
+            released = Some(start);
+        }
         let r = sim.step();
         let s = sim.state();
         prop_assert!(s.is_finite(), "step {n}: non-finite state {r:?}");
@@ -180,6 +201,20 @@ fn run(c: &Case, sim: &mut Simulation) -> Result<usize, TestCaseError> {
         }
         if !r.rejected {
             accepted += 1;
+            scale = scale.max(s.kinetic_energy() + r.energy.abs() + start.abs());
+            if let Some(e0) = released {
+                let tol = {
+                    let spec = &sim.scene().spec;
+                    spec.solver.tolerance.max(spec.integrator.newton_tolerance)
+                };
+                let allowed = (20.0 * tol + 1e-12) * scale;
+                prop_assert!(
+                    r.energy - e0 <= allowed,
+                    "step {n}: unforced since step {released_at}, the energy rose from {e0:e} \
+                     to {:e} (allowed {allowed:e}) {r:?}",
+                    r.energy
+                );
+            }
             // Energy-bounded: never above the initial energy plus the drags' work by more
             // than the guard's gain times the run's energy scale, unless the step did not
             // raise the energy it started from (a state left above that bound by a drag's
