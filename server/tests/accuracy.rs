@@ -67,10 +67,12 @@ fn every_record_carries_the_error_estimate_scaled_by_the_tolerances() {
         for (a, b) in loose.iter().zip(&tight).skip(1) {
             let (ea, eb) = (estimate(a), estimate(b));
             assert!(ea > 0.0 && ea.is_finite(), "{method}: {a}");
-            // The same states, tolerances 100 times tighter: 100 times the estimate (to the
-            // share of rtol max(|y0|, |y1|) in the scale).
+            // The same states, both tolerances 100 times tighter: each component's scale
+            // atol + rtol max(|y0|, |y1|) is 100 times smaller, so the estimate is 100 times
+            // larger, to rounding (the states are the same: the tolerances do not steer a
+            // fixed-step run).
             let ratio = eb / ea;
-            assert!((30.0..=100.0 * 1.01).contains(&ratio), "{method}: {ratio}");
+            assert!((ratio - 100.0).abs() <= 1e-9 * 100.0, "{method}: {ratio}");
         }
     }
 }

@@ -472,11 +472,13 @@ fn the_rosenbrock_methods_are_deterministic() {
                     }),
                     std::iter::empty(),
                 );
-                if adaptive {
-                    sim.step_adaptive(&mut c, f64::INFINITY);
+                let r = if adaptive {
+                    sim.step_adaptive(&mut c, f64::INFINITY)
                 } else {
-                    sim.step();
-                }
+                    sim.step()
+                };
+                // Equal states of steps that were all refused would prove nothing.
+                assert!(!r.rejected, "{m}: step {k} refused {r:?}");
             }
             (sim.state().clone(), sim.time())
         };

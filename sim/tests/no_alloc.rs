@@ -172,7 +172,9 @@ fn steady_state_steps_do_not_allocate() {
                         max_force: 10.0,
                     }),
                 );
-                sim.tick();
+                let r = sim.tick();
+                // A refused or stalled step allocates nothing for the wrong reason.
+                assert!(!r.rejected, "{name}: a refused step {r:?}");
             }
             fewest = fewest.min(ALLOCS.load(Ordering::Relaxed) - before);
         }

@@ -171,7 +171,8 @@ fn hard_line_holds_to_1e9_at_any_force_and_step() {
                     ],
                 );
                 for _ in 0..50 {
-                    s.step();
+                    let r = s.step();
+                    assert!(!r.rejected, "{method}, h = {h}, F = {force}: refused {r:?}");
                     let p = s.state().x[0];
                     let off = (p.y * p.y + p.z * p.z).sqrt();
                     assert!(

@@ -332,7 +332,7 @@ fn a_starved_pcg_reports_not_converged() {
     assert!(
         reports
             .iter()
-            .all(|r| !r.converged && r.iterations <= 1 && r.retries == 0),
+            .all(|r| !r.converged && !r.rejected && r.iterations <= 1 && r.retries == 0),
         "{reports:?}"
     );
     assert!(s.state().is_finite());

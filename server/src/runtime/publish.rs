@@ -266,6 +266,8 @@ mod tests {
                 unsafe { write_particles_avx(d, x, v) }
             }
             w.push(("avx", avx));
+        } else {
+            eprintln!("write_particles_avx not tested: this CPU has no AVX");
         }
         w
     }
