@@ -901,7 +901,7 @@ fn newton_starved(m: &str) -> Row {
 /// (whose masses alternate 1 and 1e-9 kg: a mass ratio of 1e9), both at rest length under
 /// gravity: every step is taken (t = n h), converged, finite, within the guard's budget.
 fn stiffness_sweep(m: &str) -> Row {
-    sweep(m, &[2, 4, 6, 8], "1e2..1e8")
+    sweep(m, &[2, 4, 6, 8], "1e2..1e8", true)
 }
 
 /// The top of the sweep, k = 1e10 and 1e12 N/m (h^2 k/m up to 3.6e13 on the cloth at
@@ -909,10 +909,19 @@ fn stiffness_sweep(m: &str) -> Row {
 /// budget; k = 1e10 converges everywhere, but at k = 1e12 and h = 1 s Newton misses its
 /// tolerance after every retry (a known limit, docs/stability.md).
 fn stiffness_top(m: &str) -> Row {
-    sweep(m, &[10, 12], "1e10..1e12")
+    sweep(m, &[10, 12], "1e10..1e12", true)
 }
 
-fn sweep(m: &str, exponents: &[i32], label: &str) -> Row {
+/// The top of the sweep without its known limit (Newton's tolerance at k = 1e12, h = 1 s):
+/// every step is taken (t = n h), finite, pinned and within the budget, and every step
+/// reported converged is checked as in the other cases; the unconverged ones are counted.
+/// (bdf2 is left to the known bug: one of its converged steps is rebuilt at 1.0075 x the
+/// suite's floor.)
+fn stiffness_top_advances(m: &str) -> Row {
+    sweep(m, &[10, 12], "1e10..1e12", false)
+}
+
+fn sweep(m: &str, exponents: &[i32], label: &str, converged: bool) -> Row {
     let mut row = Row {
         case: format!("stiffness {label} N/m, h 1e-6..1 s, mass ratio 1e9 ({m})"),
         ..Default::default()
@@ -979,13 +988,28 @@ fn sweep(m: &str, exponents: &[i32], label: &str) -> Row {
         row.newton_max
     );
     assert!(
-        unconverged.is_empty(),
+        !converged || unconverged.is_empty(),
         "{}: unconverged: {unconverged:#?}",
         row.case
     );
+    row.unconverged = unconverged.len();
     row.asserts = format!(
-        "every step taken (t = n h), converged, finite, pins to 1e-9, within the guard's budget \
+        "every step taken (t = n h), {}, finite, pins to 1e-9, within the guard's budget \
          (Newton iterations a step, retries included: mean {:.1}, most {})",
+        if converged {
+            "converged".to_string()
+        } else {
+            format!(
+                "{} where reported, {} of {} unconverged (the known limit)",
+                if matches!(m, "ros34pw2" | "rodas4") {
+                    "converged (a Rosenbrock step's stages as reported; its Newton retries rebuilt)"
+                } else {
+                    "converged honestly"
+                },
+                unconverged.len(),
+                row.steps
+            )
+        },
         row.newton_total as f64 / row.steps.max(1) as f64,
         row.newton_max
     );
@@ -1122,6 +1146,11 @@ const CASES: &[Case] = &[
         name: "stiffness 1e10..1e12",
         variants: IMPLICIT,
         run: stiffness_top,
+    },
+    Case {
+        name: "stiffness 1e10..1e12, steps advance",
+        variants: &["implicit-euler", "implicit-newton", "ros34pw2", "rodas4"],
+        run: stiffness_top_advances,
     },
     Case {
         name: "thrown at 1e4 m/s",
@@ -1319,6 +1348,13 @@ fn bug_rodas4_gains_energy_with_the_clamped_jacobian() {
 #[ignore = "known core limit: Newton unconverged at k = 1e12 N/m, h = 1 s (docs/stability.md)"]
 fn bug_newton_unconverged_at_k_1e10_to_1e12() {
     run_case("stiffness 1e10..1e12", true);
+}
+
+/// The known limit's case without its convergence claim: the steps advance, finite and
+/// within budget, at k = 1e10 and 1e12 N/m (they are checked by no other default test).
+#[test]
+fn stiffness_1e10_to_1e12_steps_advance_finite_and_within_budget() {
+    run_case("stiffness 1e10..1e12, steps advance", false);
 }
 
 #[test]
