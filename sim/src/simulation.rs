@@ -212,7 +212,9 @@ impl Simulation {
     /// until the scene changes: while
     /// stalled, a step does nothing and reports `stalled`. A step that is only unconverged
     /// after the retries is kept (it is finite and energy-bounded) and reported as not
-    /// converged.
+    /// converged, unless it did not move the velocities at all (then it stalls: a frozen
+    /// run, docs/stability.md bug 8); so does a step whose solve met a system f64 cannot
+    /// hold (`StepReport::non_finite_solve`), after its retries.
     pub fn step(&mut self) -> StepReport {
         self.step_guarded(false).0
     }
@@ -283,19 +285,25 @@ impl Simulation {
                 report.error_estimate = retry.error_estimate;
                 report.converged = retry.converged;
                 report.at_rounding_floor = retry.at_rounding_floor;
+                report.non_finite_solve = retry.non_finite_solve;
                 energy = self.energy_after_step();
                 verdict = self.judge(retry_kind, energy, &retry);
             }
             self.integrator.forget();
             self.solver.forget();
         }
-        // Every rung left the step unconverged, and the velocities exactly where the step
-        // started: no solve or retry moved them (a solve that gave up, a Newton whose line
-        // search cut the step to nothing; seen on a particle of 1e-300 kg). Accepted, such a
-        // step would be taken again the same way, and every step after it: the run would
-        // freeze with every step "accepted". So it stalls, with the last relative residual
-        // as the offending value.
-        let frozen = verdict == Verdict::Unconverged && self.state.v == self.last_good.v;
+        // The step's last attempt (the last rung, when it was retried) is unconverged and left
+        // the velocities exactly where the step started: no solve moved them (a solve that
+        // gave up, a Newton whose line search cut the step to nothing; seen on a particle of
+        // 1e-300 kg). Accepted, such a step would be taken again the same way, and every
+        // step after it: the run would freeze with every step "accepted". So it stalls, with
+        // the last relative residual as the offending value, whether the guards retry
+        // unconverged steps or not (`guard.retry_unconverged`, `guard.enabled`): a run that
+        // cannot advance is an error either way.
+        let frozen = matches!(verdict, Verdict::Unconverged | Verdict::Good)
+            && !report.converged
+            && !report.at_rounding_floor
+            && self.state.v == self.last_good.v;
         if verdict == Verdict::TooFast {
             let limit = self.guard.max_speed;
             for v in &mut self.state.v {

@@ -1470,24 +1470,33 @@ fn a_system_beyond_f64s_range_stalls_instead_of_freezing() {
 }
 
 /// Was a core bug (bug 8): the particle-on-line at 1e-300 kg (its force gives v ~ 1e302
-/// m/s, whose energy overflows): the first attempt is non-finite, and every retry's Newton
-/// cut its step to nothing, so the last rung left the velocity exactly as it was, and was
-/// accepted as unconverged: a frozen run. A step no rung moved now stalls ("unconverged").
+/// m/s, whose energy overflows): the linearised methods' first attempt is non-finite, the
+/// Newton methods' unconverged, and every retry's Newton cut its step to nothing, so the
+/// last rung left the velocity exactly as it was, and was accepted as unconverged: a frozen
+/// run. A step no attempt moved now stalls ("unconverged").
 #[test]
 fn a_step_that_no_retry_moves_stalls_instead_of_freezing() {
-    for m in IMPLICIT {
-        let mut sim = common::scene("particle-on-line", &[&method(m), "particles.0.mass=1e-300"])
-            .build()
-            .unwrap();
-        let r = sim.step();
-        assert!(r.rejected && r.stalled, "{m}: {r:?}");
-        let stall = sim.stall().unwrap_or_else(|| panic!("{m}: no stall"));
-        assert_eq!(stall.check, "unconverged", "{m}: {stall}");
-        assert_eq!(
-            stall.value, 1.0,
-            "{m}: no nearer than where it started: {stall}"
-        );
-        assert_eq!(sim.time(), 0.0, "{m}");
+    // Whatever the guards retry: the frozen step is no guard's verdict but the run's (found
+    // in review: with retry_unconverged off the frozen run still exited 0).
+    for guard in [
+        &[][..],
+        &["guard.retry_unconverged=false"][..],
+        &["guard.enabled=false"][..],
+    ] {
+        for m in IMPLICIT {
+            let mm = method(m);
+            let mut sets = vec![mm.as_str(), "particles.0.mass=1e-300"];
+            sets.extend_from_slice(guard);
+            let mut sim = common::scene("particle-on-line", &sets).build().unwrap();
+            let r = sim.step();
+            assert!(r.rejected && r.stalled, "{m} {guard:?}: {r:?}");
+            let stall = sim
+                .stall()
+                .unwrap_or_else(|| panic!("{m} {guard:?}: no stall"));
+            assert_eq!(stall.check, "unconverged", "{m} {guard:?}: {stall}");
+            assert_eq!(stall.value, 1.0, "{m} {guard:?}: {stall}");
+            assert_eq!(sim.time(), 0.0, "{m} {guard:?}");
+        }
     }
 }
 
@@ -1528,6 +1537,43 @@ fn particles_of_1e_300_kg_fall_as_particles_of_1_kg() {
         }
         assert!(unit[0].y < -9.0, "{m}: it falls: {:?}", unit[0]);
     }
+}
+
+/// The scaled solve of bug 8 beside a pin: a 1e-300 kg particle hung from a pinned 1e10 kg
+/// one. The scaled right-hand side is the filtered one: scaled from the unfiltered b, the
+/// pinned particle's gravity (1e11 N, times 2^996) overflowed, the filter's 0 * inf made a
+/// NaN, and every step of the linearised method was judged a blow-up and retried (found in
+/// review). Now every step is taken at once, converged, and falls as the 1 kg version does.
+#[test]
+fn a_tiny_particle_beside_a_heavy_pinned_one_is_solved_without_retries() {
+    let text = |mass: f64, k: f64| {
+        format!(
+            "name = \"tiny-pinned\"\n[integrator]\ndt = 0.016666666666666666\n\
+             [[particles]]\nposition = [0.0, 0.0, 0.0]\nmass = 1e10\n\
+             [[particles]]\nposition = [1.0, 0.0, 0.0]\nmass = {mass:e}\n\
+             [[effects.springs]]\nbetween = [0, 1]\nk = {k:e}\n[effects.gravity]\n\
+             [[constraints]]\nkind = \"pin\"\nparticles = [0]\n"
+        )
+    };
+    let run = |mass: f64, k: f64| {
+        let mut sim = load(&text(mass, k), "tiny-pinned", &[&method("implicit-euler")])
+            .build()
+            .unwrap();
+        for n in 0..30 {
+            let r = sim.step();
+            assert!(
+                !r.rejected && r.converged && r.retries == 0 && r.blow_ups == 0,
+                "{mass:e} kg: step {n}: {r:?}"
+            );
+        }
+        sim.state().v[1]
+    };
+    let (tiny, unit) = (run(1e-300, 1e-298), run(1.0, 100.0));
+    assert!(
+        (tiny - unit).norm() <= 1e-9 * unit.norm(),
+        "{tiny:?} against {unit:?}"
+    );
+    assert!(unit.y < -1.0, "it falls: {unit:?}");
 }
 
 /// Reruns every case (failures caught and reported) and writes the table into the file named

@@ -313,7 +313,7 @@ fn bad_input_is_rejected_counted_or_answered_while_the_server_keeps_ticking() {
 }
 
 #[test]
-fn a_subscriber_that_stops_reading_does_not_slow_the_tick() {
+fn a_subscriber_that_stops_reading_does_not_block_the_tick() {
     let server = Server::with_scene("slow", &scene("spring-chain.toml"), &["--rate", "200"]);
     // Two stalled readers: a library subscriber never read, and a `keel watch` process whose
     // stdout nobody reads (it blocks on the full pipe and stops taking samples).

@@ -138,6 +138,13 @@ pub fn parse_vec(name: &str, s: &str) -> Result<[f64; 3], String> {
 /// `500ms`, `2s`, `1.5s`, `1m`, or a bare number of seconds.
 pub fn parse_duration(s: &str) -> Result<Duration, String> {
     let t = s.trim();
+    if t.starts_with("--") {
+        // The options that take a duration accept values starting with '-' (so that -1s
+        // reaches this check): a flag here is the next option, taken for a missing value.
+        return Err(format!(
+            "`{t}` is not a duration (is the option's value missing?)"
+        ));
+    }
     let (num, scale) = if let Some(n) = t.strip_suffix("ms") {
         (n, 1e-3)
     } else if let Some(n) = t.strip_suffix('s') {

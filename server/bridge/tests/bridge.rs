@@ -368,7 +368,7 @@ fn the_python_package_works_on_host_b() {
 }
 
 #[test]
-fn a_stalled_remote_subscriber_slows_neither_the_server_nor_other_remote_clients() {
+fn a_stalled_remote_subscriber_blocks_neither_the_server_nor_other_remote_clients() {
     let server = Server::with_scene("rstall", &scene("cloth.toml"), &[]);
     let b = domain("rstall");
     let (_a, _bb) = insecure_pair(&server.ns, &b);

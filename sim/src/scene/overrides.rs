@@ -58,12 +58,18 @@ pub fn parse_value(text: &str) -> toml::Value {
     }
     toml::from_str::<Wrap>(&format!("v = {text}"))
         .map(|w| w.v)
-        .unwrap_or_else(|_| match text.trim().parse::<f64>() {
+        .unwrap_or_else(|_| {
             // A number TOML will not take: out of f64's range (1e400, which Rust reads as
             // inf) or spelt as Rust prints it (NaN): a float, so that the scene's check
             // names the field and says why ("must be a finite number"), not "a string".
-            Ok(v) => toml::Value::Float(v),
-            Err(_) => toml::Value::String(text.to_string()),
+            // Only text with a digit, or NaN itself: a word such as Infinity stays a string.
+            let t = text.trim();
+            match t.parse::<f64>() {
+                Ok(v) if t == "NaN" || t.chars().any(|c| c.is_ascii_digit()) => {
+                    toml::Value::Float(v)
+                }
+                _ => toml::Value::String(text.to_string()),
+            }
         })
 }
 

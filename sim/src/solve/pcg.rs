@@ -363,8 +363,9 @@ impl Pcg {
             // A tiny right-hand side (a particle of 1e-300 kg under gravity: b = h m g) whose
             // squares underflow, so its norm reads 0 and CG would stop at x = 0 while the
             // solution is not small (dv = b / m). Solved as A (s x) = s b with s a power of
-            // two, exact in every operation of CG (and of an f32 V-cycle, now in range), then
-            // x = (s x) / s. The warm start (and a residual given with it) is dropped: scaled,
+            // two, exact in every operation of CG, then x = (s x) / s. (A is not scaled: an
+            // f32 V-cycle may still overflow on it, which PCG's restart on fresh levels and
+            // then the guards' retries handle as for any other system.) The warm start (and a residual given with it) is dropped: scaled,
             // it could overflow.
             let big = self
                 .r
@@ -376,8 +377,10 @@ impl Pcg {
                 let (up, down) = (2f64.powi(k), 2f64.powi(-k));
                 let mut scaled = std::mem::take(&mut self.scaled);
                 scaled.resize(b.len(), Vec3::zeros());
-                for (o, bi) in scaled.iter_mut().zip(b) {
-                    *o = bi * up;
+                // From the filtered b (in r): a pinned particle's component, which the
+                // filter drops, could overflow when scaled, and 0 * inf is NaN.
+                for (o, ri) in scaled.iter_mut().zip(&self.r) {
+                    *o = ri * up;
                 }
                 x.fill(Vec3::zeros());
                 let stats = self.solve_from_inner(a, &scaled, c, x, None);
