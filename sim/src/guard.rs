@@ -58,11 +58,12 @@ pub struct GuardSpec {
     pub max_energy_gain: f64,
     /// Retry steps whose solve did not converge, not only blow-ups (default true).
     pub retry_unconverged: bool,
-    /// Substeps of the first substep retry (default 4, >= 1); each further retry takes four
-    /// times as many.
+    /// Substeps of the first substep retry (default 4, >= 1; 1 acts as 2, one substep being
+    /// the full step already tried); each further retry takes four times as many.
     pub retry_substeps: u32,
-    /// The most substeps a retry takes (default 64): the floor of the retried h is
-    /// dt / max_substeps.
+    /// The most substeps a retry takes (default 64, >= 1): the substep retries take
+    /// retry_substeps x 4^k substeps up to it, so the smallest retried h is dt over the
+    /// largest such count (dt / 64 with the defaults).
     pub max_substeps: u32,
     /// Refuse to run an explicit integrator with h above its estimated stable step, instead
     /// of warning (default false).

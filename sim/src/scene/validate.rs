@@ -128,7 +128,7 @@ pub fn validate(s: &SceneSpec) -> Result<(), Refusal> {
     if s.guard.max_substeps == 0 {
         return bad(
             "guard.max_substeps",
-            "must be >= 1 (the floor of a retried h is dt / max_substeps; 1: no substep retries)",
+            "must be >= 1 (the most substeps a retry takes; below retry_substeps: no substep retry)",
         );
     }
     if s.solver.tolerance <= 0.0 {
