@@ -345,6 +345,25 @@ fn record_start_and_stop_record_a_running_session_that_replays_identical() {
     // A file the server cannot create is a clear refusal; the session goes on.
     let out = server.keel(&["record", "start", "/nonexistent-dir/x.mcap"]);
     assert!(stderr(&out).contains("cannot create"), "{}", stderr(&out));
+    // A FIFO (whose open blocked the tick thread until a reader came) and a device are
+    // refused at once, and the server goes on ticking.
+    let fifo = path.with_extension("fifo");
+    let _ = std::fs::remove_file(&fifo);
+    let made = Command::new("mkfifo").arg(&fifo).status().expect("mkfifo");
+    assert!(made.success());
+    for target in [fifo.to_str().unwrap(), "/dev/full"] {
+        let out = server.keel(&["record", "start", target]);
+        assert_eq!(out.status.code(), Some(1), "{target}: {}", stderr(&out));
+        assert!(
+            stderr(&out).contains("not a regular file"),
+            "{target}: {}",
+            stderr(&out)
+        );
+    }
+    let _ = std::fs::remove_file(&fifo);
+    let t = c.wait_stats(TIMEOUT).unwrap().tick;
+    c.wait_stats_where(TIMEOUT, |s| s.tick >= t + 5)
+        .expect("the server ticks on");
     c.release(d).expect("release");
     let n = identical(&path);
     assert!(n > 20, "{n} ticks");

@@ -259,6 +259,16 @@ impl Recorder {
         if every == 0 {
             return Err("--record-every must be at least 1".into());
         }
+        // Only a regular file (or none yet): opening a FIFO blocks until a reader comes, on
+        // the thread that runs the ticks, and a device (/dev/full) is no recording.
+        if let Ok(meta) = std::fs::metadata(path) {
+            if !meta.is_file() {
+                return Err(format!(
+                    "{path}: not a regular file (a recording is written to a file, new or \
+                     replaced)"
+                ));
+            }
+        }
         let file =
             std::fs::File::create(path).map_err(|e| format!("{path}: cannot create: {e}"))?;
         let (forces, springs) = core_drags(sim);
@@ -504,9 +514,15 @@ impl Recorder {
             )),
         };
         if dropped > 0 || !end_sent {
+            // The writer's own error, when it failed, is the cause (a full disk, say), not
+            // its falling behind.
+            let cause = match &result {
+                Err(e) => format!("the writer failed: {e}"),
+                Ok(_) => "the writer fell behind".to_string(),
+            };
             return Err(format!(
                 "recording {path} is incomplete: {dropped} record(s) dropped from tick {} on \
-                 (the writer fell behind)",
+                 ({cause})",
                 first_dropped.unwrap_or(last_tick)
             ));
         }

@@ -65,7 +65,12 @@ fn write_all(
     records: Receiver<Record>,
     pool: SyncSender<Vec<f64>>,
 ) -> Result<String, String> {
-    let err = |e: mcap::McapError| format!("writing {path}: {e}");
+    // mcap's I/O error says only "I/O error from writing, ...": the io::Error inside it
+    // says what (No space left on device).
+    let err = |e: mcap::McapError| match e {
+        mcap::McapError::Io(io) => format!("writing {path}: {io}"),
+        e => format!("writing {path}: {e}"),
+    };
     let options = WriteOptions::new()
         .compression(None)
         .profile("keel")
