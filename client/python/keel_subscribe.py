@@ -35,7 +35,7 @@ import numpy as np
 
 # The structs are the package's (keel/wire.py, checked against docs/protocol.md); this module
 # is the package's plain generator over the state, kept for scripts that use it.
-from keel.wire import Particle, StateHeader, slice_bytes  # noqa: E402
+from keel.wire import Particle, StateHeader, check_namespace, slice_bytes  # noqa: E402
 
 # The settings of keel-proto's `state` builder (proto/src/services.rs): an opener must ask for
 # exactly what the server created the service with.
@@ -195,13 +195,38 @@ def subscribe(
         node.delete() if hasattr(node, "delete") else None
 
 
+def _at_least_one(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{text}: must be an integer >= 1")
+    return n
+
+
+def _positive_seconds(text: str) -> float:
+    t = float(text)
+    if not (t > 0 and t < float("inf")):
+        raise argparse.ArgumentTypeError(f"{text}: must be a finite number of seconds > 0")
+    return t
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--namespace", default="keel")
-    ap.add_argument("--count", type=int, default=None, help="stop after N states")
-    ap.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the server")
+    ap.add_argument("--count", type=_at_least_one, default=None, help="stop after N states")
+    ap.add_argument(
+        "--timeout",
+        type=_positive_seconds,
+        default=5.0,
+        help="seconds to wait for the server, and for each next state before giving up",
+    )
     args = ap.parse_args(argv)
+    try:
+        check_namespace(args.namespace)
+    except ValueError as e:
+        print(f"keel_subscribe: {e}", file=sys.stderr)
+        return 2
     printed = 0
+    paused = False
     states = subscribe(args.namespace, args.timeout, idle_timeout=args.timeout)
     try:
         for s in states:
@@ -216,16 +241,29 @@ def main(argv: list[str]) -> int:
             }
             print(json.dumps(line), flush=True)
             printed += 1
+            paused = s.paused
             if args.count is not None and printed >= args.count:
-                break
+                return 0
     except NoServer as e:
         print(f"keel_subscribe: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        pass
+        return 0
     finally:
         states.close()
-    return 0
+    # The stream went quiet for --timeout seconds before --count (or Ctrl-C): not an end
+    # to report as success. A running server publishes every tick, so it went away; a
+    # paused one publishes only when something changes.
+    why = (
+        "the server is paused (it publishes again when something changes)"
+        if paused
+        else "the server went away"
+    )
+    print(
+        f"keel_subscribe: no state for {args.timeout} s after {printed}: {why}",
+        file=sys.stderr,
+    )
+    return 1
 
 
 if __name__ == "__main__":

@@ -600,3 +600,39 @@ fn ctrl_c_ends_a_python_clients_wait_and_releases_its_drag() {
         "released, not expired"
     );
 }
+
+/// keel_subscribe.py ends with an error when the server goes away before its --count (it
+/// once exited 0 without a word, the stream's going quiet taken for its end), and refuses a
+/// --count below 1 (it printed one state and exited 0).
+#[test]
+fn keel_subscribe_reports_a_server_that_went_away_and_refuses_a_count_below_one() {
+    let Some(py) = python() else { return };
+    let bad = Command::new(&py)
+        .current_dir(python_dir())
+        .args(["keel_subscribe.py", "--count", "0"])
+        .stdin(Stdio::null())
+        .output()
+        .expect("running keel_subscribe.py");
+    assert_eq!(bad.status.code(), Some(2), "{}", stderr(&bad));
+    assert!(stderr(&bad).contains("--count"), "{}", stderr(&bad));
+
+    let mut server = Server::with_scene("pygone", &scene("spring-chain.toml"), &[]);
+    let mut sub = Command::new(&py)
+        .current_dir(python_dir())
+        .args(["keel_subscribe.py", "--namespace", &server.ns, "--timeout", "3"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("starting keel_subscribe.py");
+    let mut lines = BufReader::new(sub.stdout.take().unwrap()).lines();
+    let first = lines.next().expect("a first state").expect("a line");
+    assert!(first.contains("\"tick\""), "{first}");
+    server.signal("INT");
+    assert!(server.wait_exit().success());
+    for _ in lines.by_ref() {}
+    let out = sub.wait_with_output().expect("keel_subscribe.py ends");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("the server went away"), "{err}");
+}

@@ -40,7 +40,15 @@ def main(argv: list) -> int:
     args = ap.parse_args(argv)
     try:
         with keel.Client(args.namespace, args.timeout) as c:
-            before = c.wait_state(args.timeout).positions[args.particle].tolist()
+            s = c.wait_state(args.timeout)
+            if not 0 <= args.particle < s.particle_count:
+                print(
+                    f"drag: --particle {args.particle}: out of range, the scene has "
+                    f"{s.particle_count} particles",
+                    file=sys.stderr,
+                )
+                return 2
+            before = s.positions[args.particle].tolist()
             if args.force is not None:
                 d = c.drag_force(args.particle, args.force)
             else:

@@ -18,10 +18,17 @@ except ImportError:  # not installed: the package beside this folder
     import keel
 
 
+def at_least_one(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{text}: must be an integer >= 1")
+    return n
+
+
 def main(argv: list) -> int:
     ap = argparse.ArgumentParser(description="Pause, step and read each state, resume.")
     ap.add_argument("--namespace", default="keel")
-    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--steps", type=at_least_one, default=10)
     ap.add_argument("--particle", type=int, default=0)
     ap.add_argument("--timeout", type=float, default=5.0)
     args = ap.parse_args(argv)
