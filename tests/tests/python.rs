@@ -619,7 +619,13 @@ fn keel_subscribe_reports_a_server_that_went_away_and_refuses_a_count_below_one(
     let mut server = Server::with_scene("pygone", &scene("spring-chain.toml"), &[]);
     let mut sub = Command::new(&py)
         .current_dir(python_dir())
-        .args(["keel_subscribe.py", "--namespace", &server.ns, "--timeout", "3"])
+        .args([
+            "keel_subscribe.py",
+            "--namespace",
+            &server.ns,
+            "--timeout",
+            "3",
+        ])
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())

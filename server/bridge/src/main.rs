@@ -165,6 +165,27 @@ fn zenoh_config(a: &Args) -> Result<zenoh::Config, String> {
     if cfg.get_json(q).ok().as_deref() == Some("2") {
         set(&mut cfg, q, "16".into())?;
     }
+    // Zenoh's own refusal of a malformed endpoint is a debug dump with its source path:
+    // checked here first, by the flag's name.
+    for (flag, eps) in [("--listen", &a.listen), ("--connect", &a.connect)] {
+        for e in eps.iter() {
+            let well_formed = e.split_once('/').is_some_and(|(proto, addr)| {
+                !proto.is_empty()
+                    && addr.rsplit_once(':').is_some_and(|(h, p)| {
+                        !h.is_empty()
+                            && p.split('#')
+                                .next()
+                                .is_some_and(|p| p.parse::<u16>().is_ok())
+                    })
+            });
+            if !well_formed {
+                return Err(format!(
+                    "{flag} `{e}`: not a Zenoh endpoint (PROTOCOL/HOST:PORT, e.g. \
+                     tcp/127.0.0.1:7447 or tls/host.example:7447)"
+                ));
+            }
+        }
+    }
     let list = |eps: &[String]| -> String {
         let q: Vec<String> = eps.iter().map(|e| format!("{e:?}")).collect();
         format!("[{}]", q.join(","))

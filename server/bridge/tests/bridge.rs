@@ -282,6 +282,21 @@ fn a_non_tls_endpoint_is_refused_without_insecure() {
     let mut a = Bridge::start("t-insecure", None, &["--side", "server", "--listen", &ep]);
     assert!(!a.wait_exit().success());
     assert!(a.log().contains("--tls-cert"), "{}", a.log());
+    // A malformed endpoint is named by its flag (Zenoh's own refusal was a debug dump).
+    for bad in ["garbage", "tcp/127.0.0.1", "tcp/127.0.0.1:99999"] {
+        let mut a = Bridge::start(
+            "t-insecure",
+            None,
+            &["--side", "server", "--listen", bad, "--insecure"],
+        );
+        assert!(!a.wait_exit().success(), "{bad}");
+        let log = a.log();
+        assert!(
+            log.contains(&format!("--listen `{bad}`: not a Zenoh endpoint"))
+                && !log.contains(".rs:"),
+            "{bad}: {log}"
+        );
+    }
 }
 
 /// The Python package (client/python) on host B, through the bridges: its `keel.Client`
