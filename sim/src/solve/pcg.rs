@@ -365,8 +365,8 @@ impl Pcg {
             // solution is not small (dv = b / m). Solved as A (s x) = s b with s a power of
             // two, exact in every operation of CG, then x = (s x) / s. (A is not scaled: an
             // f32 V-cycle may still overflow on it, which PCG's restart on fresh levels and
-            // then the guards' retries handle as for any other system.) The warm start (and a residual given with it) is dropped: scaled,
-            // it could overflow.
+            // then the guards' retries handle as for any other system.) The warm start, and
+            // a residual given with it, is dropped: scaled, it could overflow.
             let big = self
                 .r
                 .iter()
