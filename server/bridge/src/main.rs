@@ -16,7 +16,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use clap::{Parser, ValueEnum};
-use iceoryx2::node::NodeWaitFailure;
+use iceoryx2::node::{NodeView, NodeWaitFailure};
 use iceoryx2::prelude::*;
 use keel_proto::Namespace;
 use zenoh::Wait;
@@ -392,9 +392,58 @@ fn access_control(prefix: &str, full: &[String], watch: &[String]) -> Result<Str
     .to_string())
 }
 
+/// Refuses a client-side bridge that would meet company in this domain's namespace: a live
+/// keel-server (the bridge would feed the link's states back into the server's own
+/// services), or another bridge of either side (a second client bridge sends every local
+/// client each state twice; a server-side one is the server's). Both were seen: repeated and
+/// old ticks on a local `keel watch`. A client bridge belongs on a host, or in a KEEL_DOMAIN,
+/// of its own. (Server-side bridges may share a host: each serves the clients that connect
+/// to its endpoint.) A second keel-server is refused the same way (server/src/runtime/
+/// ports.rs, `clean_stale`).
+fn refuse_company(ns: &Namespace, side: Side) -> Result<(), String> {
+    if side != Side::Client {
+        return Ok(());
+    }
+    let mut bridge = None;
+    let mut server = None;
+    Node::<ipc::Service>::list(&ns.config(), |state| {
+        if let NodeState::Alive(view) = state {
+            if let Some(d) = view.details() {
+                match d.name().as_str() {
+                    "keel-bridge" => bridge = Some(d.process_id().value()),
+                    keel_proto::services::SERVER_NODE_NAME => server = Some(d.process_id().value()),
+                    _ => {}
+                }
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| format!("cannot list the iceoryx2 nodes: {e:?}"))?;
+    let domain = ns.domain().map_or_else(
+        || "the default domain".to_string(),
+        |d| format!("domain `{d}`"),
+    );
+    if let Some(pid) = server {
+        return Err(format!(
+            "a keel-server runs in namespace `{ns}` of {domain} (pid {pid}): a client-side \
+             bridge stands in for a remote server, so it runs where no server does (on \
+             another host, or in another KEEL_DOMAIN: docs/remote.md)"
+        ));
+    }
+    if let Some(pid) = bridge {
+        return Err(format!(
+            "a keel-bridge already runs in namespace `{ns}` of {domain} (pid {pid}): one \
+             client-side bridge a host (or KEEL_DOMAIN) and namespace, or every state \
+             arrives twice"
+        ));
+    }
+    Ok(())
+}
+
 fn run(a: Args) -> Result<(), String> {
     iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
     let ns = Namespace::new(&a.namespace).map_err(|e| e.to_string())?;
+    refuse_company(&ns, a.side)?;
     let cfg = zenoh_config(&a)?;
     let session = zenoh::open(cfg)
         .wait()

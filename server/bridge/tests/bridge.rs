@@ -41,6 +41,41 @@ fn host_b_sees_nothing_of_host_a_without_the_bridges() {
     assert!(status["tick"].as_u64().unwrap() <= local.tick);
 }
 
+/// A client-side bridge that would meet company is refused: beside the live server (in its
+/// domain) it fed the link's states back into the server's own services, and a second one
+/// on a host gave every local client each state twice (both seen from outside: repeated
+/// and old ticks on `keel watch`).
+#[test]
+fn a_client_bridge_beside_the_server_or_another_client_bridge_is_refused() {
+    let server = Server::with_scene("company", &scene("spring-chain.toml"), &[]);
+    let b = domain("company");
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    wait_remote_status(&b, &server.ns);
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let args = ["--side", "client", "--connect", &ep, "--insecure"];
+    // In the server's own domain.
+    let mut beside = Bridge::start(&server.ns, None, &args);
+    assert!(!beside.wait_exit().success());
+    assert!(
+        beside.log().contains("a keel-server runs in namespace"),
+        "{}",
+        beside.log()
+    );
+    // A second client bridge in host B's domain.
+    let mut second = Bridge::start(&server.ns, Some(&b), &args);
+    assert!(!second.wait_exit().success());
+    assert!(
+        second
+            .log()
+            .contains("a keel-bridge already runs in namespace"),
+        "{}",
+        second.log()
+    );
+    // Host B is served as before.
+    let status = wait_remote_status(&b, &server.ns);
+    assert_eq!(status["particle_count"], 6, "{status}");
+}
+
 #[test]
 fn a_remote_drag_pulls_the_particle_on_line_along_x_and_it_stays_near_the_axis() {
     let server = particle_on_line("rline");
