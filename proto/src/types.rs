@@ -234,8 +234,11 @@ pub mod refusal {
     /// The publisher that sent the command is no longer registered with the service (it left
     /// before the command was read), so its node is unknown.
     pub const UNKNOWN_SENDER: u32 = 12;
+    /// The server is a replay (`keel-server replay --publish`): it replays the recorded
+    /// drags and applies none of its clients'.
+    pub const REPLAY: u32 = 13;
     /// The last code in use.
-    pub const LAST: u32 = UNKNOWN_SENDER;
+    pub const LAST: u32 = REPLAY;
 
     /// The reason in words, as the server logs it and `keel drag` reports it; None for a
     /// code not in use.
@@ -253,6 +256,7 @@ pub mod refusal {
             TOO_MANY_DRAGS => "too many drags at once",
             NOT_SENDERS_NODE => "client_node is not the node of the publisher that sent it",
             UNKNOWN_SENDER => "the sending publisher is not registered with the drag service",
+            REPLAY => "the server is a replay, which applies no drags",
             _ => return None,
         })
     }
@@ -273,6 +277,7 @@ pub mod refusal {
             TOO_MANY_DRAGS => "too_many_drags",
             NOT_SENDERS_NODE => "not_senders_node",
             UNKNOWN_SENDER => "unknown_sender",
+            REPLAY => "replay",
             _ => return None,
         })
     }

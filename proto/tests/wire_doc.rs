@@ -234,6 +234,7 @@ fn constants() -> BTreeMap<String, u64> {
             refusal::NOT_SENDERS_NODE as u64,
         ),
         ("refusal::UNKNOWN_SENDER", refusal::UNKNOWN_SENDER as u64),
+        ("refusal::REPLAY", refusal::REPLAY as u64),
     ];
     // Every code in use is listed here (and so must be in the doc).
     assert_eq!(

@@ -460,6 +460,27 @@ fn replay_publish_serves_the_recorded_session_at_its_rate_to_keel_watch() {
         ticks.windows(2).all(|w| w[1] > w[0]),
         "replayed ticks in order: {ticks:?}"
     );
+    // A replay applies only the recorded drags: a client's is refused, and `keel drag` says
+    // why instead of holding a drag that does nothing.
+    let drag = Command::new(keel_tests::keel_bin())
+        .args([
+            "--namespace",
+            &ns,
+            "--timeout",
+            "10s",
+            "drag",
+            "--particle",
+            "1",
+        ])
+        .args(["--force", "0,5,0", "--for", "200ms"])
+        .output()
+        .expect("keel drag");
+    assert!(!drag.status.success(), "a drag on a replay is refused");
+    assert!(
+        stderr(&drag).contains("the server is a replay, which applies no drags"),
+        "{}",
+        stderr(&drag)
+    );
     replay_ends_identical(replayer);
     let n: f64 = Recording::read(&path).unwrap().hashes.len() as f64;
     // At the recorded 60 Hz, not as fast as it goes: at least most of n / 60 seconds.

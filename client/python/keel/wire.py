@@ -250,6 +250,7 @@ REFUSALS = {
     10: ("too_many_drags", "too many drags at once"),
     11: ("not_senders_node", "client_node is not the node of the publisher that sent it"),
     12: ("unknown_sender", "the sending publisher is not registered with the drag service"),
+    13: ("replay", "the server is a replay, which applies no drags"),
 }
 REFUSAL_NAMES = {k: v[0] for k, v in REFUSALS.items()}
 

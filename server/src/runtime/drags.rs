@@ -29,10 +29,11 @@ pub enum Refusal {
     TooManyDrags,
     NotSendersNode,
     UnknownSender,
+    Replay,
 }
 
 impl Refusal {
-    pub const ALL: [Refusal; 12] = [
+    pub const ALL: [Refusal; 13] = [
         Refusal::Layout,
         Refusal::UnknownAction,
         Refusal::UnknownKind,
@@ -45,6 +46,7 @@ impl Refusal {
         Refusal::TooManyDrags,
         Refusal::NotSendersNode,
         Refusal::UnknownSender,
+        Refusal::Replay,
     ];
 
     /// Its code on the wire (`keel_proto::refusal`).
@@ -62,6 +64,7 @@ impl Refusal {
             Refusal::TooManyDrags => refusal::TOO_MANY_DRAGS,
             Refusal::NotSendersNode => refusal::NOT_SENDERS_NODE,
             Refusal::UnknownSender => refusal::UNKNOWN_SENDER,
+            Refusal::Replay => refusal::REPLAY,
         }
     }
 
@@ -198,20 +201,26 @@ impl Drags {
         now: Instant,
     ) {
         if let Err(why) = self.try_apply(publisher, sender_node, c, particles, now) {
-            self.rejected += 1;
-            self.rejected_by[why.index()] += 1;
-            if !self.logged.contains(&publisher) && self.logged.len() < LOGGED_CLIENTS {
-                self.logged.push(publisher);
-                eprintln!(
-                    "keel-server: refused a drag command (particle {}, action {}, kind {}) \
-                     from client {publisher:032x}: {}; counted in rejected_drags, this \
-                     client's further refusals are counted, not logged",
-                    c.particle,
-                    c.action,
-                    c.kind,
-                    why.describe()
-                );
-            }
+            self.refuse(publisher, c, why);
+        }
+    }
+
+    /// Counts a command from `publisher` as refused for `why`, logging the first refusal of
+    /// each client (a replay refuses every command this way: `Refusal::Replay`).
+    pub fn refuse(&mut self, publisher: u128, c: &DragCommand, why: Refusal) {
+        self.rejected += 1;
+        self.rejected_by[why.index()] += 1;
+        if !self.logged.contains(&publisher) && self.logged.len() < LOGGED_CLIENTS {
+            self.logged.push(publisher);
+            eprintln!(
+                "keel-server: refused a drag command (particle {}, action {}, kind {}) \
+                 from client {publisher:032x}: {}; counted in rejected_drags, this \
+                 client's further refusals are counted, not logged",
+                c.particle,
+                c.action,
+                c.kind,
+                why.describe()
+            );
         }
     }
 

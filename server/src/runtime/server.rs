@@ -13,7 +13,7 @@ use keel_proto::{split_id, ControlRequest, ControlResponse, Namespace, Stats};
 
 use super::budget::Budget;
 use super::commands::{Control, Outcome};
-use super::drags::{Drags, Senders};
+use super::drags::{Drags, Refusal, Senders};
 use super::liveness::Liveness;
 use super::loader::{Built, DragDefaults, Job, Loader};
 use super::ports::Ports;
@@ -742,6 +742,12 @@ impl Runtime {
     pub(crate) fn replay_publish(&mut self, ports: &Ports) {
         self.publisher.update_connections(ports);
         self.publish_changes(ports);
+        // A replay applies the recorded drags only: its clients' are refused and counted,
+        // so that `keel drag` reports the refusal instead of a drag that does nothing.
+        while let Ok(Some(sample)) = ports.drag.receive() {
+            self.drags
+                .refuse(sample.origin().value(), sample.payload(), Refusal::Replay);
+        }
         let stats = self.stats();
         self.publisher.stats(ports, &stats);
         let mut answered = false;
