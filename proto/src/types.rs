@@ -357,6 +357,11 @@ pub mod op {
     pub const RECORD_STOP: u32 = 12;
 }
 
+/// The tick rates a server runs at (Hz, both ends included): `op::SET_RATE`'s `value` and
+/// `keel-server run --rate`; clients check a rate against them before sending it.
+pub const MIN_RATE_HZ: f64 = 0.1;
+pub const MAX_RATE_HZ: f64 = 10_000.0;
+
 /// Scene text (or a path) in a control request; bigger scenes load by path.
 pub const CONTROL_TEXT_MAX: usize = 64 * 1024;
 pub const CONTROL_MESSAGE_MAX: usize = 1024;

@@ -217,5 +217,22 @@ mod tests {
         assert!(parse_duration(&cli.timeout).is_err());
         let cli = Cli::try_parse_from(["keel", "rate", "-5"]).expect("parsed");
         assert!(matches!(cli.command, Command::Rate { hz } if hz == -5.0));
+        // Judged before connecting: no server runs in this namespace.
+        for rate in ["-5", "0", "20000", "NaN"] {
+            let args = [
+                "keel",
+                "--namespace",
+                "keel-no-server-here",
+                "--timeout",
+                "1s",
+            ];
+            let cli = Cli::try_parse_from(args.into_iter().chain(["rate", rate])).expect("parsed");
+            match super::super::run(cli) {
+                Err(keel_client::Error::Invalid(e)) => {
+                    assert!(e.contains("must be between 0.1 and 10000 Hz"), "{e}")
+                }
+                r => panic!("rate {rate}: {r:?}"),
+            }
+        }
     }
 }

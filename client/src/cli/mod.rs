@@ -19,6 +19,14 @@ pub fn run(cli: Cli) -> Result<(), Error> {
     if let Command::Drag(d) = &cli.command {
         d.effect().map_err(Error::Invalid)?;
     }
+    if let Command::Rate { hz } = &cli.command {
+        use keel_proto::{MAX_RATE_HZ, MIN_RATE_HZ};
+        if !(MIN_RATE_HZ..=MAX_RATE_HZ).contains(hz) {
+            return Err(Error::Invalid(format!(
+                "rate {hz}: must be between {MIN_RATE_HZ} and {MAX_RATE_HZ} Hz"
+            )));
+        }
+    }
     if let Command::Record {
         duration: Some(d), ..
     } = &cli.command

@@ -296,6 +296,24 @@ fn zenoh_config(a: &Args) -> Result<zenoh::Config, String> {
     Ok(cfg)
 }
 
+/// Zenoh's error text without the ` at /path/to/file.rs:LINE.` it ends with (where in Zenoh's
+/// source it was raised: noise to a user).
+fn without_source_location(e: &str) -> &str {
+    match e.rfind(" at ") {
+        Some(k)
+            if e[k..]
+                .trim_end_matches('.')
+                .rsplit_once(".rs:")
+                .is_some_and(|(_, line)| {
+                    !line.is_empty() && line.bytes().all(|b| b.is_ascii_digit())
+                }) =>
+        {
+            &e[..k]
+        }
+        _ => e,
+    }
+}
+
 /// The namespace's key prefix, `keel/NS`, for a namespace not yet validated (the caller's
 /// `Namespace::new` reports a bad one first).
 fn key_prefix(ns: &str) -> String {
@@ -445,9 +463,20 @@ fn run(a: Args) -> Result<(), String> {
     let ns = Namespace::new(&a.namespace).map_err(|e| e.to_string())?;
     refuse_company(&ns, a.side)?;
     let cfg = zenoh_config(&a)?;
-    let session = zenoh::open(cfg)
-        .wait()
-        .map_err(|e| format!("cannot open the zenoh session: {e}"))?;
+    // Zenoh's error (e.g. `failed to lookup address information`) does not name the
+    // endpoint it failed on: say which were asked for.
+    let asked = |key: &str| cfg.get_json(key).unwrap_or_else(|_| "?".into());
+    let endpoints = format!(
+        "listen {}, connect {}",
+        asked("listen/endpoints"),
+        asked("connect/endpoints")
+    );
+    let session = zenoh::open(cfg).wait().map_err(|e| {
+        format!(
+            "cannot open the zenoh session ({endpoints}): {}",
+            without_source_location(&e.to_string())
+        )
+    })?;
     // The main thread's node only watches for SIGINT / SIGTERM.
     let main_node = NodeBuilder::new()
         .name(&NodeName::new("keel-bridge").map_err(|e| format!("node name: {e:?}"))?)

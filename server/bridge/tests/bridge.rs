@@ -332,6 +332,20 @@ fn a_non_tls_endpoint_is_refused_without_insecure() {
             "{bad}: {log}"
         );
     }
+    // A well-formed endpoint Zenoh cannot open (no such address): named, without Zenoh's
+    // source location.
+    let bad = "tcp/999.1.1.1:7447";
+    let mut a = Bridge::start(
+        "t-insecure",
+        None,
+        &["--side", "server", "--listen", bad, "--insecure"],
+    );
+    assert!(!a.wait_exit().success(), "{bad}");
+    let log = a.log();
+    assert!(
+        log.contains(&format!("listen [\"{bad}\"]")) && !log.contains(".rs:"),
+        "{bad}: {log}"
+    );
 }
 
 /// The Python package (client/python) on host B, through the bridges: its `keel.Client`

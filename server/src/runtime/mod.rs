@@ -88,8 +88,7 @@ pub struct DragLimits {
     pub max_distance: f64,
 }
 
-pub const MIN_RATE_HZ: f64 = 0.1;
-pub const MAX_RATE_HZ: f64 = 10_000.0;
+pub use keel_proto::{MAX_RATE_HZ, MIN_RATE_HZ};
 
 pub fn check_rate(hz: f64) -> Result<f64, String> {
     if hz.is_finite() && (MIN_RATE_HZ..=MAX_RATE_HZ).contains(&hz) {
