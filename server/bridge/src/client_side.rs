@@ -6,7 +6,9 @@
 //!   appears it first asks it for the latest scene, stats and state, so a late joiner here
 //!   gets them at once.
 //! - `control`: serves the `control` service by querying Zenoh; the answer names this
-//!   bridge's node as the server's, so the clients here watch a node they can see.
+//!   bridge's node as the server's, so the clients here watch a node they can see. A client
+//!   that stops waiting (ends, or dies) before its answer comes has its query cancelled at
+//!   the server's bridge (`control/cancel`), which cuts a `step` short as for a local one.
 //! - `drag`: forwards the drag commands of the clients here, after the server's identity
 //!   check (docs/protocol.md, "Identity") done here, where the senders' nodes are visible,
 //!   and ends the drags of a client whose node dies here.
@@ -27,7 +29,7 @@ use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 use zenoh::{Session, Wait};
 
-use crate::server_side::{spawn, CONTROL_COMMAND, CONTROL_PING};
+use crate::server_side::{spawn, CONTROL_CANCEL, CONTROL_COMMAND, CONTROL_PING};
 use crate::{key, node, open_services, stopping, wire, PubSub};
 
 type S = ipc::Service;
@@ -363,6 +365,7 @@ const RETRY_FOR: Duration = Duration::from_secs(20);
 
 fn control(ns: &Namespace, session: &Session) -> Result<(), String> {
     let node = node(ns)?;
+    let config = ns.config();
     let own = split_id(node.id().value());
     let control_svc = services::control(&node, ns)
         .open_or_create()
@@ -387,6 +390,13 @@ fn control(ns: &Namespace, session: &Session) -> Result<(), String> {
         .create()
         .map_err(ipc("control server"))?;
     let (k_ping, k_command) = (key(ns, CONTROL_PING), key(ns, CONTROL_COMMAND));
+    let k_cancel = key(ns, CONTROL_CANCEL);
+    // Each query's token, for its cancel: unique among the client bridges of a server (this
+    // node's id, then a count).
+    let mut token = {
+        let id = node.id().value();
+        ((id as u64) ^ ((id >> 64) as u64)) | 1
+    };
     let mut unanswered_logged = false;
     while !stopping() {
         let _ = requests.timed_wait(|_| {}, Duration::from_millis(100));
@@ -399,7 +409,23 @@ fn control(ns: &Namespace, session: &Session) -> Result<(), String> {
             } else {
                 &k_command
             };
-            let (mut answer, mut error) = ask(session, k, &req);
+            token = token.wrapping_add(2);
+            // A client that ends drops its pending answer; one that is killed leaves it to
+            // the cleanup of its dead node's resources, done here while it is waited for.
+            let last_scan = std::cell::Cell::new(Instant::now());
+            let waiting = || {
+                if last_scan.get().elapsed() >= LIVENESS_CHECK {
+                    last_scan.set(Instant::now());
+                    remove_dead_nodes(&config);
+                }
+                active.is_connected()
+            };
+            let q = Query {
+                key: k,
+                cancel: &k_cancel,
+                token,
+            };
+            let (mut answer, mut error) = ask(session, &q, &req, &waiting);
             // No server's bridge reached yet (the link is coming up, the server restarting):
             // ask again while the client still waits, as a local client resends a request
             // sent before the server's port existed.
@@ -409,7 +435,7 @@ fn control(ns: &Namespace, session: &Session) -> Result<(), String> {
                 && started.elapsed() < RETRY_FOR
             {
                 std::thread::sleep(Duration::from_millis(200));
-                (answer, error) = ask(session, k, &req);
+                (answer, error) = ask(session, &q, &req, &waiting);
             }
             match answer {
                 Some(mut resp) => {
@@ -420,8 +446,9 @@ fn control(ns: &Namespace, session: &Session) -> Result<(), String> {
                 }
                 None => {
                     // No answer, as from a namespace whose server is gone: the client times
-                    // out ("its services exist but nobody answers").
-                    if !unanswered_logged {
+                    // out ("its services exist but nobody answers"). A client that stopped
+                    // waiting wants none.
+                    if !unanswered_logged && active.is_connected() {
                         eprintln!("keel-bridge: a control request went unanswered: {error}");
                         unanswered_logged = true;
                     }
@@ -432,18 +459,60 @@ fn control(ns: &Namespace, session: &Session) -> Result<(), String> {
     Ok(())
 }
 
-/// One control query over Zenoh: the server's answer, or why there is none.
-fn ask(session: &Session, k: &str, req: &ControlRequest) -> (Option<ControlResponse>, String) {
+/// Removes the resources of the dead nodes in the namespace (a killed client's ports).
+fn remove_dead_nodes(config: &iceoryx2::config::Config) {
+    let _ = Node::<S>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            let _ = view.try_remove_stale_resources();
+        }
+        CallbackProgression::Continue
+    });
+}
+
+/// Where a control query goes, and the token its cancel names.
+struct Query<'a> {
+    key: &'a str,
+    cancel: &'a str,
+    token: u64,
+}
+
+/// One control query over Zenoh: the server's answer, or why there is none. While it waits
+/// it checks that its client still does (`waiting`); once not, it cancels the query at the
+/// server's bridge and gives up.
+fn ask(
+    session: &Session,
+    q: &Query,
+    req: &ControlRequest,
+    waiting: &dyn Fn() -> bool,
+) -> (Option<ControlResponse>, String) {
     let mut answer = None;
     let mut error = String::from("no server's bridge answered");
+    let token = q.token.to_le_bytes().to_vec();
     match session
-        .get(k)
+        .get(q.key)
         .payload(ZBytes::from(wire::bytes_of(req).to_vec()))
+        .attachment(ZBytes::from(token.clone()))
         .timeout(QUERY_TIMEOUT)
         .wait()
     {
         Ok(replies) => {
-            while let Ok(r) = replies.recv() {
+            let deadline = Instant::now() + QUERY_TIMEOUT;
+            loop {
+                let r = match replies.recv_timeout(Duration::from_millis(100)) {
+                    Ok(Some(r)) => r,
+                    // Its client stopped waiting: the server's bridge drops the request.
+                    Ok(None) if !waiting() => {
+                        let _ = session
+                            .put(q.cancel, ZBytes::from(token))
+                            .congestion_control(CongestionControl::Block)
+                            .wait();
+                        error = "the client stopped waiting".into();
+                        break;
+                    }
+                    Ok(None) if Instant::now() < deadline => continue,
+                    // The query's end (its timeout, or every reply in).
+                    _ => break,
+                };
                 match r.result() {
                     Ok(s) => {
                         answer = wire::read::<ControlResponse>(&s.payload().to_bytes());

@@ -351,7 +351,11 @@ fn access_control(prefix: &str, full: &[String], watch: &[String]) -> Result<Str
         "bridge/server",
         server_side::CONTROL_PING,
     ]);
-    let command = keys(&[server_side::CONTROL_COMMAND, "drag"]);
+    let command = keys(&[
+        server_side::CONTROL_COMMAND,
+        server_side::CONTROL_CANCEL,
+        "drag",
+    ]);
     let rule = |id: &str, keys: &[String], flow: &str, messages: &[&str]| {
         serde_json::json!({
             "id": id,

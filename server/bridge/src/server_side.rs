@@ -4,7 +4,9 @@
 //!   `stats` sample into Zenoh (and keeps the latest of each for bridges that join later);
 //!   when the server goes (its BYE, or its node no longer alive) it puts a BYE.
 //! - `control`: answers the Zenoh control queries by sending them to the server's `control`
-//!   service, one at a time as the server does.
+//!   service, one at a time as the server does; a query whose client bridge says its client
+//!   stopped waiting (`control/cancel`) has its pending answer dropped, as a local client
+//!   that ends drops its own, so the server cuts a `step` short.
 //! - `drag`: republishes the drag commands that arrive over Zenoh, one `drag` publisher per
 //!   remote client, so that the server keeps them apart as it keeps local clients apart.
 
@@ -82,6 +84,18 @@ pub fn start(ns: &Namespace, session: &Session) -> Result<Vec<JoinHandle<()>>, S
         );
     }
     drop(ctl_tx);
+    // The client bridges put the token of a query whose client stopped waiting (docs/remote.md).
+    let cancelled = Arc::new(Cancelled::default());
+    let c = cancelled.clone();
+    let cancel_sub = session
+        .declare_subscriber(key(ns, CONTROL_CANCEL))
+        .callback(move |s| {
+            if let Some(token) = wire::token(&s.payload().to_bytes()) {
+                c.add(token);
+            }
+        })
+        .wait()
+        .map_err(zerr("cancel subscriber"))?;
 
     let (drag_tx, drag_rx) = mpsc::channel::<ZBytes>();
     let drag_sub = session
@@ -107,8 +121,8 @@ pub fn start(ns: &Namespace, session: &Session) -> Result<Vec<JoinHandle<()>>, S
     })?);
     let (n, s) = (ns.clone(), session.clone());
     threads.push(spawn("control", move || {
-        let _keep = (control_q, s);
-        control(&n, ctl_rx)
+        let _keep = (control_q, cancel_sub, s);
+        control(&n, ctl_rx, &cancelled)
     })?);
     let n = ns.clone();
     threads.push(spawn("drag", move || {
@@ -319,8 +333,36 @@ const ANSWER_TIMEOUT: Duration = Duration::from_secs(130);
 /// The control keys under `keel/NS/`: PING alone, and every request.
 pub const CONTROL_PING: &str = "control/ping";
 pub const CONTROL_COMMAND: &str = "control/command";
+/// The key a client bridge puts a query's token on when its client stopped waiting.
+pub const CONTROL_CANCEL: &str = "control/cancel";
 
-fn control(ns: &Namespace, queries: mpsc::Receiver<(Query, bool)>) -> Result<(), String> {
+/// The tokens of the last queries whose clients stopped waiting (a few: a cancel may come
+/// before its query is taken from the queue, so the one being forwarded is not enough).
+#[derive(Default)]
+struct Cancelled(Mutex<std::collections::VecDeque<u64>>);
+
+impl Cancelled {
+    const KEPT: usize = 64;
+
+    fn add(&self, token: u64) {
+        let mut q = self.0.lock().expect("cancelled tokens");
+        if q.len() == Self::KEPT {
+            q.pop_front();
+        }
+        q.push_back(token);
+    }
+
+    /// Whether the query of `token` (0: a query without one, never cancelled) was cancelled.
+    fn has(&self, token: u64) -> bool {
+        token != 0 && self.0.lock().expect("cancelled tokens").contains(&token)
+    }
+}
+
+fn control(
+    ns: &Namespace,
+    queries: mpsc::Receiver<(Query, bool)>,
+    cancelled: &Cancelled,
+) -> Result<(), String> {
     let node = node(ns)?;
     let config = ns.config();
     let control_svc = services::control(&node, ns)
@@ -372,7 +414,12 @@ fn control(ns: &Namespace, queries: mpsc::Receiver<(Query, bool)>) -> Result<(),
                 .wait();
             continue;
         }
-        match forward(&client, &notify, &replies, &config, &req) {
+        let token = q
+            .attachment()
+            .and_then(|a| wire::token(&a.to_bytes()))
+            .unwrap_or(0);
+        let stop = || cancelled.has(token);
+        match forward(&client, &notify, &replies, &config, &req, &stop) {
             Ok(resp) => {
                 let _ = q
                     .reply(
@@ -389,14 +436,20 @@ fn control(ns: &Namespace, queries: mpsc::Receiver<(Query, bool)>) -> Result<(),
     Ok(())
 }
 
-/// Sends one request to the local server and waits for its answer, as keel-client does.
+/// Sends one request to the local server and waits for its answer, as keel-client does;
+/// drops the pending answer (which cuts a `step` short at the server) once `stopped` says
+/// the remote client stopped waiting.
 fn forward(
     client: &iceoryx2::port::client::Client<S, ControlRequest, (), ControlResponse, ()>,
     notify: &iceoryx2::port::notifier::Notifier<S>,
     replies: &iceoryx2::port::listener::Listener<S>,
     config: &iceoryx2::config::Config,
     req: &ControlRequest,
+    stopped: &dyn Fn() -> bool,
 ) -> Result<ControlResponse, String> {
+    if stopped() {
+        return Err("the remote client stopped waiting".into());
+    }
     let start = Instant::now();
     let send = || -> Result<_, String> {
         let p = client
@@ -415,6 +468,10 @@ fn forward(
     loop {
         if start.elapsed() > ANSWER_TIMEOUT {
             return Err("no answer from the server".into());
+        }
+        if stopped() {
+            drop(pending);
+            return Err("the remote client stopped waiting".into());
         }
         if pending.number_of_server_connections() == 0 {
             // Sent before the server's port existed: send it again once one does.

@@ -101,6 +101,13 @@ pub fn drag_unframe(b: &[u8]) -> Option<(u128, u128, DragCommand)> {
     Some((origin, publisher, read(&b[32..])?))
 }
 
+/// A control query's token (its attachment, and the payload of its `control/cancel`): a
+/// non-zero u64, little-endian. None for anything else.
+pub fn token(b: &[u8]) -> Option<u64> {
+    let t = u64::from_le_bytes(b.try_into().ok()?);
+    (t != 0).then_some(t)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -154,6 +154,51 @@ fn remote_pause_step_5_resume_advances_exactly_5_ticks() {
     assert!(stderr(&o).contains("paused"), "{}", stderr(&o));
 }
 
+/// A remote client that stops waiting for its `step` (killed here, as a Ctrl-C ends it) has
+/// its query cancelled at the server's bridge, which drops the pending answer: the server
+/// cuts the step short as it does for a local client that leaves.
+#[test]
+fn a_remote_step_whose_client_is_killed_stops_at_the_server() {
+    let server = Server::with_scene(
+        "rstepkill",
+        &scene("spring-chain.toml"),
+        &["--paused", "--rate", "20"],
+    );
+    let b = domain("rstepkill");
+    let (_a, _bb) = insecure_pair(&server.ns, &b);
+    wait_remote_status(&b, &server.ns);
+    let mut c = server.client();
+    let s0 = c.wait_stats(WAIT).unwrap();
+    let mut step = spawn_keel_in(&b, &server.ns, &["step", "1000000"], Stdio::null());
+    c.wait_stats_where(WAIT, |s| s.steps >= s0.steps + 3)
+        .expect("the remote step runs");
+    step.kill().unwrap();
+    step.wait().unwrap();
+    // The steps stop: two stats 20 ticks apart with the same step count.
+    let mut a = c.wait_stats(WAIT).unwrap();
+    let stopped = loop {
+        let b = c
+            .wait_stats_where(WAIT, |s| s.tick >= a.tick + 20)
+            .expect("the server ticks on");
+        if b.steps == a.steps {
+            break true;
+        }
+        if b.tick > s0.tick + 2000 {
+            break false;
+        }
+        a = b;
+    };
+    assert!(
+        stopped,
+        "the server still steps for a remote client that left: {a:?}"
+    );
+    // The link still carries requests.
+    let o = keel_in(&b, &server.ns, "20s", &["step", "3"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let stepped: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(stepped["step"].as_u64().unwrap(), a.steps + 3, "{stepped}");
+}
+
 #[test]
 fn a_remote_watch_sees_the_cloth_at_the_servers_rate_and_a_late_joiner_gets_it_at_once() {
     // At 20 Hz, not the default 60: a state every 50 ms leaves the bridges and the watcher
