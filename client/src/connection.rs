@@ -14,6 +14,7 @@ use iceoryx2::service::port_factory::{event, publish_subscribe, request_response
 use iceoryx2_bb_posix::signal::SignalHandler;
 
 use keel_proto::services::{self, limits, update, CONTROL_TIMEOUT};
+use keel_proto::DRAG_REFRESH_MS;
 use keel_proto::{action, drag_kind, join_id, op, split_id, ControlRequest, ControlResponse};
 use keel_proto::{DragCommand, Namespace, Particle, SceneHeader, SceneItem, StateHeader, Stats};
 
@@ -144,6 +145,10 @@ pub struct Client {
     missed_alive: bool,
     next_handle: u32,
     seq: u64,
+    /// Drags refreshed during this client's own waits for an answer ([`Client::keep_refreshed`]),
+    /// and when they were last.
+    kept: Vec<DragCommand>,
+    kept_refreshed: Instant,
     latest_scene: Option<SceneTopology>,
     /// The newest state received, while it says the server is paused: what a wait for the
     /// state returns while no new one comes.
@@ -371,6 +376,8 @@ impl Client {
             last_alive_check: Instant::now(),
             missed_alive: false,
             next_handle: 0,
+            kept: Vec::new(),
+            kept_refreshed: Instant::now(),
             seq: 0,
             latest_scene: None,
             paused_state: None,
@@ -441,6 +448,7 @@ impl Client {
                 return Err(Error::Timeout("no answer to the control request".into()));
             }
             let _ = self.control_reply.timed_wait(|_| {}, left.min(WAIT_SLICE));
+            self.refresh_kept()?;
             // Ctrl-C or SIGTERM ends the wait (a `keel step` of many ticks at a slow rate
             // waits long); dropping the pending request tells the server, which then cuts a
             // step short instead of stepping on for nobody.
@@ -920,6 +928,9 @@ impl Client {
     pub fn update_drag(&mut self, drag: &mut Drag, vector: [f64; 3]) -> Result<(), Error> {
         drag.cmd.action = action::UPDATE;
         drag.cmd.vector = vector;
+        if let Some(k) = self.kept.iter_mut().find(|c| c.handle == drag.cmd.handle) {
+            *k = drag.cmd;
+        }
         self.send_drag_command(drag.cmd)
     }
 
@@ -929,7 +940,33 @@ impl Client {
         self.send_drag_command(drag.cmd)
     }
 
+    /// Keeps `drag` refreshed while this client waits for a control request's answer (a long
+    /// `step`, a `load`), so that its lease does not run out meanwhile, as `keel script` holds
+    /// its drags while a later line runs; between requests the caller refreshes it as before.
+    /// [`Client::release`] ends it.
+    pub fn keep_refreshed(&mut self, drag: &Drag) {
+        self.kept.retain(|c| c.handle != drag.cmd.handle);
+        self.kept.push(drag.cmd);
+    }
+
+    /// Refreshes the kept drags when a refresh period has passed since the last time.
+    fn refresh_kept(&mut self) -> Result<(), Error> {
+        if self.kept.is_empty()
+            || self.kept_refreshed.elapsed() < Duration::from_millis(DRAG_REFRESH_MS)
+        {
+            return Ok(());
+        }
+        self.kept_refreshed = Instant::now();
+        for k in 0..self.kept.len() {
+            let mut cmd = self.kept[k];
+            cmd.action = action::UPDATE;
+            self.send_drag_command(cmd)?;
+        }
+        Ok(())
+    }
+
     pub fn release(&mut self, drag: Drag) -> Result<(), Error> {
+        self.kept.retain(|c| c.handle != drag.cmd.handle);
         let mut cmd = drag.cmd;
         cmd.action = action::END;
         self.send_drag_command(cmd)

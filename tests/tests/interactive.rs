@@ -465,6 +465,76 @@ fn a_script_runs_its_timed_commands_and_names_the_line_that_fails() {
     );
 }
 
+/// A drag held by a script acts through a later line's long wait (a `step` of 1 s, twice
+/// the drag's lease); a full stdout is an error naming it, not a panic; a server that goes
+/// away (killed) during a line is reported with that line.
+#[test]
+fn a_script_holds_its_drags_through_a_long_step_and_names_the_line_the_server_left_at() {
+    let server = Server::with_scene(
+        "scripthold",
+        &scene_file(&namespace("scripthold-scene"), &free_particles(1)),
+        &["--paused"],
+    );
+    let mut c = server.client();
+    let before = c.ping().unwrap();
+    let expired = c.wait_stats(WAIT).unwrap().expired_drags;
+    let hold = scene_file(
+        &namespace("scripthold-ok"),
+        "0s    drag --particle 0 --force 6,0,0\n\
+         +50ms step 60\n",
+    );
+    let o = server.keel(&["script", hold.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(c.ping().unwrap().steps, before.steps + 60);
+    // The force acted in all 60 steps (1 s at 60 Hz): v = F t / m, and no lease ran out.
+    let s = c.wait_state(WAIT).unwrap();
+    assert!(
+        (s.particles[0].velocity[0] - 6.0).abs() < 1e-9,
+        "{:?}",
+        s.particles[0]
+    );
+    let st = c.wait_stats_where(WAIT, |s| s.active_drags == 0).unwrap();
+    assert_eq!(st.expired_drags, expired, "released, not expired: {st:?}");
+
+    // stdout on a full disk.
+    for args in [&["status"][..], &["watch", "--count", "1"]] {
+        let o = std::process::Command::new(keel_tests::keel_bin())
+            .args(["--namespace", &server.ns, "--timeout", "20s"])
+            .args(args)
+            .stdout(std::fs::File::create("/dev/full").unwrap())
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(1), "{args:?}: {}", stderr(&o));
+        assert_eq!(
+            stderr(&o).trim(),
+            "keel: writing to stdout: No space left on device (os error 28)",
+            "{args:?}"
+        );
+    }
+
+    // The server goes during a step: the error names the line.
+    let long = scene_file(&namespace("scripthold-gone"), "0s status\n0s step 100000\n");
+    let script = std::process::Command::new(keel_tests::keel_bin())
+        .args(["--namespace", &server.ns, "--timeout", "20s", "script"])
+        .arg(&long)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    c.wait_stats_where(WAIT, |s| s.steps >= before.steps + 63)
+        .expect("the step runs");
+    // (A shutdown answers the step, "interrupted by shutdown", with its line; a death
+    // answers nothing.)
+    signal(server.pid(), "KILL");
+    let o = script.wait_with_output().unwrap();
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(
+        e.contains("line 2: the keel server of namespace") && e.contains("went away"),
+        "{e}"
+    );
+}
+
 /// decay-1d (v' = -10 v) under explicit Euler at h = 100 s: unstable at h and at every substep
 /// of the guards' retries (h / 64 = 1.6 s > 0.2 s), so the first step fails every fallback.
 const STALLING: [&str; 4] = [

@@ -85,8 +85,18 @@ fn absolute(file: &str) -> String {
 }
 
 fn print_status(s: keel_client::Status) -> Result<(), Error> {
-    println!("{}", json::status(&s));
+    emit(&mut std::io::stdout().lock(), &json::status(&s))?;
     Ok(())
+}
+
+/// Writes one line to stdout and flushes it: false when the reader has gone (a closed pipe,
+/// `| head`), an error naming stdout for any other failure (a full disk).
+fn emit(out: &mut impl Write, line: &impl std::fmt::Display) -> Result<bool, Error> {
+    match writeln!(out, "{line}").and_then(|_| out.flush()) {
+        Ok(()) => Ok(true),
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(false),
+        Err(e) => Err(Error::Invalid(format!("writing to stdout: {e}"))),
+    }
 }
 
 /// Sends the file's text (the server may not see the client's files); a file too big for
@@ -132,7 +142,7 @@ fn watch(c: &mut Client, stats: bool, count: Option<u64>) -> Result<(), Error> {
             Err(e) => return Err(e),
         };
         // A closed pipe (`| head`) ends the watch quietly.
-        if writeln!(out, "{line}").and_then(|_| out.flush()).is_err() {
+        if !emit(&mut out, &line)? {
             break;
         }
         printed += 1;

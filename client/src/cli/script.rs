@@ -41,6 +41,18 @@ pub fn parse(text: &str) -> Result<Vec<Line>, String> {
         }
         last = at;
         let words: Vec<&str> = words.collect();
+        // The script's connection is the one of `keel script` itself: a line's own would
+        // be parsed and then ignored.
+        if let Some(w) = words.iter().find(|w| {
+            ["--namespace", "--timeout"]
+                .iter()
+                .any(|o| **w == *o || w.starts_with(&format!("{o}=")))
+        }) {
+            return Err(format!(
+                "line {number}: {w} belongs to `keel script` itself (`keel --namespace NS \
+                 script FILE`), not to a line"
+            ));
+        }
         if words.is_empty() {
             return Err(format!(
                 "line {number}: a time ({time}) with no command after it, e.g. `{time} pause`"
@@ -91,10 +103,12 @@ pub fn run_file(c: &mut Client, file: &str) -> Result<(), Error> {
     let text = std::fs::read_to_string(file)
         .map_err(|e| Error::Invalid(format!("{file}: cannot read: {e}")))?;
     let lines = parse(&text).map_err(|e| Error::Invalid(format!("{file}: {e}")))?;
+    // Every failure names its line (Ctrl-C excepted: it is nobody's line).
     run(c, &lines).map_err(|(n, e)| match e {
         Error::Refused(m) => Error::Refused(format!("{file}: line {n}: {m}")),
-        Error::Invalid(m) => Error::Invalid(format!("{file}: line {n}: {m}")),
-        other => other,
+        Error::Interrupted => Error::Interrupted,
+        // The CLI prints it and exits 1, as for the error itself.
+        other => Error::Invalid(format!("{file}: line {n}: {other}")),
     })
 }
 
@@ -124,6 +138,8 @@ pub fn run(c: &mut Client, lines: &[Line]) -> Result<(), (usize, Error)> {
                     .map_err(Error::Invalid);
                 until.and_then(|u| {
                     let drag = super::start_drag(c, d)?;
+                    // Held through the later lines' own waits too (a long `step`).
+                    c.keep_refreshed(&drag);
                     held.push(Held {
                         drag,
                         until: u.map(|u| Instant::now() + u),
@@ -227,6 +243,18 @@ mod tests {
             ns.contains("line 1") && !ns.contains("drag particles"),
             "{ns}"
         );
+        // A line's own connection options would be ignored: refused, named.
+        for line in [
+            "0s status --namespace other",
+            "0s --namespace other status",
+            "0s status --timeout=200ms",
+        ] {
+            let e = parse(line).unwrap_err();
+            assert!(
+                e.starts_with("line 1: --") && e.contains("belongs to `keel script` itself"),
+                "{line}: {e}"
+            );
+        }
         assert!(parse("0s watch").is_err());
         assert!(parse("0s drag --particle 0")
             .unwrap_err()

@@ -329,7 +329,7 @@ impl Drags {
         }
         match c.kind {
             drag_kind::FORCE => {
-                if v.norm() > l.max_force {
+                if length(&v) > l.max_force {
                     return Err(Refusal::ForceOverLimit);
                 }
                 Ok(DragEffect::Force(v))
@@ -344,7 +344,7 @@ impl Drags {
                 if !(max_force.is_finite() && max_force > 0.0 && max_force <= l.max_force) {
                     return Err(Refusal::MaxForceOutOfRange);
                 }
-                if v.norm() > l.max_distance {
+                if length(&v) > l.max_distance {
                     return Err(Refusal::TargetTooFar);
                 }
                 Ok(DragEffect::Spring {
@@ -426,6 +426,16 @@ impl Drags {
     }
 }
 
+/// |v| without overflow: `norm` squares the components, so a finite vector of 1e155 or more
+/// would have an infinite length and be refused for the wrong reason (over a limit of 1e308).
+fn length(v: &Vec3) -> f64 {
+    let m = v.amax();
+    if m == 0.0 {
+        return 0.0;
+    }
+    m * (v / m).norm()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -448,6 +458,28 @@ mod tests {
             vector: f,
             ..Default::default()
         }
+    }
+
+    /// A force's length is judged without overflow: 1e200 N is not "infinitely" above a
+    /// limit of 1e300 N, and a target 1e200 m away is measured as such.
+    #[test]
+    fn huge_finite_vectors_are_judged_by_their_length() {
+        let mut l = limits();
+        l.max_force = 1e300;
+        l.max_distance = 1e250;
+        let mut d = Drags::new(l);
+        let now = Instant::now();
+        d.apply(1, Some(0), &force(0, [1e200, -1e200, 0.0]), 3, now);
+        assert_eq!((d.rejected, d.len()), (0, 1));
+        d.apply(1, Some(0), &force(1, [0.0, 2e300, 0.0]), 3, now);
+        assert_eq!(d.rejected_for(Refusal::ForceOverLimit), 1);
+        let mut s = force(2, [1e200, 0.0, 0.0]);
+        s.kind = drag_kind::SPRING;
+        s.handle = 9;
+        d.apply(1, Some(0), &s, 3, now);
+        assert_eq!((d.rejected, d.len()), (1, 2));
+        assert!((length(&Vec3::new(3e200, 4e200, 0.0)) / 5e200 - 1.0).abs() < 1e-15);
+        assert_eq!(length(&Vec3::zeros()), 0.0);
     }
 
     #[test]
