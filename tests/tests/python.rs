@@ -642,3 +642,67 @@ fn keel_subscribe_reports_a_server_that_went_away_and_refuses_a_count_below_one(
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains("the server went away"), "{err}");
 }
+
+/// Found from outside: a view of a state read after its client closed segfaulted Python; a
+/// released drag's `update` restarted it unseen; a drag client kept its `stats` subscriber
+/// for good (24 filled the server's slots); numpy integers were refused as indices; a closed
+/// client failed with an AttributeError; and requests to a server that had shut down waited
+/// their whole timeout and raised Timeout instead of ServerGone.
+#[test]
+fn the_python_client_outlives_close_and_names_what_it_cannot_do() {
+    let Some(py) = python() else { return };
+    let mut server = Server::with_scene(
+        "pyclose",
+        &scene_file(&namespace("pyclose-scene"), &free_particles(3)),
+        &[],
+    );
+    let code = format!(
+        r#"
+import os, signal, keel, numpy as np
+NS = "{ns}"
+with keel.Client(NS) as c:
+    s = c.wait_state()
+    p, v = s.positions, s.velocities
+# The views outlive the client: still readable, still finite numbers.
+assert np.isfinite(p[2][1]) and np.isfinite(v[0][0]), (p, v)
+c = keel.Client(NS)
+d = c.drag_force(np.int64(1), (0.0, 1.0, 0.0))
+assert c._stats_sub is None, "the confirmation's stats subscriber was given back"
+d.release()
+for again in (lambda: d.update((0.0, 2.0, 0.0)), d.refresh):
+    try:
+        again()
+        raise SystemExit("a released drag was sent again")
+    except keel.KeelError as e:
+        assert "released" in str(e), e
+for bad in (True, 1.5, -1):
+    try:
+        c.step(bad)
+        raise SystemExit(f"step({{bad!r}}) was sent")
+    except ValueError as e:
+        assert "step count" in str(e), e
+c.close()
+try:
+    c.ping()
+    raise SystemExit("a closed client sent a request")
+except keel.KeelError as e:
+    assert "closed" in str(e), e
+c = keel.Client(NS)
+c.wait_state()
+os.kill({pid}, signal.SIGTERM)
+import time
+time.sleep(1.0)
+try:
+    c.request(2, timeout=30.0)  # pause, with a timeout far past the server's going
+    raise SystemExit("a gone server answered")
+except keel.ServerGone as e:
+    print("gone:", e)
+c.close()
+print("ok")
+"#,
+        ns = server.ns,
+        pid = server.pid(),
+    );
+    run_python(&py, &code);
+    assert!(server.wait_exit().success());
+}

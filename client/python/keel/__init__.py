@@ -12,6 +12,7 @@ See client.py for the API and docs/client.md for the examples.
 from .client import (
     Client,
     Drag,
+    Full,
     KeelError,
     NoServer,
     Refused,
@@ -27,6 +28,7 @@ from .wire import WireError
 __all__ = [
     "Client",
     "Drag",
+    "Full",
     "KeelError",
     "NoServer",
     "Refused",

@@ -26,8 +26,10 @@ from __future__ import annotations
 
 import ctypes
 import glob
+import numbers
 import os
 import time
+import weakref
 from typing import Any, Callable, Optional, Sequence
 
 import iceoryx2 as iox2
@@ -68,6 +70,23 @@ class Refused(KeelError):
 
 class Timeout(KeelError, TimeoutError):
     """Nothing came within the timeout (the server is alive)."""
+
+
+class Full(KeelError):
+    """The server turned this client away: every slot of one of its limits is taken
+    (docs/protocol.md, Limits); the message names the limit and its size."""
+
+
+def _full(what: str, limit: int, sizing: str) -> Full:
+    return Full(
+        f"the server is full: all {limit} {what} are taken ({sizing}; see docs/protocol.md, "
+        f"Limits); try again when a client has ended"
+    )
+
+
+def _exceeds(e: BaseException) -> bool:
+    """Whether an iceoryx2 error is a limit's (ExceedsMaxSupported..., ExceedsMaxNumberOf...)."""
+    return "ExceedsMax" in f"{e!r} {e}"
 
 
 def config(namespace: str) -> Any:
@@ -197,12 +216,42 @@ class Status:
         )
 
 
+class _Mapping:
+    """What keeps a state subscriber's shared memory mapped: every view of a state holds it.
+    A client closed while views live hands it its subscriber and node, deleted when the last
+    view goes (reading a view after `close()` read unmapped memory: a segfault)."""
+
+    def __init__(self) -> None:
+        self.orphans: list = []
+
+    def __del__(self) -> None:
+        for x in self.orphans:  # the subscriber, then the node
+            try:
+                x.delete()
+            except Exception:
+                pass
+
+
+_MAPPED_TYPES: dict = {}
+
+
+def _mapped(n: int, address: int, mapping: _Mapping) -> Any:
+    """6 n doubles at `address`, as a ctypes array that keeps `mapping` alive."""
+    t = _MAPPED_TYPES.get(n)
+    if t is None:
+        t = _MAPPED_TYPES[n] = type("_Mapped", (ctypes.c_double * (6 * n),), {})
+    raw = t.from_address(address)
+    raw.mapping = mapping
+    return raw
+
+
 class State:
     """One published state. `positions` and `velocities` are (n, 3) read-only numpy views of
     the shared-memory sample, no copy: valid until this client receives the next state (or
-    `release()`); `copy()` keeps them."""
+    `release()`); `copy()` keeps them. After that they show whatever the server wrote there
+    since (the memory stays mapped while a view lives, even past `close()`)."""
 
-    def __init__(self, sample: Any):
+    def __init__(self, sample: Any, mapping: Optional[_Mapping] = None):
         h = sample.user_header().contents
         self.tick = int(h.tick)
         self.steps = int(h.steps)
@@ -219,7 +268,7 @@ class State:
         if n == 0:
             self.positions = self.velocities = np.zeros((0, 3))
         else:
-            raw = (ctypes.c_double * (6 * n)).from_address(sample.payload_ptr)
+            raw = _mapped(n, sample.payload_ptr, mapping or _Mapping())
             arr = np.frombuffer(raw, dtype=np.float64).reshape(n, 2, 3)
             self.positions, self.velocities = arr[:, 0, :], arr[:, 1, :]
             self.positions.flags.writeable = False
@@ -316,13 +365,19 @@ class Drag:
     def handle(self) -> int:
         return int(self.cmd.handle)
 
+    def _check_active(self) -> None:
+        if not self.active:
+            raise KeelError(f"drag {self.handle} was released (start a new one)")
+
     def update(self, vector: Sequence[float]) -> None:
         """The new force (N) or target (m)."""
+        self._check_active()
         self.cmd.action = wire.ACTION_UPDATE
         self.cmd.vector[:] = _vec3(vector)
         self._client._send_drag(self)
 
     def refresh(self) -> None:
+        self._check_active()
         self.cmd.action = wire.ACTION_UPDATE
         self._client._send_drag(self)
 
@@ -332,6 +387,14 @@ class Drag:
             self._client._send_drag(self)
             self.active = False
             self._client._drags.remove(self)
+
+
+def _integer(what: str, x: Any, least: int) -> int:
+    """x as an int (numpy's integers too; not a bool), at least `least`; ValueError naming
+    `what` otherwise."""
+    if isinstance(x, bool) or not isinstance(x, numbers.Integral) or int(x) < least:
+        raise ValueError(f"{what}, got {x!r}")
+    return int(x)
 
 
 def _vec3(v: Sequence[float]) -> list:
@@ -357,6 +420,7 @@ class Client:
         self._closed = False
         self._drags: list = []
         self._state_sub = self._scene_sub = self._stats_sub = self._drag_pub = None
+        self._mapping: Optional[_Mapping] = None
         self._current: Optional[State] = None
         self._scene: Optional[Scene] = None
         self._seq = 0
@@ -370,6 +434,12 @@ class Client:
                 self._svc = _open_all(self._node, namespace)
                 break
             except Exception as e:  # a service does not exist (yet)
+                if "ExceedsMaxNumberOfNodes" in f"{e!r} {e}":
+                    self._drop_node()
+                    raise _full(
+                        "process slots (iceoryx2 nodes)", wire.MAX_NODES,
+                        "2 servers + the control clients",
+                    ) from None
                 if time.monotonic() - start >= timeout:
                     self._drop_node()
                     raise NoServer(
@@ -377,7 +447,15 @@ class Client:
                         f"start one with `keel-server run --namespace {namespace}`"
                     ) from None
                 time.sleep(0.02)
-        self._control = self._svc["control"].client_builder().create()
+        try:
+            self._control = self._svc["control"].client_builder().create()
+        except Exception as e:
+            if not _exceeds(e):
+                raise
+            self.close()
+            raise _full(
+                "control clients", wire.MAX_CONTROL_CLIENTS, "every client holds one"
+            ) from None
         self._request_notifier = self._svc["control-request"].notifier_builder().create()
         self._reply_listener = self._svc["control-reply"].listener_builder().create()
         self._updates = self._svc["updates"].listener_builder().create()
@@ -419,6 +497,17 @@ class Client:
                 pass
         if self._current is not None:
             self._current.release()
+        # Views of states still alive: their subscriber and the node stay until they go.
+        kept = None
+        if self._mapping is not None:
+            ref = weakref.ref(self._mapping)
+            self._mapping = None
+            kept = ref()
+        if kept is not None and self._state_sub is not None:
+            kept.orphans = [self._state_sub, self._node]
+            self._state_sub = None
+            self._node = None
+        del kept
         for port in (
             "_state_sub",
             "_scene_sub",
@@ -455,6 +544,24 @@ class Client:
                     pass
 
     # ---- waiting ----------------------------------------------------------------------------
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise KeelError("this client is closed")
+
+    def _subscriber(self, what: str, limit: int) -> Any:
+        """A subscriber of the service `what`, or Full naming its limit."""
+        sizing = {
+            "state": "16 watchers + 4 viewers",
+            "scene": "16 watchers + 4 viewers",
+            "stats": "16 watchers + 4 viewers + 4 drag starts",
+        }[what]
+        try:
+            return self._svc[what].subscriber_builder().create()
+        except Exception as e:
+            if _exceeds(e):
+                raise _full(f"`{what}` subscribers", limit, sizing) from None
+            raise
 
     def _keepalive(self) -> None:
         now = time.monotonic()
@@ -562,6 +669,7 @@ class Client:
                 )
             ctypes.memmove(req.text, b, len(b))
             req.text_len = len(b)
+        self._check_open()
         start = time.monotonic()
         pending = self._send_request(req)
         try:
@@ -569,6 +677,12 @@ class Client:
                 if _value(pending.number_of_server_connections) == 0:
                     # Sent before the server's port existed: nobody will answer this one.
                     time.sleep(0.01)
+                    # A server that said goodbye or died takes nothing: say so, not Timeout.
+                    if self._block(self._updates, 0.0):
+                        raise ServerGone(
+                            f"the keel server of namespace `{self.namespace}` shut down"
+                        )
+                    self.check_alive()
                     if time.monotonic() - start >= timeout:
                         raise Timeout("no server took the control request")
                     pending.delete()
@@ -616,8 +730,7 @@ class Client:
 
     def step(self, n: int = 1) -> Status:
         """Exactly `n` ticks (the server must be paused); answers when they are done."""
-        if not isinstance(n, int) or n < 1:
-            raise ValueError(f"step count must be an integer >= 1, got {n!r}")
+        n = _integer("step count must be an integer >= 1", n, 1)
         rate = self.ping().rate_hz
         return self.request(wire.OP_STEP, count=n, timeout=5.0 + 2.0 * n / max(rate, 0.1))
 
@@ -646,8 +759,10 @@ class Client:
     # ---- state ------------------------------------------------------------------------------
 
     def _state_port(self) -> Any:
+        self._check_open()
         if self._state_sub is None:
-            self._state_sub = self._svc["state"].subscriber_builder().create()
+            self._state_sub = self._subscriber("state", wire.MAX_SUBSCRIBERS)
+            self._mapping = _Mapping()
         return self._state_sub
 
     def try_state(self) -> Optional[State]:
@@ -668,7 +783,7 @@ class Client:
             newest.delete()
             newest = s
         try:
-            st = State(newest)
+            st = State(newest, self._mapping)
         except WireError:
             newest.delete()
             raise
@@ -708,8 +823,9 @@ class Client:
     # ---- scene ------------------------------------------------------------------------------
 
     def _try_scene(self) -> Optional[Scene]:
+        self._check_open()
         if self._scene_sub is None:
-            self._scene_sub = self._svc["scene"].subscriber_builder().create()
+            self._scene_sub = self._subscriber("scene", wire.MAX_SUBSCRIBERS)
         fresh = None
         while True:
             s = self._scene_sub.receive()
@@ -742,8 +858,9 @@ class Client:
 
     def try_stats(self) -> Optional[Stats]:
         """The newest stats since the last call (a copy), if any."""
+        self._check_open()
         if self._stats_sub is None:
-            self._stats_sub = self._svc["stats"].subscriber_builder().create()
+            self._stats_sub = self._subscriber("stats", wire.MAX_STATS_SUBSCRIBERS)
         latest = None
         while True:
             s = self._stats_sub.receive()
@@ -768,8 +885,17 @@ class Client:
     def send_drag_command(self, cmd: DragCommand) -> None:
         """Sends one command as it is (the server validates); an all-zero `client_node` gets
         this client's node id, the only one the server takes from this client."""
+        self._check_open()
         if self._drag_pub is None:
-            self._drag_pub = self._svc["drag"].publisher_builder().create()
+            try:
+                self._drag_pub = self._svc["drag"].publisher_builder().create()
+            except Exception as e:
+                if _exceeds(e):
+                    raise _full(
+                        "drag publishers", wire.MAX_DRAG_CLIENTS,
+                        "32 drag clients + 4 viewers",
+                    ) from None
+                raise
         self._seq += 1
         cmd.seq = self._seq
         if cmd.client_node[0] == 0 and cmd.client_node[1] == 0:
@@ -786,9 +912,22 @@ class Client:
         self, particle: int, kind: int, vector: Sequence[float], stiffness: float, max_force: float,
         confirm: bool,
     ) -> Drag:
-        if not isinstance(particle, int) or particle < 0:
-            raise ValueError(f"particle must be an index >= 0, got {particle!r}")
+        particle = _integer("particle must be an index >= 0", particle, 0)
         vec = _vec3(vector)
+        # The stats subscriber is taken for the confirmation only (as keel drag does): the
+        # server's `stats` slots are sized for watchers, viewers and 4 starts at a time.
+        had_stats = self._stats_sub is not None
+        try:
+            return self._start_confirmed(particle, kind, vec, stiffness, max_force, confirm)
+        finally:
+            if not had_stats and self._stats_sub is not None:
+                self._stats_sub.delete()
+                self._stats_sub = None
+
+    def _start_confirmed(
+        self, particle: int, kind: int, vec: list, stiffness: float, max_force: float,
+        confirm: bool,
+    ) -> Drag:
         before = None
         if confirm:
             n = self.ping().particle_count
@@ -811,8 +950,9 @@ class Client:
             # Two ticks later the server has seen it: a refusal shows in the stats.
             after = self.wait_stats_where(lambda s: s.tick >= before.tick + 2)
             if after.rejected_drags > before.rejected_drags:
-                self._drags.remove(d)
-                d.active = False
+                # Ended too, in case the refusal counted was another client's and the server
+                # holds this one: it must not act unseen until its lease runs out.
+                d.release()
                 why = [
                     wire.REFUSALS.get(k, (None, f"reason code {k}"))[1]
                     for k in range(wire.DRAG_REFUSAL_SLOTS)

@@ -230,6 +230,9 @@ fn confirm_drag(
     // Two ticks later the command has been seen.
     let after = c.wait_stats_where(Duration::from_secs(5), |s| s.tick >= before.tick + 2)?;
     if after.rejected_drags > before.rejected_drags {
+        // Ended too: the refusal counted may be another client's in the same ticks, and a
+        // drag the server holds must not act unseen until its lease runs out.
+        let _ = c.release(drag);
         return Err(Error::Refused(format!(
             "the drag was rejected: {}",
             refusal_reasons(&before, &after)
