@@ -52,6 +52,9 @@ class State:
     paused: bool
     positions: np.ndarray
     velocities: np.ndarray
+    substeps: int = 1
+    error_estimate: float = 0.0
+    budget_limited: bool = False
     # Keeps the shared-memory sample alive (and so the arrays valid) while this is held.
     _sample: Any = None
 
@@ -64,6 +67,9 @@ class State:
             self.paused,
             self.positions.copy(),
             self.velocities.copy(),
+            self.substeps,
+            self.error_estimate,
+            self.budget_limited,
         )
 
 
@@ -123,6 +129,9 @@ def _view(sample: Any) -> State:
         bool(h.paused),
         pos,
         vel,
+        int(h.substeps),
+        float(h.error_estimate),
+        bool(h.budget_limited),
         sample,
     )
 
@@ -236,6 +245,9 @@ def main(argv: list[str]) -> int:
                 "t": s.sim_time,
                 "generation": s.generation,
                 "paused": s.paused,
+                "substeps": s.substeps,
+                "error_estimate": s.error_estimate,
+                "budget_limited": s.budget_limited,
                 "positions": s.positions.tolist(),
                 "velocities": s.velocities.tolist(),
             }

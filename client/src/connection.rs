@@ -329,6 +329,11 @@ impl Client {
                         detail: format!("waited {timeout:?}; {detail}"),
                     });
                 }
+                // Ctrl-C or SIGTERM while waiting for a server ends the wait.
+                Err(_) if handle_signals && SignalHandler::termination_requested() => {
+                    services::remove_node_counter(&ns, 1);
+                    return Err(Error::Interrupted);
+                }
                 Err(_) => std::thread::sleep(Duration::from_millis(20)),
             }
         };

@@ -140,6 +140,17 @@ fn python_subscriber_sees_the_positions_keel_watch_sees_for_the_same_tick() {
         // Both print shortest round-trip decimals, so equal doubles give equal numbers.
         assert_eq!(a, b, "tick {t}: positions differ");
     }
+    // The same fields as keel watch's lines (docs/viewer.md says so).
+    let keys = |text: &str| -> Vec<String> {
+        let v: Value = serde_json::from_str(text.lines().next().expect("a line")).unwrap();
+        let mut k: Vec<String> = v.as_object().expect("an object").keys().cloned().collect();
+        k.sort();
+        k
+    };
+    assert_eq!(
+        keys(&String::from_utf8_lossy(&py_out.stdout)),
+        keys(&watch_text)
+    );
     let (first, last) = (common[0], common[common.len() - 1]);
     assert_ne!(
         py_states[&first], py_states[&last],

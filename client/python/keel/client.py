@@ -446,7 +446,13 @@ class Client:
                         f"no keel server in namespace `{namespace}` (waited {timeout} s; {e}); "
                         f"start one with `keel-server run --namespace {namespace}`"
                     ) from None
-                time.sleep(0.02)
+                # Ctrl-C while waiting for a server: iceoryx2's catch or Python's own.
+                try:
+                    self._check_signals()
+                    time.sleep(0.02)
+                except KeyboardInterrupt:
+                    self._drop_node()
+                    raise
         try:
             self._control = self._svc["control"].client_builder().create()
         except Exception as e:
@@ -489,12 +495,12 @@ class Client:
         """Releases the held drags, then hands every port, service and the node back."""
         if self._closed:
             return
-        self._closed = True
         for d in list(self._drags):
             try:
                 d.release()
             except Exception:
                 pass
+        self._closed = True
         if self._current is not None:
             self._current.release()
         # Views of states still alive: their subscriber and the node stay until they go.
@@ -769,6 +775,9 @@ class Client:
         """The newest state not yet returned, if any (never blocks). The previous one's
         sample is handed back: its views become invalid."""
         port = self._state_port()
+        # A polling loop (try_state, try_stats, refresh) must see Ctrl-C too: iceoryx2
+        # catches it, so Python never would.
+        self._check_signals()
         newest = port.receive()
         if newest is None:
             return None
@@ -859,6 +868,7 @@ class Client:
     def try_stats(self) -> Optional[Stats]:
         """The newest stats since the last call (a copy), if any."""
         self._check_open()
+        self._check_signals()
         if self._stats_sub is None:
             self._stats_sub = self._subscriber("stats", wire.MAX_STATS_SUBSCRIBERS)
         latest = None
@@ -988,4 +998,6 @@ class Client:
 
     def refresh(self) -> None:
         """Resends every held drag whose last command is 0.1 s old or more."""
+        self._check_open()
+        self._check_signals()
         self._keepalive()

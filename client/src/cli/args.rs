@@ -111,6 +111,9 @@ impl DragArgs {
         if let Some(d) = &self.r#for {
             parse_duration(d).map_err(|e| format!("--for: {e}"))?;
         }
+        if self.stiffness.is_some() && self.to.is_none() {
+            return Err("--stiffness is a spring's (with --to X,Y,Z), not a force's".into());
+        }
         match (&self.force, &self.to) {
             (Some(f), None) => Ok((Some(parse_vec("--force", f)?), None)),
             (None, Some(t)) => Ok((None, Some(parse_vec("--to", t)?))),
@@ -215,9 +218,32 @@ mod tests {
         assert!(e.starts_with("--for:"), "{e}");
         let cli = Cli::try_parse_from(["keel", "--timeout", "-1s", "status"]).expect("parsed");
         assert!(parse_duration(&cli.timeout).is_err());
+        let e = drag(&[
+            "keel",
+            "drag",
+            "--particle",
+            "0",
+            "--force",
+            "1,0,0",
+            "--stiffness",
+            "5",
+        ]);
+        assert!(e.starts_with("--stiffness is a spring's"), "{e}");
         let cli = Cli::try_parse_from(["keel", "rate", "-5"]).expect("parsed");
         assert!(matches!(cli.command, Command::Rate { hz } if hz == -5.0));
         // Judged before connecting: no server runs in this namespace.
+        let args = [
+            "keel",
+            "--namespace",
+            "keel-no-server-here",
+            "--timeout",
+            "1s",
+        ];
+        let cli = Cli::try_parse_from(args.into_iter().chain(["watch", "--count", "0"])).unwrap();
+        match super::super::run(cli) {
+            Err(keel_client::Error::Invalid(e)) => assert!(e.contains("--count 0"), "{e}"),
+            r => panic!("watch --count 0: {r:?}"),
+        }
         for rate in ["-5", "0", "20000", "NaN"] {
             let args = [
                 "keel",

@@ -19,6 +19,11 @@ pub fn run(cli: Cli) -> Result<(), Error> {
     if let Command::Drag(d) = &cli.command {
         d.effect().map_err(Error::Invalid)?;
     }
+    if let Command::Watch { count: Some(0), .. } = &cli.command {
+        return Err(Error::Invalid(
+            "--count 0: must be at least 1 (no --count: until Ctrl-C)".into(),
+        ));
+    }
     if let Command::Rate { hz } = &cli.command {
         use keel_proto::{MAX_RATE_HZ, MIN_RATE_HZ};
         if !(MIN_RATE_HZ..=MAX_RATE_HZ).contains(hz) {
