@@ -945,6 +945,23 @@ impl Client {
         self.send_drag_command(drag.cmd)
     }
 
+    /// The unique id of this client's drag publisher (created with its first drag command):
+    /// with a drag's handle, what `Stats::held_drags` lists while the server holds it.
+    pub fn drag_publisher(&self) -> Option<u128> {
+        self.drag.as_ref().map(|p| p.id().value())
+    }
+
+    /// Whether `stats` lists `drag` among the drags the server holds.
+    pub fn holds(&self, stats: &Stats, drag: &Drag) -> bool {
+        let Some(me) = self.drag_publisher().map(split_id) else {
+            return false;
+        };
+        let n = (stats.active_drags as usize).min(keel_proto::HELD_DRAG_SLOTS);
+        stats.held_drags[..n]
+            .iter()
+            .any(|h| h.publisher == me && h.handle == drag.handle())
+    }
+
     /// Keeps `drag` refreshed while this client waits for a control request's answer (a long
     /// `step`, a `load`), so that its lease does not run out meanwhile, as `keel script` holds
     /// its drags while a later line runs; between requests the caller refreshes it as before.

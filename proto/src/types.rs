@@ -127,9 +127,23 @@ impl SceneHeader {
 
 // ---- stats --------------------------------------------------------------------------------
 
+/// One drag the server holds: the publisher that started it (the drag service's unique
+/// publisher id, hi then lo, as `split_id`) and its handle, the pair that owns a drag.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("keel::HeldDrag")]
+pub struct HeldDrag {
+    pub publisher: [u64; 2],
+    pub handle: u32,
+    pub _reserved: u32,
+}
+
+/// Slots of [`Stats::held_drags`]: the most drags the server holds at once.
+pub const HELD_DRAG_SLOTS: usize = 64;
+
 /// Published every tick, paused or not.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
 #[type_name("keel::Stats")]
 pub struct Stats {
     pub tick: u64,
@@ -205,6 +219,55 @@ pub struct Stats {
     /// The running estimate of wall seconds per substep attempt the budget is planned with
     /// (0 without a budget).
     pub substep_seconds: f64,
+    /// The drags held after this tick: the first `active_drags` slots, the others zero. A
+    /// client confirms its drag's start by finding its own publisher and handle here (the
+    /// refusal counts are every client's).
+    pub held_drags: [HeldDrag; HELD_DRAG_SLOTS],
+}
+
+impl Default for Stats {
+    fn default() -> Self {
+        Stats {
+            tick: 0,
+            steps: 0,
+            sim_time: 0.0,
+            generation: 0,
+            particle_count: 0,
+            step_seconds: 0.0,
+            assemble_seconds: 0.0,
+            solve_seconds: 0.0,
+            tick_seconds: 0.0,
+            iterations: 0,
+            newton_iterations: 0,
+            residual: 0.0,
+            energy: 0.0,
+            converged: 0,
+            paused: 0,
+            overruns: 0,
+            real_time_factor: 0.0,
+            rate_hz: 0.0,
+            active_drags: 0,
+            stalled: 0,
+            rejected_drags: 0,
+            rejected_controls: 0,
+            expired_drags: 0,
+            rejected_steps: 0,
+            stalls: 0,
+            missed_ticks: 0,
+            max_tick_gap_seconds: 0.0,
+            rejected_drags_by: [0; DRAG_REFUSAL_SLOTS],
+            error_estimate: 0.0,
+            max_error_estimate: 0.0,
+            substeps: 0,
+            budget_limited: 0,
+            budget_limited_ticks: 0,
+            substep_limit: 0,
+            error_rejections: 0,
+            step_budget: 0.0,
+            substep_seconds: 0.0,
+            held_drags: [HeldDrag::default(); HELD_DRAG_SLOTS],
+        }
+    }
 }
 
 /// Slots of [`Stats::rejected_drags_by`].
@@ -285,7 +348,7 @@ pub mod refusal {
 
 #[cfg(test)]
 mod layout {
-    use super::{SceneHeader, SceneItem, StateHeader, Stats};
+    use super::{HeldDrag, SceneHeader, SceneItem, StateHeader, Stats};
     use std::mem::{offset_of, size_of};
 
     /// docs/protocol.md gives these offsets for other languages.
@@ -327,7 +390,9 @@ mod layout {
         assert_eq!(offset_of!(Stats, error_estimate), 320);
         assert_eq!(offset_of!(Stats, substeps), 336);
         assert_eq!(offset_of!(Stats, substep_seconds), 368);
-        assert_eq!(size_of::<Stats>(), 376);
+        assert_eq!(offset_of!(Stats, held_drags), 376);
+        assert_eq!(size_of::<HeldDrag>(), 24);
+        assert_eq!(size_of::<Stats>(), 376 + 64 * 24);
     }
 }
 

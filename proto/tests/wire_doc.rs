@@ -38,8 +38,10 @@ struct Layout {
     fields: Vec<Field>,
 }
 
-fn width_of<T, F>(_: impl Fn(&T) -> &F) -> (usize, &'static str) {
-    (size_of::<F>(), std::any::type_name::<F>())
+/// A field's width and its type as the doc writes it (this crate's types by their own name).
+fn width_of<T, F>(_: impl Fn(&T) -> &F) -> (usize, String) {
+    let ty = std::any::type_name::<F>().replace("keel_proto::types::", "");
+    (size_of::<F>(), ty)
 }
 
 macro_rules! layout {
@@ -55,7 +57,7 @@ macro_rules! layout {
                 Field {
                     offset: offset_of!($t, $f),
                     name: stringify!($f).to_string(),
-                    ty: ty.to_string(),
+                    ty,
                     width,
                 }
             }),*],
@@ -138,9 +140,11 @@ fn layouts() -> Vec<Layout> {
                 substep_limit,
                 error_rejections,
                 step_budget,
-                substep_seconds
+                substep_seconds,
+                held_drags
             ]
         ),
+        layout!(HeldDrag, [publisher, handle, _reserved]),
         layout!(ControlRequest, [op, text_len, count, value, text]),
         layout!(
             ControlResponse,

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use keel_client::Error;
 use keel_proto::{action, drag_kind, DragCommand};
-use keel_tests::{scene, Server};
+use keel_tests::{scene, stderr, Server};
 
 const WAIT: Duration = keel_tests::TIMEOUT;
 
@@ -221,4 +221,73 @@ fn a_refused_drag_keeps_its_reason_in_the_log_once_per_client() {
         assert!(summary.contains(part), "`{summary}` lacks `{part}`");
     }
     let _ = std::fs::remove_file(&log);
+}
+
+/// Another client's refused commands in the same ticks (one sending a bad index every few
+/// milliseconds) do not fail a good drag's start: `keel drag` confirms its drag by the
+/// server's list of held drags, not by the refusal counts, which are every client's (it once
+/// failed with the other's reason, its drag left in force for a lease). The Python client
+/// confirms the same way (tests/tests/python.rs).
+#[test]
+fn another_clients_refusals_do_not_fail_a_drags_start() {
+    let server = Server::with_scene("spamrefuse", &scene("particle-on-line.toml"), &[]);
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let (ns, flag) = (server.ns.clone(), stop.clone());
+    let spammer = std::thread::spawn(move || {
+        let mut c = keel_client::Client::connect(&ns, WAIT).unwrap();
+        let bad = DragCommand {
+            action: action::START,
+            kind: drag_kind::FORCE,
+            particle: 1_000_000_000,
+            ..Default::default()
+        };
+        let mut sent = 0u64;
+        while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+            c.send_drag_command(bad).unwrap();
+            sent += 1;
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        sent
+    });
+    let mut c = server.client();
+    let base = c.wait_stats(WAIT).unwrap();
+    c.wait_stats_where(WAIT, |s| s.rejected_drags > base.rejected_drags)
+        .expect("the spammer's refusals are counted");
+    for _ in 0..3 {
+        let o = server.keel(&[
+            "drag",
+            "--particle",
+            "0",
+            "--force",
+            "1,0,0",
+            "--for",
+            "100ms",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    // A drag the server does refuse still fails with its reason, beside the spammer's.
+    let o = server.keel(&[
+        "drag",
+        "--particle",
+        "0",
+        "--force",
+        "1e9,0,0",
+        "--for",
+        "100ms",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("force above --max-drag-force"),
+        "{}",
+        stderr(&o)
+    );
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    assert!(spammer.join().unwrap() > 0);
+    let end = c
+        .wait_stats_where(WAIT, |s| s.active_drags == 0)
+        .expect("every drag ended");
+    assert_eq!(
+        end.expired_drags, base.expired_drags,
+        "released, not expired"
+    );
 }

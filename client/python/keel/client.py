@@ -957,19 +957,31 @@ class Client:
         self._send_drag(d)
         self._drags.append(d)
         if confirm:
-            # Two ticks later the server has seen it: a refusal shows in the stats.
+            # Two ticks later the server has seen it: taken when it lists it among the drags
+            # it holds (the refusal counts are every client's: they give the reason only).
             after = self.wait_stats_where(lambda s: s.tick >= before.tick + 2)
-            if after.rejected_drags > before.rejected_drags:
-                # Ended too, in case the refusal counted was another client's and the server
-                # holds this one: it must not act unseen until its lease runs out.
+            if not after.holds(self.drag_publisher_id, d.handle):
                 d.release()
-                why = [
-                    wire.REFUSALS.get(k, (None, f"reason code {k}"))[1]
-                    for k in range(wire.DRAG_REFUSAL_SLOTS)
-                    if after.rejected_drags_by[k] > before.rejected_drags_by[k]
-                ]
-                raise Refused("the drag was rejected: " + ("; ".join(why) or "no reason given"))
+                if after.rejected_drags > before.rejected_drags:
+                    why = [
+                        wire.REFUSALS.get(k, (None, f"reason code {k}"))[1]
+                        for k in range(wire.DRAG_REFUSAL_SLOTS)
+                        if after.rejected_drags_by[k] > before.rejected_drags_by[k]
+                    ]
+                    raise Refused("the drag was rejected: " + "; ".join(why))
+                raise Refused(
+                    "the drag was not taken (no refusal counted: ended at once, by a load "
+                    "or a reset?)"
+                )
         return d
+
+    @property
+    def drag_publisher_id(self) -> int:
+        """The unique id of this client's drag publisher (0 before its first drag command):
+        with a drag's handle, what `Stats.held_drags` lists while the server holds it."""
+        if self._drag_pub is None:
+            return 0
+        return int(_value(_value(self._drag_pub.id).value))
 
     def drag_force(self, particle: int, force: Sequence[float], confirm: bool = True) -> Drag:
         """A constant force (N) on a particle, kept alive by this client's waits until

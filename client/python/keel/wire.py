@@ -82,6 +82,18 @@ class SceneItem(ctypes.Structure):
 
 
 DRAG_REFUSAL_SLOTS = 16
+HELD_DRAG_SLOTS = 64
+
+
+@_named("keel::HeldDrag")
+class HeldDrag(ctypes.Structure):
+    """A drag the server holds: its publisher's unique id (hi, lo) and its handle."""
+
+    _fields_ = [
+        ("publisher", c_u64 * 2),
+        ("handle", c_u32),
+        ("_reserved", c_u32),
+    ]
 
 
 @_named("keel::Stats")
@@ -124,7 +136,17 @@ class Stats(ctypes.Structure):
         ("error_rejections", c_u32),
         ("step_budget", c_f64),
         ("substep_seconds", c_f64),
+        ("held_drags", HeldDrag * HELD_DRAG_SLOTS),
     ]
+
+    def holds(self, publisher: int, handle: int) -> bool:
+        """Whether the drag of this publisher id and handle is among the held ones."""
+        hi, lo = (publisher >> 64) & 0xFFFF_FFFF_FFFF_FFFF, publisher & 0xFFFF_FFFF_FFFF_FFFF
+        n = min(int(self.active_drags), HELD_DRAG_SLOTS)
+        return any(
+            d.publisher[0] == hi and d.publisher[1] == lo and d.handle == handle
+            for d in self.held_drags[:n]
+        )
 
     def rejected_by(self) -> dict:
         """The drag refusals by reason: {name: count} for each reason with any."""
@@ -196,6 +218,7 @@ STRUCTS = [
     SceneHeader,
     SceneItem,
     Stats,
+    HeldDrag,
     ControlRequest,
     ControlResponse,
     DragCommand,
@@ -207,7 +230,8 @@ for _t, _size in [
     (StateHeader, 72),
     (SceneHeader, 104),
     (SceneItem, 72),
-    (Stats, 376),
+    (HeldDrag, 24),
+    (Stats, 376 + 64 * 24),
     (ControlRequest, 65560),
     (ControlResponse, 1096),
     (DragCommand, 88),

@@ -232,18 +232,22 @@ fn confirm_drag(
         }
     };
     let drag = start(c)?;
-    // Two ticks later the command has been seen.
+    // Two ticks later the command has been seen: taken if the server lists it among the
+    // drags it holds (the refusal counts are every client's, so they give the reason only).
     let after = c.wait_stats_where(Duration::from_secs(5), |s| s.tick >= before.tick + 2)?;
-    if after.rejected_drags > before.rejected_drags {
-        // Ended too: the refusal counted may be another client's in the same ticks, and a
-        // drag the server holds must not act unseen until its lease runs out.
-        let _ = c.release(drag);
-        return Err(Error::Refused(format!(
+    if c.holds(&after, &drag) {
+        return Ok(drag);
+    }
+    let why = if after.rejected_drags > before.rejected_drags {
+        format!(
             "the drag was rejected: {}",
             refusal_reasons(&before, &after)
-        )));
-    }
-    Ok(drag)
+        )
+    } else {
+        "the drag was not taken (no refusal counted: ended at once, by a load or a reset?)".into()
+    };
+    let _ = c.release(drag);
+    Err(Error::Refused(why))
 }
 
 /// The reasons whose refusal counts rose between two stats samples, in words.

@@ -20,7 +20,8 @@ use iceoryx2::node::NodeView;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::*;
 use keel_proto::services::{self, update, SERVER_NODE_NAME};
-use keel_proto::{split_id, ControlRequest, ControlResponse, DragCommand, Namespace};
+use keel_proto::Stats;
+use keel_proto::{join_id, split_id, ControlRequest, ControlResponse, DragCommand, Namespace};
 use zenoh::bytes::ZBytes;
 use zenoh::qos::CongestionControl;
 use zenoh::query::Query;
@@ -115,9 +116,14 @@ pub fn start(ns: &Namespace, session: &Session) -> Result<Vec<JoinHandle<()>>, S
 
     let mut threads = Vec::new();
     let (n, s) = (ns.clone(), session.clone());
+    // The drag publishers this bridge made for remote clients, by their id here: the remote
+    // client's own publisher id, which `Stats::held_drags` is rewritten to on the way out so
+    // that a remote client finds its drags there (it confirms a start by them).
+    let remote_ids: RemoteIds = Arc::default();
+    let ids = remote_ids.clone();
     threads.push(spawn("out", move || {
         let _keep = (latest_q, token);
-        out(&n, &s, &latest)
+        out(&n, &s, &latest, &ids)
     })?);
     let (n, s) = (ns.clone(), session.clone());
     threads.push(spawn("control", move || {
@@ -127,7 +133,7 @@ pub fn start(ns: &Namespace, session: &Session) -> Result<Vec<JoinHandle<()>>, S
     let n = ns.clone();
     threads.push(spawn("drag", move || {
         let _keep = drag_sub;
-        drag(&n, drag_rx)
+        drag(&n, drag_rx, &remote_ids)
     })?);
     Ok(threads)
 }
@@ -228,7 +234,27 @@ impl ServerWatch {
     }
 }
 
-fn out(ns: &Namespace, session: &Session, latest: &Mutex<Latest>) -> Result<(), String> {
+/// This bridge's drag publisher ids -> the remote clients' own.
+type RemoteIds = Arc<Mutex<HashMap<u128, u128>>>;
+
+/// `held_drags` as the remote clients know themselves: a drag held through one of this
+/// bridge's publishers names the remote client's publisher instead.
+fn translate(stats: &mut Stats, ids: &Mutex<HashMap<u128, u128>>) {
+    let ids = ids.lock().expect("remote ids");
+    let n = (stats.active_drags as usize).min(stats.held_drags.len());
+    for h in &mut stats.held_drags[..n] {
+        if let Some(&remote) = ids.get(&join_id(h.publisher)) {
+            h.publisher = split_id(remote);
+        }
+    }
+}
+
+fn out(
+    ns: &Namespace,
+    session: &Session,
+    latest: &Mutex<Latest>,
+    ids: &Mutex<HashMap<u128, u128>>,
+) -> Result<(), String> {
     let node = node(ns)?;
     let config = ns.config();
     let svc = open_services(&node, ns)?;
@@ -304,7 +330,9 @@ fn out(ns: &Namespace, session: &Session, latest: &Mutex<Latest>) -> Result<(), 
             server_seen = true;
         }
         while let Ok(Some(s)) = stats.receive() {
-            let z = ZBytes::from(wire::bytes_of(s.payload()).to_vec());
+            let mut st: Stats = *s.payload();
+            translate(&mut st, ids);
+            let z = ZBytes::from(wire::bytes_of(&st).to_vec());
             latest.lock().expect("latest").stats = Some(z.clone());
             let _ = pub_stats.put(z).wait();
             server_seen = true;
@@ -512,7 +540,11 @@ struct RemoteClient {
 /// ended with the lease long before).
 const REMOTE_IDLE: Duration = Duration::from_secs(5);
 
-fn drag(ns: &Namespace, commands: mpsc::Receiver<ZBytes>) -> Result<(), String> {
+fn drag(
+    ns: &Namespace,
+    commands: mpsc::Receiver<ZBytes>,
+    ids: &Mutex<HashMap<u128, u128>>,
+) -> Result<(), String> {
     let node = node(ns)?;
     let own = split_id(node.id().value());
     let svc = services::drag(&node, ns)
@@ -541,10 +573,14 @@ fn drag(ns: &Namespace, commands: mpsc::Receiver<ZBytes>) -> Result<(), String> 
                     std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
                     std::collections::hash_map::Entry::Vacant(v) => {
                         match svc.publisher_builder().create() {
-                            Ok(p) => v.insert(RemoteClient {
-                                publisher: p,
-                                last: Instant::now(),
-                            }),
+                            Ok(p) => {
+                                let mine = p.id().value();
+                                ids.lock().expect("remote ids").insert(mine, publisher);
+                                v.insert(RemoteClient {
+                                    publisher: p,
+                                    last: Instant::now(),
+                                })
+                            }
                             Err(e) => {
                                 if !refused_publisher {
                                     eprintln!(
@@ -564,7 +600,15 @@ fn drag(ns: &Namespace, commands: mpsc::Receiver<ZBytes>) -> Result<(), String> 
             Err(mpsc::RecvTimeoutError::Timeout) => {}
             Err(mpsc::RecvTimeoutError::Disconnected) => break,
         }
-        clients.retain(|_, c| c.last.elapsed() < REMOTE_IDLE);
+        clients.retain(|_, c| {
+            let keep = c.last.elapsed() < REMOTE_IDLE;
+            if !keep {
+                ids.lock()
+                    .expect("remote ids")
+                    .remove(&c.publisher.id().value());
+            }
+            keep
+        });
     }
     Ok(())
 }

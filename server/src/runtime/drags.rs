@@ -6,11 +6,15 @@
 
 use std::time::Instant;
 
-use keel_proto::{action, drag_kind, join_id, refusal, DragCommand, DRAG_REFUSAL_SLOTS};
+use keel_proto::{action, drag_kind, join_id, refusal, split_id, DragCommand};
+use keel_proto::{HeldDrag, DRAG_REFUSAL_SLOTS, HELD_DRAG_SLOTS};
 
 use super::DragLimits;
 use keel_sim::effects::{ConstantForce, MouseSpring};
 use keel_sim::simulation::MAX_DRAGS;
+
+// Every drag the server holds has its slot in the stats.
+const _: () = assert!(MAX_DRAGS == HELD_DRAG_SLOTS);
 use keel_sim::Vec3;
 
 /// Why a drag command was refused; each refusal counts once in `Stats::rejected_drags` and
@@ -187,6 +191,20 @@ impl Drags {
 
     pub fn iter(&self) -> impl Iterator<Item = &Drag> {
         self.active.iter()
+    }
+
+    /// The held drags as `Stats::held_drags` carries them (publisher and handle), in order;
+    /// the slots after them zero.
+    pub fn held(&self) -> [HeldDrag; HELD_DRAG_SLOTS] {
+        let mut out = [HeldDrag::default(); HELD_DRAG_SLOTS];
+        for (o, d) in out.iter_mut().zip(&self.active) {
+            *o = HeldDrag {
+                publisher: split_id(d.publisher),
+                handle: d.handle,
+                _reserved: 0,
+            };
+        }
+        out
     }
 
     /// Applies one command from `publisher`, created on the node `sender_node` (None when

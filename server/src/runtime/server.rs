@@ -540,6 +540,7 @@ impl Runtime {
             error_rejections: self.budget.last.error_rejections,
             step_budget: self.budget.share(),
             substep_seconds: self.budget.cost(),
+            held_drags: self.drags.held(),
         }
     }
 
