@@ -1539,6 +1539,40 @@ fn particles_of_1e_300_kg_fall_as_particles_of_1_kg() {
     }
 }
 
+/// A particle falling from rest where a step moves it less than its position's rounding:
+/// at y = 1 m with h = 1e-8 s, and at y = 1e12 m with h = 1/60 s. implicit-newton and bdf2
+/// stopped at "the resolution of the unknown" (x = x_hat + gamma v cannot move) or at E's
+/// rounding floor without taking their step, so v stayed 0 at every step, each reported
+/// converged: a frozen run (found from outside). v is resolved where x and E are not: the
+/// step is now taken whole there when the gradient there is no larger. Every method's v is
+/// -g t, to 1e-6, and every step converged.
+#[test]
+fn a_fall_below_the_positions_rounding_moves_v_for_every_method() {
+    for (y, dt, steps) in [(1.0, 1e-8, 200), (1e12, 1.0 / 60.0, 60)] {
+        let text = format!(
+            "name = \"fall\"\n[integrator]\ndt = {dt:e}\n\
+             [[particles]]\nposition = [0.0, {y:e}, 0.0]\nmass = 1.0\n[effects.gravity]\n"
+        );
+        for m in IMPLICIT {
+            let mut sim = load(&text, "fall", &[&method(m)]).build().unwrap();
+            for n in 0..steps {
+                let r = sim.step();
+                assert!(
+                    !r.rejected && r.converged,
+                    "{m}, y = {y:e}, h = {dt:e}: step {n}: {r:?} {:?}",
+                    sim.stall()
+                );
+            }
+            let v = sim.state().v[0].y;
+            let want = -9.81 * dt * steps as f64;
+            assert!(
+                (v - want).abs() <= 1e-6 * want.abs(),
+                "{m}, y = {y:e}, h = {dt:e}: v = {v:e}, want {want:e}"
+            );
+        }
+    }
+}
+
 /// The scaled solve of bug 8 beside a pin: a 1e-300 kg particle hung from a pinned 1e10 kg
 /// one. The scaled right-hand side is the filtered one: scaled from the unfiltered b, the
 /// pinned particle's gravity (1e11 N, times 2^996) overflowed, the filter's 0 * inf made a

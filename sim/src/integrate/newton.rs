@@ -244,13 +244,18 @@ impl Integrator {
                     continue;
                 }
                 // The Newton step moves no particle by more than the rounding of its position
-                // x = x_hat + gamma v: v1 is determined by the step's equation only to that
-                // resolution, and a step below it cannot be taken in floating point. After a
+                // x = x_hat + gamma v: E cannot judge it (its change is below E's rounding),
+                // but v itself is resolved far finer, so a solved step is taken whole and
+                // ends the iteration (left out, a particle falling from rest at h = 1e-8 s,
+                // or at x = 1e12 m, kept v = 0 every step, each reported converged). After a
                 // solve that stopped short, with the decrement's possible error above the
                 // tolerance, the same state would give the same step again: unconverged.
                 converged = solved || lambda2 + unsure <= self.newton.tolerance * lambda0;
                 report.at_rounding_floor =
                     converged && lambda2 + unsure > self.newton.tolerance * lambda0;
+                if solved {
+                    self.take_whole(m, s, gamma);
+                }
                 break;
             }
             let projected_step = !exact;
@@ -347,10 +352,14 @@ impl Integrator {
                     continue;
                 }
                 // No decrease along delta: E is at its rounding floor (the decrease Newton
-                // predicts is within a few times it: converged as far as E can tell), or
-                // delta is wrong (unconverged).
+                // predicts is within a few times it: converged as far as E can tell; a
+                // solved step is then taken whole, as below the resolution above, for v is
+                // resolved where E is not), or delta is wrong (unconverged).
                 converged = 0.5 * (lambda2 + unsure) <= 4.0 * e_floor;
                 report.at_rounding_floor = converged;
+                if converged && solved && !combined {
+                    self.take_whole(m, s, gamma);
+                }
                 break;
             };
             for i in 0..s.len() {
@@ -529,6 +538,42 @@ impl Integrator {
             let v = self.v0[i] + self.dv[i];
             self.delta[i].norm() <= FLOOR_EPS * (self.x_hat[i].norm() / gamma + v.norm())
         })
+    }
+
+    /// The full Newton step delta, taken where E cannot judge it (at its rounding floor), if
+    /// the gradient there is no larger than here: v is resolved where E is not, and the
+    /// gradient judges the step at v's resolution (at k = 1e12 N/m the rounding of x alone
+    /// can make the step's gradient larger: then it is not taken).
+    fn take_whole(&mut self, m: &Model, s: &mut State, gamma: f64) {
+        let here = self.gradient_norm(m, Trial::Along(0.0), gamma);
+        let there = self.gradient_norm(m, Trial::Along(1.0), gamma);
+        if there <= here {
+            for i in 0..s.len() {
+                self.dv[i] += self.delta[i];
+            }
+            self.update(s, gamma);
+        }
+    }
+
+    /// ||S g|| at v0 + dv + alpha delta, the forces at its x (the damping's at that geometry:
+    /// both ends of a comparison alike), with `correction` as the scratch buffer.
+    fn gradient_norm(&mut self, m: &Model, v: Trial, gamma: f64) -> f64 {
+        let stage = &mut self.stage;
+        for i in 0..stage.len() {
+            let vi = match v {
+                Trial::Current(s) => s[i],
+                Trial::Along(alpha) => self.v0[i] + self.dv[i] + self.delta[i] * alpha,
+            };
+            stage.v[i] = vi;
+            stage.x[i] = self.x_hat[i] + vi * gamma;
+        }
+        let g = &mut self.correction;
+        g.fill(Vec3::zeros());
+        m.effects.add_force(stage, g);
+        for i in 0..stage.len() {
+            g[i] = g[i] * gamma - (stage.v[i] - self.v_hat[i]) * stage.mass[i];
+        }
+        m.constraints.filtered_norm(g)
     }
 
     /// v1 = v0 + dv, x1 = x_hat + gamma v1.
