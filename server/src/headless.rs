@@ -235,6 +235,13 @@ fn write_record(
     r: &StepReport,
 ) -> io::Result<()> {
     let s = sim.state();
+    // As the server publishes it: never NaN or infinite (an estimate that overflowed is the
+    // largest number).
+    let error_estimate = if r.error_estimate.is_nan() {
+        f64::MAX
+    } else {
+        r.error_estimate.min(f64::MAX)
+    };
     match format {
         Format::Jsonl => {
             let v = json!({
@@ -244,7 +251,7 @@ fn write_record(
                 "positions": s.x.iter().map(|p| [p.x, p.y, p.z]).collect::<Vec<_>>(),
                 "velocities": s.v.iter().map(|p| [p.x, p.y, p.z]).collect::<Vec<_>>(),
                 "energy": r.energy,
-                "error_estimate": r.error_estimate,
+                "error_estimate": error_estimate,
                 "error_rejections": r.error_rejections,
                 "refusal_rejections": r.refusal_rejections,
                 "at_min_dt": r.at_min_dt,
@@ -280,7 +287,7 @@ fn write_record(
                 sim.time(),
                 sim.dt(),
                 r.energy,
-                r.error_estimate,
+                error_estimate,
                 r.iterations,
                 r.residual,
                 r.converged,

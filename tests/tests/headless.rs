@@ -49,6 +49,36 @@ fn a_run_whose_numbers_leave_f64s_range_stalls_with_a_message_not_a_frozen_succe
     assert_eq!(stdout.lines().count(), 2, "{stdout}");
 }
 
+/// An error estimate against a tolerance so small that its squares overflow (atol 1e-160:
+/// the oscillator's error over it is 1e157) is computed, not written as `null` (JSON) or
+/// `inf` (CSV): the norm is taken scaled when its squares leave f64's range.
+#[test]
+fn an_error_estimate_whose_squares_overflow_is_written_as_a_number() {
+    for format in ["jsonl", "csv"] {
+        let out = Command::new(server_bin())
+            .args(["simulate", "--scene"])
+            .arg(scene("oscillator.toml"))
+            .args([
+                "--steps", "2", "--atol", "1e-160", "--rtol", "0", "--format", format,
+            ])
+            .output()
+            .expect("running keel-server simulate");
+        assert!(out.status.success(), "{}", stderr(&out));
+        let text = String::from_utf8(out.stdout).unwrap();
+        let last = text.lines().last().expect("a record");
+        let estimate: f64 = if format == "jsonl" {
+            let v: serde_json::Value = serde_json::from_str(last).unwrap();
+            v["error_estimate"].as_f64().expect("a number")
+        } else {
+            last.split(',').nth(4).unwrap().parse().unwrap()
+        };
+        assert!(
+            estimate.is_finite() && estimate > 1e150,
+            "{format}: {estimate:e} in {last:.200}"
+        );
+    }
+}
+
 #[test]
 fn a_stalled_headless_run_exits_non_zero_naming_the_step_the_time_and_the_check() {
     // decay-1d (v' = -10 v) under explicit Euler at h = 100 s: unstable at every substep of

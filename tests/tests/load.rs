@@ -215,6 +215,18 @@ fn a_toml_error_on_a_40_kb_line_arrives_whole_and_short_over_the_control_service
     assert!(stderr.contains(&want), "`{stderr}` lacks `{want}`");
     assert!(stderr.len() <= 400 + want.len(), "{stderr}");
     let _ = std::fs::remove_file(&path);
+
+    // An endless file: the CLI reads no more than a request carries and sends the path; the
+    // server's bounded read refuses it (the CLI once read /dev/zero until the kernel killed
+    // it at 23.6 GB).
+    let out = server.keel(&["load", "/dev/zero"]);
+    let stderr = keel_tests::stderr(&out);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("/dev/zero") && stderr.contains("over the limit of 64.0 MiB"),
+        "{stderr}"
+    );
+    assert_eq!(c.ping().unwrap().generation, before.generation);
 }
 
 #[test]

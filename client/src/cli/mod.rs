@@ -107,9 +107,21 @@ fn emit(out: &mut impl Write, line: &impl std::fmt::Display) -> Result<bool, Err
 /// Sends the file's text (the server may not see the client's files); a file too big for
 /// a request goes by absolute path instead.
 pub fn load(c: &mut Client, file: &str) -> Result<keel_client::Status, Error> {
-    let text = std::fs::read_to_string(file)
-        .map_err(|e| Error::Invalid(format!("{file}: cannot read: {e}")))?;
-    if text.len() <= keel_proto::CONTROL_TEXT_MAX {
+    // At most one byte past what a request carries: a longer file (or an endless one,
+    // /dev/zero) goes by path, and the server's bounded read judges it.
+    let cannot = |e: std::io::Error| Error::Invalid(format!("{file}: cannot read: {e}"));
+    let mut bytes = Vec::new();
+    std::io::Read::read_to_end(
+        &mut std::io::Read::take(
+            std::fs::File::open(file).map_err(cannot)?,
+            keel_proto::CONTROL_TEXT_MAX as u64 + 1,
+        ),
+        &mut bytes,
+    )
+    .map_err(cannot)?;
+    if bytes.len() <= keel_proto::CONTROL_TEXT_MAX {
+        let text = String::from_utf8(bytes)
+            .map_err(|e| Error::Invalid(format!("{file}: not UTF-8 ({})", e.utf8_error())))?;
         // The server names sent text `<scene text>` in its errors: it is this file.
         c.load_text(&text).map_err(|e| match e {
             Error::Refused(m) => Error::Refused(m.replacen("<scene text>", file, 1)),

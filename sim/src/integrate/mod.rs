@@ -509,13 +509,28 @@ impl Integrator {
     /// constrained coordinates add nothing to the sum.
     fn error_norm(&self, m: &Model, s: &State) -> f64 {
         let Tolerances { atol, rtol } = self.tolerances;
-        let mut sum = 0.0;
-        for i in 0..s.len() {
-            for c in 0..3 {
-                let sx = atol + rtol * self.x0[i][c].abs().max(s.x[i][c].abs());
-                let sv = atol + rtol * self.v0[i][c].abs().max(s.v[i][c].abs());
-                sum += (self.ex[i][c] / sx).powi(2) + (self.ev[i][c] / sv).powi(2);
+        // Each coordinate's (ex / sc, ev / sc), summed as squares divided by `scale`.
+        let sum_over = |scale: f64| {
+            let mut sum = 0.0;
+            let mut big = 0.0f64;
+            for i in 0..s.len() {
+                for c in 0..3 {
+                    let sx = atol + rtol * self.x0[i][c].abs().max(s.x[i][c].abs());
+                    let sv = atol + rtol * self.v0[i][c].abs().max(s.v[i][c].abs());
+                    let (rx, rv) = (self.ex[i][c] / sx, self.ev[i][c] / sv);
+                    big = big.max(rx.abs()).max(rv.abs());
+                    sum += (rx / scale).powi(2) + (rv / scale).powi(2);
+                }
             }
+            (sum, big)
+        };
+        let (mut sum, big) = sum_over(1.0);
+        // Squares past f64's range (an error of 1e-140 against atol = 1e-300) or below it:
+        // the same norm scaled by the largest ratio (the common case keeps its bits).
+        let mut scale = 1.0;
+        if (sum.is_infinite() || (sum == 0.0 && big > 0.0)) && big.is_finite() {
+            scale = big;
+            sum = sum_over(scale).0;
         }
         let removed: f64 = m
             .constraints
@@ -524,7 +539,7 @@ impl Integrator {
             .sum();
         let free = 2.0 * (3.0 * s.len() as f64 - removed);
         if free > 0.5 {
-            (sum / free).sqrt()
+            scale * (sum / free).sqrt()
         } else {
             0.0
         }
