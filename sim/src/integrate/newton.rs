@@ -570,8 +570,8 @@ impl Integrator {
         let g = &mut self.correction;
         g.fill(Vec3::zeros());
         m.effects.add_force(stage, g);
-        for i in 0..stage.len() {
-            g[i] = g[i] * gamma - (stage.v[i] - self.v_hat[i]) * stage.mass[i];
+        for (i, gi) in g.iter_mut().enumerate() {
+            *gi = *gi * gamma - (stage.v[i] - self.v_hat[i]) * stage.mass[i];
         }
         m.constraints.filtered_norm(g)
     }
