@@ -574,6 +574,14 @@ fn a_step_that_fails_every_fallback_stalls_the_server_once_until_the_scene_chang
     let t = s.header.tick;
     let s = c.wait_state_where(WAIT, |s| s.header.tick > t).unwrap();
     assert_eq!(s.particles[0].velocity, [1.0, 0.0, 0.0]);
+    // A `step` request while stalled is refused: its ticks would take no step (it answered
+    // "stepped 5 tick(s)", found from outside).
+    c.pause().unwrap();
+    match c.step(5) {
+        Err(Error::Refused(m)) => assert!(m.contains("stalled"), "{m}"),
+        other => panic!("a step while stalled: {other:?}"),
+    }
+    c.resume().unwrap();
 
     // A drag changes the scene: the core clears the stall and retries, which stalls again
     // (a new event); so does its release, and a reset.

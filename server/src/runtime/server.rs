@@ -146,6 +146,12 @@ impl Runtime {
                 if self.has_pending_step() {
                     return Err("a step is already in progress".into());
                 }
+                if self.stalled() {
+                    // Its ticks would take no step: an answer of "stepped" would be false.
+                    return Err("the simulation is stalled: no step can be taken until a \
+                                drag, set, load or reset changes the scene"
+                        .into());
+                }
                 self.steps_left = ticks;
                 Ok(Outcome::Stepping)
             }
@@ -471,6 +477,10 @@ impl Runtime {
                 }
             }
             sim_seconds = self.sim.time() - time_before;
+            if self.steps_left > 0 && self.stalled() {
+                // A `step` request's tick that stalled: the ticks after it would take none.
+                self.interrupt_step("a stall (no step can be taken until the scene changes)");
+            }
             self.steps_left = self.steps_left.saturating_sub(1);
             self.publisher.state_stale = true;
         } else {
