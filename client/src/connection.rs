@@ -147,7 +147,7 @@ pub struct Client {
     seq: u64,
     /// Drags refreshed during this client's own waits for an answer ([`Client::keep_refreshed`]),
     /// and when they were last.
-    kept: Vec<DragCommand>,
+    kept: Vec<(DragCommand, Option<Instant>)>,
     kept_refreshed: Instant,
     latest_scene: Option<SceneTopology>,
     /// The newest state received, while it says the server is paused: what a wait for the
@@ -644,6 +644,7 @@ impl Client {
             if bye {
                 return Err(self.gone());
             }
+            self.refresh_kept()?;
             match r {
                 Ok(_) => {}
                 Err(ListenerWaitError::InterruptSignal) => {
@@ -667,6 +668,7 @@ impl Client {
             if left.is_zero() {
                 return Ok(true);
             }
+            self.refresh_kept()?;
             match self.node.wait(left.min(WAIT_SLICE)) {
                 // A process-directed signal goes to any one thread: a Ctrl-C that another
                 // thread took (a viewer's window thread) interrupts no sleep here, and a node
@@ -933,8 +935,12 @@ impl Client {
     pub fn update_drag(&mut self, drag: &mut Drag, vector: [f64; 3]) -> Result<(), Error> {
         drag.cmd.action = action::UPDATE;
         drag.cmd.vector = vector;
-        if let Some(k) = self.kept.iter_mut().find(|c| c.handle == drag.cmd.handle) {
-            *k = drag.cmd;
+        if let Some(k) = self
+            .kept
+            .iter_mut()
+            .find(|(c, _)| c.handle == drag.cmd.handle)
+        {
+            k.0 = drag.cmd;
         }
         self.send_drag_command(drag.cmd)
     }
@@ -962,33 +968,43 @@ impl Client {
             .any(|h| h.publisher == me && h.handle == drag.handle())
     }
 
-    /// Keeps `drag` refreshed while this client waits for a control request's answer (a long
-    /// `step`, a `load`), so that its lease does not run out meanwhile, as `keel script` holds
-    /// its drags while a later line runs; between requests the caller refreshes it as before.
-    /// [`Client::release`] ends it.
-    pub fn keep_refreshed(&mut self, drag: &Drag) {
-        self.kept.retain(|c| c.handle != drag.cmd.handle);
-        self.kept.push(drag.cmd);
+    /// Keeps `drag` refreshed while this client waits (for a control request's answer, a
+    /// state or stats, or in `idle`), until `until` if given (then it is ended), so that its
+    /// lease does not run out meanwhile, as `keel script` holds its drags while a later line
+    /// runs (a long `step`); the caller may refresh it too. [`Client::release`] ends it.
+    pub fn keep_refreshed(&mut self, drag: &Drag, until: Option<Instant>) {
+        self.kept.retain(|(c, _)| c.handle != drag.cmd.handle);
+        self.kept.push((drag.cmd, until));
     }
 
-    /// Refreshes the kept drags when a refresh period has passed since the last time.
+    /// Refreshes the kept drags when a refresh period has passed since the last time, and
+    /// ends those whose time is up.
     fn refresh_kept(&mut self) -> Result<(), Error> {
         if self.kept.is_empty()
             || self.kept_refreshed.elapsed() < Duration::from_millis(DRAG_REFRESH_MS)
         {
             return Ok(());
         }
-        self.kept_refreshed = Instant::now();
-        for k in 0..self.kept.len() {
-            let mut cmd = self.kept[k];
+        let now = Instant::now();
+        self.kept_refreshed = now;
+        let mut k = 0;
+        while k < self.kept.len() {
+            let (mut cmd, until) = self.kept[k];
+            if until.is_some_and(|u| u <= now) {
+                self.kept.swap_remove(k);
+                cmd.action = action::END;
+                self.send_drag_command(cmd)?;
+                continue;
+            }
             cmd.action = action::UPDATE;
             self.send_drag_command(cmd)?;
+            k += 1;
         }
         Ok(())
     }
 
     pub fn release(&mut self, drag: Drag) -> Result<(), Error> {
-        self.kept.retain(|c| c.handle != drag.cmd.handle);
+        self.kept.retain(|(c, _)| c.handle != drag.cmd.handle);
         let mut cmd = drag.cmd;
         cmd.action = action::END;
         self.send_drag_command(cmd)

@@ -496,6 +496,20 @@ fn a_script_holds_its_drags_through_a_long_step_and_names_the_line_the_server_le
     let st = c.wait_stats_where(WAIT, |s| s.active_drags == 0).unwrap();
     assert_eq!(st.expired_drags, expired, "released, not expired: {st:?}");
 
+    // A timed drag ends at its time during the later line's wait, not at the line's end:
+    // 200 ms of force in a step of 1 s.
+    c.reset().unwrap();
+    let timed = scene_file(
+        &namespace("scripthold-timed"),
+        "0s    drag --particle 0 --force 6,0,0 --for 200ms\n\
+         +50ms step 60\n",
+    );
+    let o = server.keel(&["script", timed.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v = c.wait_state(WAIT).unwrap().particles[0].velocity[0];
+    // F / m over the steps the force acted: some, far fewer than 60 (6.0).
+    assert!(v > 0.0 && v < 3.0, "v = {v}");
+
     // stdout on a full disk.
     for args in [&["status"][..], &["watch", "--count", "1"]] {
         let o = std::process::Command::new(keel_tests::keel_bin())
@@ -631,12 +645,28 @@ fn a_step_that_fails_every_fallback_stalls_the_server_once_until_the_scene_chang
     assert_eq!(st.stalls, 5, "{st:?}");
     assert!(frozen >= 10, "the stall kept the steps it had: {frozen}");
 
+    // A step that stalls on its way ends then, with an error: paused, made unstable, then
+    // asked for 5 ticks, of which the first stalls (a sixth event).
+    c.pause().unwrap();
+    c.set("integrator.method=\"explicit-euler\"").unwrap();
+    let before = c.set("integrator.dt=100").unwrap();
+    match c.step(5) {
+        Err(Error::Refused(m)) => assert!(m.contains("interrupted by a stall"), "{m}"),
+        other => panic!("a step that stalls: {other:?}"),
+    }
+    let st = c.wait_stats_where(WAIT, |s| s.stalls == 6).unwrap();
+    assert_eq!(
+        (st.stalled, st.steps),
+        (1, before.steps),
+        "no step taken: {st:?}"
+    );
+
     // One line on stderr per stall event, with the core's message.
     drop(c);
     drop(server);
     let text = std::fs::read_to_string(&log).unwrap();
     let lines: Vec<_> = text.lines().filter(|l| l.contains("stalled:")).collect();
-    assert_eq!(lines.len(), 5, "one line per stall event:\n{text}");
+    assert_eq!(lines.len(), 6, "one line per stall event:\n{text}");
     for l in &lines {
         assert!(
             l.contains("step ") && l.contains("t = ") && l.contains("energy rise check failed"),

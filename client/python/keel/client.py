@@ -223,6 +223,8 @@ class _Mapping:
 
     def __init__(self) -> None:
         self.orphans: list = []
+        self.last_out: Optional[tuple] = None
+        self.keep: Optional[tuple] = None
 
     def __del__(self) -> None:
         for x in self.orphans:  # the subscriber, then the node
@@ -230,6 +232,25 @@ class _Mapping:
                 x.delete()
             except Exception:
                 pass
+        if self.last_out is not None:
+            _remove_node_counter_if_last(*self.last_out)
+
+
+def _remove_node_counter(namespace: str) -> None:
+    for f in glob.glob(f"/dev/shm/{wire.file_prefix(namespace)}*.global_mgmt"):
+        try:
+            os.remove(f)
+        except OSError:
+            pass
+
+
+def _remove_node_counter_if_last(cfg: Any, namespace: str) -> None:
+    """After a node was deleted: the counter goes when no node of the namespace is left."""
+    try:
+        if len(iox2.Node.list(iox2.ServiceType.Ipc, cfg)) == 0:
+            _remove_node_counter(namespace)
+    except Exception:
+        pass
 
 
 _MAPPED_TYPES: dict = {}
@@ -356,6 +377,7 @@ class Drag:
         self.cmd = cmd
         self.last_sent = 0.0
         self.active = True
+        self.confirming = False  # not refreshed while its start is being confirmed
 
     @property
     def particle(self) -> int:
@@ -503,6 +525,7 @@ class Client:
         self._closed = True
         if self._current is not None:
             self._current.release()
+            self._current = None
         # Views of states still alive: their subscriber and the node stay until they go.
         kept = None
         if self._mapping is not None:
@@ -511,6 +534,7 @@ class Client:
             kept = ref()
         if kept is not None and self._state_sub is not None:
             kept.orphans = [self._state_sub, self._node]
+            kept.last_out = (self._cfg, self.namespace)
             self._state_sub = None
             self._node = None
         del kept
@@ -533,21 +557,20 @@ class Client:
 
     def _drop_node(self) -> None:
         # The last one out removes iceoryx2's node counter (as keel-proto's
-        # remove_node_counter): a short-lived namespace leaves nothing behind.
+        # remove_node_counter): a short-lived namespace leaves nothing behind. A node handed
+        # to the views of a state (close() with views alive) does it when they go.
+        node, self._node = self._node, None
+        if node is None:
+            return
         try:
             others = len(iox2.Node.list(iox2.ServiceType.Ipc, self._cfg)) - 1
         except Exception:
             others = 1
-        node, self._node = self._node, None
-        if node is not None and hasattr(node, "delete"):
+        if hasattr(node, "delete"):
             node.delete()
         del node
         if others <= 0:
-            for f in glob.glob(f"/dev/shm/{wire.file_prefix(self.namespace)}*.global_mgmt"):
-                try:
-                    os.remove(f)
-                except OSError:
-                    pass
+            _remove_node_counter(self.namespace)
 
     # ---- waiting ----------------------------------------------------------------------------
 
@@ -572,7 +595,7 @@ class Client:
     def _keepalive(self) -> None:
         now = time.monotonic()
         for d in list(self._drags):
-            if now - d.last_sent >= wire.DRAG_REFRESH_S:
+            if now - d.last_sent >= wire.DRAG_REFRESH_S and not d.confirming:
                 d.refresh()
 
     def check_alive(self) -> None:
@@ -769,6 +792,8 @@ class Client:
         if self._state_sub is None:
             self._state_sub = self._subscriber("state", wire.MAX_SUBSCRIBERS)
             self._mapping = _Mapping()
+            # Also for a client dropped without close(): the views keep these alive.
+            self._mapping.keep = (self._state_sub, self._node)
         return self._state_sub
 
     def try_state(self) -> Optional[State]:
@@ -959,7 +984,21 @@ class Client:
         if confirm:
             # Two ticks later the server has seen it: taken when it lists it among the drags
             # it holds (the refusal counts are every client's: they give the reason only).
-            after = self.wait_stats_where(lambda s: s.tick >= before.tick + 2)
+            # Looked for from two ticks on, for up to 0.3 s (a busy server, or the bridges'
+            # transit, can show it later), and not refreshed meanwhile: a refused drag's
+            # refresh would be refused and counted again.
+            d.confirming = True
+            try:
+                after = self.wait_stats_where(lambda s: s.tick >= before.tick + 2)
+                started = time.monotonic()
+                while (
+                    not after.holds(self.drag_publisher_id, d.handle)
+                    and time.monotonic() - started < 0.3
+                ):
+                    tick = after.tick
+                    after = self.wait_stats_where(lambda s: s.tick > tick)
+            finally:
+                d.confirming = False
             if not after.holds(self.drag_publisher_id, d.handle):
                 d.release()
                 if after.rejected_drags > before.rejected_drags:
@@ -968,7 +1007,7 @@ class Client:
                         for k in range(wire.DRAG_REFUSAL_SLOTS)
                         if after.rejected_drags_by[k] > before.rejected_drags_by[k]
                     ]
-                    raise Refused("the drag was rejected: " + "; ".join(why))
+                    raise Refused("the drag was rejected: " + ("; ".join(why) or "no reason given"))
                 raise Refused(
                     "the drag was not taken (no refusal counted: ended at once, by a load "
                     "or a reset?)"

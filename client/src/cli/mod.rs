@@ -200,10 +200,11 @@ fn record(c: &mut Client, out: &str, duration: Option<&str>) -> Result<(), Error
     Ok(())
 }
 
-/// Starts a drag and confirms the server took it: a refused drag shows up as a rise of
-/// `rejected_drags` in the stats of the following ticks, and its reason as the rise of its
-/// slot of `rejected_drags_by` (another client's refusal in the same ticks would show too).
-/// The stats subscriber is taken for those few ticks only (a drag client holds none for its
+/// Starts a drag and confirms the server took it: a drag it holds is listed, by this client's
+/// publisher and the drag's handle, in `Stats::held_drags`; one not listed within 300 ms
+/// is released and reported refused, its reason read from the slots of `rejected_drags_by`
+/// that rose meanwhile (every client's refusals count there, so another's may show too), or
+/// "not taken" when none rose. The stats subscriber is taken for those few ticks only (a drag client holds none for its
 /// life: the server's `stats` slots are for watchers and viewers), and while every slot kept
 /// for such checks is busy (many drags starting at once) the check waits for one.
 pub fn start_drag(c: &mut Client, d: &DragArgs) -> Result<Drag, Error> {
@@ -228,6 +229,10 @@ pub fn start_drag(c: &mut Client, d: &DragArgs) -> Result<Drag, Error> {
 /// for a free slot of the service it follows.
 const SLOT_WAIT: Duration = Duration::from_secs(10);
 
+/// How long a drag's start is looked for in the held drags before it counts as not taken:
+/// within the default lease (500 ms), so that the unrefreshed drag is still held when seen.
+const CONFIRM_WAIT: Duration = Duration::from_millis(300);
+
 fn confirm_drag(
     c: &mut Client,
     start: impl FnOnce(&mut Client) -> Result<Drag, Error>,
@@ -244,9 +249,16 @@ fn confirm_drag(
         }
     };
     let drag = start(c)?;
-    // Two ticks later the command has been seen: taken if the server lists it among the
-    // drags it holds (the refusal counts are every client's, so they give the reason only).
-    let after = c.wait_stats_where(Duration::from_secs(5), |s| s.tick >= before.tick + 2)?;
+    // Taken once the server lists it among the drags it holds (the refusal counts are every
+    // client's, so they give the reason only): looked for from two ticks on, for up to
+    // CONFIRM_WAIT (a busy server, or the bridges' transit, can show it later). Not refreshed
+    // meanwhile: a refused drag's refresh would be refused and counted again.
+    let started = Instant::now();
+    let mut after = c.wait_stats_where(Duration::from_secs(5), |s| s.tick >= before.tick + 2)?;
+    while !c.holds(&after, &drag) && started.elapsed() < CONFIRM_WAIT {
+        let tick = after.tick;
+        after = c.wait_stats_where(Duration::from_secs(5), |s| s.tick > tick)?;
+    }
     if c.holds(&after, &drag) {
         return Ok(drag);
     }

@@ -138,12 +138,11 @@ pub fn run(c: &mut Client, lines: &[Line]) -> Result<(), (usize, Error)> {
                     .map_err(Error::Invalid);
                 until.and_then(|u| {
                     let drag = super::start_drag(c, d)?;
-                    // Held through the later lines' own waits too (a long `step`).
-                    c.keep_refreshed(&drag);
-                    held.push(Held {
-                        drag,
-                        until: u.map(|u| Instant::now() + u),
-                    });
+                    let until = u.map(|u| Instant::now() + u);
+                    // Held through the later lines' own waits too (a long `step`), and ended
+                    // at its time there if that comes first.
+                    c.keep_refreshed(&drag, until);
+                    held.push(Held { drag, until });
                     Ok(())
                 })
             }

@@ -326,8 +326,8 @@ fn key_prefix(ns: &str) -> String {
 ///   its queries of `latest/*` and `control/ping` and its liveliness subscription and query
 ///   of `bridge/server`; out, the samples put there, the replies, the liveliness token and
 ///   the queryables' declarations. So a watcher cannot put a state, a BYE or a reply.
-/// - command (`--allow` only): in, the drags put on `drag` and the queries of
-///   `control/command`; out, the drag subscriber's and that queryable's declarations (a
+/// - command (`--allow` only): in, the drags put on `drag`, the cancels put on
+///   `control/cancel` and the queries of `control/command`; out, the drag subscriber's and that queryable's declarations (a
 ///   watcher is not even told they exist) and the replies.
 fn access_control(prefix: &str, full: &[String], watch: &[String]) -> Result<String, String> {
     for cn in full.iter().chain(watch) {

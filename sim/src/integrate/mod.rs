@@ -525,10 +525,11 @@ impl Integrator {
             (sum, big)
         };
         let (mut sum, big) = sum_over(1.0);
-        // Squares past f64's range (an error of 1e-140 against atol = 1e-300) or below it:
+        // Squares past f64's range (an error of 1e-140 against atol = 1e-300) or below its
+        // normal numbers:
         // the same norm scaled by the largest ratio (the common case keeps its bits).
         let mut scale = 1.0;
-        if (sum.is_infinite() || (sum == 0.0 && big > 0.0)) && big.is_finite() {
+        if (sum.is_infinite() || (sum < f64::MIN_POSITIVE && big > 0.0)) && big.is_finite() {
             scale = big;
             sum = sum_over(scale).0;
         }
