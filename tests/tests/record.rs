@@ -125,6 +125,7 @@ fn check_session_replays_identical(tag: &str, extra: &[&str]) {
             Logged::Pause => "pause",
             Logged::Resume => "resume",
             Logged::Step { .. } => "step",
+            Logged::StepCut => "step_cut",
             Logged::Reset => "reset",
             Logged::Rate { .. } => "rate",
             Logged::Load { .. } => "load",
@@ -620,4 +621,49 @@ fn replay_ends_identical(replayer: std::process::Child) {
     let out = replayer.wait_with_output().expect("the replay ends");
     assert!(out.status.success(), "{}", stdout(&out));
     assert!(stdout(&out).starts_with("identical: "), "{}", stdout(&out));
+}
+
+/// A step cut short because its client left (killed here; through keel-bridge a remote
+/// client's going does the same) is recorded (`step_cut`), so the replay cuts it at the same
+/// tick and stays identical; without the record the replay stepped on for the ticks the
+/// client had asked for.
+#[test]
+fn a_step_cut_short_by_its_client_leaving_replays_identical() {
+    let path = file("rec-stepcut");
+    let p = path.to_str().expect("UTF-8");
+    let mut server = Server::with_scene(
+        "rec-stepcut",
+        &scene("spring-chain.toml"),
+        &["--record", p, "--paused", "--rate", "20"],
+    );
+    let mut c = server.client();
+    let s0 = c.wait_stats(TIMEOUT).unwrap();
+    let mut step = server.spawn_keel(&["step", "1000000"], std::process::Stdio::null());
+    c.wait_stats_where(TIMEOUT, |s| s.steps >= s0.steps + 3)
+        .expect("the step runs");
+    step.kill().unwrap();
+    step.wait().unwrap();
+    // Stopped: two stats 20 ticks apart with the same step count.
+    let mut a = c.wait_stats(TIMEOUT).unwrap();
+    loop {
+        let b = c
+            .wait_stats_where(TIMEOUT, |s| s.tick >= a.tick + 20)
+            .expect("ticking");
+        if b.steps == a.steps {
+            break;
+        }
+        assert!(b.tick < s0.tick + 2000, "the step was not cut: {b:?}");
+        a = b;
+    }
+    c.step(3).expect("a step after it");
+    c.shutdown().expect("shutdown");
+    assert!(server.wait_exit().success());
+    assert!(
+        commands(&path)
+            .iter()
+            .any(|m| matches!(m.command, Logged::StepCut)),
+        "the cut is recorded"
+    );
+    identical(&path);
+    let _ = std::fs::remove_file(&path);
 }

@@ -104,6 +104,9 @@ pub enum Command {
     Step {
         ticks: u64,
     },
+    /// A running step cut short because its client left (its pending answer dropped): the
+    /// ticks it had left are not taken.
+    StepCut,
     Reset,
     Rate {
         hz: f64,

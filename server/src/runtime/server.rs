@@ -429,7 +429,10 @@ impl Runtime {
             let dead = (held - expired as usize).saturating_sub(self.drags.len()) as u64;
             r.ended(expired, dead);
         }
-        self.liveness.set_wanted(!self.drags.is_empty());
+        // Dead clients are looked for while a drag or a step request may be theirs (a killed
+        // `keel step` leaves its pending answer connected until its node is cleaned up).
+        self.liveness
+            .set_wanted(!self.drags.is_empty() || self.has_pending_step());
         self.drags_to_core(false);
 
         let (stepping, sim_seconds) = self.advance(now, None);
@@ -595,6 +598,10 @@ impl Runtime {
         if pending.as_ref().is_some_and(|r| !r.is_connected()) {
             self.interrupt_step("its client leaving");
             pending.take();
+            // A change of the core as a request's: the replay cuts the step there too.
+            if let Some(r) = &mut self.recorder {
+                r.command(self.tick + 1, Logged::StepCut);
+            }
         }
         if self.steps_left == 0 {
             if let Some(req) = pending.take() {
@@ -720,6 +727,10 @@ impl Runtime {
             Logged::Pause => Control::Pause,
             Logged::Resume => Control::Resume,
             Logged::Step { ticks } => Control::Step { ticks: *ticks },
+            Logged::StepCut => {
+                self.interrupt_step("its client leaving");
+                return Ok(());
+            }
             Logged::Reset => Control::Reset,
             Logged::Rate { hz } => Control::SetRate { hz: *hz },
             Logged::Load { scene } => Control::LoadText(scene.clone()),
