@@ -197,6 +197,10 @@ impl ViewerApp {
                 format!("server gone: reconnecting ({attempts})"),
                 Color32::from_rgb(255, 90, 90),
             ),
+            Conn::Full { attempts, .. } => (
+                format!("the server is full: trying again ({attempts})"),
+                Color32::from_rgb(255, 160, 60),
+            ),
         };
         ui.colored_label(color, text);
         if let Some(sc) = scene {
@@ -543,6 +547,7 @@ impl ViewerApp {
                 "the server went away: reconnecting…".to_string(),
                 Color32::from_rgb(255, 90, 90),
             )),
+            Conn::Full { detail, .. } => Some((detail.clone(), Color32::from_rgb(255, 160, 60))),
         };
         if let Some((text, color)) = banner {
             painter.text(

@@ -47,6 +47,12 @@ pub enum Conn {
         detail: String,
         attempts: u64,
     },
+    /// The server has no room for this viewer (docs/protocol.md, Limits): `detail` names the
+    /// limit. Trying again.
+    Full {
+        detail: String,
+        attempts: u64,
+    },
 }
 
 /// What the UI reads each frame.
@@ -166,7 +172,18 @@ fn run(ns: &str, shared: &Mutex<Shared>, rx: &Receiver<Cmd>, quit: &AtomicBool, 
                         };
                         notify(false);
                     }
+                    End::Full(detail) => {
+                        full(shared, detail, 0);
+                        notify(false);
+                        sleep_unless(quit, Duration::from_millis(250));
+                    }
                 }
+            }
+            Err(e @ Error::Full { .. }) => {
+                full(shared, e.to_string(), attempts);
+                notify(false);
+                while rx.try_recv().is_ok() {}
+                sleep_unless(quit, Duration::from_millis(250));
             }
             Err(e) => {
                 {
@@ -189,6 +206,15 @@ fn run(ns: &str, shared: &Mutex<Shared>, rx: &Receiver<Cmd>, quit: &AtomicBool, 
     }
 }
 
+/// A full server: said once on stderr (and in the window) until it has room again.
+fn full(shared: &Mutex<Shared>, detail: String, attempts: u64) {
+    let mut s = lock(shared);
+    if !matches!(&s.conn, Conn::Full { detail: d, .. } if *d == detail) {
+        eprintln!("keel-viewer: {detail}; trying again");
+    }
+    s.conn = Conn::Full { detail, attempts };
+}
+
 fn sleep_unless(quit: &AtomicBool, d: Duration) {
     let start = Instant::now();
     while start.elapsed() < d && !quit.load(Ordering::Relaxed) {
@@ -202,6 +228,8 @@ enum End {
     /// SIGINT or SIGTERM: iceoryx2's node caught it, so the window must close itself.
     Terminate,
     Lost(String),
+    /// A port the server had no room for (a state subscriber, ...).
+    Full(String),
 }
 
 fn session(
@@ -213,7 +241,10 @@ fn session(
 ) -> End {
     let mut drag: Option<Drag> = None;
     let mut last_sent = Instant::now();
-    let lost = |e: Error| End::Lost(e.to_string());
+    let lost = |e: Error| match e {
+        Error::Full { .. } => End::Full(e.to_string()),
+        e => End::Lost(e.to_string()),
+    };
     if let Err(e) = c.subscribe_state() {
         return lost(e);
     }

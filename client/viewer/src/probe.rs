@@ -39,6 +39,7 @@ impl Probe {
             Conn::Connected => "connected",
             Conn::Connecting { .. } => "connecting",
             Conn::Lost { .. } => "lost",
+            Conn::Full { .. } => "full",
         };
         let mut s = format!(
             "{{\"canvas\":[{},{},{},{}],\"conn\":\"{conn}\",\"tick\":{},\"generation\":{},\"dragging\":{},\"drag_kind\":{},\"pressed_at\":{},\"penalty_line\":{},\"screen\":[",

@@ -256,3 +256,27 @@ fn the_viewer_draws_a_penalty_line_given_without_direction_and_survives_a_stop()
     eprintln!("keel-viewer after SIGINT: {status:?}");
     let _ = std::fs::remove_file(&path);
 }
+
+/// A server without room for the viewer's state subscriber (every `state` slot taken) is
+/// said to be full, not gone ("the server went away", found from outside), and the viewer
+/// connects by itself once a slot is free.
+#[test]
+fn a_full_server_is_shown_full_and_the_viewer_connects_once_there_is_room() {
+    let Some(()) = tools() else { return };
+    let x = Xvfb::start();
+    let server = particle_on_line("viewfull");
+    let mut holders = Vec::new();
+    while holders.len() < keel_proto::services::MAX_SUBSCRIBERS {
+        let mut c = server.client();
+        c.subscribe_state().expect("a state slot");
+        holders.push(c);
+    }
+    let viewer = Viewer::start(&x, Path::new(VIEWER), &server.ns, None);
+    viewer.wait_probe("the full server", |v| v["conn"] == "full");
+    holders.pop();
+    viewer.wait_probe("the connection once a slot is free", |v| {
+        v["conn"] == "connected" && v["tick"].as_u64().is_some_and(|t| t > 0)
+    });
+    drop(holders);
+    drop(viewer);
+}
