@@ -999,19 +999,19 @@ class Client:
                     after = self.wait_stats_where(lambda s: s.tick > tick)
             finally:
                 d.confirming = False
-            if not after.holds(self.drag_publisher_id, d.handle):
+            # Not listed and nothing refused: taken and ended since (a lease that ran out
+            # while this process was stopped) or its start lost; its refreshes start it again.
+            if (
+                not after.holds(self.drag_publisher_id, d.handle)
+                and after.rejected_drags > before.rejected_drags
+            ):
                 d.release()
-                if after.rejected_drags > before.rejected_drags:
-                    why = [
-                        wire.REFUSALS.get(k, (None, f"reason code {k}"))[1]
-                        for k in range(wire.DRAG_REFUSAL_SLOTS)
-                        if after.rejected_drags_by[k] > before.rejected_drags_by[k]
-                    ]
-                    raise Refused("the drag was rejected: " + ("; ".join(why) or "no reason given"))
-                raise Refused(
-                    "the drag was not taken (no refusal counted: ended at once, by a load "
-                    "or a reset?)"
-                )
+                why = [
+                    wire.REFUSALS.get(k, (None, f"reason code {k}"))[1]
+                    for k in range(wire.DRAG_REFUSAL_SLOTS)
+                    if after.rejected_drags_by[k] > before.rejected_drags_by[k]
+                ]
+                raise Refused("the drag was rejected: " + ("; ".join(why) or "no reason given"))
         return d
 
     @property

@@ -202,9 +202,11 @@ fn record(c: &mut Client, out: &str, duration: Option<&str>) -> Result<(), Error
 
 /// Starts a drag and confirms the server took it: a drag it holds is listed, by this client's
 /// publisher and the drag's handle, in `Stats::held_drags`; one not listed within 300 ms
-/// is released and reported refused, its reason read from the slots of `rejected_drags_by`
-/// that rose meanwhile (every client's refusals count there, so another's may show too), or
-/// "not taken" when none rose. The stats subscriber is taken for those few ticks only (a drag client holds none for its
+/// while refusals were counted is released and reported refused, its reason read from the
+/// slots of `rejected_drags_by` that rose (every client's refusals count there, so another's
+/// may show too); one not listed with no refusal counted was taken and has ended since (a
+/// lease that ran out while this client was stopped), and its refreshes start it again. The
+/// stats subscriber is taken for those few ticks only (a drag client holds none for its
 /// life: the server's `stats` slots are for watchers and viewers), and while every slot kept
 /// for such checks is busy (many drags starting at once) the check waits for one.
 pub fn start_drag(c: &mut Client, d: &DragArgs) -> Result<Drag, Error> {
@@ -259,17 +261,16 @@ fn confirm_drag(
         let tick = after.tick;
         after = c.wait_stats_where(Duration::from_secs(5), |s| s.tick > tick)?;
     }
-    if c.holds(&after, &drag) {
+    // Not listed and nothing refused: taken and ended since (its lease ran out while this
+    // client was stopped, a load or reset ended it) or its start lost; its refreshes start
+    // it again (an update of an unknown drag starts it), so it counts as taken.
+    if c.holds(&after, &drag) || after.rejected_drags == before.rejected_drags {
         return Ok(drag);
     }
-    let why = if after.rejected_drags > before.rejected_drags {
-        format!(
-            "the drag was rejected: {}",
-            refusal_reasons(&before, &after)
-        )
-    } else {
-        "the drag was not taken (no refusal counted: ended at once, by a load or a reset?)".into()
-    };
+    let why = format!(
+        "the drag was rejected: {}",
+        refusal_reasons(&before, &after)
+    );
     let _ = c.release(drag);
     Err(Error::Refused(why))
 }
