@@ -377,3 +377,73 @@ pub fn leftovers(ns: &str) -> Vec<String> {
     }
     out
 }
+
+/// Waits until the server's steps stop: two stats 20 ticks apart with the same step count
+/// (a cut `step` stops at the server's next tick). The stats where they stopped, or, as the
+/// error, the step count when they still ran 2000 ticks past `from_tick`.
+pub fn steps_stop(c: &mut Client, from_tick: u64) -> Result<keel_proto::Stats, u64> {
+    let mut a = c.wait_stats(TIMEOUT).expect("stats");
+    loop {
+        let b = c
+            .wait_stats_where(TIMEOUT, |s| s.tick >= a.tick + 20)
+            .expect("the server ticks on");
+        if b.steps == a.steps {
+            return Ok(b);
+        }
+        if b.tick > from_tick + 2000 {
+            return Err(b.steps);
+        }
+        a = b;
+    }
+}
+
+/// Another client of the namespace sending a refused drag command (a particle index out of
+/// any scene's range) every 5 ms, on a thread of its own, until stopped: its refusals count
+/// in every tick's stats.
+pub struct Spammer {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<u64>>,
+}
+
+impl Spammer {
+    pub fn start(ns: &str) -> Spammer {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (ns, flag) = (ns.to_string(), stop.clone());
+        let thread = std::thread::spawn(move || {
+            let mut c = Client::connect(&ns, TIMEOUT).expect("the spammer connects");
+            let bad = keel_proto::DragCommand {
+                action: keel_proto::action::START,
+                kind: keel_proto::drag_kind::FORCE,
+                particle: 1_000_000_000,
+                ..Default::default()
+            };
+            let mut sent = 0u64;
+            while !flag.load(Ordering::Relaxed) {
+                if c.send_drag_command(bad).is_err() {
+                    break; // the server went
+                }
+                sent += 1;
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            sent
+        });
+        Spammer {
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    /// Stops it; the commands it sent.
+    pub fn stop(mut self) -> u64 {
+        self.stop.store(true, Ordering::Relaxed);
+        self.thread
+            .take()
+            .map_or(0, |t| t.join().expect("the spammer"))
+    }
+}
+
+impl Drop for Spammer {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
+}

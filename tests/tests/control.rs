@@ -231,24 +231,7 @@ fn a_refused_drag_keeps_its_reason_in_the_log_once_per_client() {
 #[test]
 fn another_clients_refusals_do_not_fail_a_drags_start() {
     let server = Server::with_scene("spamrefuse", &scene("particle-on-line.toml"), &[]);
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let (ns, flag) = (server.ns.clone(), stop.clone());
-    let spammer = std::thread::spawn(move || {
-        let mut c = keel_client::Client::connect(&ns, WAIT).unwrap();
-        let bad = DragCommand {
-            action: action::START,
-            kind: drag_kind::FORCE,
-            particle: 1_000_000_000,
-            ..Default::default()
-        };
-        let mut sent = 0u64;
-        while !flag.load(std::sync::atomic::Ordering::Relaxed) {
-            c.send_drag_command(bad).unwrap();
-            sent += 1;
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        sent
-    });
+    let spammer = keel_tests::Spammer::start(&server.ns);
     let mut c = server.client();
     let base = c.wait_stats(WAIT).unwrap();
     c.wait_stats_where(WAIT, |s| s.rejected_drags > base.rejected_drags)
@@ -281,8 +264,7 @@ fn another_clients_refusals_do_not_fail_a_drags_start() {
         "{}",
         stderr(&o)
     );
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    assert!(spammer.join().unwrap() > 0);
+    assert!(spammer.stop() > 0);
     let end = c
         .wait_stats_where(WAIT, |s| s.active_drags == 0)
         .expect("every drag ended");

@@ -716,28 +716,8 @@ print("ok")
     );
     // Another client sends a bad command every few milliseconds meanwhile: its refusals
     // must not fail the Python client's drag (confirmed by the server's list of held drags).
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let (ns, flag) = (server.ns.clone(), stop.clone());
-    let spammer = std::thread::spawn(move || {
-        let mut c = keel_client::Client::connect(&ns, TIMEOUT).unwrap();
-        let bad = keel_proto::DragCommand {
-            action: keel_proto::action::START,
-            kind: keel_proto::drag_kind::FORCE,
-            particle: 1_000_000_000,
-            ..Default::default()
-        };
-        let mut sent = 0u64;
-        while !flag.load(std::sync::atomic::Ordering::Relaxed) {
-            if c.send_drag_command(bad).is_err() {
-                break; // the server went (the Python code ends it)
-            }
-            sent += 1;
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        sent
-    });
+    let spammer = Spammer::start(&server.ns);
     run_python(&py, &code);
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    assert!(spammer.join().unwrap() > 0);
+    assert!(spammer.stop() > 0);
     assert!(server.wait_exit().success());
 }

@@ -643,18 +643,8 @@ fn a_step_cut_short_by_its_client_leaving_replays_identical() {
         .expect("the step runs");
     step.kill().unwrap();
     step.wait().unwrap();
-    // Stopped: two stats 20 ticks apart with the same step count.
-    let mut a = c.wait_stats(TIMEOUT).unwrap();
-    loop {
-        let b = c
-            .wait_stats_where(TIMEOUT, |s| s.tick >= a.tick + 20)
-            .expect("ticking");
-        if b.steps == a.steps {
-            break;
-        }
-        assert!(b.tick < s0.tick + 2000, "the step was not cut: {b:?}");
-        a = b;
-    }
+    keel_tests::steps_stop(&mut c, s0.tick)
+        .unwrap_or_else(|steps| panic!("the step was not cut: step {steps}"));
     c.step(3).expect("a step after it");
     c.shutdown().expect("shutdown");
     assert!(server.wait_exit().success());

@@ -299,23 +299,9 @@ fn sigterm_ends_a_long_keel_step_and_the_server_stops_stepping() {
     assert_eq!(err.trim(), "keel: interrupted", "{err}");
     // The steps stop: two stats 20 ticks apart with the same step count (the server sees
     // the client's pending answer dropped at its next tick).
-    let mut a = c.wait_stats(WAIT).unwrap();
-    let stopped = loop {
-        let b = c
-            .wait_stats_where(WAIT, |s| s.tick >= a.tick + 20)
-            .expect("the server ticks on");
-        if b.steps == a.steps {
-            break true;
-        }
-        if b.tick > s0.tick + 2000 {
-            break false;
-        }
-        a = b;
-    };
-    assert!(
-        stopped,
-        "the server still steps for a client that left: {a:?}"
-    );
+    keel_tests::steps_stop(&mut c, s0.tick).unwrap_or_else(|steps| {
+        panic!("the server still steps for a client that left: step {steps}")
+    });
     let r = c.step(3).expect("a new step");
     assert!(r.message.contains("stepped 3"), "{r:?}");
 }

@@ -174,24 +174,9 @@ fn a_remote_step_whose_client_is_killed_stops_at_the_server() {
         .expect("the remote step runs");
     step.kill().unwrap();
     step.wait().unwrap();
-    // The steps stop: two stats 20 ticks apart with the same step count.
-    let mut a = c.wait_stats(WAIT).unwrap();
-    let stopped = loop {
-        let b = c
-            .wait_stats_where(WAIT, |s| s.tick >= a.tick + 20)
-            .expect("the server ticks on");
-        if b.steps == a.steps {
-            break true;
-        }
-        if b.tick > s0.tick + 2000 {
-            break false;
-        }
-        a = b;
-    };
-    assert!(
-        stopped,
-        "the server still steps for a remote client that left: {a:?}"
-    );
+    let a = keel_tests::steps_stop(&mut c, s0.tick).unwrap_or_else(|steps| {
+        panic!("the server still steps for a remote client that left: step {steps}")
+    });
     // The link still carries requests.
     let o = keel_in(&b, &server.ns, "20s", &["step", "3"]);
     assert!(o.status.success(), "{}", stderr(&o));
