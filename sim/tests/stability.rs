@@ -1680,3 +1680,40 @@ fn write_report() {
     };
     std::fs::write(&path, new).unwrap();
 }
+
+/// A light particle did not raise the guards' rounding floor. The floor of the energy at the
+/// start's positions was the fastest rate k/m times the total mass, which with a 1e-40 kg
+/// particle on the spring chain's 10 N/m end spring came to about 1e13 J: no energy rise could
+/// be a blow-up, and a step that put 1992 J into that spring (the light particle 20 m off its
+/// neighbour, back the step after) was accepted (found from outside). The floor is now taken
+/// from the stiffness in N/m: the scale is the 1 kg chain's, and every step of the light
+/// chain stays near the chain's own energy, the bad one retried.
+#[test]
+fn a_light_particle_does_not_raise_the_energy_floor() {
+    let run = |mass: &str| {
+        let set = format!("particles.5.mass={mass}");
+        let mut sim = common::scene("spring-chain", &[&set]).build().unwrap();
+        let scale = sim.energy_watch().start_scale;
+        let mut highest = f64::MIN;
+        for n in 0..60 {
+            let r = sim.step();
+            assert!(!r.rejected, "{mass} kg: step {n}: {r:?} {:?}", sim.stall());
+            highest = highest.max(r.energy);
+        }
+        (scale, highest, sim.state().x[4].y)
+    };
+    let (unit_scale, unit_highest, unit_y) = run("1.0");
+    let (light_scale, light_highest, light_y) = run("1e-40");
+    assert!(
+        light_scale <= 2.0 * unit_scale + 1e-12,
+        "the 1e-40 kg chain's start scale {light_scale:e} J against the 1 kg one's {unit_scale:e}"
+    );
+    assert!(
+        light_highest < 20.0,
+        "an accepted step of the 1e-40 kg chain reached {light_highest} J (the 1 kg chain's highest {unit_highest} J)"
+    );
+    assert!(
+        unit_y < -1.0 && light_y < -1.0,
+        "both chains fall: {unit_y}, {light_y}"
+    );
+}

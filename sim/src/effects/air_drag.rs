@@ -74,6 +74,7 @@ impl Effect for AirDrag {
         Rates {
             stiffness: 0.0,
             damping: self.c / m_min,
+            spring_constant: 0.0,
         }
     }
 }

@@ -100,6 +100,7 @@ impl Effect for AnchorSprings {
         Rates {
             stiffness,
             damping: 0.0,
+            spring_constant: self.anchors.iter().map(|a| a.k).fold(0.0, f64::max),
         }
     }
 }

@@ -132,6 +132,7 @@ impl Effect for GroundContact {
         Rates {
             stiffness: self.k / m_min,
             damping: self.damping / m_min,
+            spring_constant: self.k,
         }
     }
 }

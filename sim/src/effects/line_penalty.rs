@@ -131,6 +131,7 @@ impl Effect for LinePenalty {
         Rates {
             stiffness,
             damping: 0.0,
+            spring_constant: if self.particles.is_empty() { 0.0 } else { self.k },
         }
     }
 }

@@ -26,6 +26,10 @@ pub struct Rates {
     pub stiffness: f64,
     /// Largest damping over mass, c/m (1/s): the fastest decay.
     pub damping: f64,
+    /// Largest stiffness of any one coupling, k (N/m), whatever the masses: with the
+    /// positions' resolution it sets the rounding floor of the energy, which `stiffness`
+    /// times a mass would overstate by the scene's mass ratio.
+    pub spring_constant: f64,
 }
 
 impl Rates {
@@ -33,6 +37,7 @@ impl Rates {
         Rates {
             stiffness: self.stiffness.max(o.stiffness),
             damping: self.damping.max(o.damping),
+            spring_constant: self.spring_constant.max(o.spring_constant),
         }
     }
 }

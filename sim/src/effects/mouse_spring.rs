@@ -169,11 +169,12 @@ impl Effect for MouseSprings {
             .sum()
     }
 
-    fn rates(&self, _s: &State) -> Rates {
+    fn rates(&self, s: &State) -> Rates {
         self.springs.iter().fold(Rates::default(), |r, ms| {
             r.max(Rates {
                 stiffness: ms.stiffness,
                 damping: 2.0 * ms.stiffness.sqrt(),
+                spring_constant: ms.gains(s.mass[ms.particle]).0,
             })
         })
     }

@@ -807,6 +807,7 @@ impl Effect for Springs {
             r.max(Rates {
                 stiffness: s.k * inv_m,
                 damping: s.damping * inv_m,
+                spring_constant: s.k,
             })
         })
     }
