@@ -24,7 +24,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use keel_client::Client;
-use keel_proto::{action, drag_kind, DragCommand, Namespace, Particle};
+use keel_proto::{action, drag_kind, DragCommand, Namespace, Particle, Stats};
 use keel_server::runtime::ports::Ports;
 use keel_server::runtime::publish::{unix_ns, Counters, Publisher};
 use keel_sim::{Scene, Simulation};
@@ -217,6 +217,37 @@ fn publish() {
             while let Ok(Some(_)) = sub.receive() {}
         });
         assert!(sent > 0);
+        if side == 32 {
+            // The per-tick stats sample (with its held_drags list), as the server sends it
+            // (`send_copy` and the notify), drained by one subscriber, against a memcpy of
+            // its bytes.
+            let stats_sub = keel_proto::services::stats(&ports.node, &ns)
+                .open()
+                .unwrap()
+                .subscriber_builder()
+                .create()
+                .unwrap();
+            let stats = Stats::default();
+            let mut received = 0;
+            let t_stats = best(&mut || {
+                publisher.stats(&ports, std::hint::black_box(&stats));
+                while let Ok(Some(_)) = stats_sub.receive() {
+                    received += 1;
+                }
+            });
+            let (src, mut dst) = (vec![Stats::default(); 64], vec![Stats::default(); 64]);
+            let mut k = 0;
+            let t_stats_copy = best(&mut || {
+                dst[k % 64] = std::hint::black_box(src[k % 64]);
+                std::hint::black_box(&mut dst);
+                k += 1;
+            });
+            assert!(received > 0);
+            println!(
+                "stats publish ({} B): publish {t_stats:.2} us, memcpy {t_stats_copy:.3} us",
+                std::mem::size_of::<Stats>()
+            );
+        }
         drop(sub);
         drop(ports);
         keel_server::runtime::ports::remove_leftovers(&ns);
