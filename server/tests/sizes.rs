@@ -132,3 +132,16 @@ fn a_scene_that_fits_the_budget_builds() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+#[test]
+fn a_memory_limit_that_is_not_a_number_is_an_error_not_ignored() {
+    // It was ignored, and the machine's MemAvailable used instead: a limit set for a scene
+    // silently did not apply (found from outside).
+    for bad in ["abc", "1.5e9", "-1", ""] {
+        let out = run(
+            &["simulate", "--set", "cloth.nx=10", "--steps", "1"],
+            &[(MEMORY_LIMIT_VAR, bad)],
+        );
+        clean_failure(&out, &["KEEL_MEMORY_LIMIT", "whole number of bytes"]);
+    }
+}

@@ -114,15 +114,27 @@ pub fn estimate_bytes(particles: usize, springs: usize, solver: SolverMemory) ->
 }
 
 /// The memory a scene may use: `KEEL_MEMORY_LIMIT` (bytes) if set, else `MemAvailable` from
-/// /proc/meminfo; None when neither can be read (then nothing is checked up front).
-pub fn available_memory() -> Option<u64> {
-    if let Ok(v) = std::env::var(MEMORY_LIMIT_VAR) {
-        if let Ok(b) = v.trim().parse::<u64>() {
-            return Some(b);
-        }
+/// /proc/meminfo; None when neither can be read (then nothing is checked up front). A
+/// `KEEL_MEMORY_LIMIT` that is not a whole number of bytes is an error, not ignored: a limit
+/// the user set and that silently did not apply would let the scene it was for through.
+pub fn available_memory() -> Result<Option<u64>, String> {
+    if let Some(v) = std::env::var_os(MEMORY_LIMIT_VAR) {
+        return memory_limit(&v.to_string_lossy()).map(Some);
     }
-    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
-    mem_available(&text)
+    let Ok(text) = std::fs::read_to_string("/proc/meminfo") else {
+        return Ok(None);
+    };
+    Ok(mem_available(&text))
+}
+
+/// The value of `KEEL_MEMORY_LIMIT`: a whole number of bytes.
+pub fn memory_limit(value: &str) -> Result<u64, String> {
+    value.trim().parse::<u64>().map_err(|_| {
+        format!(
+            "{MEMORY_LIMIT_VAR} = {value:?} is not a memory limit: give a whole number of \
+             bytes, like 2000000000, or unset it"
+        )
+    })
 }
 
 /// `MemAvailable` in bytes, from the text of /proc/meminfo.
@@ -156,7 +168,7 @@ pub fn check_memory(estimate: &SizeEstimate, available: Option<u64>) -> Result<(
 
 /// Refuses an allocation of `bytes` for `what` larger than the memory available.
 pub fn check_allocation(bytes: u64, what: &str) -> Result<(), String> {
-    match available_memory() {
+    match available_memory()? {
         Some(avail) if bytes > avail => Err(format!(
             "out of memory: {what} needs {}, more than the {} available",
             human(bytes),

@@ -10,8 +10,8 @@ use common::sim;
 use std::path::{Path, PathBuf};
 
 use keel_sim::sizes::{
-    check_memory, cloth_spring_count, estimate_bytes, mem_available, read_bounded, SolverMemory,
-    MAX_PARTICLES, MAX_SPRINGS,
+    check_memory, cloth_spring_count, estimate_bytes, mem_available, memory_limit, read_bounded,
+    SolverMemory, MAX_PARTICLES, MAX_SPRINGS,
 };
 use keel_sim::solve::multigrid::BOTTOM_NODES;
 use keel_sim::solve::LinearSolver;
@@ -153,6 +153,18 @@ fn meminfo_is_read_in_kib() {
     assert_eq!(mem_available(text), Some(23017460 * 1024));
     assert_eq!(mem_available("MemTotal: 5 kB\n"), None);
     assert_eq!(mem_available("MemAvailable: lots kB\n"), None);
+}
+
+#[test]
+fn a_memory_limit_is_a_whole_number_of_bytes() {
+    assert_eq!(memory_limit(" 1073741824\n"), Ok(1073741824));
+    for bad in ["abc", "1.5e9", "-1", "", "1 GiB"] {
+        let e = memory_limit(bad).unwrap_err();
+        assert!(
+            e.contains("KEEL_MEMORY_LIMIT") && e.contains(&format!("{bad:?}")),
+            "{e}"
+        );
+    }
 }
 
 // ---- Multigrid on thin grids -------------------------------------------------------------

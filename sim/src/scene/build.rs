@@ -70,7 +70,8 @@ impl Scene {
             field: field.into(),
             message,
         };
-        sizes::check_memory(&self.size_estimate(), sizes::available_memory())
+        sizes::available_memory()
+            .and_then(|available| sizes::check_memory(&self.size_estimate(), available))
             .map_err(|m| error("", m))?;
         let state = self
             .try_initial_state()
