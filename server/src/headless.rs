@@ -122,19 +122,8 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), String> {
     if adaptive {
         return simulate_adaptive(args, sim, duration);
     }
-    match sim.explicit_step_limit() {
-        Some(0.0) => eprintln!(
-            "warning: {} is unstable at every h on this scene (an undamped oscillation): \
-             expect a blow-up",
-            sim.integrator().name()
-        ),
-        Some(limit) if sim.dt() > limit => eprintln!(
-            "warning: h = {} exceeds the estimated stable step {limit:.3e} of {} on this scene \
-             (from its stiffest effect and lightest mass): expect a blow-up",
-            sim.dt(),
-            sim.integrator().name()
-        ),
-        _ => {}
+    if let Some(warning) = sim.stability_warning() {
+        eprintln!("warning: {warning}");
     }
     let mut out = open_output(args, &sim)?;
     let io_err = |e: io::Error| format!("writing output: {e}");

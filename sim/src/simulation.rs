@@ -877,6 +877,26 @@ impl Simulation {
             .stable_step(self.rates.stiffness, self.rates.damping)
     }
 
+    /// A warning when the explicit integrator's h is over [`Self::explicit_step_limit`]
+    /// (None when implicit or within it): what `keel-server simulate` prints before the run
+    /// and the server at its start and with a load or set that makes it so.
+    pub fn stability_warning(&self) -> Option<String> {
+        match self.explicit_step_limit() {
+            Some(0.0) => Some(format!(
+                "{} is unstable at every h on this scene (an undamped oscillation): expect a \
+                 blow-up",
+                self.integrator.kind.name()
+            )),
+            Some(limit) if self.dt > limit => Some(format!(
+                "h = {} exceeds the estimated stable step {limit:.3e} of {} on this scene \
+                 (from its stiffest effect and lightest mass): expect a blow-up",
+                self.dt,
+                self.integrator.kind.name()
+            )),
+            _ => None,
+        }
+    }
+
     /// Replaces the run-time drags; no allocation within [`MAX_DRAGS`]. Drags that differ
     /// from the current ones clear a stall: the scene changed, so the step may go now.
     ///

@@ -273,3 +273,43 @@ fn another_clients_refusals_do_not_fail_a_drags_start() {
         "released, not expired"
     );
 }
+
+/// An explicit integrator over its estimated stable step is warned about by the server as
+/// by `keel-server simulate`: at its start on its stderr, and with a `set` that takes h over
+/// it, in the answer the client prints too (the server did not warn at all; found from
+/// outside). A `set` within the limit carries no warning. (Symplectic Euler: explicit Euler
+/// is unstable at every h on the undamped chain, and is warned about so.)
+#[test]
+fn the_server_warns_of_an_explicit_step_over_its_stable_limit() {
+    let chain = scene("spring-chain.toml");
+    let (server, log) = Server::start_logged(
+        "unstable-explicit",
+        &[
+            "--scene",
+            chain.to_str().unwrap(),
+            "--set",
+            "integrator.method=symplectic-euler",
+            "--paused",
+        ],
+    );
+    let within = server.keel(&["set", "integrator.dt=0.001"]);
+    assert!(within.status.success(), "{}", stderr(&within));
+    let text = String::from_utf8_lossy(&within.stdout).to_string() + &stderr(&within);
+    assert!(!text.contains("warning"), "{text}");
+    let over = server.keel(&["set", "integrator.dt=0.02"]);
+    assert!(over.status.success(), "{}", stderr(&over));
+    let text = String::from_utf8_lossy(&over.stdout).to_string() + &stderr(&over);
+    assert!(
+        text.contains("warning: h = 0.02 exceeds the estimated stable step")
+            && text.contains("symplectic-euler"),
+        "{text}"
+    );
+    drop(server);
+    let log = std::fs::read_to_string(&log).unwrap();
+    assert!(
+        log.contains(
+            "keel-server: warning: h = 0.016666666666666666 exceeds the estimated stable step"
+        ),
+        "{log}"
+    );
+}

@@ -287,7 +287,20 @@ impl Runtime {
         Ok(msg)
     }
 
+    /// Carries out a load or a `set`; the answer's message, with the new simulation's
+    /// stability warning when it has one (also on the server's stderr, as at its start).
     fn swap(&mut self, built: Built) -> Result<String, String> {
+        let msg = self.swap_scene(built)?;
+        Ok(match self.sim.stability_warning() {
+            Some(warning) => {
+                eprintln!("keel-server: warning: {warning}");
+                format!("{msg}; warning: {warning}")
+            }
+            None => msg,
+        })
+    }
+
+    fn swap_scene(&mut self, built: Built) -> Result<String, String> {
         match (built.sim, built.set) {
             (None, Some((path, value))) => {
                 self.set_dt(built.scene)?;
@@ -859,6 +872,10 @@ pub fn serve(
         rt.sim.state().len(),
         if paused { ", paused" } else { "" }
     );
+
+    if let Some(warning) = rt.sim.stability_warning() {
+        eprintln!("keel-server: warning: {warning}");
+    }
 
     // Last, on the loop's own thread: every thread started so far keeps normal scheduling.
     for line in super::realtime::apply(&sched)? {
