@@ -791,6 +791,10 @@ impl Simulation {
             }
         }
         self.dt = dt;
+        // The scene says the h the simulation runs at: a recording started after this change
+        // writes [`Simulation::scene`] as its session's scene, and a replay built from the
+        // old h diverged from its first tick (found from outside).
+        self.scene.spec.integrator.dt = dt;
         self.stall = None;
         Ok(())
     }

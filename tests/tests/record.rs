@@ -299,6 +299,45 @@ fn one_ulp_diverges_at_its_tick_another_build_is_refused_and_bad_files_are_clear
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains("keel-server: "), "a clear error: {err}");
     assert!(!err.contains("panicked"), "{err}");
+    // Bytes after the end (a second copy of the file appended): the stream of messages
+    // stopped at the data's end and passed it.
+    let twice = file("rec3-twice");
+    std::fs::write(&twice, [&bytes[..], &bytes[..]].concat()).expect("write");
+    let out = replay(&twice, &[]);
+    assert_eq!(out.status.code(), Some(1), "{}", stdout(&out));
+    assert!(
+        stderr(&out).contains("more bytes after end magic"),
+        "{}",
+        stderr(&out)
+    );
+    // One flipped byte in the summary, after the data: its CRC.
+    let mut flipped = bytes.clone();
+    let at = flipped.len() - 40;
+    flipped[at] ^= 0x01;
+    let summary = file("rec3-summary");
+    std::fs::write(&summary, &flipped).expect("write");
+    let out = replay(&summary, &[]);
+    assert_eq!(out.status.code(), Some(1), "{}", stdout(&out));
+    assert!(stderr(&out).contains("CRC"), "{}", stderr(&out));
+    // A drag on a particle the scene does not have, written with valid CRCs: an error naming
+    // it (the core indexed past its arrays and panicked).
+    let oob = file("rec3-oob");
+    rewrite(&path, &oob, |c| match &mut c.command {
+        Logged::Drags { forces, .. } if !forces.is_empty() => {
+            forces[0].particle = 1_000_000;
+            true
+        }
+        _ => false,
+    });
+    let out = replay(&oob, &[]);
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("a force on particle 1000000, of a scene of"),
+        "{err}{}",
+        stdout(&out)
+    );
+    assert!(!err.contains("panicked"), "{err}");
     // Not a recording at all.
     let out = replay(&scene("cloth.toml"), &[]);
     assert!(
@@ -306,7 +345,9 @@ fn one_ulp_diverges_at_its_tick_another_build_is_refused_and_bad_files_are_clear
         "{}",
         stderr(&out)
     );
-    for p in [&path, &edited, &other, &cut, &broken] {
+    for p in [
+        &path, &edited, &other, &cut, &broken, &twice, &summary, &oob,
+    ] {
         let _ = std::fs::remove_file(p);
     }
 }
@@ -323,6 +364,10 @@ fn record_start_and_stop_record_a_running_session_that_replays_identical() {
     // The drag in the core before the recording starts, so that the session holds it.
     c.wait_stats_where(TIMEOUT, |s| s.active_drags == 1)
         .expect("the drag is held");
+    // A new h before the recording starts: the session's scene must say it (it said the h
+    // the simulation was built with, and the replay diverged from its first tick).
+    let out = server.keel(&["set", "integrator.dt=0.01"]);
+    assert!(out.status.success(), "set: {}", stderr(&out));
     let out = server.keel(&["record", "start", p]);
     assert!(out.status.success(), "record start: {}", stderr(&out));
     // A second start is refused while recording, naming the file.
@@ -361,6 +406,14 @@ fn record_start_and_stop_record_a_running_session_that_replays_identical() {
             stderr(&out)
         );
     }
+    // Nor does a replay read one (it waited for a writer, for good).
+    let out = replay(&fifo, &[]);
+    assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("not a regular file"),
+        "{}",
+        stderr(&out)
+    );
     let _ = std::fs::remove_file(&fifo);
     let t = c.wait_stats(TIMEOUT).unwrap().tick;
     c.wait_stats_where(TIMEOUT, |s| s.tick >= t + 5)
@@ -370,6 +423,11 @@ fn record_start_and_stop_record_a_running_session_that_replays_identical() {
     assert!(n > 20, "{n} ticks");
     let rec = Recording::read(&path).expect("readable");
     assert!(rec.session.start_tick > 10, "started mid-run");
+    assert!(
+        rec.session.scene.contains("dt = 0.01\n"),
+        "the session's scene at the new h:\n{}",
+        rec.session.scene
+    );
     assert!(!rec.session.forces.is_empty(), "the drag held at the start");
     let _ = std::fs::remove_file(&path);
 }

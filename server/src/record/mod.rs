@@ -153,6 +153,53 @@ pub fn spring_rec(s: &MouseSpring) -> SpringRec {
     }
 }
 
+/// Refuses recorded drags the core cannot take: a particle out of range (the core would
+/// index past its arrays), a non-finite force or target, a stiffness or force limit that is
+/// not a finite number > 0, or more than [`MAX_DRAGS`] of either kind.
+pub fn check_drags(forces: &[ForceRec], springs: &[SpringRec], n: usize) -> Result<(), String> {
+    if forces.len() > MAX_DRAGS || springs.len() > MAX_DRAGS {
+        return Err(format!(
+            "{} forces and {} springs, more than the {MAX_DRAGS} a simulation holds",
+            forces.len(),
+            springs.len()
+        ));
+    }
+    let positive = |x: f64| x.is_finite() && x > 0.0;
+    for f in forces {
+        if f.particle >= n {
+            return Err(format!(
+                "a force on particle {}, of a scene of {n} particles",
+                f.particle
+            ));
+        }
+        if !f.force.iter().all(|c| c.is_finite()) {
+            return Err(format!(
+                "a non-finite force {:?} on particle {}",
+                f.force, f.particle
+            ));
+        }
+    }
+    for s in springs {
+        if s.particle >= n {
+            return Err(format!(
+                "a spring on particle {}, of a scene of {n} particles",
+                s.particle
+            ));
+        }
+        if !s.target.iter().all(|c| c.is_finite())
+            || !positive(s.stiffness)
+            || !positive(s.max_force)
+        {
+            return Err(format!(
+                "a spring on particle {} with target {:?}, stiffness {} and force limit {}: \
+                 the target must be finite, the stiffness and limit finite numbers > 0",
+                s.particle, s.target, s.stiffness, s.max_force
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Recorded forces as the core takes them.
 pub fn forces(f: &[ForceRec]) -> impl Iterator<Item = ConstantForce> + '_ {
     f.iter().map(|f| ConstantForce {

@@ -14,7 +14,7 @@ use keel_sim::{Scene, Simulation};
 
 use super::format::{
     Build, CommandMsg, End, FullState, Session, TickHash, CH_COMMANDS, CH_HASHES, CH_SESSION,
-    CH_STATES,
+    CH_STATES, PAUSED, STALLED, STEPPED,
 };
 use super::{settings, state_hash, this_build};
 use crate::runtime::drags::Drags;
@@ -58,10 +58,18 @@ pub struct Recording {
 impl Recording {
     pub fn read(path: &std::path::Path) -> Result<Recording, String> {
         let name = path.display();
+        // Only a regular file: reading a FIFO waits for a writer, for good.
+        let meta = std::fs::metadata(path).map_err(|e| format!("{name}: cannot read: {e}"))?;
+        if !meta.is_file() {
+            return Err(format!(
+                "{name}: not a regular file (a recording is a file `record` wrote)"
+            ));
+        }
         let bytes = std::fs::read(path).map_err(|e| format!("{name}: cannot read: {e}"))?;
         let broken = |e: &dyn std::fmt::Display| {
             format!("{name}: not a complete keel recording (truncated or corrupt?): {e}")
         };
+        check_whole(&bytes).map_err(|e| broken(&e))?;
         // Chunk CRCs checked: a flipped byte anywhere in the data is found.
         let stream = mcap::MessageStream::new_with_options(
             &bytes,
@@ -133,6 +141,31 @@ impl Recording {
             topics,
         })
     }
+}
+
+/// Every byte of the file checked, before any is read as a record: the chunks' CRCs, the
+/// data section's CRC (every record before the summary: chunks, message indexes, metadata),
+/// the summary's CRC, and nothing after the end magic. The message stream alone checks the
+/// chunks only and stops at the data's end, so a flipped byte in a message index, the
+/// metadata or the summary, or bytes appended (a second file after the first), passed.
+fn check_whole(bytes: &[u8]) -> Result<(), mcap::McapError> {
+    use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    let options = LinearReaderOptions::default()
+        .with_validate_chunk_crcs(true)
+        .with_validate_data_section_crc(true)
+        .with_validate_summary_section_crc(true)
+        .with_check_finishes_after_end_magic(true);
+    let mut reader = LinearReader::new_with_options(options);
+    let mut at = 0;
+    while let Some(event) = reader.next_event() {
+        if let LinearReadEvent::ReadRequest(need) = event? {
+            let n = need.min(bytes.len() - at);
+            reader.insert(n).copy_from_slice(&bytes[at..at + n]);
+            reader.notify_read(n);
+            at += n;
+        }
+    }
+    Ok(())
 }
 
 /// What differs between the recording's build and this one.
@@ -230,6 +263,16 @@ fn run_ticks(
              recording)"
         )
     })?;
+    if rec.hashes.last().map(|h| h.tick) != Some(end.last_tick) {
+        return Err(format!(
+            "{name}: its end record says the last tick is {}, its hashes end at {} (ticks \
+             missing or added)",
+            end.last_tick,
+            rec.hashes
+                .last()
+                .map_or("no tick".to_string(), |h| format!("tick {}", h.tick))
+        ));
+    }
     if end.dropped > 0 {
         return Err(format!(
             "{name}: the recording is incomplete: {} record(s) were dropped from tick {} on \
@@ -336,7 +379,16 @@ fn run_ticks(
                 .map_err(|e| format!("tick {tick}: replaying {:?}: {e}", op_name(c)))?;
             if let super::format::Command::Set { scene, path, .. } = &c.command {
                 if super::scene_toml(rt.scene())? != *scene && diverged.is_none() {
-                    println!("drift: tick {tick}: `set {path}` gave another scene than recorded");
+                    // A difference like any other: refused unless --allow-drift.
+                    let what =
+                        format!("tick {tick}: `set {path}` gave another scene than recorded");
+                    if !allow_drift {
+                        return Err(format!(
+                            "{name}: {what} (--allow-drift replays it anyway and reports the \
+                             drift)"
+                        ));
+                    }
+                    println!("drift: {what}");
                 }
             }
         }
@@ -356,17 +408,51 @@ fn run_ticks(
             }
         }
         if diverged.is_none() {
-            let flags_differ = (h.flags & super::format::STEPPED != 0) != stepped;
-            if got != h.hash || flags_differ {
-                let why = if got != h.hash {
-                    format!("hash recorded {:016x}, replayed {got:016x}", h.hash)
+            let sim = rt.sim();
+            let flag = |on: bool, bit: u32| if on { bit } else { 0 };
+            let flags = flag(stepped, super::format::STEPPED)
+                | flag(rt.is_paused(), super::format::PAUSED)
+                | flag(sim.stall().is_some(), super::format::STALLED);
+            let words = |f: u32| {
+                let mut w = Vec::new();
+                for (bit, word) in [
+                    (super::format::STEPPED, "stepped"),
+                    (super::format::PAUSED, "paused"),
+                    (super::format::STALLED, "stalled"),
+                ] {
+                    if f & bit != 0 {
+                        w.push(word);
+                    }
+                }
+                if w.is_empty() {
+                    "none".to_string()
                 } else {
-                    format!(
-                        "it {} step in the recording, {} here",
-                        if stepped { "did not" } else { "did" },
-                        if stepped { "did" } else { "did not" }
-                    )
-                };
+                    w.join(", ")
+                }
+            };
+            let why = if got != h.hash {
+                Some(format!(
+                    "hash recorded {:016x}, replayed {got:016x}",
+                    h.hash
+                ))
+            } else if flags != h.flags & (STEPPED | PAUSED | STALLED) {
+                Some(format!(
+                    "flags recorded {}, replayed {}",
+                    words(h.flags),
+                    words(flags)
+                ))
+            } else if sim.steps() != h.steps || sim.time().to_bits() != h.time.to_bits() {
+                Some(format!(
+                    "steps and time recorded {} and {:e} s, replayed {} and {:e} s",
+                    h.steps,
+                    h.time,
+                    sim.steps(),
+                    sim.time()
+                ))
+            } else {
+                None
+            };
+            if let Some(why) = why {
                 diverged = Some((tick, why));
             }
         }

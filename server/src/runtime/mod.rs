@@ -95,7 +95,7 @@ pub fn check_rate(hz: f64) -> Result<f64, String> {
         Ok(hz)
     } else {
         Err(format!(
-            "the rate must be between {MIN_RATE_HZ} and {MAX_RATE_HZ} Hz, got {hz}"
+            "the rate must be between {MIN_RATE_HZ} and {MAX_RATE_HZ} Hz, got {hz:?}"
         ))
     }
 }

@@ -170,6 +170,8 @@ impl Runtime {
                 value,
             }),
             Control::SetRate { hz } => {
+                // Checked where a request is parsed; a replayed one comes from a file.
+                let hz = super::check_rate(hz)?;
                 self.ticker.set_rate(hz, now);
                 Ok(Outcome::Done(format!("rate {hz} Hz")))
             }
@@ -653,6 +655,8 @@ impl Runtime {
         liveness: Liveness,
         server_node: [u64; 2],
     ) -> Result<Runtime, String> {
+        // A replay's rate comes from its file, not from `--rate`'s check.
+        let rate = super::check_rate(rate)?;
         Ok(Runtime {
             ticker: Ticker::new(rate, Instant::now()),
             drags,
@@ -714,6 +718,8 @@ impl Runtime {
         time: f64,
         steps: u64,
     ) -> Result<(), String> {
+        crate::record::check_drags(forces, springs, self.sim.state().len())
+            .map_err(|e| format!("the session's drags: {e}"))?;
         self.tick = tick_before;
         self.paused = paused;
         self.steps_left = steps_left;
@@ -731,6 +737,9 @@ impl Runtime {
             Logged::Drags {
                 forces, springs, ..
             } => {
+                // The core indexes the particles unchecked: a recording is a file anyone
+                // can edit, so its drags are judged as the server judges a client's.
+                crate::record::check_drags(forces, springs, self.sim.state().len())?;
                 self.sim.set_drags(
                     crate::record::forces(forces),
                     crate::record::springs(springs),
