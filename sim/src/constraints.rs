@@ -32,7 +32,7 @@ impl Constraints {
                 Constraint::Pin => dirs[i].extend([Vec3::x(), Vec3::y(), Vec3::z()]),
                 Constraint::Plane { normal } => dirs[i].push(normal),
                 Constraint::Line { direction } => {
-                    let d = direction.normalize();
+                    let d = crate::unit(direction).unwrap_or_else(Vec3::x);
                     let a = if d.x.abs() < 0.9 {
                         Vec3::x()
                     } else {

@@ -343,3 +343,41 @@ fn set_reaches_defaulted_values_and_adds_unlisted_tables() {
     assert_eq!(e.field, "effects.anchors");
     assert!(e.message.contains("expected a sequence"), "{e}");
 }
+
+/// A line or plane constraint and the ground act along their direction whatever its finite
+/// length: a direction of 1e200 was squared to infinity and normalised to zero, so the
+/// constraint or the ground silently did nothing (the particle fell through), and one of
+/// 1e-170 was squared to zero and refused as "must not be zero" (found from outside).
+#[test]
+fn a_direction_of_any_finite_length_constrains_as_its_unit_vector() {
+    let run = |extra: &str| {
+        let text = format!("{ONE}[effects.gravity]\n{extra}");
+        let mut sim = load(&text).unwrap_or_else(|e| panic!("{extra}: {e}"));
+        for _ in 0..100 {
+            let r = sim.step();
+            assert!(!r.rejected, "{extra}: {r:?}");
+        }
+        sim.state().x[0]
+    };
+    let line =
+        |d: &str| format!("[[constraints]]\nkind = \"line\"\nparticles = [0]\ndirection = {d}\n");
+    let plane =
+        |n: &str| format!("[[constraints]]\nkind = \"plane\"\nparticles = [0]\nnormal = {n}\n");
+    let ground = |n: &str| format!("[effects.ground]\nk = 1e5\nnormal = {n}\n");
+    for (what, make, unit) in [
+        ("line", &line as &dyn Fn(&str) -> String, "[1.0, 0.0, 0.0]"),
+        ("plane", &plane, "[0.0, 1.0, 0.0]"),
+        ("ground", &ground, "[0.0, 1.0, 0.0]"),
+    ] {
+        let want = run(&make(unit));
+        assert!(want.y > -0.01, "{what}: held at y = {}", want.y);
+        for scaled in ["1e200", "1e-170", "5e-324"] {
+            let v = unit.replace("1.0", scaled);
+            let got = run(&make(&v));
+            assert!(
+                (got - want).norm() <= 1e-12,
+                "{what} along {v}: {got:?} against {want:?}"
+            );
+        }
+    }
+}

@@ -58,7 +58,7 @@ impl Schema for Option<GroundSpec> {
     fn build(&self, _cx: &Build) -> Result<Option<Box<dyn Effect>>, String> {
         Ok(self.as_ref().map(|g| {
             Box::new(GroundContact {
-                normal: Vec3::from(g.normal).normalize(),
+                normal: crate::unit(Vec3::from(g.normal)).unwrap_or_else(Vec3::y),
                 height: g.height,
                 k: g.k,
                 damping: g.damping,

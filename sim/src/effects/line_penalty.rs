@@ -81,7 +81,7 @@ pub struct LinePenalty {
 
 impl LinePenalty {
     pub fn new(particles: Vec<usize>, k: f64, point: Vec3, direction: Vec3) -> Self {
-        let d = direction.normalize();
+        let d = crate::unit(direction).unwrap_or_else(Vec3::x);
         LinePenalty {
             particles,
             k,

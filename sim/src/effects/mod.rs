@@ -523,7 +523,7 @@ pub fn positive(field: impl FnOnce() -> String, v: f64) -> Result<(), Refusal> {
 
 /// A direction (normalised where it is used): not the zero vector.
 pub fn non_zero(field: impl FnOnce() -> String, v: [f64; 3]) -> Result<(), Refusal> {
-    if Vec3::from(v).norm() == 0.0 {
+    if crate::unit(Vec3::from(v)).is_none() {
         Err((field(), "must not be zero".into()))
     } else {
         Ok(())

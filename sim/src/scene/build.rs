@@ -159,10 +159,12 @@ impl Scene {
             let kind = match c.kind {
                 ConstraintKind::Pin => Constraint::Pin,
                 ConstraintKind::Line => Constraint::Line {
-                    direction: Vec3::from(c.direction.unwrap_or([1.0, 0.0, 0.0])).normalize(),
+                    direction: crate::unit(Vec3::from(c.direction.unwrap_or([1.0, 0.0, 0.0])))
+                        .unwrap_or_else(Vec3::x),
                 },
                 ConstraintKind::Plane => Constraint::Plane {
-                    normal: Vec3::from(c.normal.unwrap_or([0.0, 0.0, 1.0])).normalize(),
+                    normal: crate::unit(Vec3::from(c.normal.unwrap_or([0.0, 0.0, 1.0])))
+                        .unwrap_or_else(Vec3::z),
                 },
             };
             out.extend(c.particles.iter().map(|&i| (i, kind)));

@@ -167,7 +167,7 @@ pub fn validate(s: &SceneSpec) -> Result<(), Refusal> {
                         format!("a {:?} constraint needs a {f}", c.kind).to_lowercase(),
                     ))
                 }
-                Some(v) if Vec3::from(v).norm() == 0.0 => {
+                Some(v) if crate::unit(Vec3::from(v)).is_none() => {
                     return Err((format!("constraints.{k}.{f}"), "must not be zero".into()))
                 }
                 _ => {}
