@@ -191,7 +191,8 @@ pub struct Stall {
     /// (N) for a non-finite energy or system, the energy rise above the budget (J), the
     /// largest speed (m/s), or the Newton/linear residual.
     pub value: f64,
-    /// The particle with the largest offending value, where the check has one.
+    /// The particle with the largest offending value, where the check has one (for a
+    /// non-finite state, the first particle with a non-finite component).
     pub particle: Option<usize>,
 }
 
@@ -207,6 +208,11 @@ impl std::fmt::Display for Stall {
             write!(f, " (particle {i})")?;
         }
         match self.check {
+            "non-finite state" => write!(
+                f,
+                ": the value is how many position and velocity components are not finite, \
+                 the particle the first of them"
+            )?,
             "non-finite system" | "non-finite energy" => write!(
                 f,
                 ": the step's numbers leave f64's range (a force, mass, stiffness or step \

@@ -390,7 +390,10 @@ impl Simulation {
             // hold. Either way the largest force says what is out of range.
             let mut f = vec![Vec3::zeros(); s.len()];
             self.effects.add_force(s, &mut f);
-            let largest = (0..s.len()).max_by(|&a, &b| f[a].amax().total_cmp(&f[b].amax()));
+            // A pinned particle's force moves nothing (the filter removes it): not named.
+            let largest = (0..s.len())
+                .filter(|&i| !self.constraints.is_pinned(i))
+                .max_by(|&a, &b| f[a].amax().total_cmp(&f[b].amax()));
             let check = if energy.is_finite() {
                 "non-finite system"
             } else {

@@ -1717,3 +1717,47 @@ fn a_light_particle_does_not_raise_the_energy_floor() {
         "both chains fall: {unit_y}, {light_y}"
     );
 }
+
+/// A stall names a particle that moves: the spring chain's pinned particle 0, made 10 kg, has
+/// the largest force at h = 1e300 (its gravity), but the filter removes it, and the stall
+/// named it (found from outside). A non-finite state's value is its count of non-finite
+/// components, and the message says so.
+#[test]
+fn a_stall_names_a_free_particle_and_what_its_value_counts() {
+    let mut sim = common::scene(
+        "spring-chain",
+        &["integrator.dt=1e300", "particles.0.mass=10"],
+    )
+    .build()
+    .unwrap();
+    sim.step();
+    let stall = sim.stall().expect("h = 1e300 cannot be taken");
+    assert!(stall.check.starts_with("non-finite"), "{stall}");
+    assert!(stall.particle.is_some_and(|i| i != 0), "{stall}");
+    let mut sim = common::scene(
+        "spring-chain",
+        &[
+            "integrator.method=explicit-euler",
+            "guard.enabled=false",
+            "particles.5.mass=1e-300",
+        ],
+    )
+    .build()
+    .unwrap();
+    for _ in 0..200 {
+        if sim.stall().is_some() {
+            break;
+        }
+        sim.step();
+    }
+    let stall = sim
+        .stall()
+        .expect("explicit Euler blows up on a 1e-300 kg particle");
+    assert_eq!(stall.check, "non-finite state", "{stall}");
+    assert!(
+        stall
+            .to_string()
+            .contains("how many position and velocity components"),
+        "{stall}"
+    );
+}
