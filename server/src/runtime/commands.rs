@@ -66,6 +66,14 @@ pub enum Outcome {
 impl Control {
     /// The request as data, or the error naming what is wrong with it.
     pub fn parse(req: &ControlRequest) -> Result<Control, String> {
+        // Judged for every op, also those that read no text (the docs say so).
+        if req.text_len as usize > req.text.len() {
+            return Err(format!(
+                "the request's text_len {} is over its text's {} bytes",
+                req.text_len,
+                req.text.len()
+            ));
+        }
         let text = || {
             req.text()
                 .map(str::to_string)
@@ -240,9 +248,12 @@ mod tests {
             with_text(op::SET_VALUE, " = 3"),
             "PATH of PATH=VALUE is empty",
         );
-        let mut long = ControlRequest::new(op::LOAD_TEXT);
-        long.text_len = u32::MAX;
-        refused(long, "too long");
+        // A text_len past the text is refused for every op, also one that reads no text.
+        for o in [op::LOAD_TEXT, op::PING, op::PAUSE] {
+            let mut long = ControlRequest::new(o);
+            long.text_len = u32::MAX;
+            refused(long, "text_len 4294967295 is over its text's");
+        }
         let mut bad = ControlRequest::new(op::LOAD_PATH);
         bad.text[..2].copy_from_slice(&[0xff, 0xfe]);
         bad.text_len = 2;

@@ -135,7 +135,7 @@ impl Runtime {
             }
             Control::Resume => {
                 self.paused = false;
-                self.interrupt_step("resumed");
+                self.interrupt_step("a resume");
                 self.publisher.state_stale = true;
                 Ok(Outcome::Done("running".into()))
             }
