@@ -26,7 +26,7 @@ pub struct SimulateArgs {
     /// The step h in seconds (overrides integrator.dt).
     #[arg(long, allow_negative_numbers = true)]
     pub dt: Option<f64>,
-    /// Number of steps.
+    /// Number of steps (default 100 when neither --steps nor --duration is given).
     #[arg(long, conflicts_with = "duration")]
     pub steps: Option<u64>,
     /// Simulated seconds (rounded up to whole steps).

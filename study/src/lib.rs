@@ -48,9 +48,10 @@ pub enum StudyCommand {
 
 #[derive(Debug, clap::Args)]
 pub struct AccuracyArgs {
-    /// Output directory.
-    #[arg(long, default_value = "docs/accuracy")]
-    pub out: PathBuf,
+    /// Output directory (default: docs/accuracy, for the full study only: a `--quick` or
+    /// `--problem` run must name its own, so as not to overwrite the full report).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
     /// A reduced sweep (seconds, not minutes).
     #[arg(long)]
     pub quick: bool,
@@ -65,8 +66,19 @@ pub struct AccuracyArgs {
 pub fn study(command: &StudyCommand) -> Result<(), String> {
     match command {
         StudyCommand::Accuracy(a) => {
+            let out = match (&a.out, a.quick || !a.problems.is_empty()) {
+                (Some(out), _) => out.clone(),
+                (None, false) => PathBuf::from("docs/accuracy"),
+                (None, true) => {
+                    return Err(
+                        "a partial study (--quick or --problem) needs --out DIR: the default, \
+                         docs/accuracy, holds the full study's report"
+                            .into(),
+                    )
+                }
+            };
             let s = accuracy(&Options {
-                out: a.out.clone(),
+                out: out.clone(),
                 quick: a.quick,
                 progress: true,
                 problems: a.problems.clone(),
@@ -75,7 +87,7 @@ pub fn study(command: &StudyCommand) -> Result<(), String> {
                 "keel-study: {} runs in {:.1} s; wrote {}",
                 s.rows.len(),
                 s.seconds,
-                a.out.display()
+                out.display()
             );
             Ok(())
         }

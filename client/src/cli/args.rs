@@ -60,6 +60,8 @@ pub enum Command {
     /// the session for a bit-exact replay (`record start FILE`, `record stop`).
     #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
     Record {
+        /// The file the states are written to, one JSON line a state (as `keel watch`
+        /// prints them), created or replaced.
         #[arg(long, required = true)]
         out: Option<String>,
         /// Stop after this long (e.g. 2s); default: until Ctrl-C.

@@ -35,6 +35,51 @@ pub struct Settings {
     pub multigrid_precision: Option<String>,
 }
 
+impl Settings {
+    /// The settings that differ from `other`'s, as `name recorded X here Y` phrases.
+    pub fn differences(&self, here: &Settings) -> Vec<String> {
+        let mut d = Vec::new();
+        let mut one = |name: &str, a: String, b: String| {
+            if a != b {
+                d.push(format!("{name} {a} here {b}"));
+            }
+        };
+        one(
+            "integrator",
+            self.integrator.clone(),
+            here.integrator.clone(),
+        );
+        one("solver", self.solver.clone(), here.solver.clone());
+        one(
+            "preconditioner",
+            self.preconditioner.clone(),
+            here.preconditioner.clone(),
+        );
+        one(
+            "threads",
+            self.threads.to_string(),
+            here.threads.to_string(),
+        );
+        one(
+            "warm start",
+            self.warm_start.to_string(),
+            here.warm_start.to_string(),
+        );
+        one(
+            "substeps",
+            self.substeps.to_string(),
+            here.substeps.to_string(),
+        );
+        let precision = |p: &Option<String>| p.clone().unwrap_or_else(|| "none".into());
+        one(
+            "multigrid precision",
+            precision(&self.multigrid_precision),
+            precision(&here.multigrid_precision),
+        );
+        d
+    }
+}
+
 /// What built the recording server: a replay on another build may round differently.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Build {

@@ -287,8 +287,8 @@ fn run_ticks(
     let here = settings(&sim);
     if here != s.settings {
         drift.push(format!(
-            "arithmetic settings {:?} here {:?}",
-            s.settings, here
+            "arithmetic settings: {}",
+            s.settings.differences(&here).join(", ")
         ));
     }
     if !drift.is_empty() {
@@ -362,6 +362,13 @@ fn run_ticks(
     let mut ticks = 0;
     for h in &rec.hashes {
         let tick = rt_tick_next(&mut ticks, first);
+        if h.tick < tick {
+            return Err(format!(
+                "{name}: a hash of tick {} comes again or out of order (after tick {})",
+                h.tick,
+                tick - 1
+            ));
+        }
         if h.tick != tick {
             return Err(format!(
                 "{name}: the hash of tick {tick} is missing (the next is tick {})",
