@@ -675,3 +675,47 @@ fn a_step_that_fails_every_fallback_stalls_the_server_once_until_the_scene_chang
     }
     let _ = std::fs::remove_file(&log);
 }
+
+/// `keel drag` ends with an error when a load leaves its particle out of range: the server
+/// refused every refresh, and the drag client went on silently and exited 0 (found from
+/// outside).
+#[test]
+fn keel_drag_fails_when_a_load_leaves_its_particle_out_of_range() {
+    let server = Server::with_scene(
+        "drag-gone",
+        &scene_file(&namespace("drag-gone-scene"), &free_particles(8)),
+        &[],
+    );
+    let mut c = server.client();
+    let mut dragger = std::process::Command::new(keel_bin())
+        .args(["--namespace", &server.ns, "drag", "--particle", "7"])
+        .args(["--force", "1,0,0", "--for", "20s"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("starting keel drag");
+    c.wait_stats_where(WAIT, |s| s.active_drags == 1)
+        .expect("the drag starts");
+    let small = scene_file(&namespace("drag-gone-small"), &free_particles(2));
+    let out = server.keel(&["load", small.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let t0 = std::time::Instant::now();
+    let status = loop {
+        if let Some(s) = dragger.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "keel drag went on after its particle left the scene"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut err = String::new();
+    std::io::Read::read_to_string(dragger.stderr.as_mut().unwrap(), &mut err).unwrap();
+    assert_eq!(status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("particle 7 is out of range of its 2 particles"),
+        "{err}"
+    );
+}

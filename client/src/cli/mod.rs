@@ -227,6 +227,9 @@ pub fn start_drag(c: &mut Client, d: &DragArgs) -> Result<Drag, Error> {
     confirmed
 }
 
+/// How often `keel drag` asks whether its particle is still in the scene.
+const DRAG_LOOK: Duration = Duration::from_secs(1);
+
 /// How long a drag client waits for a free `stats` slot to confirm its start, and `keel watch`
 /// for a free slot of the service it follows.
 const SLOT_WAIT: Duration = Duration::from_secs(10);
@@ -301,7 +304,25 @@ fn drag(c: &mut Client, d: &DragArgs) -> Result<(), Error> {
     let mut drag = start_drag(c, d)?;
     let start = Instant::now();
     let refresh = Duration::from_millis(DRAG_REFRESH_MS);
+    let mut looked = Instant::now();
     let result = loop {
+        // Once a second, whether the particle is still there: a load or `set` that leaves
+        // the scene fewer particles makes the server refuse every refresh, and the drag
+        // did nothing while this client went on, exiting 0 (found from outside).
+        if looked.elapsed() >= DRAG_LOOK {
+            looked = Instant::now();
+            match c.ping() {
+                Ok(s) if d.particle >= s.particle_count => {
+                    break Err(Error::Refused(format!(
+                        "the scene changed (generation {}): particle {} is out of range of \
+                         its {} particles, so the drag ended",
+                        s.generation, d.particle, s.particle_count
+                    )))
+                }
+                Ok(_) => {}
+                Err(e) => break Err(e),
+            }
+        }
         let left = limit.map(|l| l.saturating_sub(start.elapsed()));
         if left.is_some_and(|l| l.is_zero()) {
             break Ok(());
