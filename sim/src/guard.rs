@@ -185,7 +185,8 @@ pub struct Stall {
     pub time: f64,
     /// The failing check: "non-finite state", "non-finite energy" (a finite state whose
     /// energy overflows), "non-finite system" (a step whose linear system f64 cannot hold,
-    /// its norms overflowing), "energy rise", "speed" or "unconverged".
+    /// its norms overflowing), "energy rise", "speed", "unconverged" or "time" (h below the
+    /// resolution of t).
     pub check: &'static str,
     /// The largest offending value: the number of non-finite components, the largest force
     /// (N) for a non-finite energy or system, the energy rise above the budget (J), the
@@ -217,6 +218,11 @@ impl std::fmt::Display for Stall {
                 f,
                 ": the step's numbers leave f64's range (a force, mass, stiffness or step \
                  far too large or small; the value is the largest force component, N)"
+            )?,
+            "time" => write!(
+                f,
+                ": the step h (the value, s) is below the resolution of t, so the time cannot \
+                 advance (a larger h, or a scene that starts its clock nearer 0)"
             )?,
             "unconverged" => write!(
                 f,

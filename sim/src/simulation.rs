@@ -226,6 +226,18 @@ impl Simulation {
     /// the step with a smaller h. (A step only too fast still goes down the ladder: a smaller
     /// h does not slow the motion.) Returns the report and the first attempt's verdict.
     fn step_guarded(&mut self, refuse: bool) -> (StepReport, Verdict) {
+        // A step the clock cannot take: h below the resolution of t (t + h == t). Taken, it
+        // would move the state while the time stood still (an adaptive run at t = 1e16 took
+        // 2420 steps at one t; found from outside), and a run to a given time would never end.
+        if self.stall.is_none() && self.time + self.dt == self.time && self.dt > 0.0 {
+            self.stall = Some(Stall {
+                step: self.steps + 1,
+                time: self.time,
+                check: "time",
+                value: self.dt,
+                particle: None,
+            });
+        }
         if self.stall.is_some() {
             let report = StepReport {
                 rejected: true,

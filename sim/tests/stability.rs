@@ -1761,3 +1761,25 @@ fn a_stall_names_a_free_particle_and_what_its_value_counts() {
         "{stall}"
     );
 }
+
+/// A step below the resolution of t stalls, naming the time: at t = 1e16 s a step of 1/60 s
+/// left t where it was while the state moved on (an adaptive run took 2420 steps at one t;
+/// found from outside). A larger h takes it on.
+#[test]
+fn a_step_below_the_resolution_of_t_stalls_naming_the_time() {
+    let mut sim = common::sim("spring-chain", &[]);
+    sim.set_time(1e16, 0);
+    let r = sim.step();
+    assert!(r.rejected && r.stalled, "{r:?}");
+    let stall = sim.stall().expect("stalled");
+    assert_eq!(stall.check, "time", "{stall}");
+    assert!(
+        stall.to_string().contains("below the resolution of t"),
+        "{stall}"
+    );
+    assert_eq!(sim.time(), 1e16);
+    sim.set_dt(4.0).unwrap();
+    let r = sim.step();
+    assert!(!r.rejected, "{r:?} {:?}", sim.stall());
+    assert_eq!(sim.time(), 1e16 + 4.0);
+}
