@@ -381,3 +381,33 @@ fn a_direction_of_any_finite_length_constrains_as_its_unit_vector() {
         }
     }
 }
+
+/// Overrides are validated together, after the last: a cloth added to a scene without one by
+/// its fields one at a time builds (each override was validated alone, so `cloth.nx=4` was
+/// refused for the cloth's missing `ny`; found from outside). A bad list still names its
+/// field.
+#[test]
+fn overrides_that_are_valid_only_together_build_together() {
+    let base = Scene::from_text(ONE, "test.toml").unwrap();
+    let sets: Vec<String> = [
+        "cloth.nx=4",
+        "cloth.ny=4",
+        "cloth.stretch=10.0",
+        "cloth.shear=10.0",
+        "cloth.bend=1.0",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let scene = base.with_overrides(&sets).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(scene.particle_count(), 1 + 16);
+    scene.build().unwrap_or_else(|e| panic!("{e}"));
+    let e = base
+        .with_overrides(&sets[..1])
+        .expect_err("a cloth without ny");
+    assert!(e.to_string().contains("ny"), "{e}");
+    let e = base
+        .with_overrides(&["particles.0.mass=-1".to_string()])
+        .expect_err("a negative mass");
+    assert_eq!(e.field, "particles.0.mass", "{e}");
+}

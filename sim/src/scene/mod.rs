@@ -137,18 +137,28 @@ impl Scene {
         Scene::from_table(table, &self.origin)
     }
 
-    /// Applies `PATH=VALUE` overrides in order.
+    /// Applies `PATH=VALUE` overrides in order, then validates the scene once: overrides
+    /// that are valid only together (`cloth.nx` and `cloth.ny` on a scene without a cloth)
+    /// work given together. (Each was validated alone, so the first of such a pair was
+    /// refused; found from outside.)
     pub fn with_overrides(&self, sets: &[String]) -> Result<Scene, SceneError> {
-        let mut scene = self.clone();
-        for s in sets {
-            let (path, value) = s.split_once('=').ok_or_else(|| SceneError {
-                origin: self.origin.clone(),
-                field: s.clone(),
-                message: "an override is PATH=VALUE".into(),
-            })?;
-            scene = scene.with_value(path.trim(), value.trim())?;
+        if sets.is_empty() {
+            return Ok(self.clone());
         }
-        Ok(scene)
+        let error = |field: &str, message| SceneError {
+            origin: self.origin.clone(),
+            field: field.to_string(),
+            message,
+        };
+        let mut table = overrides::to_table(&self.spec).map_err(|m| error("", m))?;
+        for s in sets {
+            let (path, value) = s
+                .split_once('=')
+                .ok_or_else(|| error(s, "an override is PATH=VALUE".into()))?;
+            let path = path.trim();
+            set_path(&mut table, path, parse_value(value.trim())).map_err(|m| error(path, m))?;
+        }
+        Scene::from_table(table, &self.origin)
     }
 
     /// Number of particles: the listed ones, then the cloth's (saturating; a validated scene
