@@ -755,6 +755,34 @@ impl Client {
         self.wait_until(timeout, |c| c.try_state(), "new state")
     }
 
+    /// The oldest state received and not yet taken (None when there is none), keeping the
+    /// paused state as [`Client::try_state`] does.
+    fn try_next_state(&mut self) -> Result<Option<StateSample>, Error> {
+        let port = self.state_port()?;
+        let Some(sample) = port.receive().map_err(ipc("receiving the state"))? else {
+            return Ok(None);
+        };
+        let header = *sample.user_header();
+        let n = (header.particle_count as usize).min(sample.payload().len());
+        let s = StateSample {
+            header,
+            particles: sample.payload()[..n].to_vec(),
+        };
+        self.paused_state = (s.header.paused != 0).then(|| s.clone());
+        Ok(Some(s))
+    }
+
+    /// Waits for the next state in the order the server sent them: every state this
+    /// subscriber receives, once (what `keel watch` and `keel record --out` write). Where
+    /// [`Client::wait_new_state`] takes the newest of those waiting, this takes the oldest,
+    /// so two states sent back to back (a reset's between two ticks, then the tick's) are
+    /// both given. A reader slower than the server still loses the oldest beyond the
+    /// subscriber's buffer of 2 (the server never waits for a subscriber).
+    pub fn wait_next_state(&mut self, timeout: Duration) -> Result<StateSample, Error> {
+        self.subscribe_state()?;
+        self.wait_until(timeout, |c| c.try_next_state(), "next state")
+    }
+
     /// Waits for a state that satisfies `pred`: a new one, or the current one while the
     /// server is paused (as [`Client::wait_state`]).
     pub fn wait_state_where(

@@ -715,3 +715,61 @@ fn a_step_cut_short_by_its_client_leaving_replays_identical() {
     identical(&path);
     let _ = std::fs::remove_file(&path);
 }
+
+/// `replay --publish` publishes a command's state between the ticks as the server did: the
+/// reset's state (step 0) of the tick it came after, then the next tick's. It published the
+/// tick's only, so a watcher never saw the reset's state, and saw a pause one tick late
+/// (found from outside). `keel watch` prints both: it takes the states in order, not the
+/// newest of those waiting.
+#[test]
+fn replay_publish_publishes_a_commands_state_between_the_ticks() {
+    let path = file("rec8");
+    let p = path.to_str().expect("UTF-8");
+    let mut server = Server::with_scene("rec8", &scene("spring-chain.toml"), &["--record", p]);
+    let mut c = server.client();
+    c.wait_state_where(TIMEOUT, |s| s.header.steps >= 40)
+        .expect("running");
+    c.reset().expect("reset");
+    c.wait_state_where(TIMEOUT, |s| s.header.steps >= 20)
+        .expect("running again");
+    c.shutdown().expect("shutdown");
+    assert!(server.wait_exit().success());
+    let reset_at = commands(&path)
+        .iter()
+        .find(|m| matches!(m.command, Logged::Reset))
+        .expect("the reset was recorded")
+        .tick;
+    let ns = namespace("rec8-replay");
+    let _guard = keel_tests::NamespaceGuard::new(&ns);
+    let replayer = Command::new(server_bin())
+        .args(["replay", p, "--publish", &ns])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("starting the replay");
+    let watch = Command::new(keel_tests::keel_bin())
+        .args(["--namespace", &ns, "--timeout", "20s", "watch", "--count"])
+        .arg((reset_at + 3).to_string())
+        .output()
+        .expect("keel watch");
+    assert!(watch.status.success(), "keel watch: {}", stderr(&watch));
+    let states: Vec<(u64, u64)> = stdout(&watch)
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).expect("a JSON state");
+            (v["tick"].as_u64().unwrap(), v["step"].as_u64().unwrap())
+        })
+        .collect();
+    // The reset is carried out between ticks reset_at - 1 and reset_at: its state carries
+    // tick reset_at - 1 and step 0, after that tick's own state.
+    let at = states
+        .iter()
+        .position(|&(t, s)| t == reset_at - 1 && s == 0)
+        .unwrap_or_else(|| panic!("no reset state at tick {}: {states:?}", reset_at - 1));
+    assert!(
+        at > 0 && states[at - 1].0 == reset_at - 1 && states[at - 1].1 > 0,
+        "{states:?}"
+    );
+    assert_eq!(states.get(at + 1), Some(&(reset_at, 1)), "{states:?}");
+    replay_ends_identical(replayer);
+    let _ = std::fs::remove_file(&path);
+}

@@ -143,7 +143,7 @@ fn watch(c: &mut Client, stats: bool, count: Option<u64>) -> Result<(), Error> {
         let got = if stats {
             c.wait_stats(forever).map(|s| json::stats(&s))
         } else {
-            c.wait_new_state(forever).map(|s| json::state(&s))
+            c.wait_next_state(forever).map(|s| json::state(&s))
         };
         let line = match got {
             Ok(line) => line,
@@ -184,7 +184,7 @@ fn record(c: &mut Client, out: &str, duration: Option<&str>) -> Result<(), Error
         if left.is_zero() {
             break;
         }
-        match c.wait_new_state(left) {
+        match c.wait_next_state(left) {
             Ok(s) => {
                 writeln!(w, "{}", json::state(&s))
                     .map_err(|e| Error::Invalid(format!("{out}: {e}")))?;

@@ -384,6 +384,9 @@ fn run_ticks(
             }
             rt.replay_command(&c.command)
                 .map_err(|e| format!("tick {tick}: replaying {:?}: {e}", op_name(c)))?;
+            if let Some(p) = ports.filter(|_| tick >= from) {
+                rt.replay_publish_changes(p);
+            }
             if let super::format::Command::Set { scene, path, .. } = &c.command {
                 if super::scene_toml(rt.scene())? != *scene && diverged.is_none() {
                     // A difference like any other: refused unless --allow-drift.

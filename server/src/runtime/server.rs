@@ -779,6 +779,14 @@ impl Runtime {
         self.advance(Instant::now(), Some(substep_limit)).0
     }
 
+    /// `replay --publish`, after a replayed command: the scene and the state it changed, as
+    /// the server publishes them before its answer (a pause's state, a reset's, a load's),
+    /// between the ticks.
+    pub(crate) fn replay_publish_changes(&mut self, ports: &Ports) {
+        self.publisher.update_connections(ports);
+        self.publish_changes(ports);
+    }
+
     /// `replay --publish`: the scene (when it changed), the state and the stats of the tick
     /// just replayed, as the serve loop publishes them.
     /// Control requests are answered (a ping, so that clients connect; anything else is
@@ -798,11 +806,17 @@ impl Runtime {
         while let Ok(Some(req)) = ports.control.receive() {
             let a = match Control::parse(req.payload()) {
                 Ok(Control::Ping) => self.status(true, "pong (a replay)"),
-                Ok(c) => self.status(
-                    false,
-                    &format!("{}: a replay takes no control requests", c.name()),
-                ),
-                Err(m) => self.status(false, &m),
+                Ok(c) => {
+                    self.rejected_controls += 1;
+                    self.status(
+                        false,
+                        &format!("{}: a replay takes no control requests", c.name()),
+                    )
+                }
+                Err(m) => {
+                    self.rejected_controls += 1;
+                    self.status(false, &m)
+                }
             };
             let _ = req.send_copy(a);
             answered = true;
