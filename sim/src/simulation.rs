@@ -797,6 +797,12 @@ impl Simulation {
         if !(dt > 0.0 && dt.is_finite()) {
             return Err(format!("h must be a finite number > 0, got {dt}"));
         }
+        if dt < crate::integrate::MIN_STEP {
+            return Err(format!(
+                "h = {dt:e} s is below the smallest step, {:e} s (h^2 leaves f64's range)",
+                crate::integrate::MIN_STEP
+            ));
+        }
         if let Some(limit) = self.explicit_step_limit() {
             if self.guard.refuse_unstable_explicit && dt > limit {
                 return Err(format!(

@@ -411,3 +411,18 @@ fn overrides_that_are_valid_only_together_build_together() {
         .expect_err("a negative mass");
     assert_eq!(e.field, "particles.0.mass", "{e}");
 }
+
+/// A step too small for f64's h^2 is refused naming the smallest: at h = 1e-170 Newton's step
+/// was "converged" with v left at 0 (found from outside). Live, `set_dt` refuses it too.
+#[test]
+fn a_step_whose_square_underflows_is_refused_naming_the_smallest() {
+    refused(
+        &ONE.replace("dt = 0.01", "dt = 1e-170"),
+        "integrator.dt",
+        "below the smallest, 1e-140 s",
+    );
+    let mut sim = load(ONE).unwrap();
+    let e = sim.set_dt(1e-170).unwrap_err();
+    assert!(e.contains("below the smallest step"), "{e}");
+    assert!(load(&ONE.replace("dt = 0.01", "dt = 1e-140")).is_ok());
+}

@@ -56,6 +56,14 @@ mod rosenbrock;
 pub use implicit::{bdf2_error_constants, BDF2_MAX_RATIO, WARM_EXTRAPOLATION};
 pub use rosenbrock::{Tableau, Transformed, MAX_STAGES, RODAS4, ROS34PW2};
 
+/// The smallest step h a scene or a `set` may ask for (s). The implicit steps scale by h^2,
+/// which leaves f64's normal range below about 1.5e-154 s; the guards' substep retries (down
+/// to h / 64) and the adaptive controller's floor (h x 1e-8) take h lower still, so 1e-140
+/// keeps every h the core takes above that. Below it Newton's gradient at h = 1e-170
+/// underflowed to zero and the step was "converged" with v unchanged: a fall that did not
+/// fall (found from outside).
+pub const MIN_STEP: f64 = 1e-140;
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Hash)]
 #[serde(rename_all = "kebab-case")]
 pub enum IntegratorKind {

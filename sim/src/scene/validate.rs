@@ -91,6 +91,18 @@ pub fn validate(s: &SceneSpec) -> Result<(), Refusal> {
     if s.integrator.dt <= 0.0 {
         return bad("integrator.dt", "the step h must be > 0");
     }
+    if s.integrator.dt < crate::integrate::MIN_STEP {
+        return bad(
+            "integrator.dt",
+            &format!(
+                "the step h = {:e} s is below the smallest, {:e} s: an implicit step scales by h^2, \
+                 which f64 cannot hold below about 1e-154 (the guards' substeps and the adaptive \
+                 controller take h down by up to 1e-8 more)",
+                s.integrator.dt,
+                crate::integrate::MIN_STEP
+            ),
+        );
+    }
     if s.integrator.substeps == 0 {
         return bad("integrator.substeps", "must be >= 1");
     }
