@@ -1732,7 +1732,10 @@ fn a_stall_names_a_free_particle_and_what_its_value_counts() {
     .unwrap();
     sim.step();
     let stall = sim.stall().expect("h = 1e300 cannot be taken");
-    assert!(stall.check.starts_with("non-finite"), "{stall}");
+    assert!(
+        matches!(stall.check, "non-finite system" | "non-finite energy"),
+        "{stall}"
+    );
     assert!(stall.particle.is_some_and(|i| i != 0), "{stall}");
     let mut sim = common::scene(
         "spring-chain",

@@ -271,6 +271,7 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
         s.subset
             .iter()
             .map(|n| format!(" --problem {n}"))
+            .chain((s.quick || !s.subset.is_empty()).then(|| " --out DIR".to_string()))
             .collect::<String>(),
         s.rows.len(),
         s.seconds
@@ -687,8 +688,8 @@ pub fn write_markdown(path: &Path, problems: &[Problem], s: &Summary) -> Result<
     let _ = writeln!(o, "\n## Regenerate\n");
     let _ = writeln!(
         o,
-        "`cargo run --release -p keel-study -- accuracy` (add `--quick` \
-         for a reduced sweep, `--out DIR` to write elsewhere)."
+        "`cargo run --release -p keel-study -- accuracy` (`--out DIR` to write elsewhere; \
+         `--quick`, a reduced sweep, and `--problem NAME`, a subset, need it)."
     );
     std::fs::write(path, o).map_err(|e| format!("{}: {e}", path.display()))
 }

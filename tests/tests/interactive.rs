@@ -266,7 +266,7 @@ fn bad_input_is_rejected_counted_or_answered_while_the_server_keeps_ticking() {
     refused(c.set("integrator.dt=nan"), "finite");
     let mut long = ControlRequest::new(op::LOAD_TEXT);
     long.text_len = u32::MAX;
-    refused(c.request(long, WAIT), "too long");
+    refused(c.request(long, WAIT), "text_len 4294967295 is over");
     let mut bad_utf8 = ControlRequest::new(op::SET_VALUE);
     bad_utf8.text[..2].copy_from_slice(&[0xff, 0xfe]);
     bad_utf8.text_len = 2;

@@ -746,19 +746,23 @@ fn replay_publish_publishes_a_commands_state_between_the_ticks() {
         .stdout(std::process::Stdio::piped())
         .spawn()
         .expect("starting the replay");
-    let watch = Command::new(keel_tests::keel_bin())
-        .args(["--namespace", &ns, "--timeout", "20s", "watch", "--count"])
-        .arg((reset_at + 3).to_string())
-        .output()
+    // Watched until the tick after the reset (wherever the watch joined the stream).
+    let mut watch = Command::new(keel_tests::keel_bin())
+        .args(["--namespace", &ns, "--timeout", "20s", "watch"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
         .expect("keel watch");
-    assert!(watch.status.success(), "keel watch: {}", stderr(&watch));
-    let states: Vec<(u64, u64)> = stdout(&watch)
-        .lines()
-        .map(|l| {
-            let v: serde_json::Value = serde_json::from_str(l).expect("a JSON state");
-            (v["tick"].as_u64().unwrap(), v["step"].as_u64().unwrap())
-        })
-        .collect();
+    let mut states: Vec<(u64, u64)> = Vec::new();
+    for line in std::io::BufRead::lines(std::io::BufReader::new(watch.stdout.take().unwrap())) {
+        let v: serde_json::Value = serde_json::from_str(&line.unwrap()).expect("a JSON state");
+        let state = (v["tick"].as_u64().unwrap(), v["step"].as_u64().unwrap());
+        states.push(state);
+        if state.0 > reset_at {
+            break;
+        }
+    }
+    let _ = watch.kill();
+    let _ = watch.wait();
     // The reset is carried out between ticks reset_at - 1 and reset_at: its state carries
     // tick reset_at - 1 and step 0, after that tick's own state.
     let at = states

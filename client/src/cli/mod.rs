@@ -320,6 +320,10 @@ fn drag(c: &mut Client, d: &DragArgs) -> Result<(), Error> {
                     )))
                 }
                 Ok(_) => {}
+                // Ctrl-C during the ping ends the drag as anywhere else; a ping the server
+                // was too busy to answer in time skips this look.
+                Err(Error::Interrupted) => break Ok(()),
+                Err(Error::Timeout(_)) => {}
                 Err(e) => break Err(e),
             }
         }

@@ -150,7 +150,11 @@ impl Recording {
 /// metadata or the summary, or bytes appended (a second file after the first), passed.
 fn check_whole(bytes: &[u8]) -> Result<(), mcap::McapError> {
     use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    // A chunk's CRC before any record in it is read, and no record longer than the file:
+    // lengths read from a damaged file are not trusted for arithmetic.
     let options = LinearReaderOptions::default()
+        .with_prevalidate_chunk_crcs(true)
+        .with_record_length_limit(bytes.len())
         .with_validate_chunk_crcs(true)
         .with_validate_data_section_crc(true)
         .with_validate_summary_section_crc(true)
@@ -263,6 +267,14 @@ fn run_ticks(
              recording)"
         )
     })?;
+    if end.dropped > 0 {
+        return Err(format!(
+            "{name}: the recording is incomplete: {} record(s) were dropped from tick {} on \
+             (the writer fell behind); it cannot be replayed",
+            end.dropped,
+            end.first_dropped_tick.unwrap_or(0)
+        ));
+    }
     if rec.hashes.last().map(|h| h.tick) != Some(end.last_tick) {
         return Err(format!(
             "{name}: its end record says the last tick is {}, its hashes end at {} (ticks \
@@ -271,14 +283,6 @@ fn run_ticks(
             rec.hashes
                 .last()
                 .map_or("no tick".to_string(), |h| format!("tick {}", h.tick))
-        ));
-    }
-    if end.dropped > 0 {
-        return Err(format!(
-            "{name}: the recording is incomplete: {} record(s) were dropped from tick {} on \
-             (the writer fell behind); it cannot be replayed",
-            end.dropped,
-            end.first_dropped_tick.unwrap_or(0)
         ));
     }
     let scene = Scene::from_text(&s.scene, name).map_err(|e| e.to_string())?;
@@ -314,7 +318,8 @@ fn run_ticks(
     let drags = Drags::new(limits);
     let topo = Runtime::first_topology(&sim, &drags);
     let liveness = Liveness::start(iceoryx2::config::Config::global_config().clone());
-    let mut rt = Runtime::new(sim, topo, drags, s.rate_hz, s.paused, liveness, [0, 0])?;
+    let mut rt = Runtime::new(sim, topo, drags, s.rate_hz, s.paused, liveness, [0, 0])
+        .map_err(|e| format!("{name}: its session: {e}"))?;
 
     let first = s.start_tick;
     let initial = rec.states.get(&first.saturating_sub(1)).ok_or_else(|| {
@@ -341,7 +346,8 @@ fn run_ticks(
         &state,
         initial.time,
         initial.steps,
-    )?;
+    )
+    .map_err(|e| format!("{name}: {e}"))?;
 
     let from = publish.map_or(0, |(_, from)| *from);
     if let Some((ns, _)) = publish {
@@ -479,7 +485,6 @@ fn run_ticks(
             }
         }
     }
-    let _ = rt.is_paused();
     if let Some(p) = ports {
         rt.bye(p);
     }

@@ -77,7 +77,7 @@ impl Control {
         let text = || {
             req.text()
                 .map(str::to_string)
-                .ok_or_else(|| "the request's text is not valid UTF-8 or too long".to_string())
+                .ok_or_else(|| "the request's text is not valid UTF-8".to_string())
         };
         Ok(match req.op {
             op::PING => Control::Ping,

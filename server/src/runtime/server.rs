@@ -296,7 +296,8 @@ impl Runtime {
         Ok(match self.sim.stability_warning() {
             Some(warning) => {
                 eprintln!("keel-server: warning: {warning}");
-                format!("{msg}; warning: {warning}")
+                // First: the answer's message holds 1024 bytes, and a set echoes its value.
+                format!("warning: {warning}; {msg}")
             }
             None => msg,
         })
