@@ -88,11 +88,16 @@ impl Sym3 {
         }
     }
 
-    /// The upper triangle of `m`, which must be symmetric (checked in debug builds).
+    /// The upper triangle of `m`, which must be symmetric (checked in debug builds; a NaN
+    /// mirrors a NaN: a system f64 cannot hold, h = 1e300, is the guards' to refuse, not a
+    /// broken effect's block).
     #[inline(always)]
     pub fn of(m: &Mat3) -> Self {
+        let mirrored = |a: f64, b: f64| a == b || (a.is_nan() && b.is_nan());
         debug_assert!(
-            m[(0, 1)] == m[(1, 0)] && m[(1, 2)] == m[(2, 1)] && m[(2, 0)] == m[(0, 2)],
+            mirrored(m[(0, 1)], m[(1, 0)])
+                && mirrored(m[(1, 2)], m[(2, 1)])
+                && mirrored(m[(2, 0)], m[(0, 2)]),
             "an unsymmetric block for the system matrix: {m}"
         );
         Sym3::new(
