@@ -1006,9 +1006,9 @@ fn refusable(verdict: Verdict) -> bool {
 /// energy plus the magnitude of every potential term, plus the rounding floor of the energy
 /// at these positions (the stiffest coupling, k in N/m, moved by eps |x| at each particle).
 ///
-/// The floor is taken from k itself, not from the fastest rate k/m times the total mass:
-/// with equal masses the two agree (a pair spring's rate is 2k/m), but with a light particle
-/// the rate's product grows with the mass ratio. A 1e-40 kg particle on a 10 N/m spring of
+/// The floor is taken from the stiffness itself (`Rates::spring_constant`), not from the
+/// fastest rate k/m times the total mass: with equal masses the two agree, but with a light
+/// particle the rate's product grows with the mass ratio. A 1e-40 kg particle on a 10 N/m spring of
 /// a 5 kg chain made that floor about 1e13 J, and a step that put 1992 J into the light
 /// particle's spring was accepted (`a_light_particle_does_not_raise_the_energy_floor`).
 fn start_watch(effects: &EffectSet, s: &State, rates: Rates) -> EnergyWatch {
@@ -1016,7 +1016,7 @@ fn start_watch(effects: &EffectSet, s: &State, rates: Rates) -> EnergyWatch {
     let magnitude = kinetic + effects.potential_magnitude(s);
     let reach = s.x.iter().map(|x| x.amax()).fold(0.0, f64::max);
     let resolution = f64::EPSILON * reach;
-    let floor = 32.0 * (rates.spring_constant * s.len() as f64 * resolution * resolution)
+    let floor = 16.0 * (rates.spring_constant * s.len() as f64 * resolution * resolution)
         + 16.0 * f64::EPSILON * magnitude;
     EnergyWatch::start(kinetic + effects.potential(s), magnitude + floor)
 }

@@ -588,6 +588,16 @@ fn a_step_that_fails_every_fallback_stalls_the_server_once_until_the_scene_chang
     let t = s.header.tick;
     let s = c.wait_state_where(WAIT, |s| s.header.tick > t).unwrap();
     assert_eq!(s.particles[0].velocity, [1.0, 0.0, 0.0]);
+    // A status (a ping) says the simulation is stalled and why (it said "pong", while the
+    // stats alone showed the stall; found from outside).
+    let status = c.ping().unwrap();
+    assert!(
+        status
+            .message
+            .starts_with("pong; stalled: step 1 (t = 0 s) cannot be taken"),
+        "{}",
+        status.message
+    );
     // A `step` request while stalled is refused: its ticks would take no step (it answered
     // "stepped 5 tick(s)", found from outside).
     c.pause().unwrap();

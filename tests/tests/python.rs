@@ -321,6 +321,9 @@ assert s.positions.ctypes.data == s._sample.payload_ptr
 assert s.velocities.ctypes.data == s._sample.payload_ptr + 24
 n = c.wait_new_state(5.0)
 assert n.tick > s.tick or n.steps > s.steps
+# in order, each once: the ticks of consecutive next states rise
+ticks = [c.wait_next_state(5.0).tick for _ in range(4)]
+assert all(b > a for a, b in zip(ticks, ticks[1:])) and ticks[0] > n.tick, (n.tick, ticks)
 # the accuracy of the step that made it: one step a tick (no budget), within no budget
 assert n.substeps == 1 and not n.budget_limited, n.__dict__
 assert n.error_estimate >= 0.0 and np.isfinite(n.error_estimate), n.__dict__

@@ -838,9 +838,37 @@ class Client:
         return self._wait(poll, timeout, "state")
 
     def wait_new_state(self, timeout: float = 5.0) -> State:
-        """A state this client has not had yet, paused or not."""
+        """A state this client has not had yet, paused or not (the newest of those waiting)."""
         self._state_port()
         return self._wait(self.try_state, timeout, "new state")
+
+    def try_next_state(self) -> Optional[State]:
+        """The oldest state received and not yet returned, if any (never blocks): every state
+        the subscriber receives, once, in the order the server sent them, where `try_state`
+        takes the newest (two states sent back to back, a reset's between two ticks and the
+        tick's, are both given). The previous one's sample is handed back: its views become
+        invalid."""
+        port = self._state_port()
+        self._check_signals()
+        sample = port.receive()
+        if sample is None:
+            return None
+        if self._current is not None:
+            self._current.release()
+            self._current = None
+        try:
+            st = State(sample, self._mapping)
+        except WireError:
+            sample.delete()
+            raise
+        self._current = st
+        return st
+
+    def wait_next_state(self, timeout: float = 5.0) -> State:
+        """The next state in the order the server sent them (see `try_next_state`): what
+        `keel watch` prints."""
+        self._state_port()
+        return self._wait(self.try_next_state, timeout, "next state")
 
     def wait_state_where(self, pred: Callable[[State], bool], timeout: float = 5.0) -> State:
         """The next state for which `pred` holds (the current one while paused, if it does)."""

@@ -126,7 +126,12 @@ impl Runtime {
 
     fn carry_out(&mut self, c: Control, now: Instant) -> Result<Outcome, String> {
         match c {
-            Control::Ping => Ok(Outcome::Done("pong".into())),
+            // The stall, where there is one: `keel status` is where a user looks first, and
+            // a `set` that leaves the simulation unable to step answers ok (found from outside).
+            Control::Ping => Ok(Outcome::Done(match self.sim.stall() {
+                Some(stall) => format!("pong; stalled: {stall}"),
+                None => "pong".into(),
+            })),
             Control::Pause => {
                 self.paused = true;
                 // Republished with `paused` set: a paused server's state says so.

@@ -26,9 +26,11 @@ pub struct Rates {
     pub stiffness: f64,
     /// Largest damping over mass, c/m (1/s): the fastest decay.
     pub damping: f64,
-    /// Largest stiffness of any one coupling, k (N/m), whatever the masses: with the
-    /// positions' resolution it sets the rounding floor of the energy, which `stiffness`
-    /// times a mass would overstate by the scene's mass ratio.
+    /// Largest stiffness of any one coupling as its particles feel it (N/m), whatever the
+    /// masses: k for a coupling to a fixed point (anchor, line, ground), 2k for a pair spring
+    /// (both ends move; so with equal masses m it is `stiffness` times m). With the positions'
+    /// resolution it sets the rounding floor of the energy, which `stiffness` times a mass
+    /// would overstate by the scene's mass ratio.
     pub spring_constant: f64,
 }
 

@@ -807,7 +807,8 @@ impl Effect for Springs {
             r.max(Rates {
                 stiffness: s.k * inv_m,
                 damping: s.damping * inv_m,
-                spring_constant: s.k,
+                // Both ends move: the pair's stiffness as its particles feel it.
+                spring_constant: 2.0 * s.k,
             })
         })
     }
