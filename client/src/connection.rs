@@ -63,6 +63,18 @@ pub struct StateSample {
     pub particles: Vec<Particle>,
 }
 
+impl StateSample {
+    /// A copy of a received sample: its header, and the particles its count says (never more
+    /// than the payload holds).
+    fn copy_of(header: StateHeader, payload: &[Particle]) -> StateSample {
+        let n = (header.particle_count as usize).min(payload.len());
+        StateSample {
+            header,
+            particles: payload[..n].to_vec(),
+        }
+    }
+}
+
 /// A copy of the published scene: everything to draw besides the particles (see
 /// `keel_proto::item` for the kinds).
 #[derive(Clone, Debug, PartialEq)]
@@ -723,12 +735,10 @@ impl Client {
         let port = self.state_port()?;
         let mut latest = None;
         while let Some(sample) = port.receive().map_err(ipc("receiving the state"))? {
-            let header = *sample.user_header();
-            let n = (header.particle_count as usize).min(sample.payload().len());
-            latest = Some(StateSample {
-                header,
-                particles: sample.payload()[..n].to_vec(),
-            });
+            latest = Some(StateSample::copy_of(
+                *sample.user_header(),
+                sample.payload(),
+            ));
         }
         if let Some(s) = &latest {
             self.paused_state = (s.header.paused != 0).then(|| s.clone());
@@ -762,12 +772,7 @@ impl Client {
         let Some(sample) = port.receive().map_err(ipc("receiving the state"))? else {
             return Ok(None);
         };
-        let header = *sample.user_header();
-        let n = (header.particle_count as usize).min(sample.payload().len());
-        let s = StateSample {
-            header,
-            particles: sample.payload()[..n].to_vec(),
-        };
+        let s = StateSample::copy_of(*sample.user_header(), sample.payload());
         self.paused_state = (s.header.paused != 0).then(|| s.clone());
         Ok(Some(s))
     }

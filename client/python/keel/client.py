@@ -816,13 +816,7 @@ class Client:
                 break
             newest.delete()
             newest = s
-        try:
-            st = State(newest, self._mapping)
-        except WireError:
-            newest.delete()
-            raise
-        self._current = st
-        return st
+        return self._keep(newest)
 
     def wait_state(self, timeout: float = 5.0) -> State:
         """The next state; while the server is paused (no new state comes) the current one,
@@ -856,6 +850,11 @@ class Client:
         if self._current is not None:
             self._current.release()
             self._current = None
+        return self._keep(sample)
+
+    def _keep(self, sample: Any) -> State:
+        """The received sample as the current state (handed back when the next is taken); a
+        sample that is not a state is handed back at once."""
         try:
             st = State(sample, self._mapping)
         except WireError:

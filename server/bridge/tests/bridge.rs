@@ -475,11 +475,12 @@ fn a_stalled_remote_subscriber_blocks_neither_the_server_nor_other_remote_client
     let mut c = server.client();
     let mut last = c.wait_state(WAIT).unwrap().header.tick;
     let start = last;
-    // 200 states in a row on host A: the server kept its pace.
+    // 200 states in a row on host A: the server kept its pace. Taken in order
+    // (`wait_next_state`): the newest of those waiting, as `wait_state_where` takes, skips a
+    // tick whenever this reader falls one behind under load, and the wait for it never ends.
     for _ in 0..200 {
-        let s = c
-            .wait_state_where(WAIT, |s| s.header.tick == last + 1)
-            .expect("every tick's state");
+        let s = c.wait_next_state(WAIT).expect("every tick's state");
+        assert_eq!(s.header.tick, last + 1, "every tick's state, in order");
         last = s.header.tick;
     }
     // Host B still gets fresh states meanwhile.
