@@ -34,7 +34,9 @@
 //!
 //! [`super::Simulation::step`] then retries: a refused `implicit-euler`, `ros34pw2` or
 //! `rodas4` step first with the globalised Newton (`implicit-newton`) at the same h, then
-//! (PCG) with the direct solver, then with substeps (`retry_substeps`, growing fourfold up to `max_substeps`). A step that
+//! (PCG) with the direct solver (skipped above `DIRECT_RETRY_SKIP_ABOVE` particles after a
+//! Newton that solved every linear system: its factors would cost seconds for the same
+//! iterations), then with substeps (`retry_substeps`, growing fourfold up to `max_substeps`). A step that
 //! fails all of them is refused, the last good state kept, and the simulation stalls with a
 //! [`Stall`] saying why until the scene changes. Every action is counted in the report.
 

@@ -30,6 +30,14 @@ pub struct StepReport {
     /// the run (docs/stability.md, bug 8). Not on the wire.
     #[serde(skip)]
     pub non_finite_solve: bool,
+    /// A linear solve of the step's Newton iterations stopped short of its tolerance (PCG at
+    /// its iteration cap, or broken down) other than on an indefinite Hessian, which Newton
+    /// projects. When it did not, the direct solver would take the same Newton iterations:
+    /// the guards' ladder skips its direct rung then (a 62 500-particle cloth's first drag
+    /// spent 30 s there on 30 Cholesky factors of the same unconverged Newton; found from
+    /// outside). Not on the wire.
+    #[serde(skip)]
+    pub solve_stopped_short: bool,
     pub assemble_seconds: f64,
     pub solve_seconds: f64,
     /// Of solve_seconds, the time spent building preconditioners or numeric factors.
@@ -95,6 +103,7 @@ impl StepReport {
         self.converged &= o.converged;
         self.at_rounding_floor |= o.at_rounding_floor;
         self.non_finite_solve |= o.non_finite_solve;
+        self.solve_stopped_short |= o.solve_stopped_short;
         self.energy = o.energy;
         self.error_estimate += o.error_estimate;
         self.error_rejections += o.error_rejections;

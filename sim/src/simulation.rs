@@ -25,6 +25,18 @@ use super::{State, StepReport, Vec3};
 /// Capacity reserved for run-time drags, so adding one never allocates in the tick.
 pub const MAX_DRAGS: usize = 64;
 
+/// Above this many particles, the guards' ladder skips its direct rung after a Newton that
+/// solved every linear system it met ([`StepReport::solve_stopped_short`] false) and still
+/// failed: the direct solver's Newton would take about the same iterations, at a factor each,
+/// and a large system's factors take seconds. A 62 500-particle cloth's first drag (0.5 N on
+/// a 1.6e-5 kg particle, a linearised step that blew up) spent 30 s there, 30 factors of an
+/// unconverged Newton, while the server answered no client (found from outside; 14.7 s
+/// without the rung, 2.8 -> 0.6 s at 100 x 100). On small systems the rung stays: a factor
+/// costs milliseconds, and the exact solves catch what PCG's relative residual misses on
+/// an ill-conditioned system (k = 1e6..1e12 N/m at h = 1 s in sim/tests/stability.rs, where
+/// the substeps' PCG reported converged at 1e5 times the tolerance).
+pub const DIRECT_RETRY_SKIP_ABOVE: usize = 4096;
+
 pub struct Simulation {
     /// The scene the simulation was built from, typed (no TOML): what a `set` in mid-run
     /// starts from, and what the topology and the name are read from.
@@ -283,9 +295,20 @@ impl Simulation {
                 _ => report.blow_ups += 1,
             }
             let (ladder, rungs) = self.retry_ladder();
+            // Whether the attempt before a rung solved every linear system it met: then, on a
+            // large system, the direct rung is skipped (DIRECT_RETRY_SKIP_ABOVE).
+            let mut solved_all = !report.solve_stopped_short && !report.non_finite_solve;
+            let mut previous_kind = kind;
             for &(retry_kind, substeps, direct) in &ladder[..rungs] {
                 if verdict == Verdict::Good {
                     break;
+                }
+                if direct
+                    && previous_kind == retry_kind
+                    && solved_all
+                    && self.state.len() > DIRECT_RETRY_SKIP_ABOVE
+                {
+                    continue;
                 }
                 self.state.copy_motion_from(&self.last_good);
                 self.integrator.forget();
@@ -300,6 +323,8 @@ impl Simulation {
                 report.non_finite_solve = retry.non_finite_solve;
                 energy = self.energy_after_step();
                 verdict = self.judge(retry_kind, energy, &retry);
+                solved_all = !retry.solve_stopped_short && !retry.non_finite_solve;
+                previous_kind = retry_kind;
             }
             self.integrator.forget();
             self.solver.forget();
@@ -351,6 +376,9 @@ impl Simulation {
     }
 
     /// The retries of a bad step, in order: (integrator, substeps, direct solver).
+    ///
+    /// Above [`DIRECT_RETRY_SKIP_ABOVE`] particles, the direct rung is skipped when the
+    /// Newton before it solved every linear system it met (`step_guarded`).
     fn retry_ladder(&self) -> ([(IntegratorKind, u32, bool); 8], usize) {
         let kind = self.integrator.kind;
         // Implicit retries solve the step exactly: the globalised Newton. The linearly
@@ -1173,6 +1201,41 @@ mod tests {
         assert!(
             on.0 > 0.0 && on.1 > 0.0,
             "the direct retry's times with it: {on:?}"
+        );
+    }
+
+    /// The guards' ladder skips its direct rung after a Newton that solved every linear
+    /// system and still did not converge: the direct solver would take the same iterations,
+    /// a factor each. cloth-100's first drag (0.5 N on a 1e-4 kg particle, from the flat
+    /// cloth) blows up the linearised step; Newton at h is unconverged after its 30
+    /// iterations with every PCG solve converged; 4 substeps take the step. Before, the
+    /// direct rung ran its 30 factors in between (found from outside: 30 s at 250 x 250).
+    #[test]
+    fn a_newton_that_solved_every_system_is_not_retried_with_the_direct_solver() {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/cloth-100.toml");
+        let mut sim = Simulation::new(Scene::from_file(&path).unwrap()).unwrap();
+        for k in 0..2 {
+            let r = sim.step();
+            assert!(r.converged && r.retries == 0, "step {k}: {r:?}");
+        }
+        sim.set_drags(
+            std::iter::once(ConstantForce {
+                particle: 5,
+                force: Vec3::new(0.0, 0.5, 0.0),
+            }),
+            std::iter::empty(),
+        );
+        let r = sim.step();
+        assert!(r.converged && !r.rejected, "{r:?}");
+        assert_eq!(
+            (r.blow_ups, r.retries),
+            (1, 2),
+            "the Newton rung, then 4 substeps: {r:?}"
+        );
+        assert!(
+            sim.fallback.is_none(),
+            "the direct rung ran, after a Newton whose solves all converged"
         );
     }
 }
