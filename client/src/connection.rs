@@ -20,6 +20,9 @@ use keel_proto::{DragCommand, Namespace, Particle, SceneHeader, SceneItem, State
 
 use crate::error::{ipc, Error};
 
+/// A request's timeout when no server port took it (none exists, or not yet).
+const NOBODY_TOOK: &str = "no server took the control request";
+
 type S = ipc::Service;
 
 /// How long a wait blocks at most before it checks the server's liveness again.
@@ -405,15 +408,22 @@ impl Client {
         c.termination_requested();
         // Services can outlive a crashed server: only an answer proves one is there.
         let left = timeout.saturating_sub(start.elapsed());
-        match c.request(
-            ControlRequest::new(op::PING),
-            left.max(Duration::from_millis(500)),
-        ) {
+        let wait = left.max(Duration::from_millis(500));
+        match c.request(ControlRequest::new(op::PING), wait) {
             Ok(_) => Ok(c),
-            Err(Error::Timeout(_)) => Err(Error::NoServer {
+            Err(Error::Timeout(m)) if m == NOBODY_TOOK => Err(Error::NoServer {
                 namespace: c.ns.to_string(),
                 detail: "its services exist but nobody answers".into(),
             }),
+            // A server's port took the ping: the server lives, but its loop is busy (a
+            // step of a huge scene, a retried step; found from outside: a 62 500-particle
+            // cloth's retried step took 30 s, and every client said no server was there).
+            Err(Error::Timeout(_)) => Err(Error::Timeout(format!(
+                "the keel server of namespace `{}` took the ping but did not answer within \
+                 {:.1} s: it is busy (a long step or load); try a longer --timeout",
+                c.ns,
+                wait.as_secs_f64()
+            ))),
             Err(e) => Err(e),
         }
     }
@@ -440,7 +450,7 @@ impl Client {
                 std::thread::sleep(Duration::from_millis(10));
                 self.check_alive()?;
                 if start.elapsed() >= timeout {
-                    return Err(Error::Timeout("no server took the control request".into()));
+                    return Err(Error::Timeout(NOBODY_TOOK.into()));
                 }
                 pending = self.send_request(&req)?;
                 continue;
@@ -462,7 +472,11 @@ impl Client {
             }
             let left = timeout.saturating_sub(start.elapsed());
             if left.is_zero() {
-                return Err(Error::Timeout("no answer to the control request".into()));
+                return Err(Error::Timeout(format!(
+                    "the server took the control request but did not answer within {:.1} s \
+                     (it is busy: a long step or load)",
+                    timeout.as_secs_f64()
+                )));
             }
             let _ = self.control_reply.timed_wait(|_| {}, left.min(WAIT_SLICE));
             self.refresh_kept()?;

@@ -65,9 +65,13 @@ pub const MAX_CONTROL_CLIENTS: usize =
     limits::DRAG_CLIENTS + limits::WATCHERS + limits::VIEWERS + limits::COMMANDS;
 /// Processes (nodes) that can open a service at once: the servers plus every client.
 pub const MAX_NODES: usize = limits::SERVERS + MAX_CONTROL_CLIENTS;
-/// Drag commands buffered per client between two ticks; with safe overflow the oldest go,
-/// and since every command carries the whole drag, the latest one is all that matters.
-pub const DRAG_BUFFER: usize = 8;
+/// Drag commands buffered per client between two ticks; with safe overflow the oldest go.
+/// Every command carries the whole drag, so only a drag's latest one matters: the buffer
+/// holds one refresh of the most drags a client can hold (a simulation holds 64 in all,
+/// [`crate::HELD_DRAG_SLOTS`]), which a client sends in a burst every 100 ms. At 8, a
+/// script holding 20 drags kept 8, the others' refreshes pushed out before the server's
+/// tick read them, so they expired (found from outside).
+pub const DRAG_BUFFER: usize = crate::HELD_DRAG_SLOTS;
 /// How long a client waits for a control answer by default.
 pub const CONTROL_TIMEOUT: Duration = Duration::from_secs(5);
 

@@ -422,6 +422,29 @@ fn clients_notice_when_the_server_goes_away() {
     }
 }
 
+/// A server that is there but does not answer in time (stopped here, as a server in a long
+/// step of a huge scene is busy) is named busy, not absent: "no keel server" sent users
+/// looking for a server that was running (found from outside).
+#[test]
+fn a_server_that_does_not_answer_in_time_is_named_busy_not_absent() {
+    let server = Server::with_scene("busy", &scene("spring-chain.toml"), &[]);
+    server.client().ping().unwrap();
+    signal(server.pid(), "STOP");
+    let o = std::process::Command::new(keel_tests::keel_bin())
+        .args(["--namespace", &server.ns, "--timeout", "1s", "status"])
+        .output()
+        .unwrap();
+    signal(server.pid(), "CONT");
+    let e = stderr(&o);
+    assert!(!o.status.success(), "{e}");
+    assert!(
+        e.contains("took the ping but did not answer") && e.contains("busy"),
+        "{e}"
+    );
+    assert!(!e.contains("no keel server"), "{e}");
+    server.client().ping().expect("it answers once it goes on");
+}
+
 #[test]
 fn a_script_runs_its_timed_commands_and_names_the_line_that_fails() {
     let server = Server::with_scene(
@@ -547,6 +570,77 @@ fn a_script_holds_its_drags_through_a_long_step_and_names_the_line_the_server_le
         e.contains("line 2: the keel server of namespace") && e.contains("went away"),
         "{e}"
     );
+}
+
+/// A script holds every drag it starts: 20 at once, past the drag service's old 8-command
+/// buffer (each refresh round's commands pushed the others' out before the server read
+/// them, and 12 of the 20 expired, the script exiting 0; found from outside), released at
+/// its end, none expired. And a load that leaves a dragged particle out of range fails the
+/// script naming it, as `keel drag` does (the script went on, exit 0). A script that
+/// cannot be read or parsed fails before connecting: no server needed.
+#[test]
+fn a_script_holds_twenty_drags_and_fails_when_a_load_removes_a_dragged_particle() {
+    let server = Server::with_scene(
+        "scriptmany",
+        &scene_file(&namespace("scriptmany-scene"), &free_particles(20)),
+        &[],
+    );
+    let mut c = server.client();
+    let expired = c.wait_stats(WAIT).unwrap().expired_drags;
+    let mut text: String = (0..20)
+        .map(|i| format!("+0s drag --particle {i} --force 0,0.01,0\n"))
+        .collect();
+    text += "+1500ms status\n";
+    let many = scene_file(&namespace("scriptmany-drags"), &text);
+    let script = std::process::Command::new(keel_tests::keel_bin())
+        .args(["--namespace", &server.ns, "--timeout", "20s", "script"])
+        .arg(&many)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let held = c.wait_stats_where(WAIT, |s| s.active_drags == 20);
+    let o = script.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    held.expect("the script held its 20 drags at once");
+    let st = c.wait_stats_where(WAIT, |s| s.active_drags == 0).unwrap();
+    assert_eq!(st.expired_drags, expired, "released, not expired: {st:?}");
+
+    let chain = keel_tests::scene("spring-chain.toml");
+    let gone = scene_file(
+        &namespace("scriptmany-gone"),
+        &format!(
+            "0s drag --particle 10 --force 0,0.01,0\n+300ms load {}\n+3s status\n",
+            chain.display()
+        ),
+    );
+    let o = server.keel(&["script", gone.to_str().unwrap()]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(
+        e.contains("particle 10 is out of range of its 6 particles"),
+        "{e}"
+    );
+
+    // Read and parsed before connecting: a syntax error or a missing file, no server.
+    let bad = scene_file(&namespace("scriptmany-bad"), "0s pause\n+1s rate 0\n");
+    for (file, says) in [
+        (bad.to_str().unwrap(), "line 2: rate 0"),
+        ("/nonexistent/s.keel", "cannot read"),
+    ] {
+        let o = std::process::Command::new(keel_tests::keel_bin())
+            .args([
+                "--namespace",
+                &namespace("scriptmany-none"),
+                "--timeout",
+                "20s",
+            ])
+            .args(["script", file])
+            .output()
+            .unwrap();
+        let e = stderr(&o);
+        assert!(!o.status.success() && e.contains(says), "{file}: {e}");
+    }
 }
 
 /// decay-1d (v' = -10 v) under explicit Euler at h = 100 s: unstable at h and at every substep

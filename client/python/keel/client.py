@@ -52,6 +52,10 @@ _SLICE = 0.1  # longest single block of a wait: drags are refreshed at least thi
 _ALIVE_CHECK = 0.25
 
 
+# A request's timeout when no server port took it (none exists, or not yet).
+_NOBODY_TOOK = "no server took the control request"
+
+
 class KeelError(RuntimeError):
     pass
 
@@ -491,8 +495,14 @@ class Client:
         left = max(0.5, timeout - (time.monotonic() - start))
         try:
             self.ping(timeout=left)
-        except Timeout:
+        except Timeout as e:
             self.close()
+            if str(e) != _NOBODY_TOOK:
+                # A server's port took the ping: it lives, but its loop is busy.
+                raise Timeout(
+                    f"the keel server of namespace `{namespace}` took the ping but did not "
+                    f"answer within {left:.1f} s: it is busy (a long step or load)"
+                ) from None
             raise NoServer(
                 f"no keel server in namespace `{namespace}`: its services exist but nobody answers"
             ) from None
@@ -713,7 +723,7 @@ class Client:
                         )
                     self.check_alive()
                     if time.monotonic() - start >= timeout:
-                        raise Timeout("no server took the control request")
+                        raise Timeout(_NOBODY_TOOK)
                     pending.delete()
                     pending = self._send_request(req)
                     continue
@@ -729,7 +739,10 @@ class Client:
                 self._keepalive()
                 left = timeout - (time.monotonic() - start)
                 if left <= 0:
-                    raise Timeout("no answer to the control request")
+                    raise Timeout(
+                        f"the server took the control request but did not answer within "
+                        f"{timeout} s (it is busy: a long step or load)"
+                    )
                 self._block(self._reply_listener, left)
                 self.check_alive()
         finally:

@@ -287,7 +287,7 @@ MAX_SUBSCRIBERS = 20  # state and scene: watchers + viewers
 MAX_STATS_SUBSCRIBERS = 24  # watchers + viewers + drag starts
 MAX_DRAG_CLIENTS = 36  # drag publishers: drag clients + viewers
 MAX_CONTROL_CLIENTS = 62  # every client holds one
-DRAG_BUFFER = 8
+DRAG_BUFFER = 64  # HELD_DRAG_SLOTS: one refresh of the most drags a client holds
 DEFAULT_DRAG_LEASE_S = 0.5
 DRAG_REFRESH_S = 0.1
 

@@ -150,6 +150,9 @@ pub fn parse_duration(s: &str) -> Result<Duration, String> {
             "`{t}` is not a duration (is the option's value missing?)"
         ));
     }
+    if t.is_empty() {
+        return Err("a duration is missing (like 500ms, 2s, 1m)".into());
+    }
     let (num, scale) = if let Some(n) = t.strip_suffix("ms") {
         (n, 1e-3)
     } else if let Some(n) = t.strip_suffix('s') {
@@ -165,7 +168,9 @@ pub fn parse_duration(s: &str) -> Result<Duration, String> {
         .map_err(|_| format!("`{s}` is not a duration (like 500ms, 2s, 1m)"))?;
     let secs = v * scale;
     if !(0.0..1e9).contains(&secs) {
-        return Err(format!("`{s}` is not a duration >= 0"));
+        return Err(format!(
+            "`{s}` is not a duration from 0 to 1e9 s (about 31 years)"
+        ));
     }
     Ok(Duration::from_secs_f64(secs))
 }

@@ -15,32 +15,48 @@ pub use args::{Cli, Command, DragArgs};
 
 pub fn run(cli: Cli) -> Result<(), Error> {
     let timeout = args::parse_duration(&cli.timeout).map_err(Error::Invalid)?;
-    // Check what can be checked before connecting.
-    if let Command::Drag(d) = &cli.command {
-        d.effect().map_err(Error::Invalid)?;
+    check(&cli.command).map_err(Error::Invalid)?;
+    // A script is read and parsed whole before connecting: a missing file or a syntax
+    // error needs no server, and sends nothing.
+    let script = match &cli.command {
+        Command::Script { file } => Some(script::read(file)?),
+        _ => None,
+    };
+    // Ctrl-C must end a drag with a release, not kill the process mid-drag.
+    let mut c = Client::connect_with(&cli.namespace, timeout, true)?;
+    match (&cli.command, script) {
+        (Command::Script { file }, Some(lines)) => script::run_file(&mut c, file, &lines),
+        (cmd, _) => execute(&mut c, cmd),
     }
-    if let Command::Watch { count: Some(0), .. } = &cli.command {
-        return Err(Error::Invalid(
-            "--count 0: must be at least 1 (no --count: until Ctrl-C)".into(),
-        ));
+}
+
+/// What can be checked of a command before connecting (on the command line, and for each
+/// line of a script when it is parsed).
+pub fn check(cmd: &Command) -> Result<(), String> {
+    if let Command::Drag(d) = cmd {
+        d.effect()?;
+        if let Some(f) = &d.r#for {
+            args::parse_duration(f).map_err(|e| format!("--for: {e}"))?;
+        }
     }
-    if let Command::Rate { hz } = &cli.command {
+    if let Command::Watch { count: Some(0), .. } = cmd {
+        return Err("--count 0: must be at least 1 (no --count: until Ctrl-C)".into());
+    }
+    if let Command::Rate { hz } = cmd {
         use keel_proto::{MAX_RATE_HZ, MIN_RATE_HZ};
         if !(MIN_RATE_HZ..=MAX_RATE_HZ).contains(hz) {
-            return Err(Error::Invalid(format!(
+            return Err(format!(
                 "rate {hz}: must be between {MIN_RATE_HZ} and {MAX_RATE_HZ} Hz"
-            )));
+            ));
         }
     }
     if let Command::Record {
         duration: Some(d), ..
-    } = &cli.command
+    } = cmd
     {
-        args::parse_duration(d).map_err(|e| Error::Invalid(format!("--duration: {e}")))?;
+        args::parse_duration(d).map_err(|e| format!("--duration: {e}"))?;
     }
-    // Ctrl-C must end a drag with a release, not kill the process mid-drag.
-    let mut c = Client::connect_with(&cli.namespace, timeout, true)?;
-    execute(&mut c, &cli.command)
+    Ok(())
 }
 
 /// Runs one command to its end.
@@ -73,7 +89,7 @@ pub fn execute(c: &mut Client, cmd: &Command) -> Result<(), Error> {
             "record needs --out FILE, or `start FILE` / `stop`".into(),
         )),
         Command::Drag(d) => drag(c, d),
-        Command::Script { file } => script::run_file(c, file),
+        Command::Script { file } => script::run_file(c, file, &script::read(file)?),
     }
 }
 
@@ -227,8 +243,32 @@ pub fn start_drag(c: &mut Client, d: &DragArgs) -> Result<Drag, Error> {
     confirmed
 }
 
-/// How often `keel drag` asks whether its particle is still in the scene.
-const DRAG_LOOK: Duration = Duration::from_secs(1);
+/// How often `keel drag` and `keel script` ask whether their dragged particles are still in
+/// the scene.
+pub const DRAG_LOOK: Duration = Duration::from_secs(1);
+
+/// Whether the scene still has every dragged particle: pings the server, and fails naming
+/// the first particle a load or `set` left out of range (the server refuses every refresh
+/// of its drag then, and the drag does nothing). A ping the server was too busy to answer
+/// in time skips this look.
+pub fn look_for_particles(
+    c: &mut Client,
+    particles: impl IntoIterator<Item = u64>,
+) -> Result<(), Error> {
+    let s = match c.ping() {
+        Ok(s) => s,
+        Err(Error::Timeout(_)) => return Ok(()),
+        Err(e) => return Err(e),
+    };
+    match particles.into_iter().find(|&p| p >= s.particle_count) {
+        Some(p) => Err(Error::Refused(format!(
+            "the scene changed (generation {}): particle {p} is out of range of its {} \
+             particles, so the drag ended",
+            s.generation, s.particle_count
+        ))),
+        None => Ok(()),
+    }
+}
 
 /// How long a drag client waits for a free `stats` slot to confirm its start, and `keel watch`
 /// for a free slot of the service it follows.
@@ -311,19 +351,10 @@ fn drag(c: &mut Client, d: &DragArgs) -> Result<(), Error> {
         // did nothing while this client went on, exiting 0 (found from outside).
         if looked.elapsed() >= DRAG_LOOK {
             looked = Instant::now();
-            match c.ping() {
-                Ok(s) if d.particle >= s.particle_count => {
-                    break Err(Error::Refused(format!(
-                        "the scene changed (generation {}): particle {} is out of range of \
-                         its {} particles, so the drag ended",
-                        s.generation, d.particle, s.particle_count
-                    )))
-                }
-                Ok(_) => {}
-                // Ctrl-C during the ping ends the drag as anywhere else; a ping the server
-                // was too busy to answer in time skips this look.
+            match look_for_particles(c, [d.particle]) {
+                Ok(()) => {}
+                // Ctrl-C during the ping ends the drag as anywhere else.
                 Err(Error::Interrupted) => break Ok(()),
-                Err(Error::Timeout(_)) => {}
                 Err(e) => break Err(e),
             }
         }

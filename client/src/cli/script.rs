@@ -22,6 +22,8 @@ pub struct Line {
 pub fn parse(text: &str) -> Result<Vec<Line>, String> {
     let mut out = Vec::new();
     let mut last = Duration::ZERO;
+    // A byte-order mark, which some editors write first, is no part of the first line.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     for (i, raw) in text.lines().enumerate() {
         let number = i + 1;
         let line = raw.split('#').next().unwrap_or("").trim();
@@ -71,13 +73,17 @@ pub fn parse(text: &str) -> Result<Vec<Line>, String> {
                 // clap's text here is the help or the version, not an error message.
                 return format!("line {number}: no command (help and version are not commands)");
             }
+            // clap's message up to its usage and tips, on one line: the first line alone
+            // ("the following required arguments were not provided:") names nothing.
             let msg = e.to_string();
-            let first = msg
+            let said: Vec<&str> = msg
                 .lines()
-                .next()
-                .unwrap_or("")
-                .trim_start_matches("error: ");
-            format!("line {number}: {first}")
+                .map(str::trim)
+                .take_while(|l| !l.starts_with("Usage:") && !l.starts_with("tip:"))
+                .filter(|l| !l.is_empty())
+                .collect();
+            let said = said.join(" ");
+            format!("line {number}: {}", said.trim_start_matches("error: "))
         })?;
         if matches!(
             cli.command,
@@ -87,9 +93,9 @@ pub fn parse(text: &str) -> Result<Vec<Line>, String> {
                 "line {number}: watch, record --out and script cannot run inside a script"
             ));
         }
-        if let Command::Drag(d) = &cli.command {
-            d.effect().map_err(|e| format!("line {number}: {e}"))?;
-        }
+        // What the command line checks before connecting, checked here for every line:
+        // a script fails before it sends anything.
+        super::check(&cli.command).map_err(|e| format!("line {number}: {e}"))?;
         out.push(Line {
             number,
             at,
@@ -99,12 +105,24 @@ pub fn parse(text: &str) -> Result<Vec<Line>, String> {
     Ok(out)
 }
 
-pub fn run_file(c: &mut Client, file: &str) -> Result<(), Error> {
-    let text = std::fs::read_to_string(file)
-        .map_err(|e| Error::Invalid(format!("{file}: cannot read: {e}")))?;
-    let lines = parse(&text).map_err(|e| Error::Invalid(format!("{file}: {e}")))?;
+/// Reads and parses a script file; every error names the file (and the line).
+pub fn read(file: &str) -> Result<Vec<Line>, Error> {
+    let bytes =
+        std::fs::read(file).map_err(|e| Error::Invalid(format!("{file}: cannot read: {e}")))?;
+    let text = String::from_utf8(bytes).map_err(|e| {
+        let at = e.utf8_error().valid_up_to();
+        let line = 1 + e.as_bytes()[..at].iter().filter(|&&b| b == b'\n').count();
+        Error::Invalid(format!(
+            "{file}: line {line}: not UTF-8 text (byte {at} of the file)"
+        ))
+    })?;
+    parse(&text).map_err(|e| Error::Invalid(format!("{file}: {e}")))
+}
+
+/// Runs a script's parsed lines ([`read`]); a failure names the file and its line.
+pub fn run_file(c: &mut Client, file: &str, lines: &[Line]) -> Result<(), Error> {
     // Every failure names its line (Ctrl-C excepted: it is nobody's line).
-    run(c, &lines).map_err(|(n, e)| match e {
+    run(c, lines).map_err(|(n, e)| match e {
         Error::Refused(m) => Error::Refused(format!("{file}: line {n}: {m}")),
         Error::Interrupted => Error::Interrupted,
         // The CLI prints it and exits 1, as for the error itself.
@@ -122,9 +140,10 @@ struct Held {
 pub fn run(c: &mut Client, lines: &[Line]) -> Result<(), (usize, Error)> {
     let start = Instant::now();
     let mut held: Vec<Held> = Vec::new();
+    let mut looked = Instant::now();
     let mut result = Ok(());
     for line in lines {
-        if let Err(e) = wait_until(c, &mut held, Some(start + line.at)) {
+        if let Err(e) = wait_until(c, &mut held, &mut looked, Some(start + line.at)) {
             result = Err((line.number, e));
             break;
         }
@@ -155,7 +174,7 @@ pub fn run(c: &mut Client, lines: &[Line]) -> Result<(), (usize, Error)> {
     }
     // Timed drags run out; the others end with the script.
     if result.is_ok() {
-        if let Err(e) = wait_until(c, &mut held, None) {
+        if let Err(e) = wait_until(c, &mut held, &mut looked, None) {
             result = Err((lines.last().map_or(0, |l| l.number), e));
         }
     }
@@ -166,10 +185,22 @@ pub fn run(c: &mut Client, lines: &[Line]) -> Result<(), (usize, Error)> {
 }
 
 /// Waits until `when` (or until every timed drag ended, for None), keeping the held drags
-/// refreshed and releasing those whose time is up.
-fn wait_until(c: &mut Client, held: &mut Vec<Held>, when: Option<Instant>) -> Result<(), Error> {
+/// refreshed and releasing those whose time is up. Once a second (`looked`) it asks whether
+/// their particles are still in the scene, as `keel drag` does: a load that leaves one out
+/// of range fails the script (a script's drag went on doing nothing, exit 0; found from
+/// outside).
+fn wait_until(
+    c: &mut Client,
+    held: &mut Vec<Held>,
+    looked: &mut Instant,
+    when: Option<Instant>,
+) -> Result<(), Error> {
     let refresh = Duration::from_millis(DRAG_REFRESH_MS);
     loop {
+        if !held.is_empty() && looked.elapsed() >= super::DRAG_LOOK {
+            *looked = Instant::now();
+            super::look_for_particles(c, held.iter().map(|h| h.drag.particle()))?;
+        }
         let now = Instant::now();
         let mut i = 0;
         while i < held.len() {
@@ -261,6 +292,43 @@ mod tests {
         assert!(parse("0s record --out x.jsonl")
             .unwrap_err()
             .contains("record --out"));
+        // clap's whole complaint, naming what is missing (its first line names nothing).
+        let set = parse("0s set").unwrap_err();
+        assert!(
+            set.contains("line 1") && set.contains("PATH=VALUE") && !set.contains("Usage"),
+            "{set}"
+        );
+        // What the command line checks before connecting, checked at parse.
+        for (line, says) in [
+            ("0s pause\n+1s rate 0", "line 2: rate 0"),
+            (
+                "0s drag --particle 0 --force 1,0,0 --for soon",
+                "line 1: --for",
+            ),
+            (
+                "0s drag --particle 0 --to 0,0,0 --stiffness -1",
+                "line 1: --stiffness",
+            ),
+            ("1e9 status", "from 0 to 1e9 s"),
+            ("+ status", "a duration is missing"),
+        ] {
+            let e = parse(line).unwrap_err();
+            assert!(e.contains(says), "{line}: {e}");
+        }
+        // A byte-order mark is not part of the first line's time.
+        assert_eq!(parse("\u{feff}0s pause\n").unwrap().len(), 1);
+    }
+
+    /// A file that is not UTF-8 names the line of its first bad byte.
+    #[test]
+    fn a_file_that_is_not_utf8_names_its_line() {
+        let dir = std::env::temp_dir().join(format!("keel-script-utf8-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("bad.keel");
+        std::fs::write(&f, b"0s pause\n# caf\xe9\n+1s resume\n").unwrap();
+        let e = read(f.to_str().unwrap()).unwrap_err().to_string();
+        assert!(e.contains("line 2: not UTF-8"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
