@@ -21,7 +21,6 @@ Run as a script it prints JSON lines like `keel watch`:
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import os
 import sys
@@ -35,6 +34,7 @@ import numpy as np
 
 # The structs are the package's (keel/wire.py, checked against docs/protocol.md); this module
 # is the package's plain generator over the state, kept for scripts that use it.
+from keel.shm import Segments, key_of  # noqa: E402
 from keel.wire import Particle, StateHeader, check_namespace, slice_bytes  # noqa: E402
 
 # The settings of keel-proto's `state` builder (proto/src/services.rs): an opener must ask for
@@ -103,7 +103,7 @@ def _open_state(node: Any, namespace: str) -> Any:
     )
 
 
-def _view(sample: Any) -> State:
+def _view(sample: Any, segments: Segments) -> State:
     h = sample.user_header().contents
     # The count comes from the header; the slice's length is checked against it, in elements
     # or in bytes (iceoryx2's Python package 0.10 reports bytes: its issue #1533), so a bad
@@ -114,9 +114,11 @@ def _view(sample: Any) -> State:
         empty = np.zeros((0, 3))
         pos = vel = empty
     else:
-        raw = (ctypes.c_double * (6 * n)).from_address(sample.payload_ptr)
-        # A view over the shared memory, (n, 2, 3): [:, 0] positions, [:, 1] velocities.
-        arr = np.frombuffer(raw, dtype=np.float64).reshape(n, 2, 3)
+        # A view over the shared memory, (n, 2, 3): [:, 0] positions, [:, 1] velocities, of
+        # the package's own mapping of it (keel/shm.py: a view kept past a load that moved
+        # the publisher's segment must not read memory iceoryx2 unmapped).
+        key = key_of(sample, int(h.generation), n)
+        arr = segments.doubles(sample.payload_ptr, 6 * n, key).reshape(n, 2, 3)
         pos, vel = arr[:, 0, :], arr[:, 1, :]
         # Read-only: the memory is the publisher's.
         pos.flags.writeable = False
@@ -166,6 +168,7 @@ def subscribe(
                 ) from e
             time.sleep(0.05)
     subscriber = service.subscriber_builder().create()
+    segments = Segments()
     last = time.monotonic()
     try:
         while True:
@@ -193,7 +196,7 @@ def subscribe(
                     sample.delete()
                     continue
             try:
-                yield _view(sample)
+                yield _view(sample, segments)
             finally:
                 # Hand the sample back before the next receive: at most two may be borrowed.
                 sample.delete()

@@ -165,31 +165,53 @@ fn python_subscriber_sees_the_positions_keel_watch_sees_for_the_same_tick() {
     assert_eq!(by_tick(&text).len(), 3, "three states of three ticks");
 }
 
+/// The arrays are views of the sample's shared memory, no copy: of the package's own
+/// mapping of the same file (keel/shm.py), so the bytes are the sample's, and a view kept
+/// past a load that moved the server's publisher to a bigger segment reads memory that is
+/// still mapped (it read memory iceoryx2 had unmapped: a segfault; found from outside).
 #[test]
 fn python_arrays_are_views_of_the_shared_memory_sample() {
     let Some(py) = python() else { return };
     let server = Server::with_scene("pyview", &scene("spring-chain.toml"), &[]);
     let code = format!(
         r#"
-import ctypes, numpy as np, keel_subscribe as k
+import ctypes, mmap, numpy as np, keel, keel_subscribe as k
 states = k.subscribe("{ns}", 20.0, idle_timeout=20.0)
 s = next(states)
 n = len(s.positions)
 assert n > 0 and s.positions.shape == (n, 3) and s.velocities.shape == (n, 3)
-# No copy: numpy does not own the data, and it starts at the sample's payload.
+# No copy: numpy does not own the data, a read-only view of a shared mapping.
 assert not s.positions.flags.owndata and not s.positions.flags.writeable
-assert s.positions.ctypes.data == s._sample.payload_ptr
-assert s.velocities.ctypes.data == s._sample.payload_ptr + 24
-# The same bytes as the ctypes view of particle 0.
+b = s.positions
+while isinstance(b, np.ndarray) and b.base is not None:
+    b = b.base
+assert isinstance(b, memoryview) and isinstance(b.obj, mmap.mmap), type(b)
+assert s.velocities.ctypes.data == s.positions.ctypes.data + 24
+# The same bytes as the ctypes view of particle 0 in iceoryx2's own mapping.
 p0 = k.Particle.from_address(s._sample.payload_ptr)
 assert list(p0.position) == s.positions[0].tolist()
+assert list(p0.velocity) == s.velocities[0].tolist()
 kept = s.copy()
 s2 = next(states)
 assert s2.tick > kept.tick
 states.close()
+
+# A view kept across a load of more particles than any scene before, then read.
+with keel.Client("{ns}") as c:
+    c.load_path("{cloth}")
+    old = c.wait_state_where(lambda s: s.particle_count == 1024).positions
+    c.load_path("{cloth100}")
+    c.wait_state_where(lambda s: s.particle_count == 10000)
+    for _ in range(10):
+        c.wait_new_state()
+    assert old.shape == (1024, 3) and np.isfinite(old.sum())
+    c.load_path("{chain}")
 print("ok", n, kept.tick, s2.tick)
 "#,
-        ns = server.ns
+        ns = server.ns,
+        cloth = scene("cloth.toml").display(),
+        cloth100 = scene("cloth-100.toml").display(),
+        chain = scene("spring-chain.toml").display(),
     );
     let out = Command::new(&py)
         .current_dir(python_dir())
@@ -308,7 +330,7 @@ fn the_python_package_drives_every_service_of_a_real_server() {
     let other = scene_file(&namespace("pypkg-other"), &free_particles(5));
     let code = format!(
         r#"
-import keel, numpy as np
+import ctypes, keel, numpy as np
 c = keel.Client("{ns}", 20.0)
 st = c.status()
 assert st.particle_count == 3 and st.rate_hz == 60.0 and not st.paused, st
@@ -317,8 +339,9 @@ assert st.particle_count == 3 and st.rate_hz == 60.0 and not st.paused, st
 s = c.wait_state(5.0)
 assert s.positions.shape == (3, 3) and not s.positions.flags.owndata
 assert not s.positions.flags.writeable
-assert s.positions.ctypes.data == s._sample.payload_ptr
-assert s.velocities.ctypes.data == s._sample.payload_ptr + 24
+# (of the package's own mapping of the sample's memory, keel/shm.py: the same bytes)
+assert s.velocities.ctypes.data == s.positions.ctypes.data + 24
+assert bytes(s.positions[0].data) == ctypes.string_at(s._sample.payload_ptr, 24)
 n = c.wait_new_state(5.0)
 assert n.tick > s.tick or n.steps > s.steps
 # in order, each once: the ticks of consecutive next states rise

@@ -29,13 +29,12 @@ import glob
 import numbers
 import os
 import time
-import weakref
 from typing import Any, Callable, Optional, Sequence
 
 import iceoryx2 as iox2
 import numpy as np
 
-from . import wire
+from . import shm, wire
 from .wire import (
     ControlRequest,
     ControlResponse,
@@ -221,23 +220,13 @@ class Status:
 
 
 class _Mapping:
-    """What keeps a state subscriber's shared memory mapped: every view of a state holds it.
-    A client closed while views live hands it its subscriber and node, deleted when the last
-    view goes (reading a view after `close()` read unmapped memory: a segfault)."""
+    """What a state subscriber's views are of: the package's own mappings of its shared
+    memory (keel/shm.py), so a view never depends on iceoryx2's mapping, which goes with the
+    subscriber (reading a view after `close()` read unmapped memory: a segfault) or with a
+    segment the publisher left."""
 
     def __init__(self) -> None:
-        self.orphans: list = []
-        self.last_out: Optional[tuple] = None
-        self.keep: Optional[tuple] = None
-
-    def __del__(self) -> None:
-        for x in self.orphans:  # the subscriber, then the node
-            try:
-                x.delete()
-            except Exception:
-                pass
-        if self.last_out is not None:
-            _remove_node_counter_if_last(*self.last_out)
+        self.segments = shm.Segments()
 
 
 def _remove_node_counter(namespace: str) -> None:
@@ -248,33 +237,13 @@ def _remove_node_counter(namespace: str) -> None:
             pass
 
 
-def _remove_node_counter_if_last(cfg: Any, namespace: str) -> None:
-    """After a node was deleted: the counter goes when no node of the namespace is left."""
-    try:
-        if len(iox2.Node.list(iox2.ServiceType.Ipc, cfg)) == 0:
-            _remove_node_counter(namespace)
-    except Exception:
-        pass
-
-
-_MAPPED_TYPES: dict = {}
-
-
-def _mapped(n: int, address: int, mapping: _Mapping) -> Any:
-    """6 n doubles at `address`, as a ctypes array that keeps `mapping` alive."""
-    t = _MAPPED_TYPES.get(n)
-    if t is None:
-        t = _MAPPED_TYPES[n] = type("_Mapped", (ctypes.c_double * (6 * n),), {})
-    raw = t.from_address(address)
-    raw.mapping = mapping
-    return raw
-
-
 class State:
     """One published state. `positions` and `velocities` are (n, 3) read-only numpy views of
     the shared-memory sample, no copy: valid until this client receives the next state (or
     `release()`); `copy()` keeps them. After that they show whatever the server wrote there
-    since (the memory stays mapped while a view lives, even past `close()`)."""
+    since: the views are of the package's own mapping of that memory (keel/shm.py), which
+    stays while a view lives, past `close()` and a load that moved the publisher to a
+    bigger segment."""
 
     def __init__(self, sample: Any, mapping: Optional[_Mapping] = None):
         h = sample.user_header().contents
@@ -293,8 +262,9 @@ class State:
         if n == 0:
             self.positions = self.velocities = np.zeros((0, 3))
         else:
-            raw = _mapped(n, sample.payload_ptr, mapping or _Mapping())
-            arr = np.frombuffer(raw, dtype=np.float64).reshape(n, 2, 3)
+            segments = (mapping or _Mapping()).segments
+            key = shm.key_of(sample, self.generation, n)
+            arr = segments.doubles(sample.payload_ptr, 6 * n, key).reshape(n, 2, 3)
             self.positions, self.velocities = arr[:, 0, :], arr[:, 1, :]
             self.positions.flags.writeable = False
             self.velocities.flags.writeable = False
@@ -536,18 +506,9 @@ class Client:
         if self._current is not None:
             self._current.release()
             self._current = None
-        # Views of states still alive: their subscriber and the node stay until they go.
-        kept = None
-        if self._mapping is not None:
-            ref = weakref.ref(self._mapping)
-            self._mapping = None
-            kept = ref()
-        if kept is not None and self._state_sub is not None:
-            kept.orphans = [self._state_sub, self._node]
-            kept.last_out = (self._cfg, self.namespace)
-            self._state_sub = None
-            self._node = None
-        del kept
+        # Views of states still alive are of the package's own mappings (keel/shm.py):
+        # the subscriber and the node can go now.
+        self._mapping = None
         for port in (
             "_state_sub",
             "_scene_sub",
@@ -567,8 +528,7 @@ class Client:
 
     def _drop_node(self) -> None:
         # The last one out removes iceoryx2's node counter (as keel-proto's
-        # remove_node_counter): a short-lived namespace leaves nothing behind. A node handed
-        # to the views of a state (close() with views alive) does it when they go.
+        # remove_node_counter): a short-lived namespace leaves nothing behind.
         node, self._node = self._node, None
         if node is None:
             return
@@ -805,8 +765,6 @@ class Client:
         if self._state_sub is None:
             self._state_sub = self._subscriber("state", wire.MAX_SUBSCRIBERS)
             self._mapping = _Mapping()
-            # Also for a client dropped without close(): the views keep these alive.
-            self._mapping.keep = (self._state_sub, self._node)
         return self._state_sub
 
     def try_state(self) -> Optional[State]:
