@@ -22,6 +22,8 @@ use crate::error::{ipc, Error};
 
 /// A request's timeout when no server port took it (none exists, or not yet).
 const NOBODY_TOOK: &str = "no server took the control request";
+/// How long a connecting client waits for the answer to one ping before it sends another.
+const PING_RETRY: Duration = Duration::from_secs(1);
 
 type S = ipc::Service;
 
@@ -407,25 +409,41 @@ impl Client {
         // here on is a termination request, not the end of the process.
         c.termination_requested();
         // Services can outlive a crashed server: only an answer proves one is there.
-        let left = timeout.saturating_sub(start.elapsed());
-        let wait = left.max(Duration::from_millis(500));
-        match c.request(ControlRequest::new(op::PING), wait) {
-            Ok(_) => Ok(c),
-            Err(Error::Timeout(m)) if m == NOBODY_TOOK => Err(Error::NoServer {
+        // A ping a server took but did not answer is sent again every PING_RETRY: the port
+        // that took it may be a server's that is shutting down, while the next one starts
+        // (a client connecting then waited for good; the Python client's test of a restart
+        // found it).
+        let wait = timeout
+            .saturating_sub(start.elapsed())
+            .max(Duration::from_millis(500));
+        let deadline = Instant::now() + wait;
+        let mut taken = false;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match c.request(ControlRequest::new(op::PING), left.min(PING_RETRY)) {
+                Ok(_) => return Ok(c),
+                Err(Error::Timeout(m)) => taken |= m != NOBODY_TOOK,
+                Err(e) => return Err(e),
+            }
+            if Instant::now() >= deadline {
+                break;
+            }
+        }
+        if !taken {
+            return Err(Error::NoServer {
                 namespace: c.ns.to_string(),
                 detail: "its services exist but nobody answers".into(),
-            }),
-            // A server's port took the ping: the server lives, but its loop is busy (a
-            // step of a huge scene, a retried step; found from outside: a 62 500-particle
-            // cloth's retried step took 30 s, and every client said no server was there).
-            Err(Error::Timeout(_)) => Err(Error::Timeout(format!(
-                "the keel server of namespace `{}` took the ping but did not answer within \
-                 {:.1} s: it is busy (a long step or load); try a longer --timeout",
-                c.ns,
-                wait.as_secs_f64()
-            ))),
-            Err(e) => Err(e),
+            });
         }
+        // A server's port took the ping: the server lives, but its loop is busy (a step of
+        // a huge scene, a retried step; found from outside: a 62 500-particle cloth's
+        // retried step took 30 s, and every client said no server was there).
+        Err(Error::Timeout(format!(
+            "the keel server of namespace `{}` took the ping but did not answer within {:.1} \
+             s: it is busy (a long step or load); try a longer --timeout",
+            c.ns,
+            wait.as_secs_f64()
+        )))
     }
 
     pub fn namespace(&self) -> &str {
@@ -611,7 +629,12 @@ impl Client {
         Ok(())
     }
 
-    fn gone(&self) -> Error {
+    /// The ServerGone error; the drags this client keeps refreshed itself
+    /// ([`Client::keep_refreshed`]) end with the server, so a later wait sends none of them
+    /// to a server started since (the Python client's waits resent an old drag to a new
+    /// server; found from outside).
+    fn gone(&mut self) -> Error {
+        self.kept.clear();
         Error::ServerGone {
             namespace: self.ns.to_string(),
         }

@@ -423,18 +423,37 @@ c.wait_stats_where(lambda s: s.active_drags == 1, 5.0)
 c.sleep(0.3)
 sp.release()
 # refused with the server's reason
-for args, why in [((2, (1e9, 0, 0)), "force above"), ((2, (float("nan"), 0, 0)), "non-finite")]:
+for args, why in [((2, (1e9, 0, 0)), "force above")]:
     try:
         c.drag_force(*args)
         raise AssertionError("accepted " + repr(args))
     except keel.Refused as e:
         assert why in str(e), e
+# not a vector of three finite numbers: refused here, before anything is sent (a NaN
+# update ended the drag at the server while it stayed active here; "123" was (1, 2, 3))
+held = c.drag_force(2, (1, 0, 0))
+for bad, err in [((float("nan"), 0, 0), ValueError), ("123", TypeError)]:
+    for call in (lambda: c.drag_force(2, bad), lambda: held.update(bad)):
+        try:
+            call()
+            raise AssertionError("accepted " + repr(bad))
+        except err as e:
+            assert "3-vector" in str(e), e
+assert held.active
+held.release()
+# a count the wire's u64 cannot hold is an error, not a wrapped count
+for n in [2**64 + 3, -1]:
+    try:
+        c.request(4, count=n)
+        raise AssertionError("count accepted: " + repr(n))
+    except ValueError as e:
+        assert "2^64" in str(e), e
 try:
     c.drag_force(99, (1, 0, 0))
     raise AssertionError("an index out of range accepted")
 except ValueError as e:
     assert "out of range" in str(e), e
-assert c.wait_stats(5.0).rejected_by() == {{"force_over_limit": 1, "non_finite": 1}}
+assert c.wait_stats(5.0).rejected_by() == {{"force_over_limit": 1}}
 
 # bad input: clear errors
 try:
@@ -745,5 +764,69 @@ print("ok")
     let spammer = Spammer::start(&server.ns);
     run_python(&py, &code);
     assert!(spammer.stop() > 0);
+    assert!(server.wait_exit().success());
+}
+
+/// A client's drags end with its server: after ServerGone, its waits resend none of them to
+/// a server started since in the namespace (they did: the old client's force landed on the
+/// fresh scene; found from outside), and each says it was released.
+#[test]
+fn a_python_clients_drags_end_with_its_server_and_reach_no_server_after_it() {
+    let Some(py) = python() else { return };
+    let mut server = Server::with_scene(
+        "pyrestart",
+        &scene_file(&namespace("pyrestart-scene"), &free_particles(2)),
+        &[],
+    );
+    let code = format!(
+        r#"
+import subprocess, keel
+c = keel.Client("{ns}", 20.0)
+d = c.drag_force(0, (1.0, 0.0, 0.0))
+c.shutdown()
+gone = False
+for _ in range(200):
+    try:
+        c.wait_new_state(10.0)
+    except keel.ServerGone:
+        gone = True
+        break
+assert gone and not d.active
+try:
+    d.refresh()
+    raise AssertionError("a drag of a gone server refreshed")
+except keel.KeelError as e:
+    assert "released" in str(e), e
+new = subprocess.Popen(
+    ["{server}", "run", "--namespace", "{ns}", "--scene", "{scene}"],
+    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+)
+try:
+    watcher = keel.Client("{ns}", 20.0)
+    # The old client's waits go on (they may say the server is gone again, or not).
+    for _ in range(10):
+        try:
+            c.sleep(0.1)
+        except keel.KeelError:
+            pass
+    st = watcher.wait_stats_where(lambda s: s.tick > 30, 10.0)
+    assert st.active_drags == 0, st
+    watcher.shutdown()
+    watcher.close()
+finally:
+    try:
+        new.wait(20)
+    finally:
+        if new.poll() is None:
+            new.kill()
+assert new.returncode == 0, new.returncode
+c.close()
+print("ok")
+"#,
+        ns = server.ns,
+        server = server_bin().display(),
+        scene = scene_file(&namespace("pyrestart-scene2"), &free_particles(2)).display(),
+    );
+    run_python(&py, &code);
     assert!(server.wait_exit().success());
 }

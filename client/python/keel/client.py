@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import ctypes
 import glob
+import math
 import numbers
 import os
 import time
@@ -394,9 +395,15 @@ def _integer(what: str, x: Any, least: int) -> int:
 
 
 def _vec3(v: Sequence[float]) -> list:
+    """Three finite numbers (a string is not a vector: "123" was taken as (1, 2, 3); a NaN
+    update ended the drag at the server while it stayed active here; found from outside)."""
+    if isinstance(v, (str, bytes)):
+        raise TypeError(f"a 3-vector is 3 numbers, got the string {v!r}")
     vals = [float(x) for x in v]
     if len(vals) != 3:
         raise ValueError(f"a 3-vector is 3 numbers, got {len(vals)}")
+    if not all(math.isfinite(x) for x in vals):
+        raise ValueError(f"a 3-vector is 3 finite numbers, got {vals}")
     return vals
 
 
@@ -462,20 +469,29 @@ class Client:
         self._reply_listener = self._svc["control-reply"].listener_builder().create()
         self._updates = self._svc["updates"].listener_builder().create()
         # Services can outlive a crashed server: only an answer proves one is there.
+        # A ping a server took but did not answer is sent again every second: the port that
+        # took it may be a server's that is shutting down while the next one starts.
         left = max(0.5, timeout - (time.monotonic() - start))
+        deadline = time.monotonic() + left
+        taken = False
         try:
-            self.ping(timeout=left)
-        except Timeout as e:
-            self.close()
-            if str(e) != _NOBODY_TOOK:
-                # A server's port took the ping: it lives, but its loop is busy.
-                raise Timeout(
-                    f"the keel server of namespace `{namespace}` took the ping but did not "
-                    f"answer within {left:.1f} s: it is busy (a long step or load)"
-                ) from None
-            raise NoServer(
-                f"no keel server in namespace `{namespace}`: its services exist but nobody answers"
-            ) from None
+            while True:
+                try:
+                    self.ping(timeout=max(0.0, min(1.0, deadline - time.monotonic())))
+                    break
+                except Timeout as e:
+                    taken |= str(e) != _NOBODY_TOOK
+                if time.monotonic() >= deadline:
+                    if taken:
+                        # A server's port took the ping: it lives, but its loop is busy.
+                        raise Timeout(
+                            f"the keel server of namespace `{namespace}` took the ping but did "
+                            f"not answer within {left:.1f} s: it is busy (a long step or load)"
+                        )
+                    raise NoServer(
+                        f"no keel server in namespace `{namespace}`: its services exist but "
+                        "nobody answers"
+                    )
         except BaseException:
             self.close()
             raise
@@ -568,6 +584,15 @@ class Client:
             if now - d.last_sent >= wire.DRAG_REFRESH_S and not d.confirming:
                 d.refresh()
 
+    def _server_gone(self, message: str) -> ServerGone:
+        """The ServerGone to raise; the drags this client held end with the server: none is
+        refreshed again (a client whose waits went on after a server's restart resent its
+        old drag to the new server; found from outside), and each says it was released."""
+        for d in self._drags:
+            d.active = False
+        self._drags.clear()
+        return ServerGone(message)
+
     def check_alive(self) -> None:
         """Raises ServerGone when the server's node no longer lives: not listed alive at two
         checks in a row (looked up at most every 0.25 s). A node whose state iceoryx2 cannot
@@ -592,7 +617,7 @@ class Client:
         if not self._missed_alive:
             self._missed_alive = True
             return
-        raise ServerGone(f"the keel server of namespace `{self.namespace}` went away")
+        raise self._server_gone(f"the keel server of namespace `{self.namespace}` went away")
 
     def _block(self, listener: Any, seconds: float) -> bool:
         """Blocks on a listener up to `seconds` (at most 0.1 s, for the drags); True when the
@@ -629,7 +654,7 @@ class Client:
             if left <= 0:
                 raise Timeout(f"no {what} within {timeout} s")
             if self._block(self._updates, left):
-                raise ServerGone(f"the keel server of namespace `{self.namespace}` shut down")
+                raise self._server_gone(f"the keel server of namespace `{self.namespace}` shut down")
             self.check_alive()
 
     def sleep(self, seconds: float) -> None:
@@ -641,7 +666,7 @@ class Client:
             if left <= 0:
                 return
             if self._block(self._updates, left):
-                raise ServerGone(f"the keel server of namespace `{self.namespace}` shut down")
+                raise self._server_gone(f"the keel server of namespace `{self.namespace}` shut down")
             self.check_alive()
 
     # ---- control ----------------------------------------------------------------------------
@@ -657,6 +682,14 @@ class Client:
         """Sends one control request and waits for its answer; Refused when not ok."""
         req = ControlRequest()
         req.op = op
+        # The wire's count is a u64: ctypes would wrap a larger or negative one silently
+        # (step(2**64 + 3) stepped 3 ticks; found from outside).
+        if isinstance(count, bool) or not isinstance(count, numbers.Integral) or not (
+            0 <= int(count) < 2**64
+        ):
+            raise ValueError(f"count must be an integer from 0 to 2^64 - 1, got {count!r}")
+        if text is not None and not isinstance(text, str):
+            raise TypeError(f"text must be a str, got {type(text).__name__}")
         req.count = count
         req.value = value
         if text is not None:
@@ -678,7 +711,7 @@ class Client:
                     time.sleep(0.01)
                     # A server that said goodbye or died takes nothing: say so, not Timeout.
                     if self._block(self._updates, 0.0):
-                        raise ServerGone(
+                        raise self._server_gone(
                             f"the keel server of namespace `{self.namespace}` shut down"
                         )
                     self.check_alive()
