@@ -174,12 +174,16 @@ impl Mirror {
                 }
                 if !latest {
                     self.live_states += 1;
-                    // A tick gap is a loss only when steps were taken in it: while paused the
-                    // server's ticks go on and it publishes nothing (docs/protocol.md).
+                    // A tick gap is a loss only as far as steps were taken in it: while paused
+                    // the server's ticks go on and it publishes nothing (docs/protocol.md),
+                    // and a resume's state comes with the pause's steps (a 3 s pause counted
+                    // 180 lost; found from outside). So the states missed are the ticks'
+                    // worth of the steps not seen, at most the gap.
                     if let Some((g, t)) = self.last_state {
-                        let one_tick = f.header.steps == self.last_steps + f.header.substeps as u64;
-                        if g == at.0 && at.1 > t + 1 && !one_tick {
-                            self.ticks_missed += at.1 - t - 1;
+                        let per_tick = u64::from(f.header.substeps.max(1));
+                        let stepped = f.header.steps.saturating_sub(self.last_steps) / per_tick;
+                        if g == at.0 && at.1 > t + 1 && stepped > 1 {
+                            self.ticks_missed += (stepped - 1).min(at.1 - t - 1);
                         }
                     }
                 }
@@ -413,12 +417,16 @@ fn control(ns: &Namespace, session: &Session) -> Result<(), String> {
             // A client that ends drops its pending answer; one that is killed leaves it to
             // the cleanup of its dead node's resources, done here while it is waited for.
             let last_scan = std::cell::Cell::new(Instant::now());
+            // A bridge told to stop waits for nobody: its query is cancelled (so the server's
+            // bridge drops the request, and the server cuts a step it started) and the
+            // bridge ends. It waited out the query's 130 s with a remote `step` running on
+            // (found from outside).
             let waiting = || {
                 if last_scan.get().elapsed() >= LIVENESS_CHECK {
                     last_scan.set(Instant::now());
                     remove_dead_nodes(&config);
                 }
-                active.is_connected()
+                active.is_connected() && !stopping()
             };
             let q = Query {
                 key: k,

@@ -147,9 +147,13 @@ fn zenoh_config(a: &Args) -> Result<zenoh::Config, String> {
         )?)
     };
     let mut cfg = match &a.config {
-        Some(p) => {
-            zenoh::Config::from_file(p).map_err(|e| format!("--config {}: {e}", p.display()))?
-        }
+        Some(p) => zenoh::Config::from_file(p).map_err(|e| {
+            format!(
+                "--config {}: {}",
+                p.display(),
+                without_source_location(&e.to_string())
+            )
+        })?,
         None => zenoh::Config::default(),
     };
     let set = |cfg: &mut zenoh::Config, k: &str, v: String| {
@@ -296,22 +300,42 @@ fn zenoh_config(a: &Args) -> Result<zenoh::Config, String> {
     Ok(cfg)
 }
 
-/// Zenoh's error text without the ` at /path/to/file.rs:LINE.` it ends with (where in Zenoh's
-/// source it was raised: noise to a user).
-fn without_source_location(e: &str) -> &str {
-    match e.rfind(" at ") {
-        Some(k)
-            if e[k..]
-                .trim_end_matches('.')
-                .rsplit_once(".rs:")
-                .is_some_and(|(_, line)| {
-                    !line.is_empty() && line.bytes().all(|b| b.is_ascii_digit())
-                }) =>
-        {
-            &e[..k]
+/// Zenoh's error text without the ` at /path/to/file.rs:LINE` it carries (where in Zenoh's
+/// source it was raised: noise to a user), wherever it stands: at the end, before a `.` or
+/// a `]` (a port in use ended `... tcp.rs:61.]`, which an end-only strip missed; found from
+/// outside). A configuration error that dumps the whole configuration as JSON says so
+/// briefly instead: zenoh names no field there.
+fn without_source_location(e: &str) -> String {
+    let mut out = String::with_capacity(e.len());
+    let mut rest = e;
+    while let Some(k) = rest.find(" at ") {
+        let after = &rest[k + 4..];
+        let token_end = after.find(char::is_whitespace).unwrap_or(after.len());
+        let token = after[..token_end].trim_end_matches(['.', ']', ')', ',']);
+        let is_location = token.rsplit_once(".rs:").is_some_and(|(path, line)| {
+            !path.is_empty() && !line.is_empty() && line.bytes().all(|b| b.is_ascii_digit())
+        });
+        if is_location {
+            out.push_str(&rest[..k]);
+            rest = &after[token.len()..];
+            // "key. at x.rs:5." keeps one full stop.
+            if out.ends_with('.') && rest.starts_with('.') {
+                rest = &rest[1..];
+            }
+        } else {
+            out.push_str(&rest[..k + 4]);
+            rest = after;
         }
-        _ => e,
     }
+    out.push_str(rest);
+    if let Some(k) = out.find("Invalid configuration: {") {
+        out.truncate(k);
+        out.push_str(
+            "invalid configuration (zenoh does not say which value: check --config's values \
+             against zenoh 1.10's DEFAULT_CONFIG.json5)",
+        );
+    }
+    out
 }
 
 /// The namespace's key prefix, `keel/NS`, for a namespace not yet validated (the caller's
@@ -534,5 +558,32 @@ fn main() -> ExitCode {
             eprintln!("keel-bridge: {e}");
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::without_source_location;
+
+    /// Zenoh's source locations go wherever they stand; other " at " text stays.
+    #[test]
+    fn zenoh_errors_lose_their_source_locations() {
+        let cases = [
+            (
+                "Can not create a new TCP listener bound to tcp/127.0.0.1:17401: [Address already in use (os error 98) at /root/.cargo/registry/src/index.crates.io-1949cf8c6b5b557f/zenoh-link-commons-1.10.2/src/tcp.rs:61.]",
+                "Can not create a new TCP listener bound to tcp/127.0.0.1:17401: [Address already in use (os error 98).]",
+            ),
+            (
+                "No such file or directory (os error 2) at /root/.cargo/registry/src/x/zenoh-config-1.10.2/src/lib.rs:1507.",
+                "No such file or directory (os error 2).",
+            ),
+            ("Missing TLS private key. at /a/b/utils.rs:532.", "Missing TLS private key."),
+            ("bound at 10:00, at noon", "bound at 10:00, at noon"),
+        ];
+        for (raw, clean) in cases {
+            assert_eq!(without_source_location(raw), clean, "{raw}");
+        }
+        let dump = without_source_location("Invalid configuration: {\"mode\":\"peer\"}");
+        assert!(dump.contains("does not say which value"), "{dump}");
     }
 }

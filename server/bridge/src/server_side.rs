@@ -125,11 +125,21 @@ pub fn start(ns: &Namespace, session: &Session) -> Result<Vec<JoinHandle<()>>, S
         let _keep = (latest_q, token);
         out(&n, &s, &latest, &ids)
     })?);
-    let (n, s) = (ns.clone(), session.clone());
-    threads.push(spawn("control", move || {
-        let _keep = (control_q, cancel_sub, s);
-        control(&n, ctl_rx, &cancelled)
-    })?);
+    // CONTROL_WORKERS threads, each with its own control client, take the queries in turn:
+    // a long `step` from one host holds one of them, and the others answer every other
+    // host's pings and commands meanwhile (a `resume` that cuts the step short too). With
+    // one thread, a remote `step` locked every other remote host out, each told there was
+    // no server (found from outside). A client bridge sends one query at a time, so its
+    // own requests stay in order.
+    let ctl_rx = Arc::new(Mutex::new(ctl_rx));
+    let keep = Arc::new((control_q, cancel_sub, session.clone()));
+    for _ in 0..CONTROL_WORKERS {
+        let (n, rx, c, k) = (ns.clone(), ctl_rx.clone(), cancelled.clone(), keep.clone());
+        threads.push(spawn("control", move || {
+            let _keep = k;
+            control(&n, &rx, &c)
+        })?);
+    }
     let n = ns.clone();
     threads.push(spawn("drag", move || {
         let _keep = drag_sub;
@@ -386,9 +396,13 @@ impl Cancelled {
     }
 }
 
+/// The control threads of a server's bridge: at most this many remote requests are at the
+/// server at once (each thread holds one of the server's control clients: docs/remote.md).
+pub const CONTROL_WORKERS: usize = 4;
+
 fn control(
     ns: &Namespace,
-    queries: mpsc::Receiver<(Query, bool)>,
+    queries: &Mutex<mpsc::Receiver<(Query, bool)>>,
     cancelled: &Cancelled,
 ) -> Result<(), String> {
     let node = node(ns)?;
@@ -416,7 +430,11 @@ fn control(
         .map_err(ipc("control-reply listener"))?;
 
     while !stopping() {
-        let (q, ping_only) = match queries.recv_timeout(Duration::from_millis(100)) {
+        let next = queries
+            .lock()
+            .expect("control queries")
+            .recv_timeout(Duration::from_millis(100));
+        let (q, ping_only) = match next {
             Ok(q) => q,
             Err(mpsc::RecvTimeoutError::Timeout) => continue,
             Err(mpsc::RecvTimeoutError::Disconnected) => break,
@@ -552,15 +570,22 @@ fn drag(
         .map_err(ipc("drag service"))?;
     let mut clients: HashMap<(u128, u128), RemoteClient> = HashMap::new();
     let mut refused_publisher = false;
+    // Malformed payloads are logged once, then counted: a peer putting junk on the key
+    // logged a line each (2000 in a run; found from outside), where the server logs a
+    // client's first refusal only.
+    let mut malformed = 0u64;
     while !stopping() {
         match commands.recv_timeout(Duration::from_millis(500)) {
             Ok(z) => {
                 let Some((origin, publisher, mut cmd)) = wire::drag_unframe(&z.to_bytes()) else {
-                    eprintln!(
-                        "keel-bridge: dropped a drag payload of {} bytes (not this bridge's \
-                         keel-proto DragCommand)",
-                        z.len()
-                    );
+                    malformed += 1;
+                    if malformed == 1 {
+                        eprintln!(
+                            "keel-bridge: dropped a drag payload of {} bytes (not this \
+                             bridge's keel-proto DragCommand); more are counted, not logged",
+                            z.len()
+                        );
+                    }
                     continue;
                 };
                 // The client bridge checked the sender's identity in its domain and sends
@@ -609,6 +634,9 @@ fn drag(
             }
             keep
         });
+    }
+    if malformed > 1 {
+        eprintln!("keel-bridge: dropped {malformed} malformed drag payloads in all");
     }
     Ok(())
 }

@@ -184,6 +184,86 @@ fn a_remote_step_whose_client_is_killed_stops_at_the_server() {
     assert_eq!(stepped["step"].as_u64().unwrap(), a.steps + 3, "{stepped}");
 }
 
+/// A long remote `step` from one host leaves the other hosts their requests: host C pings
+/// and resumes (cutting B's step short) while B's step runs. With one control thread at the
+/// server's bridge, C was told there was no server until B's step ended (found from
+/// outside). And a client bridge stopped (SIGINT) while its host's step runs cancels it and
+/// exits at once: it waited out the bridges' 130 s, the server stepping on.
+#[test]
+fn a_long_remote_step_leaves_other_hosts_their_requests_and_a_stopped_bridge_cancels_it() {
+    let server = Server::with_scene(
+        "rsteptwo",
+        &scene("spring-chain.toml"),
+        &["--paused", "--rate", "20"],
+    );
+    let (b, c_dom) = (domain("rsteptwo-b"), domain("rsteptwo-c"));
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let client_side = ["--side", "client", "--connect", ep.as_str(), "--insecure"];
+    let _a = Bridge::start(
+        &server.ns,
+        None,
+        &["--side", "server", "--listen", &ep, "--insecure"],
+    );
+    let mut bb = Bridge::start(&server.ns, Some(&b), &client_side);
+    let _cc = Bridge::start(&server.ns, Some(&c_dom), &client_side);
+    wait_remote_status(&b, &server.ns);
+    wait_remote_status(&c_dom, &server.ns);
+    let mut c = server.client();
+    let s0 = c.wait_stats(WAIT).unwrap();
+    let step = std::process::Command::new(keel_tests::keel_bin())
+        .env(keel_proto::services::DOMAIN_ENV, &b)
+        .args([
+            "--namespace",
+            &server.ns,
+            "--timeout",
+            "20s",
+            "step",
+            "1000000",
+        ])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    c.wait_stats_where(WAIT, |s| s.steps >= s0.steps + 3)
+        .expect("B's remote step runs");
+    let o = keel_in(&c_dom, &server.ns, "20s", &["status"]);
+    assert!(
+        o.status.success(),
+        "C's status during B's step: {}",
+        stderr(&o)
+    );
+    let o = keel_in(&c_dom, &server.ns, "20s", &["resume"]);
+    assert!(
+        o.status.success(),
+        "C's resume during B's step: {}",
+        stderr(&o)
+    );
+    let o = step.wait_with_output().unwrap();
+    assert!(!o.status.success(), "B's step was cut short");
+    assert!(
+        stderr(&o).contains("interrupted by a resume"),
+        "{}",
+        stderr(&o)
+    );
+
+    // B's bridge stopped while B's step runs: the step is cancelled, the bridge ends.
+    let o = keel_in(&b, &server.ns, "20s", &["pause"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s1 = c.wait_stats(WAIT).unwrap();
+    let mut step = spawn_keel_in(&b, &server.ns, &["step", "1000000"], Stdio::null());
+    c.wait_stats_where(WAIT, |s| s.steps >= s1.steps + 3)
+        .expect("B's second remote step runs");
+    keel_tests::signal(bb.pid(), "INT");
+    let st = bb.wait_exit();
+    assert!(st.success(), "B's bridge: {st:?}\n{}", bb.log());
+    keel_tests::steps_stop(&mut c, s1.tick).unwrap_or_else(|steps| {
+        panic!("the server still steps for a stopped bridge's client: step {steps}")
+    });
+    let _ = step.kill();
+    let _ = step.wait();
+}
+
 #[test]
 fn a_remote_watch_sees_the_cloth_at_the_servers_rate_and_a_late_joiner_gets_it_at_once() {
     // At 20 Hz, not the default 60: a state every 50 ms leaves the bridges and the watcher
