@@ -53,10 +53,12 @@ pub struct ViewerApp {
     step_count: u64,
     scene_files: Vec<PathBuf>,
     picked_scene: usize,
-    /// The scene's penalty line, by the scene's generation.
-    penalty: Option<(u64, Option<Penalty>)>,
-    /// The generation of the state the view was last fitted to.
-    fitted: Option<u64>,
+    /// The scene's penalty line, by the link's session and the scene's generation: a
+    /// restarted server starts again at generation 1, and the old server's line and fit
+    /// stayed on its scene (found from outside).
+    penalty: Option<((u64, u64), Option<Penalty>)>,
+    /// The session and generation of the state the view was last fitted to.
+    fitted: Option<(u64, u64)>,
     probe: Option<Probe>,
     last_probe: Instant,
 }
@@ -132,7 +134,7 @@ impl eframe::App for ViewerApp {
             self.gesture = None;
             self.drag_vector = None;
         }
-        self.track_generation(state.as_ref(), scene.as_ref());
+        self.track_generation(sessions, state.as_ref(), scene.as_ref());
 
         // A fixed width: sized to its content, the panel grew and shrank as the stats' digits
         // changed, and the canvas, and every particle on it, moved with it.
@@ -158,15 +160,29 @@ impl eframe::App for ViewerApp {
 }
 
 impl ViewerApp {
-    fn track_generation(&mut self, state: Option<&StateSample>, scene: Option<&SceneTopology>) {
+    fn track_generation(
+        &mut self,
+        session: u64,
+        state: Option<&StateSample>,
+        scene: Option<&SceneTopology>,
+    ) {
+        // Another session (a server restarted): the last server's line goes before the new
+        // scene arrives.
+        if self
+            .penalty
+            .as_ref()
+            .is_some_and(|((s, _), _)| *s != session)
+        {
+            self.penalty = None;
+        }
         let Some(st) = state else { return };
-        let g = st.header.generation;
+        let g = (session, st.header.generation);
         if self.fitted != Some(g) {
             self.fitted = Some(g);
             self.refit = true;
         }
         if let Some(sc) = scene {
-            let sg = sc.header.generation;
+            let sg = (session, sc.header.generation);
             if self.penalty.as_ref().is_none_or(|(pg, _)| *pg != sg) {
                 self.penalty = Some((sg, Penalty::of(sc)));
             }

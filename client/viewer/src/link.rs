@@ -137,6 +137,11 @@ pub fn lock(m: &Mutex<Shared>) -> std::sync::MutexGuard<'_, Shared> {
 
 fn run(ns: &str, shared: &Mutex<Shared>, rx: &Receiver<Cmd>, quit: &AtomicBool, notify: &Notify) {
     let mut attempts = 0u64;
+    // A full server is said once on stderr until it has room (or says something else), and
+    // its tries are counted across the connects that reach it: each connect answers (the
+    // control port has room) and then finds no subscriber slot, and the line was printed,
+    // the counter reset and a session counted at every try (found from outside).
+    let mut full = Full::default();
     while !quit.load(Ordering::Relaxed) {
         attempts += 1;
         match Client::connect(ns, Duration::from_millis(500)) {
@@ -166,6 +171,7 @@ fn run(ns: &str, shared: &Mutex<Shared>, rx: &Receiver<Cmd>, quit: &AtomicBool, 
                         break;
                     }
                     End::Lost(detail) => {
+                        full = Full::default();
                         lock(shared).conn = Conn::Lost {
                             detail,
                             attempts: 0,
@@ -173,14 +179,18 @@ fn run(ns: &str, shared: &Mutex<Shared>, rx: &Receiver<Cmd>, quit: &AtomicBool, 
                         notify(false);
                     }
                     End::Full(detail) => {
-                        full(shared, detail, 0);
+                        // No session ran: it does not count as one.
+                        let mut s = lock(shared);
+                        s.sessions = s.sessions.saturating_sub(1);
+                        drop(s);
+                        full.say(shared, detail);
                         notify(false);
                         sleep_unless(quit, Duration::from_millis(250));
                     }
                 }
             }
             Err(e @ Error::Full { .. }) => {
-                full(shared, e.to_string(), attempts);
+                full.say(shared, e.to_string());
                 notify(false);
                 while rx.try_recv().is_ok() {}
                 sleep_unless(quit, Duration::from_millis(250));
@@ -206,13 +216,25 @@ fn run(ns: &str, shared: &Mutex<Shared>, rx: &Receiver<Cmd>, quit: &AtomicBool, 
     }
 }
 
-/// A full server: said once on stderr (and in the window) until it has room again.
-fn full(shared: &Mutex<Shared>, detail: String, attempts: u64) {
-    let mut s = lock(shared);
-    if !matches!(&s.conn, Conn::Full { detail: d, .. } if *d == detail) {
-        eprintln!("keel-viewer: {detail}; trying again");
+/// A full server's tries: said once on stderr (and in the window) until it has room again.
+#[derive(Default)]
+struct Full {
+    said: Option<String>,
+    tries: u64,
+}
+
+impl Full {
+    fn say(&mut self, shared: &Mutex<Shared>, detail: String) {
+        self.tries += 1;
+        if self.said.as_deref() != Some(detail.as_str()) {
+            eprintln!("keel-viewer: {detail}; trying again");
+            self.said = Some(detail.clone());
+        }
+        lock(shared).conn = Conn::Full {
+            detail,
+            attempts: self.tries,
+        };
     }
-    s.conn = Conn::Full { detail, attempts };
 }
 
 fn sleep_unless(quit: &AtomicBool, d: Duration) {

@@ -243,6 +243,18 @@ fn the_viewer_draws_a_penalty_line_given_without_direction_and_survives_a_stop()
         viewer.child.try_wait().expect("the viewer").is_none(),
         "the viewer still runs after SIGCONT"
     );
+    // A server restarted in the namespace with another scene starts again at generation 1:
+    // the old scene's line goes (keyed by the generation alone, it stayed on the cloth, and
+    // so did the camera; found from outside).
+    c.shutdown().expect("shutdown");
+    drop(c);
+    let mut server = server;
+    assert!(server.wait_exit().success());
+    let _cloth = Server::start_in(&ns, &[]);
+    let p = viewer.wait_probe("the restarted server's cloth", |v| {
+        v["conn"] == "connected" && v["screen"].as_array().is_some_and(|s| s.len() == 1024)
+    });
+    assert!(p["penalty_line"].is_null(), "{}", p["penalty_line"]);
     // Ctrl-C closes it.
     signal(pid, "INT");
     let start = Instant::now();
