@@ -187,12 +187,34 @@ fn simulate_adaptive(
         if k >= max_steps || done_by_time {
             break;
         }
+        let t0 = sim.time();
         let report = sim.step_adaptive(&mut controller, left);
         k += 1;
         if let Some(stall) = sim.stall() {
             write_record(&mut out, args.format, &sim, &report).map_err(io_err)?;
             out.flush().map_err(io_err)?;
             return Err(stall.to_string());
+        }
+        // A step the controller took at its smallest h above the tolerance: the tolerances
+        // cannot be met there, and the run would go on at that h, every step above them (a
+        // run at rtol 0, atol 1e-300 took 1e-10 s steps, on for 1e9 of them, exit 0; found
+        // from outside). The live server goes on (docs/scenes.md), a headless run stops, as
+        // CVODE and SciPy's solvers do at their smallest step.
+        if report.at_min_dt {
+            write_record(&mut out, args.format, &sim, &report).map_err(io_err)?;
+            out.flush().map_err(io_err)?;
+            let tol = sim.tolerances();
+            return Err(format!(
+                "step {k} (t = {t0} s): the error estimate {:.3e} is above 1 at the \
+                 controller's smallest step, h = {:.3e} s ({:e} of the first h): the \
+                 tolerances (rtol {:e}, atol {:e}) cannot be met there; loosen them or start \
+                 from a smaller --dt",
+                report.error_estimate,
+                sim.time() - t0,
+                keel_sim::adapt::MIN_DT_RATIO,
+                tol.rtol,
+                tol.atol
+            ));
         }
         let left = duration.map_or(f64::INFINITY, |t| t - sim.time());
         let last = k >= max_steps || duration.is_some_and(|t| left <= 1e-12 * t.max(1.0));

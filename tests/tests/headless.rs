@@ -49,6 +49,38 @@ fn a_run_whose_numbers_leave_f64s_range_stalls_with_a_message_not_a_frozen_succe
     assert_eq!(stdout.lines().count(), 2, "{stdout}");
 }
 
+/// An adaptive run whose tolerances no step can meet (rtol 0, atol 1e-300) ends with an
+/// error at the controller's smallest step, naming the step, the estimate and the
+/// tolerances; it went on at 1e-10 s steps, each above them, and a run to 0.1 s would have
+/// taken 1e9 of them, exit 0 (found from outside).
+#[test]
+fn an_adaptive_run_whose_tolerances_cannot_be_met_ends_with_an_error() {
+    let out = Command::new(server_bin())
+        .args(["simulate", "--scene"])
+        .arg(scene("oscillator.toml"))
+        .args([
+            "--adaptive",
+            "--rtol",
+            "0",
+            "--atol",
+            "1e-300",
+            "--duration",
+            "0.1",
+        ])
+        .output()
+        .expect("running keel-server simulate");
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("step 1 (t = 0 s)")
+            && err.contains("at the controller's smallest step")
+            && err.contains("(rtol 0e0, atol 1e-300) cannot be met"),
+        "{err}"
+    );
+    // The initial state and the step at the floor.
+    assert_eq!(String::from_utf8(out.stdout).unwrap().lines().count(), 2);
+}
+
 /// An error estimate against a tolerance so small that its squares overflow (atol 1e-160:
 /// the oscillator's error over it is 1e157) is computed, not written as `null` (JSON) or
 /// `inf` (CSV): the norm is taken scaled when its squares leave f64's range.
