@@ -178,3 +178,39 @@ fn a_budgeted_tick_meets_a_loose_target_in_one_substep_and_says_when_the_budget_
     assert_eq!(s.step_budget, 0.25);
     assert_eq!(s.budget_limited, 1);
 }
+
+/// A budgeted tick on a scene no single step of the span can take (rk4 on the stiff
+/// particle-on-line: the span is 186 times its stable step) advances from the first tick and
+/// after a reset and a `set`: the first tick of a scene starts from a probe's cost, and a
+/// reset or `set` keeps what was measured. It took one attempt over the whole span there,
+/// which stalled the run at its first tick and after every reset or set (found from
+/// outside).
+#[test]
+fn a_budgeted_tick_advances_from_the_first_tick_where_one_step_of_the_span_cannot() {
+    let server = Server::with_scene(
+        "budgetstiff",
+        &scene("particle-on-line.toml"),
+        &[
+            "--set",
+            "runtime.step_budget=0.5",
+            "--set",
+            "integrator.method=\"rk4\"",
+        ],
+    );
+    let mut c = server.client();
+    for what in ["start", "reset", "set"] {
+        match what {
+            "reset" => drop(c.reset().expect("reset")),
+            "set" => drop(c.set("effects.penalty.k=1e9").expect("set")),
+            _ => {}
+        }
+        let s0 = c.wait_stats(WAIT).unwrap();
+        let s = c
+            .wait_stats_where(WAIT, |s| s.tick >= s0.tick + 10)
+            .unwrap();
+        assert!(
+            s.stalls == s0.stalls && s.stalled == 0 && s.steps > s0.steps,
+            "{what}: {s0:?} then {s:?}"
+        );
+    }
+}

@@ -9,7 +9,10 @@
 //! a tick's measured cost and falls slowly (an exponential average, weight
 //! [`COST_DECAY`] on the old value), so one cheap tick does not invite an overrun. A tick
 //! may take floor(budget / cost) attempts (at least 1, at most [`MAX_ATTEMPTS`]); the first
-//! tick of a scene, with nothing measured yet, takes 1. A machine on which one step already
+//! tick of a new scene (a load, or a `set` of the integrator or the span) starts from the
+//! cost of a probe, a few attempts on a copy built from the scene ([`probe_cost`]); a reset
+//! or a `set` that keeps the particles, the integrator and the span keeps the estimate and
+//! the controller. A machine on which one step already
 //! exceeds the period takes one step a tick, and the overrun is the machine's (the stats
 //! show `substep_limit` 1 and the overruns). Without a budget the tick is today's: the
 //! scene's substeps of `dt`.
@@ -59,6 +62,17 @@ pub struct Budget {
     window_max: f64,
     previous_max: f64,
     window_start: Option<Instant>,
+    /// What the controller and the cost were set up for ([`Budget::sync`]).
+    kept: Option<Kept>,
+}
+
+/// What a budget's controller and measured cost depend on.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Kept {
+    particles: usize,
+    integrator: keel_sim::IntegratorKind,
+    estimate: keel_sim::Estimate,
+    span: u64,
 }
 
 impl Budget {
@@ -74,6 +88,7 @@ impl Budget {
             window_max: 0.0,
             previous_max: 0.0,
             window_start: None,
+            kept: None,
         }
     }
 
@@ -92,17 +107,40 @@ impl Budget {
         self.window_max.max(self.previous_max)
     }
 
-    /// Reads the scene's budget after a load or `set` (a new `generation`): a new controller
-    /// for its integrator and span, and nothing measured (the scene's cost is another).
+    /// Reads the scene's budget after a load, reset or `set` (a new `generation`). The
+    /// controller and the measured cost are kept when what they depend on is the same (the
+    /// particle count, the integrator, its estimate and the tick's span, a budget on), so a
+    /// reset or a `set` of another value (a no-op one too) costs no tick: with nothing
+    /// measured a tick takes one attempt, one step over the whole span, which on a stiff
+    /// scene under rk4 stalled the run after every reset or `set`, and elsewhere made that
+    /// tick's error 1e3 times the target (found from outside). Otherwise (another scene,
+    /// integrator or span; after [`Budget::restart`]) a new controller, nothing measured.
     fn sync(&mut self, sim: &Simulation, generation: u64) {
         if generation == self.generation {
             return;
         }
+        let fresh = self.generation == 0;
         self.generation = generation;
         self.share = sim.scene().spec.runtime.step_budget;
-        self.cost = 0.0;
-        self.controller =
-            (self.share > 0.0).then(|| sim.controller(sim.dt() * f64::from(sim.substeps())));
+        let span = sim.dt() * f64::from(sim.substeps());
+        let kind = Kept {
+            particles: sim.state().len(),
+            integrator: sim.integrator(),
+            estimate: sim.estimate(),
+            span: span.to_bits(),
+        };
+        let same =
+            !fresh && self.share > 0.0 && self.controller.is_some() && self.kept == Some(kind);
+        self.kept = Some(kind);
+        if same {
+            return;
+        }
+        self.controller = (self.share > 0.0).then(|| sim.controller(span));
+        self.cost = if self.share > 0.0 {
+            probe_cost(sim)
+        } else {
+            0.0
+        };
     }
 
     /// Forgets the controller's history and the measured cost, as a new scene does: a
@@ -144,9 +182,11 @@ impl Budget {
                 let spent = t0.elapsed().as_secs_f64();
                 // Every attempt costs: the accepted ones, those rejected for accuracy and
                 // those the guards would have refused (not on the wire, see Accuracy).
-                let attempts = (sim.steps() - steps_before) as u32
+                // A tick that stalled took its attempt and the guards' retries: it counts.
+                let attempts = ((sim.steps() - steps_before) as u32
                     + report.error_rejections
-                    + report.refusal_rejections;
+                    + report.refusal_rejections)
+                    .max(u32::from(report.rejected));
                 if attempts > 0 {
                     self.cost = next_cost(self.cost, spent / f64::from(attempts));
                 }
@@ -194,6 +234,28 @@ impl Default for Budget {
     fn default() -> Self {
         Self::new()
     }
+}
+
+/// Attempts of the probe that measures a new scene's cost ([`probe_cost`]).
+const PROBE_ATTEMPTS: u32 = 8;
+
+/// Wall seconds one attempt of the scene costs, measured on a copy built from its scene:
+/// a tick within PROBE_ATTEMPTS attempts, from the copy's start. With nothing measured, the
+/// first tick of a scene took one attempt, one step over the whole span: on a stiff scene
+/// under rk4 that stalled the run at its first tick, where adaptive steps run fine (found
+/// from outside). The copy allocates and takes its time once per new scene, integrator or
+/// span (not in the steady-state tick). 0 (one attempt, as before) when it cannot be built.
+fn probe_cost(sim: &Simulation) -> f64 {
+    let Ok(mut copy) = sim.scene().build() else {
+        return 0.0;
+    };
+    copy.set_timing(false);
+    let mut controller = copy.controller(sim.dt() * f64::from(sim.substeps()));
+    let t0 = Instant::now();
+    let r = copy.tick_budgeted(&mut controller, PROBE_ATTEMPTS);
+    let spent = t0.elapsed().as_secs_f64();
+    let attempts = copy.steps() + u64::from(r.error_rejections + r.refusal_rejections);
+    spent / attempts.max(1) as f64
 }
 
 /// The attempts that fit `budget` seconds at `cost` seconds each: at least 1 (also before
