@@ -195,7 +195,7 @@ impl Integrator {
                 break;
             }
             let solved = stats.converged || stats.at_rounding_floor;
-            report.solve_stopped_short |= !solved && !stats.negative_curvature;
+            report.solve_stopped_short |= !(solved || stats.negative_curvature);
             let failed = !(lambda2 > 0.0 && lambda2.is_finite() && solved);
             if failed && exact {
                 // The exact Hessian is indefinite here (or the solve failed on it): project.
@@ -492,7 +492,7 @@ impl Integrator {
         report.non_finite_solve |= stats.non_finite();
         report.newton_iterations += 1;
         report.solve_stopped_short |=
-            !(stats.converged || stats.at_rounding_floor) && !stats.negative_curvature;
+            !(stats.converged || stats.at_rounding_floor || stats.negative_curvature);
         let lambda2 = dot(&self.b, &self.correction);
         let mut found = None;
         if lambda2 > 0.0 && lambda2.is_finite() && (stats.converged || stats.at_rounding_floor) {
