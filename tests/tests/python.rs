@@ -441,6 +441,22 @@ for bad, err in [((float("nan"), 0, 0), ValueError), ("123", TypeError)]:
             assert "3-vector" in str(e), e
 assert held.active
 held.release()
+# a drag as a context manager is released at the block's end, an exception's too
+try:
+    with c.drag_force(2, (1, 0, 0)) as scoped:
+        assert scoped.active
+        raise KeyError("inside")
+except KeyError:
+    pass
+assert not scoped.active
+# a timeout that is not a number of seconds >= 0 is an error, not a wait for good
+for bad in [float("nan"), -1.0, "1", None]:
+    for call in (lambda: c.sleep(bad), lambda: c.wait_state(bad), lambda: c.ping(bad)):
+        try:
+            call()
+            raise AssertionError("timeout accepted: " + repr(bad))
+        except ValueError as e:
+            assert "seconds" in str(e), e
 # a count the wire's u64 cannot hold is an error, not a wrapped count
 for n in [2**64 + 3, -1]:
     try:
@@ -478,6 +494,13 @@ for _ in range(100):  # the states already published, then the goodbye
         break
 assert gone, "no ServerGone after shutdown"
 c.close()
+# a closed client's calls are KeelErrors, not AttributeErrors from inside
+for call in (lambda: c.sleep(0.1), lambda: c.node_id, lambda: c.wait_state(0.1)):
+    try:
+        call()
+        raise AssertionError("a closed client answered")
+    except keel.KeelError as e:
+        assert "closed" in str(e), e
 print("ok")
 "#,
         ns = server.ns,

@@ -345,7 +345,16 @@ class Scene:
 
 
 class Drag:
-    """A drag this client holds: the last command sent, resent by the client's waits."""
+    """A drag this client holds: the last command sent, resent by the client's waits until
+    `release()` (a Drag dropped unreleased is still held: the client keeps it). As a context
+    manager, `with c.drag_force(...) as d:` releases it at the block's end, an exception's
+    too."""
+
+    def __enter__(self) -> "Drag":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.release()
 
     def __init__(self, client: "Client", cmd: DragCommand):
         self._client = client
@@ -394,6 +403,14 @@ def _integer(what: str, x: Any, least: int) -> int:
     return int(x)
 
 
+def _seconds(what: str, x: Any) -> float:
+    """A duration in seconds: a number >= 0, not NaN (a NaN timeout never ran out, and a
+    string one failed inside with a TypeError; found from outside)."""
+    if isinstance(x, bool) or not isinstance(x, numbers.Real) or not float(x) >= 0.0:
+        raise ValueError(f"{what} must be a number of seconds >= 0, got {x!r}")
+    return float(x)
+
+
 def _vec3(v: Sequence[float]) -> list:
     """Three finite numbers (a string is not a vector: "123" was taken as (1, 2, 3); a NaN
     update ended the drag at the server while it stayed active here; found from outside)."""
@@ -413,6 +430,7 @@ class Client:
     def __init__(self, namespace: str = "keel", timeout: float = 5.0):
         iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
         self.namespace = wire.check_namespace(namespace)
+        timeout = _seconds("timeout", timeout)
         self._cfg = config(namespace)
         self._node = (
             iox2.NodeBuilder.new()
@@ -507,6 +525,7 @@ class Client:
     @property
     def node_id(self) -> int:
         """This client's iceoryx2 node id: what its drags carry as `client_node`."""
+        self._check_open()
         return int(_value(self._node.id).value)
 
     def close(self) -> None:
@@ -644,7 +663,8 @@ class Client:
                 raise KeyboardInterrupt("SIGINT or SIGTERM") from None
 
     def _wait(self, poll: Callable[[], Any], timeout: float, what: str) -> Any:
-        deadline = time.monotonic() + timeout
+        self._check_open()
+        deadline = time.monotonic() + _seconds("timeout", timeout)
         while True:
             v = poll()
             if v is not None:
@@ -659,7 +679,8 @@ class Client:
 
     def sleep(self, seconds: float) -> None:
         """Waits, keeping the held drags alive and watching the server."""
-        deadline = time.monotonic() + seconds
+        self._check_open()
+        deadline = time.monotonic() + _seconds("seconds", seconds)
         while True:
             self._keepalive()
             left = deadline - time.monotonic()
@@ -680,6 +701,7 @@ class Client:
         timeout: float = 5.0,
     ) -> Status:
         """Sends one control request and waits for its answer; Refused when not ok."""
+        timeout = _seconds("timeout", timeout)
         req = ControlRequest()
         req.op = op
         # The wire's count is a u64: ctypes would wrap a larger or negative one silently
