@@ -29,6 +29,7 @@ import glob
 import math
 import numbers
 import os
+import signal
 import time
 from typing import Any, Callable, Optional, Sequence
 
@@ -403,6 +404,26 @@ def _integer(what: str, x: Any, least: int) -> int:
     return int(x)
 
 
+def _terminate(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt("SIGTERM")
+
+
+def _python_signals() -> None:
+    """Gives SIGINT and SIGTERM back to Python after iceoryx2 took them (it installs its own
+    handlers when a node is created and when it creates shared memory), so that a script's
+    Ctrl-C or SIGTERM ends it anywhere, not only inside this package's waits: a script in its
+    own `time.sleep` loop with a client open ignored both (found from outside). SIGINT gets
+    Python's own handler again (KeyboardInterrupt); SIGTERM, left at its default by the
+    script, raises KeyboardInterrupt too, so a `with keel.Client(...)` block releases its
+    drags. A handler the script set itself is kept. Only the main thread can set them."""
+    try:
+        signal.signal(signal.SIGINT, signal.getsignal(signal.SIGINT) or signal.default_int_handler)
+        term = signal.getsignal(signal.SIGTERM)
+        signal.signal(signal.SIGTERM, _terminate if term in (signal.SIG_DFL, None) else term)
+    except (ValueError, TypeError, OSError):
+        pass  # not the main thread, or a handler Python cannot re-install
+
+
 def _seconds(what: str, x: Any) -> float:
     """A duration in seconds: a number >= 0, not NaN (a NaN timeout never ran out, and a
     string one failed inside with a TypeError; found from outside)."""
@@ -438,6 +459,7 @@ class Client:
             .config(self._cfg)
             .create(iox2.ServiceType.Ipc)
         )
+        _python_signals()
         self._closed = False
         self._drags: list = []
         self._state_sub = self._scene_sub = self._stats_sub = self._drag_pub = None
@@ -453,6 +475,7 @@ class Client:
         while True:
             try:
                 self._svc = _open_all(self._node, namespace)
+                _python_signals()
                 break
             except Exception as e:  # a service does not exist (yet)
                 if "ExceedsMaxNumberOfNodes" in f"{e!r} {e}":
@@ -977,6 +1000,7 @@ class Client:
         if self._drag_pub is None:
             try:
                 self._drag_pub = self._svc["drag"].publisher_builder().create()
+                _python_signals()
             except Exception as e:
                 if _exceeds(e):
                     raise _full(
