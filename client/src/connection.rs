@@ -161,6 +161,9 @@ pub struct Client {
     /// see [`Connection::check_alive`]).
     missed_alive: bool,
     next_handle: u32,
+    /// Drags of handles up to this one were started before the server last went away
+    /// ([`Client::gone`]): refused.
+    stale_handles: u32,
     seq: u64,
     /// Drags refreshed during this client's own waits for an answer ([`Client::keep_refreshed`]),
     /// and when they were last.
@@ -398,6 +401,7 @@ impl Client {
             last_alive_check: Instant::now(),
             missed_alive: false,
             next_handle: 0,
+            stale_handles: 0,
             kept: Vec::new(),
             kept_refreshed: Instant::now(),
             seq: 0,
@@ -417,18 +421,19 @@ impl Client {
             .saturating_sub(start.elapsed())
             .max(Duration::from_millis(500));
         let deadline = Instant::now() + wait;
-        let mut taken = false;
-        loop {
+        // The last try says: a port that took a ping and went (a server that shut down,
+        // none after it) is no server.
+        let taken = loop {
             let left = deadline.saturating_duration_since(Instant::now());
-            match c.request(ControlRequest::new(op::PING), left.min(PING_RETRY)) {
+            let taken = match c.request(ControlRequest::new(op::PING), left.min(PING_RETRY)) {
                 Ok(_) => return Ok(c),
-                Err(Error::Timeout(m)) => taken |= m != NOBODY_TOOK,
+                Err(Error::Timeout(m)) => m != NOBODY_TOOK,
                 Err(e) => return Err(e),
-            }
+            };
             if Instant::now() >= deadline {
-                break;
+                break taken;
             }
-        }
+        };
         if !taken {
             return Err(Error::NoServer {
                 namespace: c.ns.to_string(),
@@ -633,8 +638,14 @@ impl Client {
     /// ([`Client::keep_refreshed`]) end with the server, so a later wait sends none of them
     /// to a server started since (the Python client's waits resent an old drag to a new
     /// server; found from outside).
+    ///
+    /// The caller's own drags of that server end too: [`Client::refresh`] and
+    /// [`Client::update_drag`] refuse them (an update of an unknown drag starts it, so one
+    /// sent to a server started since in the namespace would start the old force there;
+    /// found in review, as in the Python client).
     fn gone(&mut self) -> Error {
         self.kept.clear();
+        self.stale_handles = self.next_handle;
         Error::ServerGone {
             namespace: self.ns.to_string(),
         }
@@ -1003,6 +1014,7 @@ impl Client {
 
     /// Moves a drag on: the new force or target.
     pub fn update_drag(&mut self, drag: &mut Drag, vector: [f64; 3]) -> Result<(), Error> {
+        self.check_not_stale(drag)?;
         drag.cmd.action = action::UPDATE;
         drag.cmd.vector = vector;
         if let Some(k) = self
@@ -1017,8 +1029,19 @@ impl Client {
 
     /// Resends the drag unchanged, so its lease does not run out.
     pub fn refresh(&mut self, drag: &mut Drag) -> Result<(), Error> {
+        self.check_not_stale(drag)?;
         drag.cmd.action = action::UPDATE;
         self.send_drag_command(drag.cmd)
+    }
+
+    /// ServerGone for a drag started before this client last saw its server go.
+    fn check_not_stale(&self, drag: &Drag) -> Result<(), Error> {
+        if drag.cmd.handle <= self.stale_handles {
+            return Err(Error::ServerGone {
+                namespace: self.ns.to_string(),
+            });
+        }
+        Ok(())
     }
 
     /// The unique id of this client's drag publisher (created with its first drag command):

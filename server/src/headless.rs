@@ -210,7 +210,7 @@ fn simulate_adaptive(
                  tolerances (rtol {:e}, atol {:e}) cannot be met there; loosen them or start \
                  from a smaller --dt",
                 report.error_estimate,
-                sim.time() - t0,
+                sim.dt(),
                 keel_sim::adapt::MIN_DT_RATIO,
                 tol.rtol,
                 tol.atol

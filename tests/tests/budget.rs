@@ -213,4 +213,40 @@ fn a_budgeted_tick_advances_from_the_first_tick_where_one_step_of_the_span_canno
             "{what}: {s0:?} then {s:?}"
         );
     }
+    drop(c);
+    drop(server);
+
+    // A no-op `set` on the oscillator keeps the measured cost and the controller: the ticks
+    // after it meet the target as those before (the first after it was one step over the
+    // span, at 1960 times the target; found from outside).
+    let server = Server::with_scene(
+        "budgetset",
+        &scene("oscillator.toml"),
+        &[
+            "--set",
+            "runtime.step_budget=0.5",
+            "--set",
+            "integrator.rtol=1e-6",
+            "--set",
+            "integrator.atol=1e-6",
+        ],
+    );
+    let mut c = server.client();
+    let before = c
+        .wait_stats_where(WAIT, |s| s.tick > 30 && s.substeps > 1)
+        .unwrap();
+    let generation = c.set("effects.anchors.0.k=100.0").expect("set").generation;
+    let mut last = 0;
+    for _ in 0..5 {
+        let s = c
+            .wait_stats_where(WAIT, |s| {
+                s.generation == generation && s.tick > last && s.substeps > 0
+            })
+            .unwrap();
+        last = s.tick;
+        assert!(
+            s.error_estimate <= 1.0 && s.budget_limited == 0,
+            "a tick after the set: {s:?} (before it: {before:?})"
+        );
+    }
 }

@@ -410,9 +410,16 @@ fn clients_notice_when_the_server_goes_away() {
         let mut server = Server::with_scene("gone", &scene("spring-chain.toml"), &[]);
         let mut c = server.client();
         c.wait_stats(WAIT).unwrap();
+        let mut d = c.drag_force(1, [1.0, 0.0, 0.0]).unwrap();
         server.signal(sig);
         server.wait_exit();
         let r = c.wait_stats_where(WAIT, |_| false);
+        assert!(matches!(r, Err(Error::ServerGone { .. })), "{sig}: {r:?}");
+        // The drag ended with its server: no refresh or update of it reaches a server
+        // started since (an update of an unknown drag starts it).
+        let r = c.refresh(&mut d);
+        assert!(matches!(r, Err(Error::ServerGone { .. })), "{sig}: {r:?}");
+        let r = c.update_drag(&mut d, [2.0, 0.0, 0.0]);
         assert!(matches!(r, Err(Error::ServerGone { .. })), "{sig}: {r:?}");
         let r = c.ping();
         assert!(

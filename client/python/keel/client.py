@@ -521,7 +521,7 @@ class Client:
                     self.ping(timeout=max(0.0, min(1.0, deadline - time.monotonic())))
                     break
                 except Timeout as e:
-                    taken |= str(e) != _NOBODY_TOOK
+                    taken = str(e) != _NOBODY_TOOK  # the last try says
                 if time.monotonic() >= deadline:
                     if taken:
                         # A server's port took the ping: it lives, but its loop is busy.

@@ -86,8 +86,10 @@ def _map(address: int, size: int) -> Optional[tuple]:
 
 def key_of(sample: Any, generation: int, particle_count: int) -> Hashable:
     """What the segment of a state sample is kept for: its publisher, generation and count."""
+    # str, not repr: the id's repr is the Python object's address, which a later sample (and
+    # another publisher) may or may not share (found in review); str prints the id itself.
     try:
-        publisher = repr(sample.header.publisher_id)
+        publisher = str(sample.header.publisher_id)
     except Exception:
         publisher = None
     return publisher, generation, particle_count

@@ -169,7 +169,7 @@ pub fn parse_duration(s: &str) -> Result<Duration, String> {
     let secs = v * scale;
     if !(0.0..1e9).contains(&secs) {
         return Err(format!(
-            "`{s}` is not a duration from 0 to 1e9 s (about 31 years)"
+            "`{s}` is not a duration from 0 to below 1e9 s (about 31 years)"
         ));
     }
     Ok(Duration::from_secs_f64(secs))

@@ -79,7 +79,11 @@ pub fn parse(text: &str) -> Result<Vec<Line>, String> {
             let said: Vec<&str> = msg
                 .lines()
                 .map(str::trim)
-                .take_while(|l| !l.starts_with("Usage:") && !l.starts_with("tip:"))
+                .take_while(|l| {
+                    !l.starts_with("Usage:")
+                        && !l.starts_with("tip:")
+                        && !l.starts_with("For more information")
+                })
                 .filter(|l| !l.is_empty())
                 .collect();
             let said = said.join(" ");
@@ -309,14 +313,17 @@ mod tests {
                 "0s drag --particle 0 --to 0,0,0 --stiffness -1",
                 "line 1: --stiffness",
             ),
-            ("1e9 status", "from 0 to 1e9 s"),
+            ("1e9 status", "from 0 to below 1e9 s"),
             ("+ status", "a duration is missing"),
+            ("0s step abc", "line 1: invalid value 'abc'"),
         ] {
             let e = parse(line).unwrap_err();
             assert!(e.contains(says), "{line}: {e}");
         }
         // A byte-order mark is not part of the first line's time.
         assert_eq!(parse("\u{feff}0s pause\n").unwrap().len(), 1);
+        let bad_value = parse("0s step abc").unwrap_err();
+        assert!(!bad_value.contains("For more information"), "{bad_value}");
     }
 
     /// A file that is not UTF-8 names the line of its first bad byte.

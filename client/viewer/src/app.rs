@@ -53,7 +53,7 @@ pub struct ViewerApp {
     step_count: u64,
     scene_files: Vec<PathBuf>,
     picked_scene: usize,
-    /// The scene's penalty line, by the link's session and the scene's generation: a
+    /// The scene's penalty line, by the link's epoch (its connects) and the scene's generation: a
     /// restarted server starts again at generation 1, and the old server's line and fit
     /// stayed on its scene (found from outside).
     penalty: Option<((u64, u64), Option<Penalty>)>,
@@ -113,7 +113,7 @@ fn fmt_sci(x: f64) -> String {
 impl eframe::App for ViewerApp {
     fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
         // Copies: the link thread keeps writing while this frame draws.
-        let (conn, state, scene, stats, message, sessions) = {
+        let (conn, state, scene, stats, message, sessions, epoch) = {
             let s = lock(&self.link.shared);
             (
                 s.conn.clone(),
@@ -122,6 +122,7 @@ impl eframe::App for ViewerApp {
                 s.stats,
                 s.message.clone(),
                 s.sessions,
+                s.epoch,
             )
         };
         let connected = conn == Conn::Connected;
@@ -134,7 +135,7 @@ impl eframe::App for ViewerApp {
             self.gesture = None;
             self.drag_vector = None;
         }
-        self.track_generation(sessions, state.as_ref(), scene.as_ref());
+        self.track_generation(epoch, state.as_ref(), scene.as_ref());
 
         // A fixed width: sized to its content, the panel grew and shrank as the stats' digits
         // changed, and the canvas, and every particle on it, moved with it.

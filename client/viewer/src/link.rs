@@ -65,6 +65,9 @@ pub struct Shared {
     pub message: String,
     /// Times a connection was made (1 = the first; more = reconnected).
     pub sessions: u64,
+    /// Rises at every connect, also one that then found the server full (never falls, as
+    /// `sessions` does then): what the view keys its fit and penalty line on.
+    pub epoch: u64,
     /// States received in this process.
     pub states_received: u64,
 }
@@ -92,6 +95,7 @@ impl Link {
             stats: None,
             message: String::new(),
             sessions: 0,
+            epoch: 0,
             states_received: 0,
         }));
         let (tx, rx) = std::sync::mpsc::channel();
@@ -151,6 +155,7 @@ fn run(ns: &str, shared: &Mutex<Shared>, rx: &Receiver<Cmd>, quit: &AtomicBool, 
                     let mut s = lock(shared);
                     s.conn = Conn::Connected;
                     s.sessions += 1;
+                    s.epoch += 1;
                     // A new server may have another scene: forget the old one, and the old
                     // server's state and stats, so that nothing (the view, its probe, a
                     // press) takes the last server's particles for this one's before its
@@ -196,6 +201,7 @@ fn run(ns: &str, shared: &Mutex<Shared>, rx: &Receiver<Cmd>, quit: &AtomicBool, 
                 sleep_unless(quit, Duration::from_millis(250));
             }
             Err(e) => {
+                full = Full::default();
                 {
                     let mut s = lock(shared);
                     let detail = e.to_string();

@@ -456,7 +456,7 @@ fn control(ns: &Namespace, session: &Session) -> Result<(), String> {
                     // No answer, as from a namespace whose server is gone: the client times
                     // out ("its services exist but nobody answers"). A client that stopped
                     // waiting wants none.
-                    if !unanswered_logged && active.is_connected() {
+                    if !unanswered_logged && active.is_connected() && !stopping() {
                         eprintln!("keel-bridge: a control request went unanswered: {error}");
                         unanswered_logged = true;
                     }

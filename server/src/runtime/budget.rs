@@ -20,7 +20,8 @@
 //! The accuracy shown per tick (header and stats): the tick's error estimate (a budgeted
 //! tick's: the largest of its substeps'), its substeps and the budget-limited flag; the
 //! stats add the largest estimate of the last 0.5 to 1 s (two half-second windows, as the
-//! real-time factor's) and the count of budget-limited ticks. Nothing here allocates.
+//! real-time factor's) and the count of budget-limited ticks. Nothing here allocates in the
+//! steady-state tick (the probe of a new scene builds a copy of it, once).
 
 use std::time::{Duration, Instant};
 
@@ -115,7 +116,7 @@ impl Budget {
     /// scene under rk4 stalled the run after every reset or `set`, and elsewhere made that
     /// tick's error 1e3 times the target (found from outside). Otherwise (another scene,
     /// integrator or span; after [`Budget::restart`]) a new controller, nothing measured.
-    fn sync(&mut self, sim: &Simulation, generation: u64) {
+    fn sync(&mut self, sim: &Simulation, generation: u64, forced: bool) {
         if generation == self.generation {
             return;
         }
@@ -136,16 +137,18 @@ impl Budget {
             return;
         }
         self.controller = (self.share > 0.0).then(|| sim.controller(span));
-        self.cost = if self.share > 0.0 {
+        // A replay gives each tick its recorded count: nothing to measure.
+        self.cost = if self.share > 0.0 && !forced {
             probe_cost(sim)
         } else {
             0.0
         };
     }
 
-    /// Forgets the controller's history and the measured cost, as a new scene does: a
-    /// recording starts here (`record start`), so that its replay, which begins with a new
-    /// controller, takes the same substeps.
+    /// Forgets the controller's history and the measured cost, as a new scene does: at a
+    /// load (even of a scene of the same size and integrator), and where a recording starts
+    /// (`record start`), so that its replay, which begins with a new controller, takes the
+    /// same substeps.
     pub fn restart(&mut self) {
         self.generation = 0;
     }
@@ -168,8 +171,9 @@ impl Budget {
         now: Instant,
         forced: Option<u32>,
     ) -> StepReport {
-        self.sync(sim, generation);
+        self.sync(sim, generation, forced.is_some());
         let steps_before = sim.steps();
+        let was_stalled = sim.stall().is_some();
         let (report, limit) = match self.controller.as_mut() {
             None => (sim.tick(), 0),
             Some(controller) => {
@@ -182,11 +186,14 @@ impl Budget {
                 let spent = t0.elapsed().as_secs_f64();
                 // Every attempt costs: the accepted ones, those rejected for accuracy and
                 // those the guards would have refused (not on the wire, see Accuracy).
-                // A tick that stalled took its attempt and the guards' retries: it counts.
+                // The tick that stalled took its attempt and the guards' retries: it counts.
+                // A tick of a stall already under way tries nothing (and took no time): it
+                // would wear the estimate down to nothing, and the tick after the stall
+                // would be allowed 10000 attempts (found in review).
                 let attempts = ((sim.steps() - steps_before) as u32
                     + report.error_rejections
                     + report.refusal_rejections)
-                    .max(u32::from(report.rejected));
+                    .max(u32::from(report.rejected && !was_stalled));
                 if attempts > 0 {
                     self.cost = next_cost(self.cost, spent / f64::from(attempts));
                 }
@@ -237,14 +244,16 @@ impl Default for Budget {
 }
 
 /// Attempts of the probe that measures a new scene's cost ([`probe_cost`]).
-const PROBE_ATTEMPTS: u32 = 8;
+const PROBE_ATTEMPTS: u32 = 4;
 
 /// Wall seconds one attempt of the scene costs, measured on a copy built from its scene:
 /// a tick within PROBE_ATTEMPTS attempts, from the copy's start. With nothing measured, the
 /// first tick of a scene took one attempt, one step over the whole span: on a stiff scene
 /// under rk4 that stalled the run at its first tick, where adaptive steps run fine (found
 /// from outside). The copy allocates and takes its time once per new scene, integrator or
-/// span (not in the steady-state tick). 0 (one attempt, as before) when it cannot be built.
+/// span, on the tick thread (not in the steady-state tick): about a build of the scene and
+/// four of its attempts, once (moving it to the loader thread is left). 0 (one attempt, as
+/// before) when it cannot be built.
 fn probe_cost(sim: &Simulation) -> f64 {
     let Ok(mut copy) = sim.scene().build() else {
         return 0.0;

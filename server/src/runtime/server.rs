@@ -316,6 +316,10 @@ impl Runtime {
             }
             (Some((sim, topo)), set) => {
                 let keep_motion = set.is_some();
+                if set.is_none() {
+                    // Another scene: its cost and its controller are its own.
+                    self.budget.restart();
+                }
                 self.load(built.scene, sim, topo, keep_motion)?;
                 Ok(match set {
                     Some((path, value)) => format!("set {path}={value}"),
