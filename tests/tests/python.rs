@@ -820,12 +820,25 @@ try:
     raise AssertionError("a drag of a gone server refreshed")
 except keel.KeelError as e:
     assert "released" in str(e), e
+# The old server said goodbye; it is gone once its process has exited (reaped).
+import os, time
+for _ in range(400):
+    try:
+        os.kill({old_pid}, 0)
+        time.sleep(0.05)
+    except ProcessLookupError:
+        break
+log = open("{log}", "w+")
 new = subprocess.Popen(
     ["{server}", "run", "--namespace", "{ns}", "--scene", "{scene}"],
-    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    stdout=subprocess.DEVNULL, stderr=log,
 )
 try:
-    watcher = keel.Client("{ns}", 20.0)
+    try:
+        watcher = keel.Client("{ns}", 20.0)
+    except keel.KeelError as e:
+        log.seek(0)
+        raise AssertionError(f"{{e}}; the new server ({{new.poll()}}) said: {{log.read()}}")
     # The old client's waits go on (they may say the server is gone again, or not).
     for _ in range(10):
         try:
@@ -849,7 +862,14 @@ print("ok")
         ns = server.ns,
         server = server_bin().display(),
         scene = scene_file(&namespace("pyrestart-scene2"), &free_particles(2)).display(),
+        old_pid = server.pid(),
+        log = std::env::temp_dir()
+            .join(format!("keel-test-{}-new.stderr", server.ns))
+            .display(),
     );
+    // Reaped as soon as it exits: a zombie's pid still counts as a running server, and the
+    // script's new server would refuse to start beside it.
+    let reaper = std::thread::spawn(move || server.wait_exit());
     run_python(&py, &code);
-    assert!(server.wait_exit().success());
+    assert!(reaper.join().unwrap().success());
 }

@@ -665,9 +665,13 @@ class Client:
         """Blocks on a listener up to `seconds` (at most 0.1 s, for the drags); True when the
         server said goodbye. Raises KeyboardInterrupt on SIGINT or SIGTERM."""
         try:
-            evs = listener.timed_wait(
-                iox2.Duration.from_secs_f64(max(0.0, min(seconds, _SLICE)))
-            )
+            if seconds > 0.0:
+                evs = listener.timed_wait(iox2.Duration.from_secs_f64(min(seconds, _SLICE)))
+            else:
+                # iceoryx2's timed_wait of 0 s blocks until an event comes (a socket's
+                # receive timeout of 0 is none): a request sent while no server's port was
+                # there waited for good on a namespace whose server had gone.
+                evs = listener.try_wait()
         except iox2.ListenerWaitError:
             evs = []  # a signal cut the wait short: see below whether it was a termination
         self._check_signals()
