@@ -636,7 +636,10 @@ fn ctrl_c_ends_a_python_clients_wait_and_releases_its_drag() {
     );
     let mut c = server.client();
     let code = format!(
-        "import keel\nwith keel.Client('{ns}', 20.0) as c:\n    d = c.drag_force(1, (0.0, 1.0, 0.0))\n    \
+        // SIGINT as a terminal leaves it: the harness may start this with SIGINT ignored
+        // (a background job's), which the package keeps, as Python does (CI ran so).
+        "import signal\nsignal.signal(signal.SIGINT, signal.default_int_handler)\n\
+         import keel\nwith keel.Client('{ns}', 20.0) as c:\n    d = c.drag_force(1, (0.0, 1.0, 0.0))\n    \
          print('holding', flush=True)\n    try:\n        c.sleep(60.0)\n    except KeyboardInterrupt:\n        \
          print('interrupted', flush=True)\n        raise\n",
         ns = server.ns
