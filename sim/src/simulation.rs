@@ -29,9 +29,10 @@ pub const MAX_DRAGS: usize = 64;
 /// solved every linear system it met ([`StepReport::solve_stopped_short`] false) and still
 /// failed: the direct solver's Newton would take about the same iterations, at a factor each,
 /// and a large system's factors take seconds. A 62 500-particle cloth's first drag (0.5 N on
-/// a 1.6e-5 kg particle, a linearised step that blew up) spent 30 s there, 30 factors of an
-/// unconverged Newton, while the server answered no client (found from outside; 14.7 s
-/// without the rung, 2.8 -> 0.6 s at 100 x 100). On small systems the rung stays: a factor
+/// a 1.6e-5 kg particle, a linearised step that blew up) spent most of a tick of tens of
+/// seconds there, 30 factors of an unconverged Newton, while the server answered no client
+/// (found from outside; the test below counts the rungs at 100 x 100). On small systems the
+/// rung stays: a factor
 /// costs milliseconds, and the exact solves catch what PCG's relative residual misses on
 /// an ill-conditioned system (k = 1e6..1e12 N/m at h = 1 s in sim/tests/stability.rs, where
 /// the substeps' PCG reported converged at 1e5 times the tolerance).
