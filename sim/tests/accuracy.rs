@@ -670,3 +670,64 @@ fn estimate_over_true_grows_as_h_shrinks_for_rk4_and_the_rosenbrock_methods() {
         );
     }
 }
+
+/// The embedded estimate bounds the local error only as h -> 0 on a smooth solution, not at
+/// a given h and state: on the spring chain released from rest (scenes/spring-chain.toml)
+/// the first step's sideways sag stretches the pinned spring by about y^2 / 2L, y = g t^2 / 2,
+/// so its force grows like t^4 and the low-order terms the companion's error is made of
+/// vanish there. rk4's embedded estimate then falls three orders of magnitude below the
+/// true local error, while step doubling still estimates the kept solution's own error.
+/// The truth: the same method's 64 steps of h / 64 (its error is 64^4 times smaller).
+#[test]
+fn rk4s_embedded_estimate_can_fall_far_below_the_local_error_and_doubling_does_not() {
+    let h = 1.0 / 60.0;
+    let tol = ["integrator.rtol=0.0", "integrator.atol=1.0"];
+    let step = |kind: IntegratorKind, n: u32, extra: &[&str]| {
+        let m = format!("integrator.method={}", kind.name());
+        let dt = format!("integrator.dt={:?}", h / f64::from(n));
+        let mut sets = vec![m.as_str(), dt.as_str(), "solver.tolerance=1e-13"];
+        sets.extend_from_slice(&tol);
+        sets.extend_from_slice(extra);
+        let mut sim = common::sim("spring-chain", &sets);
+        let mut last = None;
+        for _ in 0..n {
+            let r = sim.step();
+            assert!(!r.rejected && r.converged, "{kind:?}: {r:?}");
+            last = Some(r.error_estimate);
+        }
+        (sim.state().clone(), last.unwrap())
+    };
+    for kind in EMBEDDED_LOWER {
+        let (reference, _) = step(kind, 64, &[]);
+        // RMS over the free coordinates (particle 0 is pinned), as the estimate's norm with
+        // atol = 1 m and m/s, rtol = 0.
+        let truth = |s: &State| {
+            let mut sum = 0.0;
+            for i in 1..s.x.len() {
+                sum += (s.x[i] - reference.x[i]).norm_squared();
+                sum += (s.v[i] - reference.v[i]).norm_squared();
+            }
+            (sum / (6.0 * (s.x.len() - 1) as f64)).sqrt()
+        };
+        let (one, embedded) = step(kind, 1, &[]);
+        let (halves, doubled) = step(kind, 1, &["integrator.estimate=doubling"]);
+        let (e1, e2) = (truth(&one), truth(&halves));
+        eprintln!(
+            "{kind:?}: embedded {embedded:.3e} against {e1:.3e} ({:.2e}x); doubling {doubled:.3e} \
+             against {e2:.3e} ({:.3}x)",
+            embedded / e1,
+            doubled / e2
+        );
+        assert!(
+            (0.8..=1.25).contains(&(doubled / e2)),
+            "{kind:?}: doubling estimated {doubled:e}, the kept solution's error is {e2:e}"
+        );
+        if kind == IntegratorKind::Rk4 {
+            assert!(
+                embedded < 1e-2 * e1,
+                "rk4's embedded estimate {embedded:e} is no longer far below the error {e1:e}: \
+                 docs/scenes.md's `atol` row says it is"
+            );
+        }
+    }
+}

@@ -18,7 +18,9 @@
 //! device, the Rosenbrock methods against their embedded solutions (no extra work). The
 //! companion is of higher order for the Euler methods and bdf2 (the estimate is their local
 //! error to leading order), of lower order for rk4 and the Rosenbrock methods (the estimate
-//! is the companion's error, above theirs). sim/tests/accuracy.rs measures both.
+//! is the companion's error, above theirs as h -> 0 on a smooth solution; not at every state:
+//! where the solution's low-order derivatives vanish, as on the spring chain released from
+//! rest, rk4's fell 1160x below its true local error). sim/tests/accuracy.rs measures both.
 //!
 //! For those three the scene may ask for step doubling instead (`integrator.estimate =
 //! "doubling"`, [`Estimate::Doubling`], `Integrator::doubled`): the step of h is taken as two
@@ -124,7 +126,7 @@ impl IntegratorKind {
     /// companion is of higher order than the method for the Euler methods and BDF2 (the
     /// estimate is then asymptotically the method's own local error), of lower order for
     /// rk4 and the Rosenbrock methods (it is then the companion's, an upper bound of the
-    /// method's as h -> 0). The step-size controller's exponents use q + 1.
+    /// method's as h -> 0 on a smooth solution, not at every state: see the module header). The step-size controller's exponents use q + 1.
     pub fn estimate_order(self) -> u32 {
         match self {
             IntegratorKind::Rk4 | IntegratorKind::Rodas4 => 3,
@@ -235,7 +237,8 @@ impl Default for Tolerances {
 pub enum Estimate {
     /// The method's own companion (see the module header): no extra step. For rk4 and the
     /// Rosenbrock methods it is the error of their lower-order companion, an upper bound of
-    /// theirs (6-19x above it at the study's steps).
+    /// theirs as h -> 0 (6-19x above it at the study's steps; not at every state: see the
+    /// module header).
     #[default]
     Embedded,
     /// Step doubling for rk4, ros34pw2 and rodas4: two half steps kept, one whole step for

@@ -109,8 +109,9 @@ pub struct IntegratorSpec {
     pub rtol: f64,
     /// How each step's error is estimated (default "embedded"): "embedded", the method's
     /// own companion at no or one force evaluation's cost (for rk4, ros34pw2 and rodas4 the
-    /// error of their lower-order companion: an upper bound of theirs, 6-19x above it in the
-    /// study's estimator check); or "doubling", for those three, the step taken as two half
+    /// error of their lower-order companion: an upper bound of theirs as h -> 0, 6-19x above
+    /// it in the study's estimator check, but 1160x below rk4's on the spring chain's first
+    /// step from rest, where the companion's low-order terms vanish); or "doubling", for those three, the step taken as two half
     /// steps plus one whole step for Richardson's estimate of the kept solution's own error
     /// (within 3x of it; 1.5x the work of the half steps). The other methods ignore it.
     #[serde(default)]
