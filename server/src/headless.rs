@@ -116,7 +116,7 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), String> {
     };
     let steps = match (args.steps, duration) {
         (Some(n), _) => n,
-        (None, Some(t)) => (t / sim.dt() - 1e-9).ceil() as u64,
+        (None, Some(t)) => steps_for(t, sim.dt()),
         (None, None) => 100,
     };
     if adaptive {
@@ -312,5 +312,39 @@ fn write_record(
             }
             writeln!(out)
         }
+    }
+}
+
+/// The whole steps of h that cover t seconds: t / h rounded up, except that a quotient within
+/// rounding (1e-9 relative) of a whole number is that number (1 s of 1/60 s steps is 60, not
+/// 61), and any t > 0 takes at least one step (1e-17 s is one step, not none).
+fn steps_for(t: f64, h: f64) -> u64 {
+    let q = t / h;
+    let near = q.round();
+    let n = if (q - near).abs() <= 1e-9 * near.max(1.0) {
+        near
+    } else {
+        q.ceil()
+    };
+    if t > 0.0 {
+        (n as u64).max(1)
+    } else {
+        0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::steps_for;
+
+    #[test]
+    fn a_duration_takes_the_whole_steps_that_cover_it() {
+        let h = 1.0 / 60.0;
+        assert_eq!(steps_for(1.0, h), 60);
+        assert_eq!(steps_for(1.0 + 0.5 * h, h), 61);
+        assert_eq!(steps_for(1e-17, h), 1);
+        assert_eq!(steps_for(0.0, h), 0);
+        assert_eq!(steps_for(0.1, 0.1), 1);
+        assert_eq!(steps_for(0.3, 0.1), 3);
     }
 }

@@ -85,7 +85,9 @@ pub enum ServerRecord {
 
 #[derive(Debug, Clone, Args)]
 pub struct DragArgs {
-    #[arg(long)]
+    /// The particle's index, from 0 (a negative one is named as not an index, not taken for
+    /// an option).
+    #[arg(long, allow_negative_numbers = true)]
     pub particle: u64,
     /// A constant force FX,FY,FZ (N).
     #[arg(long, allow_hyphen_values = true, conflicts_with = "to")]

@@ -316,6 +316,11 @@ mod tests {
             ("1e9 status", "from 0 to below 1e9 s"),
             ("+ status", "a duration is missing"),
             ("0s step abc", "line 1: invalid value 'abc'"),
+            // A negative index is a bad index, not an unknown option.
+            (
+                "0s drag --particle -1 --force 1,0,0",
+                "line 1: invalid value '-1' for '--particle",
+            ),
         ] {
             let e = parse(line).unwrap_err();
             assert!(e.contains(says), "{line}: {e}");
