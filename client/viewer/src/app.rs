@@ -9,7 +9,7 @@ use keel_client::{SceneTopology, StateSample};
 use keel_proto::{item, Stats};
 
 use crate::camera::{self, Camera, V3};
-use crate::link::{lock, Cmd, Conn, Link};
+use crate::link::{lock, Cmd, Conn, Hold, Link};
 use crate::penalty::{self, Penalty};
 
 /// The viewer's mouse-spring stiffness to start with (per unit mass, 1/s^2): stiffer than the
@@ -113,7 +113,7 @@ fn fmt_sci(x: f64) -> String {
 impl eframe::App for ViewerApp {
     fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
         // Copies: the link thread keeps writing while this frame draws.
-        let (conn, state, scene, stats, message, sessions, epoch) = {
+        let (conn, state, scene, stats, message, sessions, epoch, hold) = {
             let s = lock(&self.link.shared);
             (
                 s.conn.clone(),
@@ -123,6 +123,7 @@ impl eframe::App for ViewerApp {
                 s.message.clone(),
                 s.sessions,
                 s.epoch,
+                s.hold,
             )
         };
         let connected = conn == Conn::Connected;
@@ -153,7 +154,7 @@ impl eframe::App for ViewerApp {
                 );
             });
         egui::CentralPanel::default().show(ui, |ui| {
-            self.canvas(ui, &conn, state.as_ref(), scene.as_ref());
+            self.canvas(ui, &conn, state.as_ref(), scene.as_ref(), hold);
         });
         // Redraw at the server's rate anyway: the link thread also asks on each new state.
         ui.ctx().request_repaint_after(Duration::from_millis(100));
@@ -411,6 +412,7 @@ impl ViewerApp {
         conn: &Conn,
         state: Option<&StateSample>,
         scene: Option<&SceneTopology>,
+        hold: Option<Hold>,
     ) {
         let (response, painter) = ui.allocate_painter(ui.available_size(), Sense::click_and_drag());
         let rect = response.rect;
@@ -512,7 +514,13 @@ impl ViewerApp {
             (self.gesture, self.drag_vector)
         {
             if let Some(&p) = screen.get(index) {
-                let orange = Color32::from_rgb(255, 160, 30);
+                // A drag the server does not hold is drawn grey, and says so.
+                let refused = hold == Some(Hold::NotHeld);
+                let orange = if refused {
+                    Color32::from_gray(140)
+                } else {
+                    Color32::from_rgb(255, 160, 30)
+                };
                 painter.circle_stroke(p, r + 6.0, Stroke::new(2.0, orange));
                 let label = if spring {
                     let t = to_screen(v).0;
@@ -534,11 +542,21 @@ impl ViewerApp {
                             to_screen(camera::add(x, camera::scale(v, 1.0 / self.force_gain))).0
                         })
                         .unwrap_or(p);
-                    painter.arrow(p, tip - p, Stroke::new(2.5, Color32::from_rgb(255, 90, 60)));
+                    let red = if refused {
+                        orange
+                    } else {
+                        Color32::from_rgb(255, 90, 60)
+                    };
+                    painter.arrow(p, tip - p, Stroke::new(2.5, red));
                     format!(
                         "force drag of particle {index}: |F| = {:.3} N",
                         camera::norm(v)
                     )
+                };
+                let label = if refused {
+                    format!("{label}: not held by the server (refused: see the panel)")
+                } else {
+                    label
                 };
                 painter.text(
                     rect.left_top() + Vec2::new(10.0, 34.0),
@@ -586,6 +604,7 @@ impl ViewerApp {
                 let pen = self.penalty.as_ref().and_then(|(_, p)| p.as_ref());
                 let pointer = Pointer {
                     dragging,
+                    hold,
                     pressed_at: self.pressed_at,
                 };
                 probe.write(rect, conn, state, &screen, pointer, pen);

@@ -55,6 +55,22 @@ pub enum Conn {
     },
 }
 
+/// Whether the server holds the viewer's drag, by the stats' `held_drags` list
+/// (`Client::holds`): a refused drag (stiffer or stronger than the server's limits, no slot
+/// left) is drawn as not held, not as taken.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Hold {
+    /// Sent; no stats since have listed it yet.
+    Pending,
+    Held,
+    /// Not listed by the stats of more than `PENDING_STATS` ticks after it was sent, or no
+    /// longer listed after it was: the server refused or dropped it.
+    NotHeld,
+}
+
+/// Stats samples after a drag's start that may still predate the server's reading of it.
+const PENDING_STATS: u32 = 3;
+
 /// What the UI reads each frame.
 pub struct Shared {
     pub conn: Conn,
@@ -70,6 +86,8 @@ pub struct Shared {
     pub epoch: u64,
     /// States received in this process.
     pub states_received: u64,
+    /// Whether the server holds the drag the viewer makes; None without one.
+    pub hold: Option<Hold>,
 }
 
 pub struct Link {
@@ -97,6 +115,7 @@ impl Link {
             sessions: 0,
             epoch: 0,
             states_received: 0,
+            hold: None,
         }));
         let (tx, rx) = std::sync::mpsc::channel();
         let quit = Arc::new(AtomicBool::new(false));
@@ -163,6 +182,7 @@ fn run(ns: &str, shared: &Mutex<Shared>, rx: &Receiver<Cmd>, quit: &AtomicBool, 
                     s.scene = None;
                     s.state = None;
                     s.stats = None;
+                    s.hold = None;
                 }
                 notify(false);
                 // Commands sent while disconnected are stale (a drag long released).
@@ -277,6 +297,11 @@ fn session(
         return lost(e);
     }
     let mut generation = None;
+    // The drag whose hold is watched (its handle), the stats since it was sent that did not
+    // list it, and whether any did.
+    let mut watched: Option<u32> = None;
+    let mut unlisted = 0u32;
+    let mut was_held = false;
     loop {
         if quit.load(Ordering::Relaxed) {
             if let Some(d) = drag.take() {
@@ -298,6 +323,13 @@ fn session(
                 Err(e) => lock(shared).message = e.to_string(),
             }
             last_sent = Instant::now();
+        }
+        let handle = drag.as_ref().map(Drag::handle);
+        if handle != watched {
+            watched = handle;
+            unlisted = 0;
+            was_held = false;
+            lock(shared).hold = handle.map(|_| Hold::Pending);
         }
         if let Some(d) = drag.as_mut() {
             if last_sent.elapsed() >= Duration::from_millis(DRAG_REFRESH_MS) {
@@ -331,7 +363,22 @@ fn session(
         }
         match c.try_stats() {
             Ok(Some(st)) => {
-                lock(shared).stats = Some(st);
+                let hold = drag.as_ref().map(|d| {
+                    if c.holds(&st, d) {
+                        was_held = true;
+                        Hold::Held
+                    } else {
+                        unlisted += 1;
+                        if was_held || unlisted > PENDING_STATS {
+                            Hold::NotHeld
+                        } else {
+                            Hold::Pending
+                        }
+                    }
+                });
+                let mut s = lock(shared);
+                s.stats = Some(st);
+                s.hold = hold;
                 fresh = true;
             }
             Ok(None) => {}

@@ -7,13 +7,15 @@ use std::path::PathBuf;
 use eframe::egui::{Pos2, Rect};
 use keel_client::StateSample;
 
-use crate::link::Conn;
+use crate::link::{Conn, Hold};
 use crate::penalty::Penalty;
 
 /// What the mouse does: the particle dragged (its index, and true for a spring, false for a
 /// constant force) and where the last press on the canvas was.
 pub struct Pointer {
     pub dragging: Option<(usize, bool)>,
+    /// Whether the server holds the drag (None without one).
+    pub hold: Option<Hold>,
     pub pressed_at: Option<Pos2>,
 }
 
@@ -33,6 +35,7 @@ impl Probe {
     ) {
         let Pointer {
             dragging,
+            hold,
             pressed_at,
         } = pointer;
         let conn = match conn {
@@ -42,7 +45,7 @@ impl Probe {
             Conn::Full { .. } => "full",
         };
         let mut s = format!(
-            "{{\"canvas\":[{},{},{},{}],\"conn\":\"{conn}\",\"tick\":{},\"generation\":{},\"dragging\":{},\"drag_kind\":{},\"pressed_at\":{},\"penalty_line\":{},\"screen\":[",
+            "{{\"canvas\":[{},{},{},{}],\"conn\":\"{conn}\",\"tick\":{},\"generation\":{},\"dragging\":{},\"drag_kind\":{},\"hold\":{},\"pressed_at\":{},\"penalty_line\":{},\"screen\":[",
             canvas.min.x,
             canvas.min.y,
             canvas.max.x,
@@ -53,6 +56,12 @@ impl Probe {
             match dragging {
                 Some((_, true)) => "\"spring\"",
                 Some((_, false)) => "\"force\"",
+                None => "null",
+            },
+            match hold {
+                Some(Hold::Pending) => "\"pending\"",
+                Some(Hold::Held) => "\"held\"",
+                Some(Hold::NotHeld) => "\"not held\"",
                 None => "null",
             },
             // Where the last press on the canvas was, or null.

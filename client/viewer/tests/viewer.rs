@@ -50,7 +50,9 @@ fn a_mouse_drag_in_the_viewer_pulls_the_particle_along_the_line_and_ends_on_rele
         "the penalty holds it on the line although the cursor is below it: {q:?}"
     );
     assert_eq!(q.position[2], 0.0, "stays in its plane: {q:?}");
-    let probe = viewer.wait_probe("the drag", |v| v["dragging"] == 0);
+    let probe = viewer.wait_probe("the drag, held", |v| {
+        v["dragging"] == 0 && v["hold"] == "held"
+    });
     assert_eq!(probe["conn"], "connected");
     assert_eq!(
         probe["drag_kind"], "spring",
@@ -290,5 +292,45 @@ fn a_full_server_is_shown_full_and_the_viewer_connects_once_there_is_room() {
         v["conn"] == "connected" && v["tick"].as_u64().is_some_and(|t| t > 0)
     });
     drop(holders);
+    drop(viewer);
+}
+
+/// A drag the server refuses (a mouse spring stiffer than its `--max-drag-stiffness`) is
+/// drawn as not held, not as taken: the probe says "not held" while the gesture goes on, and
+/// the server holds nothing and counts the refusal.
+#[test]
+fn a_drag_the_server_refuses_is_shown_not_held() {
+    let Some(()) = tools() else { return };
+    let x = Xvfb::start();
+    // The viewer's springs start at 1e4/s^2.
+    let server = Server::with_scene(
+        "viewrefuse",
+        &scene("particle-on-line.toml"),
+        &[
+            "--set",
+            "effects.constant_forces.0.force=[0.0, 0.0, 0.0]",
+            "--max-drag-stiffness",
+            "100",
+        ],
+    );
+    let viewer = Viewer::start(&x, Path::new(VIEWER), &server.ns, None);
+    let mut c = server.client();
+    c.wait_state(WAIT).expect("a state");
+    let p = viewer.particle_at(0);
+    press_and_move(&x, &viewer, p, (p.0 + 150.0, p.1));
+    let st = c
+        .wait_stats_where(WAIT, |s| {
+            s.rejected_drags_by[keel_proto::refusal::STIFFNESS_OUT_OF_RANGE as usize] > 0
+        })
+        .expect("the server refuses the viewer's spring");
+    assert_eq!(st.active_drags, 0, "nothing held: {st:?}");
+    let probe = viewer.wait_probe("the refused drag", |v| {
+        v["dragging"] == 0 && v["hold"] == "not held"
+    });
+    assert_eq!(probe["drag_kind"], "spring");
+    x.run("xdotool", &["mouseup", "1"]);
+    viewer.wait_probe("the release", |v| {
+        v["dragging"].is_null() && v["hold"].is_null()
+    });
     drop(viewer);
 }
