@@ -55,6 +55,15 @@ fn main() -> std::process::ExitCode {
         );
         return std::process::ExitCode::from(2);
     };
+    if let Some(dir) = args.scenes.as_ref().filter(|d| !d.is_dir()) {
+        eprintln!("keel-viewer: --scenes {}: not a directory", dir.display());
+        return std::process::ExitCode::from(2);
+    }
+    let probe = args.probe.map(|path| probe::Probe { path });
+    if let Some(e) = probe.as_ref().and_then(|p| p.check().err()) {
+        eprintln!("keel-viewer: {e}");
+        return std::process::ExitCode::from(2);
+    }
     let scenes = args.scenes.unwrap_or_else(|| {
         let here = PathBuf::from("scenes");
         if here.is_dir() {
@@ -72,7 +81,6 @@ fn main() -> std::process::ExitCode {
         ..Default::default()
     };
     let ns = args.namespace.clone();
-    let probe = args.probe.map(|path| probe::Probe { path });
     let result = eframe::run_native(
         &title,
         options,

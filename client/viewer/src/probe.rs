@@ -24,6 +24,17 @@ pub struct Probe {
 }
 
 impl Probe {
+    /// Whether the probe can be written where asked (its temporary file, then the file
+    /// itself): checked before the window opens, so that a bad path is said, not silent.
+    pub fn check(&self) -> Result<(), String> {
+        let say =
+            |e: std::io::Error| format!("--probe {}: cannot write it: {e}", self.path.display());
+        let tmp = self.path.with_extension("tmp");
+        std::fs::write(&tmp, "").map_err(say)?;
+        std::fs::rename(&tmp, &self.path).map_err(say)?;
+        std::fs::remove_file(&self.path).map_err(say)
+    }
+
     pub fn write(
         &self,
         canvas: Rect,

@@ -334,3 +334,29 @@ fn a_drag_the_server_refuses_is_shown_not_held() {
     });
     drop(viewer);
 }
+
+/// A probe path that cannot be written and a scenes directory that is not one are said
+/// before the window opens (exit status 2), not silently ignored: no X server is needed.
+#[test]
+fn a_bad_probe_path_or_scenes_directory_is_named_before_the_window_opens() {
+    for (args, says) in [
+        (
+            ["--probe", "/nonexistent-keel-dir/probe.json"],
+            "--probe /nonexistent-keel-dir/probe.json: cannot write it",
+        ),
+        (
+            ["--scenes", "/nonexistent-keel-dir"],
+            "--scenes /nonexistent-keel-dir: not a directory",
+        ),
+    ] {
+        let out = std::process::Command::new(VIEWER)
+            .args(args)
+            .env_remove("DISPLAY")
+            .env_remove("WAYLAND_DISPLAY")
+            .output()
+            .expect("the viewer runs");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(says), "{args:?}: {err}");
+    }
+}
