@@ -65,6 +65,9 @@ pub struct Budget {
     window_start: Option<Instant>,
     /// What the controller and the cost were set up for ([`Budget::sync`]).
     kept: Option<Kept>,
+    /// The probe's cost of the scene about to be swapped in, measured on the loader thread
+    /// ([`Budget::offer`]); taken by the next [`Budget::sync`] of a new generation.
+    offered: Option<f64>,
 }
 
 /// What a budget's controller and measured cost depend on.
@@ -90,6 +93,7 @@ impl Budget {
             previous_max: 0.0,
             window_start: None,
             kept: None,
+            offered: None,
         }
     }
 
@@ -120,6 +124,7 @@ impl Budget {
         if generation == self.generation {
             return;
         }
+        let offered = self.offered.take();
         let fresh = self.generation == 0;
         self.generation = generation;
         self.share = sim.scene().spec.runtime.step_budget;
@@ -139,10 +144,18 @@ impl Budget {
         self.controller = (self.share > 0.0).then(|| sim.controller(span));
         // A replay gives each tick its recorded count: nothing to measure.
         self.cost = if self.share > 0.0 && !forced {
-            probe_cost(sim)
+            offered.unwrap_or_else(|| probe_cost(sim.scene()))
         } else {
             0.0
         };
+    }
+
+    /// The probe's cost of the scene the next new generation swaps in ([`probe_cost`], run on
+    /// the loader thread with the build, so that the tick thread does not stop for it); None
+    /// when the loader measured nothing (no budget), which leaves the probe to the tick
+    /// thread should one be needed.
+    pub fn offer(&mut self, cost: Option<f64>) {
+        self.offered = cost;
     }
 
     /// Forgets the controller's history and the measured cost, as a new scene does: at a
@@ -246,20 +259,22 @@ impl Default for Budget {
 /// Attempts of the probe that measures a new scene's cost ([`probe_cost`]).
 const PROBE_ATTEMPTS: u32 = 4;
 
-/// Wall seconds one attempt of the scene costs, measured on a copy built from its scene:
-/// a tick within PROBE_ATTEMPTS attempts, from the copy's start. With nothing measured, the
-/// first tick of a scene took one attempt, one step over the whole span: on a stiff scene
-/// under rk4 that stalled the run at its first tick, where adaptive steps run fine (found
-/// from outside). The copy allocates and takes its time once per new scene, integrator or
-/// span, on the tick thread (not in the steady-state tick): about a build of the scene and
-/// four of its attempts, once (moving it to the loader thread is left). 0 (one attempt, as
-/// before) when it cannot be built.
-fn probe_cost(sim: &Simulation) -> f64 {
-    let Ok(mut copy) = sim.scene().build() else {
+/// Wall seconds one attempt of the scene costs, measured on a copy built from it: a tick
+/// within PROBE_ATTEMPTS attempts, from the copy's start. With nothing measured, the first
+/// tick of a scene took one attempt, one step over the whole span: on a stiff scene under rk4
+/// that stalled the run at its first tick, where adaptive steps run fine (found from
+/// outside). The copy allocates and takes its time once per new scene, integrator or span:
+/// about a build of the scene and four of its attempts. A load or `set` runs it on the
+/// loader thread with the build (`loader.rs`, [`Budget::offer`]); only the server's first
+/// scene, before the first tick, runs it on the tick thread. 0 (one attempt, as before) when
+/// it cannot be built.
+pub fn probe_cost(scene: &keel_sim::Scene) -> f64 {
+    let Ok(mut copy) = scene.build() else {
         return 0.0;
     };
     copy.set_timing(false);
-    let mut controller = copy.controller(sim.dt() * f64::from(sim.substeps()));
+    let span = copy.dt() * f64::from(copy.substeps());
+    let mut controller = copy.controller(span);
     let t0 = Instant::now();
     let r = copy.tick_budgeted(&mut controller, PROBE_ATTEMPTS);
     let spent = t0.elapsed().as_secs_f64();

@@ -15,6 +15,7 @@ use std::sync::Arc;
 
 use keel_sim::{Scene, Simulation};
 
+use super::budget::probe_cost;
 use super::topology::{topology, Announce, Topology};
 
 /// What to build.
@@ -39,6 +40,9 @@ pub struct Built {
     pub sim: Option<(Simulation, Topology)>,
     /// The `set` this came from (path, value), None for a load.
     pub set: Option<(String, String)>,
+    /// Seconds one attempt of the new scene's budgeted tick costs ([`probe_cost`]), measured
+    /// here so that the tick thread does not stop for it; None without a budget.
+    pub probe: Option<f64>,
 }
 
 /// A mouse-spring drag's defaults, which the topology announces.
@@ -118,11 +122,13 @@ fn build(job: Job, drag: DragDefaults) -> Result<Built, String> {
             (scene, Some((path, value)))
         }
     };
+    let probe = (scene.spec.runtime.step_budget > 0.0).then(|| probe_cost(&scene));
     if set.as_ref().is_some_and(|(p, _)| p == "integrator.dt") {
         return Ok(Built {
             scene,
             sim: None,
             set,
+            probe,
         });
     }
     let sim = Simulation::new(scene.clone()).map_err(|e| e.to_string())?;
@@ -139,5 +145,6 @@ fn build(job: Job, drag: DragDefaults) -> Result<Built, String> {
         scene,
         sim: Some((sim, topo)),
         set,
+        probe,
     })
 }

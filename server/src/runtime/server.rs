@@ -309,6 +309,7 @@ impl Runtime {
     }
 
     fn swap_scene(&mut self, built: Built) -> Result<String, String> {
+        self.budget.offer(built.probe);
         match (built.sim, built.set) {
             (None, Some((path, value))) => {
                 self.set_dt(built.scene)?;
