@@ -338,15 +338,51 @@ fn one_ulp_diverges_at_its_tick_another_build_is_refused_and_bad_files_are_clear
         stdout(&out)
     );
     assert!(!err.contains("panicked"), "{err}");
+    // Records a server would not take, written with valid CRCs, are refused naming what
+    // was wrong: a step of 0 ticks (it diverged), a command after the last tick (dropped,
+    // and the file called identical), a field the replay does not know (ignored).
+    let zero = file("rec3-zero");
+    rewrite(&path, &zero, |c| match &mut c.command {
+        Logged::Step { ticks } => {
+            *ticks = 0;
+            true
+        }
+        _ => false,
+    });
+    let late = file("rec3-late");
+    rewrite(&path, &late, |c| {
+        c.tick = 1_000_000_000;
+        true
+    });
+    let junk = file("rec3-junk");
+    rewrite_messages(&path, &junk, |topic, data| {
+        (topic == CH_COMMANDS).then(|| {
+            let mut v: serde_json::Value = serde_json::from_slice(data).expect("a command");
+            v["junk"] = 1.into();
+            serde_json::to_vec(&v).expect("json")
+        })
+    });
+    for (f, says) in [
+        (&zero, "step count must be between 1 and"),
+        (
+            &late,
+            "a command of tick 1000000000 comes after the recording's last tick",
+        ),
+        (&junk, "unknown field `junk`"),
+    ] {
+        let out = replay(f, &[]);
+        assert_eq!(out.status.code(), Some(1), "{says}: {}", stdout(&out));
+        assert!(stderr(&out).contains(says), "{says}: {}", stderr(&out));
+    }
     // Not a recording at all.
     let out = replay(&scene("cloth.toml"), &[]);
     assert!(
-        stderr(&out).contains("not a complete keel recording"),
+        stderr(&out).contains("not an MCAP file"),
         "{}",
         stderr(&out)
     );
     for p in [
-        &path, &edited, &other, &cut, &broken, &twice, &summary, &oob,
+        &path, &edited, &other, &cut, &broken, &twice, &summary, &oob, &zero, &late, &junk,
     ] {
         let _ = std::fs::remove_file(p);
     }
@@ -370,6 +406,17 @@ fn record_start_and_stop_record_a_running_session_that_replays_identical() {
     assert!(out.status.success(), "set: {}", stderr(&out));
     let out = server.keel(&["record", "start", p]);
     assert!(out.status.success(), "record start: {}", stderr(&out));
+    // Another server recording to the same file is refused, and the first one's file is left
+    // whole (the second truncated it, both said they recorded, and neither replayed).
+    let other = Server::with_scene("rec4b", &scene("oscillator.toml"), &[]);
+    let out = other.keel(&["record", "start", p]);
+    assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("another process is recording to this file"),
+        "{}",
+        stderr(&out)
+    );
+    drop(other);
     // A second start is refused while recording, naming the file.
     let again = server.keel(&["record", "start", p]);
     assert!(!again.status.success());
@@ -470,6 +517,12 @@ with open(sys.argv[1], "rb") as f:
     s = r.get_summary()
     for ch in sorted(s.channels.values(), key=lambda c: c.topic):
         print(ch.topic, ch.message_encoding, s.statistics.channel_message_counts.get(ch.id, 0))
+    # Every message's log_time is the wall clock (ns since the epoch), the session's
+    # records' too (they said 1970).
+    f.seek(0)
+    now = time.time_ns()
+    for _, ch, m in make_reader(f).iter_messages():
+        assert now - 3600 * 10**9 < m.log_time <= now, (ch.topic, m.log_time)
 "#;
     let out = Command::new(&py)
         .current_dir(std::env::temp_dir())

@@ -268,11 +268,37 @@ pub enum Record {
     End(format::End),
 }
 
-fn wall_ns() -> u64 {
+pub(crate) fn wall_ns() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_nanos() as u64)
         .unwrap_or(0)
+}
+
+/// Opens `path` for a new recording: created, or replaced only once this process holds its
+/// exclusive lock (flock), so that a second server recording to the same file is refused
+/// instead of truncating the first one's file under it (both said they recorded, and
+/// neither file could be replayed: found from outside). The lock lives with the writer's
+/// file, until the recording ends.
+fn create_locked(path: &str) -> Result<std::fs::File, String> {
+    let file = std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(path)
+        .map_err(|e| format!("{path}: cannot create: {e}"))?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            return Err(format!(
+                "{path}: another process is recording to this file (it holds the file's lock);                  choose another path"
+            ))
+        }
+        Err(std::fs::TryLockError::Error(e)) => return Err(format!("{path}: cannot lock: {e}")),
+    }
+    file.set_len(0)
+        .map_err(|e| format!("{path}: cannot replace: {e}"))?;
+    Ok(file)
 }
 
 /// The tick thread's end of a recording.
@@ -316,8 +342,7 @@ impl Recorder {
                 ));
             }
         }
-        let file =
-            std::fs::File::create(path).map_err(|e| format!("{path}: cannot create: {e}"))?;
+        let file = create_locked(path)?;
         let (forces, springs) = core_drags(sim);
         let session = Session {
             format: format::FORMAT,

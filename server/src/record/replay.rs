@@ -69,6 +69,12 @@ impl Recording {
         let broken = |e: &dyn std::fmt::Display| {
             format!("{name}: not a complete keel recording (truncated or corrupt?): {e}")
         };
+        if !bytes.starts_with(mcap::MAGIC) {
+            return Err(format!(
+                "{name}: not an MCAP file (it does not begin with MCAP's magic bytes): a \
+                 recording is a file `record` wrote"
+            ));
+        }
         check_whole(&bytes).map_err(|e| broken(&e))?;
         // Chunk CRCs checked: a flipped byte anywhere in the data is found.
         let stream = mcap::MessageStream::new_with_options(
@@ -92,18 +98,17 @@ impl Recording {
             match topic {
                 CH_SESSION if session.is_none() => {
                     session = Some(
-                        serde_json::from_slice::<Session>(data)
+                        strict::<Session>(data)
                             .map_err(|e| broken(&format!("its session record: {e}")))?,
                     )
                 }
                 CH_SESSION => {
                     end = Some(
-                        serde_json::from_slice::<End>(data)
-                            .map_err(|e| broken(&format!("its end record: {e}")))?,
+                        strict::<End>(data).map_err(|e| broken(&format!("its end record: {e}")))?,
                     )
                 }
                 CH_COMMANDS => commands.push(
-                    serde_json::from_slice::<CommandMsg>(data)
+                    strict::<CommandMsg>(data)
                         .map_err(|e| broken(&format!("command {}: {e}", m.sequence)))?,
                 ),
                 CH_HASHES => hashes.push(TickHash::decode(data).map_err(|e| broken(&e))?),
@@ -283,6 +288,19 @@ fn run_ticks(
             rec.hashes
                 .last()
                 .map_or("no tick".to_string(), |h| format!("tick {}", h.tick))
+        ));
+    }
+    // A command can name the tick after the last (swapped in just before the recording
+    // stopped), no later one: such a command was dropped silently, and the file called
+    // identical though a command in it never ran (found from outside).
+    if let Some(c) = rec
+        .commands
+        .iter()
+        .find(|c| c.tick > end.last_tick.saturating_add(1))
+    {
+        return Err(format!(
+            "{name}: a command of tick {} comes after the recording's last tick {}",
+            c.tick, end.last_tick
         ));
     }
     let scene = Scene::from_text(&s.scene, name).map_err(|e| e.to_string())?;
@@ -485,6 +503,12 @@ fn run_ticks(
             }
         }
     }
+    // What is left: a command swapped in just before the recording stopped (it names the
+    // next tick, which was not recorded), judged as any other.
+    for c in commands {
+        rt.replay_command(&c.command)
+            .map_err(|e| format!("tick {}: replaying {:?}: {e}", c.tick, op_name(c)))?;
+    }
     if let Some(p) = ports {
         rt.bye(p);
     }
@@ -552,4 +576,41 @@ fn largest_difference(full: &FullState, s: &keel_sim::State) -> String {
     let (dx, ix) = worst(&full.xv[..3 * n], &s.x);
     let (dv, iv) = worst(&full.xv[3 * n..], &s.v);
     format!("position {dx:e} m (particle {ix}), velocity {dv:e} m/s (particle {iv})")
+}
+
+/// A record's JSON read as `T`, refusing a field `T` does not have (serde ignores one, and
+/// `deny_unknown_fields` does not work with the commands' flattened tag): a recording is a
+/// file anyone can edit, and a field the replay would drop is named, not ignored.
+fn strict<T: serde::de::DeserializeOwned + serde::Serialize>(data: &[u8]) -> Result<T, String> {
+    let given: serde_json::Value = serde_json::from_slice(data).map_err(|e| e.to_string())?;
+    let t: T = serde_json::from_value(given.clone()).map_err(|e| e.to_string())?;
+    let known = serde_json::to_value(&t).map_err(|e| e.to_string())?;
+    match unknown_field(&given, &known, "") {
+        Some(field) => Err(format!("unknown field `{field}`")),
+        None => Ok(t),
+    }
+}
+
+/// The first key of `given` (dotted from the top) that `known` does not have.
+fn unknown_field(given: &serde_json::Value, known: &serde_json::Value, at: &str) -> Option<String> {
+    use serde_json::Value;
+    match (given, known) {
+        (Value::Object(g), Value::Object(k)) => g.iter().find_map(|(key, v)| {
+            let path = if at.is_empty() {
+                key.clone()
+            } else {
+                format!("{at}.{key}")
+            };
+            match k.get(key) {
+                None => Some(path),
+                Some(kv) => unknown_field(v, kv, &path),
+            }
+        }),
+        (Value::Array(g), Value::Array(k)) => g
+            .iter()
+            .zip(k)
+            .enumerate()
+            .find_map(|(i, (gv, kv))| unknown_field(gv, kv, &format!("{at}.{i}"))),
+        _ => None,
+    }
 }

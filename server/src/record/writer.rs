@@ -139,7 +139,12 @@ fn write_all(
     })
     .map_err(err)?;
     let text = serde_json::to_vec(&session).map_err(|e| e.to_string())?;
-    put(&mut w, &mut ch, 0, 0, &text).map_err(err)?;
+    // The session's time is the initial state's: the wall clock when the recording began.
+    let started = match &initial {
+        Record::State { wall_ns, .. } => *wall_ns,
+        _ => super::wall_ns(),
+    };
+    put(&mut w, &mut ch, 0, started, &text).map_err(err)?;
     let mut bytes = Vec::new();
     let mut ticks = 0u64;
     let mut ended = false;
@@ -147,7 +152,7 @@ fn write_all(
         match r {
             Record::End(end) => {
                 let text = serde_json::to_vec(&end).map_err(|e| e.to_string())?;
-                put(&mut w, &mut ch, 0, 0, &text).map_err(err)?;
+                put(&mut w, &mut ch, 0, super::wall_ns(), &text).map_err(err)?;
                 ended = true;
                 break;
             }

@@ -759,7 +759,16 @@ impl Runtime {
             }
             Logged::Pause => Control::Pause,
             Logged::Resume => Control::Resume,
-            Logged::Step { ticks } => Control::Step { ticks: *ticks },
+            Logged::Step { ticks } => {
+                // As the server judges a client's request (commands.rs).
+                if *ticks == 0 || *ticks > super::commands::MAX_STEP {
+                    return Err(format!(
+                        "step count must be between 1 and {}, got {ticks}",
+                        super::commands::MAX_STEP
+                    ));
+                }
+                Control::Step { ticks: *ticks }
+            }
             Logged::StepCut => {
                 self.interrupt_step("its client leaving");
                 return Ok(());
