@@ -29,7 +29,9 @@ pub struct SimulateArgs {
     /// Number of steps (default 100 when neither --steps nor --duration is given).
     #[arg(long, conflicts_with = "duration")]
     pub steps: Option<u64>,
-    /// Simulated seconds (rounded up to whole steps).
+    /// Simulated seconds (rounded up to whole steps; any duration > 0 takes at least one).
+    /// The output is flushed at least once a second, so a run ended by a signal keeps what it
+    /// wrote but its last second.
     #[arg(long, allow_negative_numbers = true)]
     pub duration: Option<f64>,
     /// Write every K-th state (the initial state is always written).
@@ -138,14 +140,43 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), String> {
         }
         if k % args.every == 0 || k == steps {
             write_record(&mut out, args.format, &sim, &report).map_err(io_err)?;
+            out.now_and_then().map_err(io_err)?;
         }
     }
     out.flush().map_err(io_err)
 }
 
+/// The output, flushed at most a second after a record was written: a run ended by a signal
+/// (Ctrl-C, `timeout`) keeps what it wrote but its last second, the initial state always
+/// (everything sat in the buffer and was lost, even the initial state: found from outside).
+struct Output {
+    w: BufWriter<Box<dyn Write>>,
+    flushed: std::time::Instant,
+}
+
+impl Output {
+    /// Flushes when the last flush is a second old.
+    fn now_and_then(&mut self) -> io::Result<()> {
+        if self.flushed.elapsed() >= std::time::Duration::from_secs(1) {
+            self.w.flush()?;
+            self.flushed = std::time::Instant::now();
+        }
+        Ok(())
+    }
+}
+
+impl Write for Output {
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        self.w.write(buf)
+    }
+    fn flush(&mut self) -> io::Result<()> {
+        self.w.flush()
+    }
+}
+
 /// The run's output (`--out` or stdout) with what comes before the first step: the CSV
 /// header, and the initial state's record.
-fn open_output(args: &SimulateArgs, sim: &Simulation) -> Result<BufWriter<Box<dyn Write>>, String> {
+fn open_output(args: &SimulateArgs, sim: &Simulation) -> Result<Output, String> {
     let sink: Box<dyn Write> = match &args.out {
         Some(p) => Box::new(std::fs::File::create(p).map_err(|e| format!("{}: {e}", p.display()))?),
         None => Box::new(io::stdout().lock()),
@@ -161,7 +192,11 @@ fn open_output(args: &SimulateArgs, sim: &Simulation) -> Result<BufWriter<Box<dy
         write_csv_header(&mut out, sim.state().len()).map_err(io_err)?;
     }
     write_record(&mut out, args.format, sim, &initial).map_err(io_err)?;
-    Ok(out)
+    out.flush().map_err(io_err)?;
+    Ok(Output {
+        w: out,
+        flushed: std::time::Instant::now(),
+    })
 }
 
 /// `simulate` with `integrator.adaptive`: accepted steps of the controller's h until the
@@ -183,7 +218,7 @@ fn simulate_adaptive(
     loop {
         let left = duration.map_or(f64::INFINITY, |t| t - sim.time());
         // Done at the duration (to rounding of the sum of the h's) or at the step count.
-        let done_by_time = duration.is_some_and(|t| left <= 1e-12 * t.max(1.0));
+        let done_by_time = duration.is_some_and(|t| reached(t, left));
         if k >= max_steps || done_by_time {
             break;
         }
@@ -217,9 +252,10 @@ fn simulate_adaptive(
             ));
         }
         let left = duration.map_or(f64::INFINITY, |t| t - sim.time());
-        let last = k >= max_steps || duration.is_some_and(|t| left <= 1e-12 * t.max(1.0));
+        let last = k >= max_steps || duration.is_some_and(|t| reached(t, left));
         if k % args.every == 0 || last {
             write_record(&mut out, args.format, &sim, &report).map_err(io_err)?;
+            out.now_and_then().map_err(io_err)?;
         }
     }
     out.flush().map_err(io_err)
@@ -315,6 +351,13 @@ fn write_record(
     }
 }
 
+/// Whether an adaptive run to t seconds with `left` seconds to go is done: to rounding of
+/// the sum of its h's, relative to t (an absolute 1e-12 s ended a run to 1e-12 s before its
+/// first step, at t = 0: found from outside).
+fn reached(t: f64, left: f64) -> bool {
+    left <= 1e-12 * t
+}
+
 /// The whole steps of h that cover t seconds: t / h rounded up, except that a quotient within
 /// rounding (1e-9 relative) of a whole number is that number (1 s of 1/60 s steps is 60, not
 /// 61), and any t > 0 takes at least one step (1e-17 s is one step, not none).
@@ -346,5 +389,14 @@ mod tests {
         assert_eq!(steps_for(0.0, h), 0);
         assert_eq!(steps_for(0.1, 0.1), 1);
         assert_eq!(steps_for(0.3, 0.1), 3);
+    }
+
+    #[test]
+    fn an_adaptive_run_is_done_at_its_duration_to_rounding_not_before() {
+        use super::reached;
+        assert!(!reached(1e-12, 1e-12), "a run to 1e-12 s takes a step");
+        assert!(reached(1.0, 1e-13));
+        assert!(!reached(1.0, 1e-9));
+        assert!(reached(0.0, 0.0));
     }
 }

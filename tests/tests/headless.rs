@@ -221,3 +221,58 @@ fn simulates_bad_numbers_are_errors_naming_the_option_or_field() {
         assert!(!err.contains("panicked"), "{args:?}: {err}");
     }
 }
+
+/// A run ended by a signal keeps what it wrote but its last second, and its initial state
+/// always: with sparse output (`--every` 1e8) everything sat in the buffer, and a signal left
+/// an empty file. Also a run to a tiny duration takes its step (1e-17 s took none).
+#[test]
+fn a_simulate_run_ended_by_a_signal_keeps_its_initial_state_and_tiny_durations_step() {
+    let out = std::env::temp_dir().join(format!("keel-sim-signal-{}.jsonl", std::process::id()));
+    let mut child = Command::new(server_bin())
+        .args(["simulate", "--scene"])
+        .arg(scene("oscillator.toml"))
+        .args([
+            "--duration",
+            "1e9",
+            "--dt",
+            "1",
+            "--every",
+            "100000000",
+            "--out",
+        ])
+        .arg(&out)
+        .spawn()
+        .expect("simulate starts");
+    let start = std::time::Instant::now();
+    while std::fs::metadata(&out).map_or(0, |m| m.len()) == 0 {
+        assert!(start.elapsed() < TIMEOUT, "no initial state written");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let killed = Command::new("kill")
+        // SIGTERM: CI may run the tests with SIGINT ignored (a background job's).
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .expect("kill");
+    assert!(killed.success());
+    let _ = child.wait();
+    let text = std::fs::read_to_string(&out).expect("the output");
+    let first: serde_json::Value =
+        serde_json::from_str(text.lines().next().expect("a line")).expect("a whole JSON line");
+    assert_eq!(first["step"], 0, "{first}");
+    let _ = std::fs::remove_file(&out);
+    for extra in [&[][..], &["--adaptive"][..]] {
+        let o = Command::new(server_bin())
+            .args(["simulate", "--scene"])
+            .arg(scene("oscillator.toml"))
+            .args(["--duration", "1e-12"])
+            .args(extra)
+            .output()
+            .expect("simulate");
+        assert!(o.status.success(), "{extra:?}: {}", stderr(&o));
+        let text = String::from_utf8_lossy(&o.stdout);
+        let last: serde_json::Value =
+            serde_json::from_str(text.lines().last().expect("a line")).expect("JSON");
+        assert!(last["step"].as_u64() >= Some(1), "{extra:?}: {last}");
+        assert!(last["t"].as_f64() >= Some(1e-12), "{extra:?}: {last}");
+    }
+}
