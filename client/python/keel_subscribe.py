@@ -21,6 +21,7 @@ Run as a script it prints JSON lines like `keel watch`:
 from __future__ import annotations
 
 import argparse
+import glob
 import json
 import os
 import sys
@@ -35,7 +36,7 @@ import numpy as np
 # The structs are the package's (keel/wire.py, checked against docs/protocol.md); this module
 # is the package's plain generator over the state, kept for scripts that use it.
 from keel.shm import Segments, key_of  # noqa: E402
-from keel.wire import Particle, StateHeader, check_namespace, slice_bytes  # noqa: E402
+from keel.wire import Particle, StateHeader, check_namespace, file_prefix, slice_bytes  # noqa: E402
 
 # The settings of keel-proto's `state` builder (proto/src/services.rs): an opener must ask for
 # exactly what the server created the service with.
@@ -85,6 +86,21 @@ def _config(namespace: str) -> Any:
     prefix = f"keel-{domain}.{namespace}." if domain else f"keel.{namespace}."
     cfg.global_cfg.prefix = iox2.FileName.new(prefix)
     return cfg
+
+
+def _drop_node_counter(namespace: str) -> None:
+    """Removes iceoryx2's node counter of the namespace when no node of it is left (keel-proto's
+    remove_node_counter)."""
+    try:
+        if iox2.Node.list(iox2.ServiceType.Ipc, _config(namespace)):
+            return
+    except Exception:
+        return
+    for f in glob.glob(f"/dev/shm/{file_prefix(namespace)}*.global_mgmt"):
+        try:
+            os.remove(f)
+        except OSError:
+            pass
 
 
 def _open_state(node: Any, namespace: str) -> Any:
@@ -157,16 +173,28 @@ def subscribe(
     iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
     node = iox2.NodeBuilder.new().config(_config(namespace)).create(iox2.ServiceType.Ipc)
     start = time.monotonic()
-    while True:
-        try:
-            service = _open_state(node, namespace)
-            break
-        except Exception as e:  # the service does not exist (yet)
+    try:
+        while True:
+            why = None
+            try:
+                service = _open_state(node, namespace)
+                break
+            except Exception as e:  # the service does not exist (yet)
+                why = str(e)
             if time.monotonic() - start > connect_timeout:
+                # Raised out of the except clause: its exception's traceback would hold the
+                # node past this frame.
                 raise NoServer(
-                    f"no keel server in namespace `{namespace}` after {connect_timeout} s: {e}"
-                ) from e
+                    f"no keel server in namespace `{namespace}` after {connect_timeout} s: {why}"
+                )
             time.sleep(0.05)
+    except BaseException:
+        # The node goes now, and with the namespace's last node its node counter, as the
+        # package's Client does: left to the interpreter's exit, it left a file of the
+        # namespace in /dev/shm (found from outside).
+        del node
+        _drop_node_counter(namespace)
+        raise
     subscriber = service.subscriber_builder().create()
     segments = Segments()
     last = time.monotonic()

@@ -148,6 +148,23 @@ fn however_a_test_ends_no_file_of_its_namespaces_remains() {
         assert_eq!(leftovers(&ns), Vec::<String>::new(), "after a clean stop");
     }
 
+    // A server refusing its options at start (after its scene was read): nothing left. The
+    // checks after the ports were made left a file of the namespace in /dev/shm.
+    for (tag, args) in [
+        ("lo-every", &["--record-every", "0"][..]),
+        ("lo-rec", &["--record", "/nonexistent-keel-dir/x.mcap"][..]),
+    ] {
+        let ns = namespace(tag);
+        let out = Command::new(server_bin())
+            .args(["run", "--namespace", &ns, "--scene", chain])
+            .args(args)
+            .stdin(Stdio::null())
+            .output()
+            .expect("keel-server");
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {}", stderr(&out));
+        assert_eq!(leftovers(&ns), Vec::<String>::new(), "{args:?}");
+    }
+
     // A Python client of the keel package.
     if let Some(py) = python() {
         let ns = namespace("lo-python");
@@ -165,6 +182,27 @@ fn however_a_test_ends_no_file_of_its_namespaces_remains() {
             .expect("python");
         assert!(out.status.success(), "{}", stderr(&out));
         drop(s);
+        // keel_subscribe with no server: exit 2, and nothing of the namespace left (its node
+        // was held by the exception's traceback, past the node counter's removal).
+        let ns = namespace("lo-subscribe");
+        made.push(ns.clone());
+        let out = Command::new(python().expect("python"))
+            .current_dir(workspace_dir().join("client/python"))
+            .args([
+                "keel_subscribe.py",
+                "--namespace",
+                &ns,
+                "--count",
+                "1",
+                "--timeout",
+                "1",
+            ])
+            .stdin(Stdio::null())
+            .output()
+            .expect("python");
+        assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+        assert!(stderr(&out).contains("no keel server"), "{}", stderr(&out));
+        assert_eq!(leftovers(&ns), Vec::<String>::new(), "after keel_subscribe");
     }
 
     for ns in &made {

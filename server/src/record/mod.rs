@@ -275,6 +275,51 @@ pub(crate) fn wall_ns() -> u64 {
         .unwrap_or(0)
 }
 
+/// Whether a recording could be made at `path`, judged before the server makes its ports
+/// (`run --record`): a regular file or none, in a directory that exists, that no other
+/// process records to. Leaves the file as it was (a file it had to create is removed).
+pub fn check_path(path: &str) -> Result<(), String> {
+    let existed = std::fs::symlink_metadata(path).is_ok();
+    non_regular(path)?;
+    let file = std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(path)
+        .map_err(|e| format!("{path}: cannot create: {e}"))?;
+    let locked = file.try_lock();
+    drop(file);
+    if !existed {
+        let _ = std::fs::remove_file(path);
+    }
+    match locked {
+        Ok(()) => Ok(()),
+        Err(std::fs::TryLockError::WouldBlock) => Err(busy(path)),
+        Err(std::fs::TryLockError::Error(e)) => Err(format!("{path}: cannot lock: {e}")),
+    }
+}
+
+/// A FIFO (whose open blocks until a reader comes, on the thread that runs the ticks) or a
+/// device (/dev/full) is no recording.
+fn non_regular(path: &str) -> Result<(), String> {
+    if let Ok(meta) = std::fs::metadata(path) {
+        if !meta.is_file() {
+            return Err(format!(
+                "{path}: not a regular file (a recording is written to a file, new or \
+                 replaced)"
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn busy(path: &str) -> String {
+    format!(
+        "{path}: another process is recording to this file (it holds the file's lock); choose \
+         another path"
+    )
+}
+
 /// Opens `path` for a new recording: created, or replaced only once this process holds its
 /// exclusive lock (flock), so that a second server recording to the same file is refused
 /// instead of truncating the first one's file under it (both said they recorded, and
@@ -289,11 +334,7 @@ fn create_locked(path: &str) -> Result<std::fs::File, String> {
         .map_err(|e| format!("{path}: cannot create: {e}"))?;
     match file.try_lock() {
         Ok(()) => {}
-        Err(std::fs::TryLockError::WouldBlock) => {
-            return Err(format!(
-                "{path}: another process is recording to this file (it holds the file's lock);                  choose another path"
-            ))
-        }
+        Err(std::fs::TryLockError::WouldBlock) => return Err(busy(path)),
         Err(std::fs::TryLockError::Error(e)) => return Err(format!("{path}: cannot lock: {e}")),
     }
     file.set_len(0)
@@ -332,16 +373,8 @@ impl Recorder {
         if every == 0 {
             return Err("--record-every must be at least 1".into());
         }
-        // Only a regular file (or none yet): opening a FIFO blocks until a reader comes, on
-        // the thread that runs the ticks, and a device (/dev/full) is no recording.
-        if let Ok(meta) = std::fs::metadata(path) {
-            if !meta.is_file() {
-                return Err(format!(
-                    "{path}: not a regular file (a recording is written to a file, new or \
-                     replaced)"
-                ));
-            }
-        }
+        // Only a regular file (or none yet).
+        non_regular(path)?;
         let file = create_locked(path)?;
         let (forces, springs) = core_drags(sim);
         let session = Session {

@@ -142,5 +142,11 @@ pub fn run(args: &RunArgs) -> Result<(), String> {
         file: args.record.clone(),
         every: args.record_every,
     };
-    server::serve(&ns, sim, rate, args.paused, limits, sched, record)
+    let served = server::serve(&ns, sim, rate, args.paused, limits, sched, record);
+    if served.is_err() {
+        // A start that failed after the ports were made (its nodes are gone with them):
+        // iceoryx2's node counter too, as at a clean shutdown.
+        ports::remove_leftovers(&ns);
+    }
+    served
 }

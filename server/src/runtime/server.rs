@@ -887,6 +887,14 @@ pub fn serve(
     sched: super::realtime::Options,
     record: RecordOptions,
 ) -> Result<(), String> {
+    // What can be judged before any iceoryx2 resource exists, judged first: an error after
+    // the ports were made left a file of the namespace in /dev/shm (found from outside).
+    if record.every == 0 {
+        return Err("--record-every must be at least 1".into());
+    }
+    if let Some(file) = &record.file {
+        crate::record::check_path(file)?;
+    }
     let drags = Drags::new(limits);
     let topo = Runtime::first_topology(&sim, &drags);
     let ports = Ports::create(ns, sim.state().len(), topo.items.len())?;
@@ -901,9 +909,6 @@ pub fn serve(
     let liveness = Liveness::start(ports.config.clone());
     let server_node = split_id(ports.node.id().value());
     let mut rt = Runtime::new(sim, topo, drags, rate, paused, liveness, server_node)?;
-    if record.every == 0 {
-        return Err("--record-every must be at least 1".into());
-    }
     rt.record_every = record.every;
     if let Some(file) = &record.file {
         let msg = rt.start_recording(file)?;
