@@ -542,6 +542,39 @@ fn the_python_examples_step_in_lockstep_and_drag_from_a_script() {
     }
     let mut c = server.client();
     assert!(!c.ping().expect("status").paused, "resumed at the end");
+    // Ended by a signal mid-run (SIGTERM: CI may run with SIGINT ignored; the package turns
+    // both into KeyboardInterrupt), it resumes the server and says so, exit 130; it left the
+    // server paused, with a traceback.
+    let mut long = Command::new(&py)
+        .current_dir(python_dir())
+        .args(["examples/lockstep.py", "--namespace", &server.ns])
+        .args(["--steps", "10000000"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("lockstep.py");
+    let mut first = String::new();
+    std::io::BufRead::read_line(
+        &mut std::io::BufReader::new(long.stdout.as_mut().expect("stdout")),
+        &mut first,
+    )
+    .expect("a first line");
+    assert!(first.contains("\"step\""), "{first}");
+    let killed = Command::new("kill")
+        .args(["-TERM", &long.id().to_string()])
+        .status()
+        .expect("kill");
+    assert!(killed.success());
+    let out = long.wait_with_output().expect("lockstep.py ends");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(130), "{err}");
+    assert!(err.contains("interrupted; the server is resumed"), "{err}");
+    assert!(!err.contains("Traceback"), "{err}");
+    assert!(
+        !c.ping().expect("status").paused,
+        "resumed after the signal"
+    );
 
     let drag = Command::new(&py)
         .current_dir(python_dir())

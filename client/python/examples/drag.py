@@ -58,6 +58,10 @@ def main(argv: list) -> int:
             d.release()
             after = c.wait_state(args.timeout).positions[args.particle].tolist()
             print(json.dumps({"before": before, "after": after, "active_drags": held}))
+    except KeyboardInterrupt:
+        # Leaving the `with` released the drag (closing a client ends its drags).
+        print("drag: interrupted; the drag is released", file=sys.stderr)
+        return 130
     except keel.Refused as e:
         print(f"drag: {e}", file=sys.stderr)
         return 1

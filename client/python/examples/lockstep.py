@@ -35,25 +35,34 @@ def main(argv: list) -> int:
     try:
         with keel.Client(args.namespace, args.timeout) as c:
             paused = c.pause()
-            # While paused, a wait for the state returns the current one at once.
-            s = c.wait_state(args.timeout)
-            if not 0 <= args.particle < s.particle_count:
-                print(f"lockstep: particle {args.particle} out of range", file=sys.stderr)
-                c.resume()
-                return 2
-            for _ in range(args.steps):
-                st = c.step(1)  # answered when the tick is done; its state is published
-                s = c.wait_state_where(lambda s: s.steps == st.steps, args.timeout)
-                line = {
-                    "step": s.steps,
-                    "tick": s.tick,
-                    "t": s.sim_time,
-                    "paused": s.paused,
-                    "position": s.positions[args.particle].tolist(),
-                }
-                print(json.dumps(line), flush=True)
-            c.resume()
+            # Resumed however this ends (Ctrl-C, an error): an interrupted run left the
+            # server paused.
+            try:
+                # While paused, a wait for the state returns the current one at once.
+                s = c.wait_state(args.timeout)
+                if not 0 <= args.particle < s.particle_count:
+                    print(f"lockstep: particle {args.particle} out of range", file=sys.stderr)
+                    return 2
+                for _ in range(args.steps):
+                    st = c.step(1)  # answered when the tick is done; its state is published
+                    s = c.wait_state_where(lambda s: s.steps == st.steps, args.timeout)
+                    line = {
+                        "step": s.steps,
+                        "tick": s.tick,
+                        "t": s.sim_time,
+                        "paused": s.paused,
+                        "position": s.positions[args.particle].tolist(),
+                    }
+                    print(json.dumps(line), flush=True)
+            finally:
+                try:
+                    c.resume()
+                except keel.KeelError:
+                    pass  # the server is gone: nothing to resume
             print(f"lockstep: {args.steps} steps from step {paused.steps}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("lockstep: interrupted; the server is resumed", file=sys.stderr)
+        return 130
     except keel.KeelError as e:
         print(f"lockstep: {e}", file=sys.stderr)
         return 1
