@@ -198,9 +198,13 @@ fn zenoh_config(a: &Args) -> Result<zenoh::Config, String> {
     // every interface, which gossip would then announce to every host that connects. A
     // bridge listens only where it is told (`--listen`, or the `--config` file's own), and
     // announces nobody: the bridges find each other by their endpoints alone.
+    // A file that does not say `listen` keeps Zenoh's default there (a file tuning a buffer
+    // opened that plain-TCP port: found from outside), so the default counts as unsaid.
+    let unsaid = cfg.get_json("listen/endpoints").ok()
+        == zenoh::Config::default().get_json("listen/endpoints").ok();
     if !a.listen.is_empty() {
         set(&mut cfg, "listen/endpoints", list(&a.listen))?;
-    } else if a.config.is_none() {
+    } else if a.config.is_none() || unsaid {
         set(&mut cfg, "listen/endpoints", "[]".into())?;
     }
     if !a.connect.is_empty() {
@@ -564,6 +568,46 @@ fn main() -> ExitCode {
 #[cfg(test)]
 mod tests {
     use super::without_source_location;
+    use clap::Parser;
+
+    /// A `--config` file that says no `listen` leaves the bridge listening nowhere, not on
+    /// Zenoh's default (a plain-TCP port on every interface); one that says it keeps it.
+    #[test]
+    fn a_config_file_without_listen_opens_no_port() {
+        let dir = std::env::temp_dir().join(format!("keel-bridge-cfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for (text, want) in [
+            ("{}", "[]"),
+            (
+                "{ transport: { link: { tx: { queue: { size: { data: 8 } } } } } }",
+                "[]",
+            ),
+            (
+                "{ listen: { endpoints: [\"tcp/127.0.0.1:27499\"] } }",
+                "[\"tcp/127.0.0.1:27499\"]",
+            ),
+        ] {
+            let f = dir.join("z.json5");
+            std::fs::write(&f, text).unwrap();
+            let a = super::Args::try_parse_from([
+                "keel-bridge",
+                "--side",
+                "client",
+                "--connect",
+                "tcp/127.0.0.1:27498",
+                "--insecure",
+                "--config",
+                f.to_str().unwrap(),
+            ])
+            .unwrap();
+            let cfg = super::zenoh_config(&a).unwrap();
+            let got = cfg.get_json("listen/endpoints").unwrap();
+            let got: serde_json::Value = serde_json::from_str(&got).unwrap();
+            let want: serde_json::Value = serde_json::from_str(want).unwrap();
+            assert_eq!(got, want, "{text}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     /// Zenoh's source locations go wherever they stand; other " at " text stays.
     #[test]
