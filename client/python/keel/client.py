@@ -1078,15 +1078,34 @@ class Client:
                 ):
                     tick = after.tick
                     after = self.wait_stats_where(lambda s: s.tick > tick)
+                # Not listed and nothing refused: taken and ended since (a lease that ran
+                # out while this process was stopped) or its start lost; a refresh starts it
+                # again. Refreshed and looked for up to 1 s more; never listed then, its
+                # commands do not reach the server (a watch-only host's through a bridge
+                # never do: such a drag was called active and did nothing).
+                again = time.monotonic()
+                refreshed = None
+                while (
+                    not after.holds(self.drag_publisher_id, d.handle)
+                    and after.rejected_drags == before.rejected_drags
+                    and time.monotonic() - again < 1.0
+                ):
+                    if refreshed is None or time.monotonic() - refreshed >= 0.1:
+                        self._send_drag(d)
+                        refreshed = time.monotonic()
+                    tick = after.tick
+                    after = self.wait_stats_where(lambda s: s.tick > tick)
             finally:
                 d.confirming = False
-            # Not listed and nothing refused: taken and ended since (a lease that ran out
-            # while this process was stopped) or its start lost; its refreshes start it again.
-            if (
-                not after.holds(self.drag_publisher_id, d.handle)
-                and after.rejected_drags > before.rejected_drags
-            ):
+            if not after.holds(self.drag_publisher_id, d.handle):
                 d.release()
+                if after.rejected_drags == before.rejected_drags:
+                    raise Refused(
+                        "the server does not hold the drag, and refused nothing, "
+                        f"{time.monotonic() - started:.1f} s after it was sent: its commands do "
+                        "not reach the server (through keel-bridge, a watch-only host's drags "
+                        "never do: docs/remote.md)"
+                    )
                 why = [
                     wire.REFUSALS.get(k, (None, f"reason code {k}"))[1]
                     for k in range(wire.DRAG_REFUSAL_SLOTS)

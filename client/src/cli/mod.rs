@@ -278,6 +278,11 @@ const SLOT_WAIT: Duration = Duration::from_secs(10);
 /// within the default lease (500 ms), so that the unrefreshed drag is still held when seen.
 const CONFIRM_WAIT: Duration = Duration::from_millis(300);
 
+/// How long a drag not listed after CONFIRM_WAIT, with nothing refused, is refreshed and
+/// looked for again (a start lost, or a lease that ran out while this client was stopped: a
+/// refresh of an unknown drag starts it) before it counts as not reaching the server.
+const HOLD_WAIT: Duration = Duration::from_secs(1);
+
 fn confirm_drag(
     c: &mut Client,
     start: impl FnOnce(&mut Client) -> Result<Drag, Error>,
@@ -304,16 +309,41 @@ fn confirm_drag(
         let tick = after.tick;
         after = c.wait_stats_where(Duration::from_secs(5), |s| s.tick > tick)?;
     }
+    let mut drag = drag;
     // Not listed and nothing refused: taken and ended since (its lease ran out while this
-    // client was stopped, a load or reset ended it) or its start lost; its refreshes start
-    // it again (an update of an unknown drag starts it), so it counts as taken.
-    if c.holds(&after, &drag) || after.rejected_drags == before.rejected_drags {
+    // client was stopped, a load or reset ended it) or its start lost; a refresh starts it
+    // again (an update of an unknown drag starts it). Refreshed and looked for up to
+    // HOLD_WAIT; never listed then, its commands do not reach the server (a watch-only host's
+    // through a bridge never do: such a drag counted as taken, exit 0, and did nothing).
+    let again = Instant::now();
+    let mut refreshed: Option<Instant> = None;
+    while !c.holds(&after, &drag)
+        && after.rejected_drags == before.rejected_drags
+        && again.elapsed() < HOLD_WAIT
+    {
+        if refreshed.is_none_or(|t| t.elapsed() >= Duration::from_millis(100)) {
+            c.refresh(&mut drag)?;
+            refreshed = Some(Instant::now());
+        }
+        let tick = after.tick;
+        after = c.wait_stats_where(Duration::from_secs(5), |s| s.tick > tick)?;
+    }
+    if c.holds(&after, &drag) {
         return Ok(drag);
     }
-    let why = format!(
-        "the drag was rejected: {}",
-        refusal_reasons(&before, &after)
-    );
+    let why = if after.rejected_drags == before.rejected_drags {
+        format!(
+            "the server does not hold the drag, and refused nothing, {:.1} s after it was \
+             sent: its commands do not reach the server (through keel-bridge, a watch-only \
+             host's drags never do: docs/remote.md)",
+            started.elapsed().as_secs_f64()
+        )
+    } else {
+        format!(
+            "the drag was rejected: {}",
+            refusal_reasons(&before, &after)
+        )
+    };
     let _ = c.release(drag);
     Err(Error::Refused(why))
 }

@@ -270,6 +270,28 @@ fn access_control_gives_each_named_host_its_share_and_the_others_nothing() {
     // state and no answer.
     let o = keel_in(watch, &server.ns, "3s", &["pause"]);
     assert!(!o.status.success(), "the watcher paused the server");
+    // Its `keel drag` says its drag did not reach the server (it exited 0, having done
+    // nothing).
+    let o = keel_in(
+        watch,
+        &server.ns,
+        "10s",
+        &[
+            "drag",
+            "--particle",
+            "0",
+            "--force",
+            "50,0,0",
+            "--for",
+            "2s",
+        ],
+    );
+    assert!(!o.status.success(), "the watcher's drag counted as taken");
+    assert!(
+        stderr(&o).contains("the server does not hold the drag, and refused nothing"),
+        "{}",
+        stderr(&o)
+    );
     let drag = try_drag(watch, &server.ns);
     let o = keel_in(other, &server.ns, "3s", &["watch", "--count", "1"]);
     assert!(!o.status.success(), "the host not named got a state");
