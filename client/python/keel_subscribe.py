@@ -24,6 +24,7 @@ import argparse
 import glob
 import json
 import os
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -86,6 +87,26 @@ def _config(namespace: str) -> Any:
     prefix = f"keel-{domain}.{namespace}." if domain else f"keel.{namespace}."
     cfg.global_cfg.prefix = iox2.FileName.new(prefix)
     return cfg
+
+
+def _keep_termination_requests(node: Any) -> None:
+    """keel-proto's keep_termination_requests: iceoryx2 records only the last signal it
+    caught, SIGCONT too, and `timeout` and systemd send SIGCONT right after SIGTERM, which
+    erased it. One look through the node installs iceoryx2's handlers; then SIGCONT and SIGURG
+    get their default actions back. A SIGINT or SIGTERM that already came is a
+    KeyboardInterrupt."""
+    try:
+        node.wait(iox2.Duration.from_secs(0))
+        asked = False
+    except iox2.NodeWaitFailure as e:
+        asked = "TerminationRequest" in repr(e)
+    try:
+        signal.signal(signal.SIGCONT, signal.SIG_DFL)
+        signal.signal(signal.SIGURG, signal.SIG_DFL)
+    except (ValueError, OSError):
+        pass  # not the main thread
+    if asked:
+        raise KeyboardInterrupt("SIGINT or SIGTERM")
 
 
 def _drop_node_counter(namespace: str) -> None:
@@ -172,6 +193,7 @@ def subscribe(
     """
     iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
     node = iox2.NodeBuilder.new().config(_config(namespace)).create(iox2.ServiceType.Ipc)
+    _keep_termination_requests(node)
     start = time.monotonic()
     try:
         while True:

@@ -333,6 +333,12 @@ impl Client {
             })
             .create::<S>()
             .map_err(ipc("cannot create the iceoryx2 node"))?;
+        // A SIGCONT after a SIGTERM (`timeout`, systemd) no longer erases it.
+        if handle_signals && services::keep_termination_requests(&node) {
+            drop(node);
+            services::remove_node_counter(&ns, 0);
+            return Err(Error::Interrupted);
+        }
         let start = Instant::now();
         let svc = loop {
             match open_services(&node, &ns) {

@@ -187,6 +187,30 @@ impl Namespace {
     }
 }
 
+/// Keeps a SIGTERM or SIGINT from being forgotten. iceoryx2's signal handler records only
+/// the last signal it caught, and it catches SIGCONT and SIGURG too; `timeout` and systemd
+/// send SIGCONT right after SIGTERM, which then overwrote the termination request before
+/// the loop read it: a server under `timeout` or `systemctl stop` ran on (2 of 10 tries
+/// here; a bridge ran 10 minutes: found from outside). iceoryx2 installs its handlers at its
+/// first look at the record, so this looks once through `node` (which must handle
+/// termination requests), then gives SIGCONT and SIGURG their default actions back (go on;
+/// ignore), which never reach the record. Only those two: the others iceoryx2 catches keep
+/// its handling. Returns whether a SIGINT or SIGTERM had already come (that look took it).
+pub fn keep_termination_requests(node: &Node<ipc::Service>) -> bool {
+    let asked = matches!(
+        node.wait(std::time::Duration::ZERO),
+        Err(iceoryx2::node::NodeWaitFailure::TerminationRequest)
+    );
+    for sig in [libc::SIGCONT, libc::SIGURG] {
+        // SAFETY: setting a signal's disposition to its default is async-signal-safe and
+        // touches no memory of this process.
+        unsafe {
+            libc::signal(sig, libc::SIG_DFL);
+        }
+    }
+    asked
+}
+
 /// Removes the one file iceoryx2 keeps on purpose after its last node of a namespace is gone
 /// (a 16-byte node counter in /dev/shm), so that short-lived namespaces (tests) leave nothing
 /// behind. Does nothing while more than `own` nodes (the caller's own, still alive) exist.

@@ -305,3 +305,26 @@ fn sigterm_ends_a_long_keel_step_and_the_server_stops_stepping() {
     let r = c.step(3).expect("a new step");
     assert!(r.message.contains("stepped 3"), "{r:?}");
 }
+
+/// `timeout` and systemd send SIGCONT right after SIGTERM. iceoryx2 records only the last
+/// signal it catches, SIGCONT among them, so the SIGCONT erased the termination request and
+/// the server ran on (2 of 10 tries, found from outside). Ten tries, each SIGTERM followed by
+/// a SIGCONT at once: the server ends every time.
+#[test]
+fn sigterm_then_sigcont_as_timeout_sends_them_stops_the_server() {
+    for i in 0..10 {
+        let mut server =
+            Server::with_scene(&format!("sigtermcont{i}"), &scene("spring-chain.toml"), &[]);
+        let mut c = server.client();
+        c.wait_state(WAIT).expect("a state");
+        drop(c);
+        let pid = server.pid() as libc::pid_t;
+        // SAFETY: signals to the child this test started, by its pid.
+        unsafe {
+            libc::kill(pid, libc::SIGTERM);
+            libc::kill(pid, libc::SIGCONT);
+        }
+        let status = server.wait_exit();
+        assert_eq!(status.code(), Some(0), "try {i}: {status:?}");
+    }
+}

@@ -516,6 +516,8 @@ fn run(a: Args) -> Result<(), String> {
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<ipc::Service>()
         .map_err(|e| format!("cannot create the iceoryx2 node: {e:?}"))?;
+    // A SIGCONT after a SIGTERM (`timeout`, systemd) no longer erases it.
+    let stop_at_once = keel_proto::services::keep_termination_requests(&main_node);
     let domain = ns
         .domain()
         .map(|d| format!(" (domain `{d}`)"))
@@ -530,6 +532,9 @@ fn run(a: Args) -> Result<(), String> {
         Side::Client => client_side::start(&ns, &session)?,
     };
     loop {
+        if stop_at_once {
+            break;
+        }
         // SIGINT / SIGTERM end the wait with a termination request; other signals do not.
         if let Err(NodeWaitFailure::TerminationRequest) = main_node.wait(Duration::from_millis(100))
         {

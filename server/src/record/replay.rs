@@ -369,11 +369,12 @@ fn run_ticks(
 
     let from = publish.map_or(0, |(_, from)| *from);
     if let Some((ns, _)) = publish {
-        *ports_out = Some(Ports::create(
-            ns,
-            rt.sim().state().len(),
-            rt.topology_items(),
-        )?);
+        let p = Ports::create(ns, rt.sim().state().len(), rt.topology_items())?;
+        // A SIGCONT after a SIGTERM (`timeout`, systemd) no longer erases it.
+        if keel_proto::services::keep_termination_requests(&p.node) {
+            return Err(format!("{name}: replay interrupted before its first tick"));
+        }
+        *ports_out = Some(p);
         eprintln!(
             "keel-server: replaying {name} at {} Hz in namespace `{ns}`",
             s.rate_hz

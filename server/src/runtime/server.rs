@@ -902,6 +902,8 @@ pub fn serve(
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<S>()
         .map_err(|e| format!("cannot create the WaitSet: {e:?}"))?;
+    // A SIGCONT after a SIGTERM (`timeout`, systemd) no longer erases it.
+    let stop_at_once = keel_proto::services::keep_termination_requests(&ports.node);
     let control_guard = waitset
         .attach_notification(&ports.control_request)
         .map_err(|e| format!("cannot attach to the WaitSet: {e:?}"))?;
@@ -932,6 +934,9 @@ pub fn serve(
 
     let mut pending: Option<Request> = None;
     loop {
+        if stop_at_once {
+            break;
+        }
         let now = Instant::now();
         match rt.ticker.next(now) {
             Wait::Tick => {
