@@ -77,6 +77,8 @@ pub fn study(command: &StudyCommand) -> Result<(), String> {
                     )
                 }
             };
+            // Before the sweep, not after it: a mistyped --out wasted the whole run.
+            writable_dir(&out)?;
             let s = accuracy(&Options {
                 out: out.clone(),
                 quick: a.quick,
@@ -91,13 +93,57 @@ pub fn study(command: &StudyCommand) -> Result<(), String> {
             );
             Ok(())
         }
-        StudyCommand::StiffCloth { out } => stiff_cloth::study(out),
+        StudyCommand::StiffCloth { out } => {
+            writable_file(out)?;
+            stiff_cloth::study(out)
+        }
         StudyCommand::Estimator => {
             let checks = estimator::check(&problems::problems(false)?)?;
             print!("{}", estimator::table(&checks));
             Ok(())
         }
     }
+}
+
+/// Whether the study can write its files into `dir` (made if missing), found before any run:
+/// a file written there and removed.
+fn writable_dir(dir: &std::path::Path) -> Result<(), String> {
+    let say = |e: std::io::Error| format!("--out {}: cannot write there: {e}", dir.display());
+    std::fs::create_dir_all(dir).map_err(say)?;
+    let probe = dir.join(format!(".keel-study-probe-{}", std::process::id()));
+    std::fs::write(&probe, b"").map_err(say)?;
+    std::fs::remove_file(&probe).map_err(say)
+}
+
+/// Whether the study can write the file `path` (its directory made if missing), found
+/// before any run; the file is left as it was (one made for the check is removed).
+fn writable_file(path: &std::path::Path) -> Result<(), String> {
+    let say = |e: std::io::Error| format!("--out {}: cannot write it: {e}", path.display());
+    if path.is_dir() {
+        return Err(format!(
+            "--out {}: is a directory (give the CSV file's path)",
+            path.display()
+        ));
+    }
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(say)?;
+    }
+    let existed = path.exists();
+    if existed && !path.is_file() {
+        return Err(format!(
+            "--out {}: not a regular file (the runs are written as a CSV file)",
+            path.display()
+        ));
+    }
+    std::fs::OpenOptions::new()
+        .append(true)
+        .create(true)
+        .open(path)
+        .map_err(say)?;
+    if !existed {
+        std::fs::remove_file(path).map_err(say)?;
+    }
+    Ok(())
 }
 
 pub struct Options {

@@ -99,3 +99,41 @@ fn quick_study_writes_its_files_and_measures_the_orders() {
 
     let _ = fs::remove_dir_all(&dir);
 }
+
+/// A bad `--out` is named before any run, not after the whole sweep (which took minutes).
+#[test]
+fn a_bad_out_is_named_before_the_study_runs() {
+    use keel_study::{study, AccuracyArgs, StudyCommand};
+    let t0 = std::time::Instant::now();
+    for (command, says) in [
+        (
+            StudyCommand::Accuracy(AccuracyArgs {
+                out: Some("/proc/keel-study-nope".into()),
+                quick: true,
+                problems: Vec::new(),
+            }),
+            "--out /proc/keel-study-nope: cannot write there",
+        ),
+        (
+            StudyCommand::StiffCloth {
+                out: std::env::temp_dir(),
+            },
+            "is a directory",
+        ),
+        (
+            StudyCommand::StiffCloth {
+                out: "/dev/full".into(),
+            },
+            "not a regular file",
+        ),
+    ] {
+        let e = study(&command).expect_err("refused");
+        assert!(e.contains(says), "{e}");
+    }
+    // No run was made: a quick sweep alone takes seconds, the stiff cloth's half a minute.
+    assert!(
+        t0.elapsed() < std::time::Duration::from_secs(2),
+        "{:?}",
+        t0.elapsed()
+    );
+}
