@@ -104,7 +104,8 @@ fn quick_study_writes_its_files_and_measures_the_orders() {
 #[test]
 fn a_bad_out_is_named_before_the_study_runs() {
     use keel_study::{study, AccuracyArgs, StudyCommand};
-    let t0 = std::time::Instant::now();
+    // The messages are the pre-run checks' (after a run they were the write's: `cannot
+    // create`, `Is a directory (os error 21)`, `No space left on device`).
     for (command, says) in [
         (
             StudyCommand::Accuracy(AccuracyArgs {
@@ -130,10 +131,4 @@ fn a_bad_out_is_named_before_the_study_runs() {
         let e = study(&command).expect_err("refused");
         assert!(e.contains(says), "{e}");
     }
-    // No run was made: a quick sweep alone takes seconds, the stiff cloth's half a minute.
-    assert!(
-        t0.elapsed() < std::time::Duration::from_secs(2),
-        "{:?}",
-        t0.elapsed()
-    );
 }
