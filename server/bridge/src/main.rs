@@ -256,12 +256,22 @@ fn zenoh_config(a: &Args) -> Result<zenoh::Config, String> {
     ];
     if tls.iter().any(|(_, v)| v.is_some()) || (uses_tls && a.config.is_none()) {
         for (flag, v) in tls {
-            let Some(p) = v else {
-                return Err(format!("a tls/ endpoint needs {flag} (mutual TLS)"));
-            };
+            if v.is_none() {
+                return Err(if uses_tls {
+                    format!("a tls/ endpoint needs {flag} (mutual TLS)")
+                } else {
+                    format!(
+                        "--tls-cert, --tls-key and --tls-ca go together (mutual TLS, on tls/ \
+                         endpoints): {flag} is missing"
+                    )
+                });
+            }
+        }
+        for (flag, p) in tls.iter().filter_map(|(f, v)| v.as_ref().map(|p| (f, p))) {
             if !p.is_file() {
                 return Err(format!("{flag} {}: no such file", p.display()));
             }
+            check_pem(flag, p)?;
         }
         let path = |p: &Option<std::path::PathBuf>| format!("{:?}", p.as_ref().unwrap());
         let t = "transport/link/tls";
@@ -488,6 +498,33 @@ fn refuse_company(ns: &Namespace, side: Side) -> Result<(), String> {
         ));
     }
     Ok(())
+}
+
+/// Whether a TLS file holds what its flag needs, in PEM: a certificate (`--tls-cert`,
+/// `--tls-ca`) or a private key (`--tls-key`). Zenoh reads them only when a link is made: on
+/// the client side a garbage file failed silently at every try, for good, and on the server
+/// side it was named by a symptom ("peer sent no certificates"), not by the file.
+fn check_pem(flag: &str, p: &std::path::Path) -> Result<(), String> {
+    let text = std::fs::read(p).map_err(|e| format!("{flag} {}: {e}", p.display()))?;
+    let text = String::from_utf8_lossy(&text);
+    let (want, what) = if flag == "--tls-key" {
+        ("PRIVATE KEY-----", "a private key")
+    } else {
+        ("-----BEGIN CERTIFICATE-----", "a certificate")
+    };
+    if text.contains("-----BEGIN ") && text.contains(want) {
+        Ok(())
+    } else {
+        Err(format!(
+            "{flag} {}: not {what} in PEM (no `{}` block)",
+            p.display(),
+            if flag == "--tls-key" {
+                "-----BEGIN ... PRIVATE KEY-----"
+            } else {
+                "-----BEGIN CERTIFICATE-----"
+            }
+        ))
+    }
 }
 
 fn run(a: Args) -> Result<(), String> {

@@ -313,7 +313,40 @@ fn access_control_gives_each_named_host_its_share_and_the_others_nothing() {
 #[test]
 fn access_control_needs_tls_and_the_server_side() {
     let ep = format!("tcp/127.0.0.1:{}", free_port());
+    // A TLS file that is not PEM of its kind is named at start, on either side (a client
+    // bridge ran on for good, failing silently at every try).
+    let junk = std::env::temp_dir().join(format!("keel-bridge-junk-{}.pem", std::process::id()));
+    std::fs::write(&junk, "garbage\n").unwrap();
+    let junk = junk.to_str().unwrap().to_string();
+    let tls_ep = format!("tls/localhost:{}", free_port());
     for (args, says) in [
+        (
+            vec![
+                "--side",
+                "client",
+                "--connect",
+                &tls_ep,
+                "--tls-cert",
+                &junk,
+                "--tls-key",
+                &junk,
+                "--tls-ca",
+                &junk,
+            ],
+            "--tls-cert",
+        ),
+        (
+            vec![
+                "--side",
+                "client",
+                "--connect",
+                &ep,
+                "--insecure",
+                "--tls-cert",
+                &junk,
+            ],
+            "go together",
+        ),
         (
             vec![
                 "--side",
@@ -361,4 +394,5 @@ fn access_control_needs_tls_and_the_server_side() {
         assert!(e.contains(says), "{args:?}: {e}");
         assert!(!e.contains("panicked"), "{e}");
     }
+    let _ = std::fs::remove_file(&junk);
 }
