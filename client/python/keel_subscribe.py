@@ -193,9 +193,9 @@ def subscribe(
     """
     iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
     node = iox2.NodeBuilder.new().config(_config(namespace)).create(iox2.ServiceType.Ipc)
-    _keep_termination_requests(node)
     start = time.monotonic()
     try:
+        _keep_termination_requests(node)
         while True:
             why = None
             try:

@@ -131,6 +131,7 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), String> {
     let io_err = |e: io::Error| format!("writing output: {e}");
     for k in 1..=steps {
         let report = sim.step();
+        out.now_and_then().map_err(io_err)?;
         if let Some(stall) = sim.stall() {
             // The run cannot advance: the refused step's record (the last good state), then
             // the reason, as the error the process exits with.
@@ -140,15 +141,15 @@ pub fn simulate(args: &SimulateArgs) -> Result<(), String> {
         }
         if k % args.every == 0 || k == steps {
             write_record(&mut out, args.format, &sim, &report).map_err(io_err)?;
-            out.now_and_then().map_err(io_err)?;
         }
     }
     out.flush().map_err(io_err)
 }
 
-/// The output, flushed at most a second after a record was written: a run ended by a signal
-/// (Ctrl-C, `timeout`) keeps what it wrote but its last second, the initial state always
-/// (everything sat in the buffer and was lost, even the initial state: found from outside).
+/// The output, flushed after the step that follows a second since the last flush (checked
+/// after every step, so a run ended by a signal (Ctrl-C, `timeout`) keeps what it wrote but
+/// its last second and one step; the initial state always: everything sat in the buffer and
+/// was lost, even the initial state, found from outside).
 struct Output {
     w: BufWriter<Box<dyn Write>>,
     flushed: std::time::Instant,
@@ -225,6 +226,7 @@ fn simulate_adaptive(
         let t0 = sim.time();
         let report = sim.step_adaptive(&mut controller, left);
         k += 1;
+        out.now_and_then().map_err(io_err)?;
         if let Some(stall) = sim.stall() {
             write_record(&mut out, args.format, &sim, &report).map_err(io_err)?;
             out.flush().map_err(io_err)?;
@@ -255,7 +257,6 @@ fn simulate_adaptive(
         let last = k >= max_steps || duration.is_some_and(|t| reached(t, left));
         if k % args.every == 0 || last {
             write_record(&mut out, args.format, &sim, &report).map_err(io_err)?;
-            out.now_and_then().map_err(io_err)?;
         }
     }
     out.flush().map_err(io_err)
@@ -359,12 +360,12 @@ fn reached(t: f64, left: f64) -> bool {
 }
 
 /// The whole steps of h that cover t seconds: t / h rounded up, except that a quotient within
-/// rounding (1e-9 relative) of a whole number is that number (1 s of 1/60 s steps is 60, not
+/// rounding (1e-12 relative) of a whole number is that number (1 s of 1/60 s steps is 60, not
 /// 61), and any t > 0 takes at least one step (1e-17 s is one step, not none).
 fn steps_for(t: f64, h: f64) -> u64 {
     let q = t / h;
     let near = q.round();
-    let n = if (q - near).abs() <= 1e-9 * near.max(1.0) {
+    let n = if (q - near).abs() <= 1e-12 * near.max(1.0) {
         near
     } else {
         q.ceil()
@@ -389,6 +390,8 @@ mod tests {
         assert_eq!(steps_for(0.0, h), 0);
         assert_eq!(steps_for(0.1, 0.1), 1);
         assert_eq!(steps_for(0.3, 0.1), 3);
+        // A large count still covers t: 1e-9 relative rounded 5e8 + 0.4 steps down.
+        assert_eq!(steps_for(5e8 + 0.4, 1.0), 500_000_001);
     }
 
     #[test]

@@ -228,7 +228,7 @@ fn simulates_bad_numbers_are_errors_naming_the_option_or_field() {
 #[test]
 fn a_simulate_run_ended_by_a_signal_keeps_its_initial_state_and_tiny_durations_step() {
     let out = std::env::temp_dir().join(format!("keel-sim-signal-{}.jsonl", std::process::id()));
-    let mut child = Command::new(server_bin())
+    let child = Command::new(server_bin())
         .args(["simulate", "--scene"])
         .arg(scene("oscillator.toml"))
         .args([
@@ -243,6 +243,15 @@ fn a_simulate_run_ended_by_a_signal_keeps_its_initial_state_and_tiny_durations_s
         .arg(&out)
         .spawn()
         .expect("simulate starts");
+    // Killed however the test ends: a run of 1e9 steps left behind would outlive it.
+    struct KillOnDrop(std::process::Child);
+    impl Drop for KillOnDrop {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let mut child = KillOnDrop(child);
     let start = std::time::Instant::now();
     while std::fs::metadata(&out).map_or(0, |m| m.len()) == 0 {
         assert!(start.elapsed() < TIMEOUT, "no initial state written");
@@ -250,11 +259,11 @@ fn a_simulate_run_ended_by_a_signal_keeps_its_initial_state_and_tiny_durations_s
     }
     let killed = Command::new("kill")
         // SIGTERM: CI may run the tests with SIGINT ignored (a background job's).
-        .args(["-TERM", &child.id().to_string()])
+        .args(["-TERM", &child.0.id().to_string()])
         .status()
         .expect("kill");
     assert!(killed.success());
-    let _ = child.wait();
+    let _ = child.0.wait();
     let text = std::fs::read_to_string(&out).expect("the output");
     let first: serde_json::Value =
         serde_json::from_str(text.lines().next().expect("a line")).expect("a whole JSON line");

@@ -566,7 +566,19 @@ fn the_python_examples_step_in_lockstep_and_drag_from_a_script() {
         .status()
         .expect("kill");
     assert!(killed.success());
-    let out = long.wait_with_output().expect("lockstep.py ends");
+    // Bounded: a lockstep.py that ignored the signal would hang the test run.
+    let pid = long.id();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(long.wait_with_output());
+    });
+    let out = match rx.recv_timeout(TIMEOUT) {
+        Ok(out) => out.expect("lockstep.py ends"),
+        Err(_) => {
+            keel_tests::signal(pid, "KILL");
+            panic!("lockstep.py did not end within {TIMEOUT:?} of SIGTERM");
+        }
+    };
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(130), "{err}");
     assert!(err.contains("interrupted; the server is resumed"), "{err}");

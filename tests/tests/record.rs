@@ -412,7 +412,7 @@ fn record_start_and_stop_record_a_running_session_that_replays_identical() {
     let out = other.keel(&["record", "start", p]);
     assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
     assert!(
-        stderr(&out).contains("another process is recording to this file"),
+        stderr(&out).contains("a recording to this file is in progress"),
         "{}",
         stderr(&out)
     );

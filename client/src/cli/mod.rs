@@ -220,8 +220,10 @@ fn record(c: &mut Client, out: &str, duration: Option<&str>) -> Result<(), Error
 /// publisher and the drag's handle, in `Stats::held_drags`; one not listed within 300 ms
 /// while refusals were counted is released and reported refused, its reason read from the
 /// slots of `rejected_drags_by` that rose (every client's refusals count there, so another's
-/// may show too); one not listed with no refusal counted was taken and has ended since (a
-/// lease that ran out while this client was stopped), and its refreshes start it again. The
+/// may show too); one not listed with no refusal counted is refreshed and looked for up to
+/// HOLD_WAIT more (its start lost, or a lease that ran out while this client was stopped: a
+/// refresh starts it again), and fails if never listed then (its commands do not reach the
+/// server, as a watch-only host's through keel-bridge). The
 /// stats subscriber is taken for those few ticks only (a drag client holds none for its
 /// life: the server's `stats` slots are for watchers and viewers), and while every slot kept
 /// for such checks is busy (many drags starting at once) the check waits for one.

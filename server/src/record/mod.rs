@@ -276,26 +276,33 @@ pub(crate) fn wall_ns() -> u64 {
 }
 
 /// Whether a recording could be made at `path`, judged before the server makes its ports
-/// (`run --record`): a regular file or none, in a directory that exists, that no other
-/// process records to. Leaves the file as it was (a file it had to create is removed).
+/// (`run --record`): a regular file that no other process records to, or none yet in a
+/// directory that exists. Creates and removes nothing (a file created for the check and
+/// removed by path could be another process's, made meanwhile).
 pub fn check_path(path: &str) -> Result<(), String> {
-    let existed = std::fs::symlink_metadata(path).is_ok();
     non_regular(path)?;
-    let file = std::fs::OpenOptions::new()
-        .write(true)
-        .create(true)
-        .truncate(false)
-        .open(path)
-        .map_err(|e| format!("{path}: cannot create: {e}"))?;
-    let locked = file.try_lock();
-    drop(file);
-    if !existed {
-        let _ = std::fs::remove_file(path);
-    }
-    match locked {
-        Ok(()) => Ok(()),
-        Err(std::fs::TryLockError::WouldBlock) => Err(busy(path)),
-        Err(std::fs::TryLockError::Error(e)) => Err(format!("{path}: cannot lock: {e}")),
+    match std::fs::OpenOptions::new().write(true).open(path) {
+        Ok(file) => match file.try_lock() {
+            Ok(()) => Ok(()),
+            Err(std::fs::TryLockError::WouldBlock) => Err(busy(path)),
+            Err(std::fs::TryLockError::Error(e)) if lock_unsupported(&e) => Ok(()),
+            Err(std::fs::TryLockError::Error(e)) => Err(format!("{path}: cannot lock: {e}")),
+        },
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            let p = std::path::Path::new(path);
+            let dir = match p.parent() {
+                Some(d) if !d.as_os_str().is_empty() => d,
+                _ => std::path::Path::new("."),
+            };
+            if dir.is_dir() {
+                Ok(())
+            } else {
+                Err(format!(
+                    "{path}: cannot create: No such file or directory (os error 2)"
+                ))
+            }
+        }
+        Err(e) => Err(format!("{path}: cannot create: {e}")),
     }
 }
 
@@ -313,10 +320,16 @@ fn non_regular(path: &str) -> Result<(), String> {
     Ok(())
 }
 
+/// A file system without flock (NFS without its lock daemon, some FUSE ones): the recording
+/// goes on unlocked, as before the lock, with a warning.
+fn lock_unsupported(e: &std::io::Error) -> bool {
+    e.kind() == std::io::ErrorKind::Unsupported || e.raw_os_error() == Some(libc::ENOLCK)
+}
+
 fn busy(path: &str) -> String {
     format!(
-        "{path}: another process is recording to this file (it holds the file's lock); choose \
-         another path"
+        "{path}: a recording to this file is in progress (its lock is held: by another \
+         process, or by this server's writer still finishing); choose another path"
     )
 }
 
@@ -335,6 +348,10 @@ fn create_locked(path: &str) -> Result<std::fs::File, String> {
     match file.try_lock() {
         Ok(()) => {}
         Err(std::fs::TryLockError::WouldBlock) => return Err(busy(path)),
+        Err(std::fs::TryLockError::Error(e)) if lock_unsupported(&e) => eprintln!(
+            "keel-server: warning: {path}: its file system has no locks ({e}): another process \
+             recording to it would not be kept out"
+        ),
         Err(std::fs::TryLockError::Error(e)) => return Err(format!("{path}: cannot lock: {e}")),
     }
     file.set_len(0)

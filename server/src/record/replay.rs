@@ -371,10 +371,12 @@ fn run_ticks(
     if let Some((ns, _)) = publish {
         let p = Ports::create(ns, rt.sim().state().len(), rt.topology_items())?;
         // A SIGCONT after a SIGTERM (`timeout`, systemd) no longer erases it.
-        if keel_proto::services::keep_termination_requests(&p.node) {
+        let asked = keel_proto::services::keep_termination_requests(&p.node);
+        // Kept by the caller either way: it removes the namespace's files after them.
+        *ports_out = Some(p);
+        if asked {
             return Err(format!("{name}: replay interrupted before its first tick"));
         }
-        *ports_out = Some(p);
         eprintln!(
             "keel-server: replaying {name} at {} Hz in namespace `{ns}`",
             s.rate_hz
@@ -505,7 +507,8 @@ fn run_ticks(
         }
     }
     // What is left: a command swapped in just before the recording stopped (it names the
-    // next tick, which was not recorded), judged as any other.
+    // next tick, which was not recorded), judged as the server judges it; a `set`'s scene is
+    // not compared (no tick of it was recorded to differ).
     for c in commands {
         rt.replay_command(&c.command)
             .map_err(|e| format!("tick {}: replaying {:?}: {e}", c.tick, op_name(c)))?;

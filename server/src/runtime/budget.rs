@@ -68,6 +68,8 @@ pub struct Budget {
     /// The probe's cost of the scene about to be swapped in, measured on the loader thread
     /// ([`Budget::offer`]); taken by the next [`Budget::sync`] of a new generation.
     offered: Option<f64>,
+    /// Keep `cost` at the next new generation ([`Budget::restart_controller`]).
+    keep_cost: bool,
 }
 
 /// What a budget's controller and measured cost depend on.
@@ -94,6 +96,7 @@ impl Budget {
             window_start: None,
             kept: None,
             offered: None,
+            keep_cost: false,
         }
     }
 
@@ -125,6 +128,7 @@ impl Budget {
             return;
         }
         let offered = self.offered.take();
+        let keep_cost = std::mem::take(&mut self.keep_cost);
         let fresh = self.generation == 0;
         self.generation = generation;
         self.share = sim.scene().spec.runtime.step_budget;
@@ -144,7 +148,11 @@ impl Budget {
         self.controller = (self.share > 0.0).then(|| sim.controller(span));
         // A replay gives each tick its recorded count: nothing to measure.
         self.cost = if self.share > 0.0 && !forced {
-            offered.unwrap_or_else(|| probe_cost(sim.scene()))
+            match offered {
+                Some(cost) => cost,
+                None if keep_cost => self.cost,
+                None => probe_cost(sim.scene()),
+            }
         } else {
             0.0
         };
@@ -164,6 +172,15 @@ impl Budget {
     /// same substeps.
     pub fn restart(&mut self) {
         self.generation = 0;
+        self.keep_cost = false;
+    }
+
+    /// [`Budget::restart`] for a recording's start: a new controller, as its replay begins
+    /// with, but the measured cost kept (the replay takes each tick's recorded attempts, so
+    /// the cost is not part of it), so that `record start` runs no probe on the tick thread.
+    pub fn restart_controller(&mut self) {
+        self.generation = 0;
+        self.keep_cost = self.cost > 0.0;
     }
 
     /// The state was replaced (reset, load, `set`): no step made it.

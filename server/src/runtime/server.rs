@@ -211,7 +211,7 @@ impl Runtime {
         let state = self.sim.state().clone();
         let (time, steps) = (self.sim.time(), self.sim.steps());
         crate::record::rebase(&mut self.sim, &state, time, steps)?;
-        self.budget.restart();
+        self.budget.restart_controller();
         self.recorder = Some(rec);
         Ok(format!(
             "recording to {path} from tick {} (a full state every {} ticks)",
@@ -309,7 +309,16 @@ impl Runtime {
     }
 
     fn swap_scene(&mut self, built: Built) -> Result<String, String> {
-        self.budget.offer(built.probe);
+        let probe = built.probe;
+        let swapped = self.swap_built(built);
+        // Offered only for a scene that was swapped in: a stale offer would serve the next.
+        if swapped.is_ok() {
+            self.budget.offer(probe);
+        }
+        swapped
+    }
+
+    fn swap_built(&mut self, built: Built) -> Result<String, String> {
         match (built.sim, built.set) {
             (None, Some((path, value))) => {
                 self.set_dt(built.scene)?;
