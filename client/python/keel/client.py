@@ -408,6 +408,9 @@ def _terminate(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt("SIGTERM")
 
 
+# The most ticks one `step` request may ask for (the server's MAX_STEP, commands.rs).
+MAX_STEP = 10_000_000
+
 def _python_signals() -> None:
     """Gives SIGINT and SIGTERM back to Python after iceoryx2 took them (it installs its own
     handlers when a node is created and when it creates shared memory), so that a script's
@@ -815,6 +818,8 @@ class Client:
     def step(self, n: int = 1) -> Status:
         """Exactly `n` ticks (the server must be paused); answers when they are done."""
         n = _integer("step count must be an integer >= 1", n, 1)
+        if n > MAX_STEP:
+            raise ValueError(f"step count must be an integer from 1 to {MAX_STEP}, got {n}")
         rate = self.ping().rate_hz
         return self.request(wire.OP_STEP, count=n, timeout=5.0 + 2.0 * n / max(rate, 0.1))
 
@@ -830,6 +835,8 @@ class Client:
 
     def record_start(self, path: str) -> Status:
         """The server records the session to `path` (MCAP, docs/record.md), made absolute here."""
+        if not isinstance(path, str) or not path.strip():
+            raise ValueError(f"record_start needs a file path, got {path!r}")
         return self.request(wire.OP_RECORD_START, text=os.path.abspath(path))
 
     def record_stop(self) -> Status:
@@ -1045,8 +1052,12 @@ class Client:
         confirm: bool,
     ) -> Drag:
         before = None
+        rtt = 0.0
         if confirm:
+            asked = time.monotonic()
             n = self.ping().particle_count
+            # The ping's round trip: over a slow link through bridges the look waits longer.
+            rtt = time.monotonic() - asked
             if particle >= n:
                 raise ValueError(f"particle {particle}: out of range, the scene has {n} particles")
             before = self.wait_stats()
@@ -1061,6 +1072,7 @@ class Client:
         cmd.max_force = max_force
         d = Drag(self, cmd)
         self._send_drag(d)
+        sent = time.monotonic()
         self._drags.append(d)
         if confirm:
             # Two ticks later the server has seen it: taken when it lists it among the drags
@@ -1088,7 +1100,7 @@ class Client:
                 while (
                     not after.holds(self.drag_publisher_id, d.handle)
                     and after.rejected_drags == before.rejected_drags
-                    and time.monotonic() - again < 1.0
+                    and time.monotonic() - again < max(1.0, 4.0 * rtt)
                 ):
                     if refreshed is None or time.monotonic() - refreshed >= 0.1:
                         self._send_drag(d)
@@ -1102,7 +1114,7 @@ class Client:
                 if after.rejected_drags == before.rejected_drags:
                     raise Refused(
                         "the server does not hold the drag, and refused nothing, "
-                        f"{time.monotonic() - started:.1f} s after it was sent: its commands do "
+                        f"{time.monotonic() - sent:.1f} s after it was sent: its commands do "
                         "not reach the server (through keel-bridge, a watch-only host's drags "
                         "never do: docs/remote.md)"
                     )

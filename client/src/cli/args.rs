@@ -194,6 +194,16 @@ mod tests {
         assert!(parse_vec("v", "1,nan,2").is_err());
     }
 
+    /// An empty `record start` path is named before connecting (made absolute it was the
+    /// directory, refused by the server as `/cwd/: not a regular file`).
+    #[test]
+    fn an_empty_recording_path_is_named_before_connecting() {
+        use clap::Parser;
+        let cli = Cli::try_parse_from(["keel", "record", "start", ""]).expect("parsed");
+        let e = crate::cli::check(&cli.command).unwrap_err();
+        assert!(e.contains("record start: FILE is empty"), "{e}");
+    }
+
     /// A negative number given to an option reaches its own check, which names it, rather
     /// than clap's "unexpected argument '-1' found".
     #[test]

@@ -56,6 +56,16 @@ pub fn check(cmd: &Command) -> Result<(), String> {
     {
         args::parse_duration(d).map_err(|e| format!("--duration: {e}"))?;
     }
+    if let Command::Record {
+        server: Some(args::ServerRecord::Start { file }),
+        ..
+    } = cmd
+    {
+        if file.trim().is_empty() {
+            // Made absolute, an empty path was the directory: `/cwd/: not a regular file`.
+            return Err("record start: FILE is empty (the recording's path)".into());
+        }
+    }
     Ok(())
 }
 
@@ -229,14 +239,17 @@ fn record(c: &mut Client, out: &str, duration: Option<&str>) -> Result<(), Error
 /// for such checks is busy (many drags starting at once) the check waits for one.
 pub fn start_drag(c: &mut Client, d: &DragArgs) -> Result<Drag, Error> {
     let (force, target) = d.effect().map_err(Error::Invalid)?;
+    let asked = Instant::now();
     let n = c.ping()?.particle_count;
+    // The ping's round trip: through bridges over a slow link the drag's look waits longer.
+    let rtt = asked.elapsed();
     if d.particle >= n {
         return Err(Error::Invalid(format!(
             "--particle {}: out of range, the scene has {n} particles",
             d.particle
         )));
     }
-    let confirmed = confirm_drag(c, |c| match (force, target) {
+    let confirmed = confirm_drag(c, rtt, |c| match (force, target) {
         (Some(f), _) => c.drag_force(d.particle, f),
         (_, Some(t)) => c.drag_to(d.particle, t, d.stiffness),
         _ => unreachable!("effect() gives one of them"),
@@ -282,11 +295,13 @@ const CONFIRM_WAIT: Duration = Duration::from_millis(300);
 
 /// How long a drag not listed after CONFIRM_WAIT, with nothing refused, is refreshed and
 /// looked for again (a start lost, or a lease that ran out while this client was stopped: a
-/// refresh of an unknown drag starts it) before it counts as not reaching the server.
+/// refresh of an unknown drag starts it) before it counts as not reaching the server; at
+/// least 4 round trips of the ping before the start (a slow link through keel-bridge).
 const HOLD_WAIT: Duration = Duration::from_secs(1);
 
 fn confirm_drag(
     c: &mut Client,
+    rtt: Duration,
     start: impl FnOnce(&mut Client) -> Result<Drag, Error>,
 ) -> Result<Drag, Error> {
     let t0 = Instant::now();
@@ -321,7 +336,7 @@ fn confirm_drag(
     let mut refreshed: Option<Instant> = None;
     while !c.holds(&after, &drag)
         && after.rejected_drags == before.rejected_drags
-        && again.elapsed() < HOLD_WAIT
+        && again.elapsed() < HOLD_WAIT.max(rtt * 4)
     {
         if refreshed.is_none_or(|t| t.elapsed() >= Duration::from_millis(100)) {
             c.refresh(&mut drag)?;

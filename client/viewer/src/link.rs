@@ -63,13 +63,16 @@ pub enum Hold {
     /// Sent; no stats since have listed it yet.
     Pending,
     Held,
-    /// Not listed by the stats of more than `PENDING_STATS` ticks after it was sent, or no
+    /// Not listed by the stats of more than `PENDING_STATS` ticks and `PENDING_TIME` after it
+    /// was sent (a bridge's transit delays the listing), or no
     /// longer listed after it was: the server refused or dropped it.
     NotHeld,
 }
 
 /// Stats samples after a drag's start that may still predate the server's reading of it.
 const PENDING_STATS: u32 = 3;
+/// And the time a start may take to be listed (through keel-bridge, tens of milliseconds).
+const PENDING_TIME: Duration = Duration::from_millis(300);
 
 /// What the UI reads each frame.
 pub struct Shared {
@@ -300,6 +303,7 @@ fn session(
     // The drag whose hold is watched (its handle), the stats since it was sent that did not
     // list it, and whether any did.
     let mut watched: Option<u32> = None;
+    let mut watched_since = Instant::now();
     let mut unlisted = 0u32;
     let mut was_held = false;
     loop {
@@ -327,6 +331,7 @@ fn session(
         let handle = drag.as_ref().map(Drag::handle);
         if handle != watched {
             watched = handle;
+            watched_since = Instant::now();
             unlisted = 0;
             was_held = false;
             lock(shared).hold = handle.map(|_| Hold::Pending);
@@ -369,7 +374,9 @@ fn session(
                         Hold::Held
                     } else {
                         unlisted += 1;
-                        if was_held || unlisted > PENDING_STATS {
+                        if was_held
+                            || (unlisted > PENDING_STATS && watched_since.elapsed() > PENDING_TIME)
+                        {
                             Hold::NotHeld
                         } else {
                             Hold::Pending
