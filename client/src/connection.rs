@@ -503,7 +503,8 @@ impl Client {
             if left.is_zero() {
                 return Err(Error::Timeout(format!(
                     "the server took the control request but did not answer within {:.1} s \
-                     (it is busy: a long step or load)",
+                     (it is busy: a long step or load); with this client gone a step is cut \
+                     short and a load or set is not swapped in",
                     timeout.as_secs_f64()
                 )));
             }

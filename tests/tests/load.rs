@@ -295,3 +295,68 @@ fn a_load_still_reading_blocks_neither_the_ticks_nor_other_requests_and_a_second
     assert_eq!(set.generation, loaded.generation + 1);
     let _ = std::fs::remove_file(&fifo);
 }
+
+/// A load whose client left before it was built (it timed out: its pending answer dropped)
+/// is not swapped in, as a `step` whose client left is cut short: a 4M-particle load swapped
+/// in 80 s after its `keel` was interrupted (found from outside). The scene file is a named
+/// pipe, so the build waits until the client has gone.
+#[test]
+fn a_load_whose_client_left_before_it_was_built_is_not_swapped_in() {
+    let (server, log) = Server::start_logged(
+        "leftload",
+        &["--scene", scene("spring-chain.toml").to_str().unwrap()],
+    );
+    let mut c = server.client();
+    let before = c.ping().unwrap();
+    let fifo = std::env::temp_dir().join(format!("keel-test-{}.fifo", server.ns));
+    let made = Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .expect("running mkfifo");
+    assert!(made.success());
+    let (tx, rx) = std::sync::mpsc::channel();
+    let writer_path = fifo.clone();
+    std::thread::spawn(move || {
+        let _ = tx.send(std::fs::OpenOptions::new().write(true).open(&writer_path));
+    });
+    // The loading client gives up after 200 ms, with the server still reading the pipe.
+    {
+        let mut l = keel_client::Client::connect(&server.ns, WAIT).unwrap();
+        let req = keel_proto::ControlRequest::with_text(
+            keel_proto::op::LOAD_PATH,
+            fifo.to_str().unwrap(),
+        )
+        .unwrap();
+        match l.request(req, Duration::from_millis(200)) {
+            Err(keel_client::Error::Timeout(m)) => {
+                assert!(m.contains("a load or set is not swapped in"), "{m}")
+            }
+            other => panic!("expected a timeout, got {other:?}"),
+        }
+    }
+    let mut writer = rx
+        .recv_timeout(WAIT)
+        .expect("the server opened the scene file")
+        .unwrap();
+    use std::io::Write;
+    writer
+        .write_all(keel_tests::free_particles(7).as_bytes())
+        .unwrap();
+    drop(writer);
+    let start = std::time::Instant::now();
+    while !std::fs::read_to_string(&log)
+        .unwrap_or_default()
+        .contains("is not swapped in")
+    {
+        assert!(start.elapsed() < WAIT, "the server never dropped the load");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let now = c.ping().unwrap();
+    assert_eq!(now.generation, before.generation, "{now:?}");
+    assert_eq!(now.particle_count, before.particle_count, "{now:?}");
+    // The next load is taken.
+    let loaded = c.load_text(&keel_tests::free_particles(3)).unwrap();
+    assert_eq!(loaded.particle_count, 3);
+    let _ = std::fs::remove_file(&fifo);
+    let _ = std::fs::remove_file(&log);
+}

@@ -826,12 +826,14 @@ class Client:
     def set_rate(self, hz: float) -> Status:
         return self.request(wire.OP_SET_RATE, value=float(hz))
 
-    def set(self, path_value: str) -> Status:
-        """A scene value by dotted path: `PATH=VALUE`."""
-        return self.request(wire.OP_SET_VALUE, text=path_value)
+    def set(self, path_value: str, timeout: float = 60.0) -> Status:
+        """A scene value by dotted path: `PATH=VALUE` (built as a load is: up to `timeout` s)."""
+        return self.request(wire.OP_SET_VALUE, text=path_value, timeout=timeout)
 
-    def load_text(self, toml: str) -> Status:
-        return self.request(wire.OP_LOAD_TEXT, text=toml)
+    def load_text(self, toml: str, timeout: float = 60.0) -> Status:
+        """A scene's TOML. Waits up to `timeout` s for the build (a big scene takes seconds);
+        a load whose client stopped waiting is not swapped in (docs/protocol.md)."""
+        return self.request(wire.OP_LOAD_TEXT, text=toml, timeout=timeout)
 
     def record_start(self, path: str) -> Status:
         """The server records the session to `path` (MCAP, docs/record.md), made absolute here."""
@@ -843,9 +845,10 @@ class Client:
         """Ends the server's recording."""
         return self.request(wire.OP_RECORD_STOP)
 
-    def load_path(self, path: str) -> Status:
-        """A scene file the server reads itself (made absolute here)."""
-        return self.request(wire.OP_LOAD_PATH, text=os.path.abspath(path))
+    def load_path(self, path: str, timeout: float = 60.0) -> Status:
+        """A scene file the server reads itself (made absolute here). Waits up to `timeout` s
+        for the build; a load whose client stopped waiting is not swapped in."""
+        return self.request(wire.OP_LOAD_PATH, text=os.path.abspath(path), timeout=timeout)
 
     # ---- state ------------------------------------------------------------------------------
 

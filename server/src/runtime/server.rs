@@ -262,6 +262,24 @@ impl Runtime {
                 .to_string()),
         };
         let request = self.loading.take().and_then(|l| l.request);
+        // A load or `set` whose client left (ended by a signal, timed out, or died: its
+        // pending answer dropped) is not swapped in, as a `step` whose client left is cut
+        // short: nobody waits for it, and it came in long after (a 4M-particle load swapped
+        // in 80 s after its `keel` was interrupted: found from outside).
+        if request.as_ref().is_some_and(|r| !r.is_connected()) {
+            if let Ok(Built {
+                sim: Some((sim, _)),
+                ..
+            }) = result
+            {
+                self.loader.drop_later(sim);
+            }
+            eprintln!(
+                "keel-server: a load or set whose client left before it was built is not \
+                 swapped in; the running scene is kept"
+            );
+            return false;
+        }
         let answer = match result.and_then(|built| self.swap_in(built)) {
             Ok(msg) => {
                 // The new scene's state before the answer, as for every other request.
