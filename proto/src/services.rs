@@ -190,8 +190,8 @@ impl Namespace {
 /// Keeps a SIGTERM or SIGINT from being forgotten. iceoryx2's signal handler records only
 /// the last signal it caught, and it catches SIGCONT and SIGURG too; `timeout` and systemd
 /// send SIGCONT right after SIGTERM, which then overwrote the termination request before
-/// the loop read it: a server under `timeout` or `systemctl stop` ran on (2 of 10 tries
-/// here; a bridge ran 10 minutes: found from outside). iceoryx2 installs its handlers at its
+/// the loop read it: a server sent the two back to back ran on in 2 of 10 tries here, and a
+/// bridge under `timeout` ran 10 minutes (found from outside). iceoryx2 installs its handlers at its
 /// first look at the record, so this looks once through `node` (which must handle
 /// termination requests), then gives SIGCONT and SIGURG their default actions back (go on;
 /// ignore), which never reach the record. Only those two: the others iceoryx2 catches keep
