@@ -31,6 +31,30 @@ fn big_scene(n: usize, digits: usize) -> String {
     s
 }
 
+/// A named pipe as a scene file, and the receiver of its writing end: the server's read of
+/// it lasts until the test writes the scene and closes it, and opening it for writing (on a
+/// thread of its own) returns once the server opened it for reading, that is once the load
+/// is under way.
+fn scene_pipe(
+    server: &Server,
+) -> (
+    std::path::PathBuf,
+    std::sync::mpsc::Receiver<std::io::Result<std::fs::File>>,
+) {
+    let fifo = std::env::temp_dir().join(format!("keel-test-{}.fifo", server.ns));
+    let made = Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .expect("running mkfifo");
+    assert!(made.success());
+    let (tx, rx) = std::sync::mpsc::channel();
+    let writer_path = fifo.clone();
+    std::thread::spawn(move || {
+        let _ = tx.send(std::fs::OpenOptions::new().write(true).open(&writer_path));
+    });
+    (fifo, rx)
+}
+
 fn spawn_keel(server: &Server, args: &[&str]) -> Child {
     Command::new(keel_bin())
         .args(["--namespace", &server.ns, "--timeout", "20s"])
@@ -234,25 +258,11 @@ fn a_load_still_reading_blocks_neither_the_ticks_nor_other_requests_and_a_second
     let server = Server::with_scene("fifoload", &scene("spring-chain.toml"), &[]);
     let mut c = server.client();
     let before = c.ping().unwrap();
-    // A named pipe as the scene file: the server's read of it lasts until this test writes
-    // the scene and closes it, and opening it for writing returns once the server opened it
-    // for reading, that is once the load is under way.
-    let fifo = std::env::temp_dir().join(format!("keel-test-{}.fifo", server.ns));
-    let made = Command::new("mkfifo")
-        .arg(&fifo)
-        .status()
-        .expect("running mkfifo");
-    assert!(made.success());
+    let (fifo, rx) = scene_pipe(&server);
     let (ns, path) = (server.ns.clone(), fifo.to_str().unwrap().to_string());
     let loading = std::thread::spawn(move || {
         let mut l = keel_client::Client::connect(&ns, WAIT).unwrap();
         l.load_path(&path)
-    });
-    let (tx, rx) = std::sync::mpsc::channel();
-    let writer_path = fifo.clone();
-    std::thread::spawn(move || {
-        let w = std::fs::OpenOptions::new().write(true).open(&writer_path);
-        let _ = tx.send(w);
     });
     let mut writer = rx
         .recv_timeout(WAIT)
@@ -308,17 +318,7 @@ fn a_load_whose_client_left_before_it_was_built_is_not_swapped_in() {
     );
     let mut c = server.client();
     let before = c.ping().unwrap();
-    let fifo = std::env::temp_dir().join(format!("keel-test-{}.fifo", server.ns));
-    let made = Command::new("mkfifo")
-        .arg(&fifo)
-        .status()
-        .expect("running mkfifo");
-    assert!(made.success());
-    let (tx, rx) = std::sync::mpsc::channel();
-    let writer_path = fifo.clone();
-    std::thread::spawn(move || {
-        let _ = tx.send(std::fs::OpenOptions::new().write(true).open(&writer_path));
-    });
+    let (fifo, rx) = scene_pipe(&server);
     // The loading client gives up after 200 ms, with the server still reading the pipe.
     {
         let mut l = keel_client::Client::connect(&server.ns, WAIT).unwrap();
